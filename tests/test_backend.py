@@ -1,0 +1,107 @@
+"""The Localizer interface, the registry, variants and checkpoints."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from topocli.backend import (
+    Localizer,
+    Prediction,
+    backend_class,
+    check_modalities,
+    create_backend,
+    installed_backends,
+    parse_spec,
+    register,
+    unregister,
+)
+from topocli.errors import BackendError
+
+
+def test_sad_is_registered_by_entry_point():
+    assert installed_backends()["sad"] == "topocli_sad:SadLocalizer"
+    cls = backend_class("sad")
+    assert cls.name == "sad" and not cls.trainable and cls.modalities == frozenset({"rgb"})
+
+
+def test_unknown_backend_lists_installed():
+    with pytest.raises(BackendError, match=r"unknown backend 'nope' \(installed: .*sad"):
+        backend_class("nope")
+
+
+def test_spec_parsing_and_variants():
+    assert parse_spec("patchnetvlad:5") == ("patchnetvlad", "5")
+    assert parse_spec("sad") == ("sad", None)
+    b = create_backend("sad:nonorm")
+    assert b.config.patch == 0 and b.variant == "nonorm"
+    with pytest.raises(
+        BackendError, match=r"backend 'sad' has no variant 'x' \(variants: nonorm\)"
+    ):
+        create_backend("sad:x")
+
+
+def test_unknown_config_field_is_refused():
+    with pytest.raises(BackendError, match=r"unknown config field\(s\) \['colour'\]"):
+        backend_class("sad").config_for(None, {"colour": 1})
+
+
+def test_prediction_from_scores_keeps_top10():
+    p = Prediction.from_scores(np.arange(30, dtype=np.float32))
+    assert p.ranking.tolist() == list(range(29, 19, -1)) and p.scores.dtype == np.float32
+    assert Prediction.from_scores(np.array([0.1, 0.3])).ranking.tolist() == [1, 0]
+
+
+def test_checkpoint_round_trip(tmp_path):
+    b = create_backend("sad:nonorm", seed=3)
+    b.save(tmp_path / "ck")
+    assert (tmp_path / "ck" / "config.json").is_file() and (
+        tmp_path / "ck" / "weights.safetensors"
+    ).is_file()
+    back = create_backend("sad", checkpoint=tmp_path / "ck")
+    assert back.config == b.config and back.seed == 3 and back.variant == "nonorm"
+
+
+def test_checkpoint_for_another_backend_is_refused(tmp_path):
+    create_backend("sad").save(tmp_path / "ck")
+    text = (
+        (tmp_path / "ck" / "config.json")
+        .read_text()
+        .replace('"backend": "sad"', '"backend": "grnn"')
+    )
+    (tmp_path / "ck" / "config.json").write_text(text)
+    with pytest.raises(BackendError, match="checkpoint is for backend 'grnn', not 'sad'"):
+        create_backend("sad", checkpoint=tmp_path / "ck")
+
+
+@dataclass
+class _DepthConfig:
+    scale: float = 1.0
+
+
+class _DepthOnly(Localizer):
+    name = "depth-test"
+    modalities = frozenset({"rgb", "depth"})
+    Config = _DepthConfig
+
+    def prepare(self, graph):
+        self.n = graph.n_micro
+
+    def step(self, frame):
+        return Prediction.from_scores(np.zeros(self.n))
+
+
+def test_in_process_registration_and_modality_check():
+    register(_DepthOnly)
+    try:
+        assert "depth-test" in installed_backends()
+        with pytest.raises(BackendError, match=r"needs depth, which dataset X lacks \(has: rgb\)"):
+            check_modalities(_DepthOnly, frozenset({"rgb"}), "dataset X")
+    finally:
+        unregister("depth-test")
+    assert "depth-test" not in installed_backends()
+
+
+def test_training_free_backend_refuses_fit():
+    with pytest.raises(BackendError, match="training-free"):
+        create_backend("sad").fit(None)

@@ -1,0 +1,261 @@
+"""End-to-end CLI tests on tiny simulated data, through the real entry point."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from topocli.backend import Localizer, Prediction, register, unregister
+from topocli.eval.predictions import COLUMNS
+
+
+def test_backends_lists_sad(cli):
+    r = cli("backends")
+    assert r.code == 0, r
+    assert "sad" in r.out and "nonorm" in r.out and "topocli_sad" in r.out
+
+
+def test_simulate_writes_a_loadable_dataset(cli, tmp_path):
+    r = cli("simulate", "--preset", "tiny", "--out", tmp_path / "ds")
+    assert r.code == 0, r
+    doc = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert doc["counts"]["per_set"]["test"]["frames"] == 24
+    r = cli("simulate", "--preset", "tiny", "--out", tmp_path / "ds")
+    assert r.code == 2 and "already exists" in r.err
+
+
+def test_compare_prints_both_tables_and_report_reproduces_them(cli, tiny_dataset, tmp_path):
+    out = tmp_path / "res"
+    r = cli(
+        "compare",
+        tiny_dataset,
+        "--backends",
+        "sad,sad:nonorm",
+        "--out",
+        out,
+        "--plot",
+        "--format",
+        "md",
+    )
+    assert r.code == 0, r
+    assert "| Backend | Tr-T MNA | Tr-T OHA |" in r.out
+    assert (
+        "| Backend | Test-Shift R@1 | Test-Shift R@5 | Test-Shift R@10 | Test-Shift Recall@1@1m |"
+        in r.out
+    )
+    assert (out / "recall.png").read_bytes()[:4] == b"\x89PNG"
+    results = json.loads((out / "results.json").read_text())
+    assert [b["spec"] for b in results["backends"]] == ["sad", "sad:nonorm"]
+    assert results["sets"] == ["tr-t", "tr-a", "test", "test-shift"]
+    rep = cli("report", out / "results.json", "--format", "md")
+    assert rep.code == 0 and rep.out == r.out
+    # The rich table prints the same numbers.
+    rich = cli("report", out / "results.json")
+    mna = results["backends"][0]["sets"]["test"]["metrics"]["mna"]
+    assert f"{mna['mean']:.2f} ± {mna['std']:.2f}" in rich.out
+    for fmt in ("csv", "latex", "json"):
+        assert cli("report", out / "results.json", "--format", fmt).code == 0
+    assert (out / "predictions" / "sad-nonorm.csv").is_file()
+
+
+def test_localize_writes_predictions_and_prints_metrics(cli, tiny_dataset, tmp_path):
+    pred = tmp_path / "p.csv"
+    r = cli("localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", pred)
+    assert r.code == 0, r
+    assert "MNA" in r.out and "step latency" in r.out
+    rows = list(csv.DictReader(pred.open()))
+    assert list(rows[0]) == COLUMNS and len(rows) == 24
+    assert all(r["set"] == "test" for r in rows)
+    assert len({int(rows[0][f"rank{k}"]) for k in range(1, 11)}) == 10
+
+
+def test_localize_one_sequence(cli, tiny_dataset, tmp_path):
+    seq = next(tiny_dataset.glob("envs/shift-*/sequences/seq-000"))
+    r = cli(
+        "localize", "--backend", "sad", tiny_dataset, "--sequence", seq, "--out", tmp_path / "p.csv"
+    )
+    assert r.code == 0, r
+    assert len(list(csv.DictReader((tmp_path / "p.csv").open()))) == 48
+
+
+def test_train_training_free_backend_is_a_clear_error(cli, tiny_dataset, tmp_path):
+    r = cli("train", "--backend", "sad", tiny_dataset, "--out", tmp_path / "ck")
+    assert r.code == 2
+    assert r.err.startswith("error: backend 'sad' is training-free") and "Traceback" not in r.err
+    assert not (tmp_path / "ck").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["compare", "{ds}", "--backends", "nope"], "error: unknown backend 'nope' (installed: "),
+        (["localize", "--backend", "sad", "{ds}", "--set", "nope"], "error: "),
+        (["localize", "--backend", "sad", "{missing}"], "dataset.json not found"),
+        (["graph", "validate", "{missing}"], "graph.json not found"),
+        (["report", "{missing}/results.json"], "results file not found"),
+        (["bench", "--backend", "sad", "--nodes", "a,b"], "expected comma-separated integers"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(cli, tiny_dataset, tmp_path, args, message):
+    args = [a.format(ds=tiny_dataset, missing=tmp_path / "missing") for a in args]
+    r = cli(*args)
+    assert r.code == 2, r
+    assert message in r.err and "Traceback" not in r.err
+    assert r.err.splitlines()[0].startswith("error: ")
+
+
+def test_graph_commands(cli, tiny_dataset, tmp_path):
+    gdir = next(tiny_dataset.glob("envs/test-*/graph"))
+    assert "ok:" in cli("graph", "validate", gdir).out
+    show = cli("graph", "show", gdir, "--nodes")
+    assert show.code == 0 and "connected components" in show.out and "neighbours" in show.out
+    assert cli("graph", "plot", gdir, "--out", tmp_path / "g.png").code == 0
+    assert (tmp_path / "g.png").stat().st_size > 5000
+    assert (
+        cli("graph", "export", gdir, "--format", "node-link", "--out", tmp_path / "g.json").code
+        == 0
+    )
+    assert json.loads((tmp_path / "g.json").read_text())["nodes"]
+
+
+class _NeedsDepth(Localizer):
+    name = "needs-depth"
+    modalities = frozenset({"rgb", "depth"})
+
+    def prepare(self, graph):
+        raise AssertionError("must be refused before prepare")
+
+    def step(self, frame):
+        raise AssertionError("must be refused before step")
+
+
+def test_missing_modality_is_refused_before_work(cli, tiny_dataset, tmp_path):
+    # Remove depth from one test sequence: the dataset then lacks depth for the test set.
+    p = next(tiny_dataset.glob("envs/test-*/sequences/*/frames.csv"))
+    rows = list(csv.DictReader(p.open()))
+    for row in rows:
+        row["depth"] = ""
+    with p.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    register(_NeedsDepth)
+    try:
+        r = cli(
+            "localize",
+            "--backend",
+            "needs-depth",
+            tiny_dataset,
+            "--set",
+            "test",
+            "--out",
+            tmp_path / "p.csv",
+        )
+        assert r.code == 2, r
+        assert "backend 'needs-depth' needs depth, which dataset" in r.err
+        # In compare, the row says why instead of vanishing.
+        r = cli(
+            "compare",
+            tiny_dataset,
+            "--backends",
+            "sad,needs-depth",
+            "--sets",
+            "test",
+            "--out",
+            tmp_path / "res",
+            "--format",
+            "md",
+        )
+        assert r.code == 0, r
+        assert "| needs-depth | not run: backend 'needs-depth' needs depth" in r.out
+    finally:
+        unregister("needs-depth")
+
+
+class _Interrupts(Localizer):
+    name = "interrupts"
+
+    def prepare(self, graph):
+        self.n, self.k = graph.n_micro, 0
+
+    def step(self, frame):
+        self.k += 1
+        if self.k == 5:
+            raise KeyboardInterrupt
+        return Prediction.from_scores(np.zeros(self.n))
+
+
+def test_ctrl_c_during_compare_leaves_no_results(cli, tiny_dataset, tmp_path):
+    register(_Interrupts)
+    out = tmp_path / "res"
+    try:
+        r = cli("compare", tiny_dataset, "--backends", "sad,interrupts", "--out", out)
+    finally:
+        unregister("interrupts")
+    assert r.code == 130 and "interrupted" in r.err
+    assert not out.exists()
+    assert not list(tmp_path.glob(".res*")), "temporary output left behind"
+    # An earlier complete run survives a later interrupted one.
+    assert cli("compare", tiny_dataset, "--backends", "sad", "--out", out).code == 0
+    before = (out / "results.json").read_bytes()
+    register(_Interrupts)
+    try:
+        assert cli("compare", tiny_dataset, "--backends", "interrupts", "--out", out).code == 130
+    finally:
+        unregister("interrupts")
+    assert (out / "results.json").read_bytes() == before
+
+
+def test_bench_reports_every_size(cli, tmp_path):
+    r = cli(
+        "bench",
+        "--backend",
+        "sad",
+        "--nodes",
+        "4,9",
+        "--repeats",
+        "2",
+        "--frames",
+        "3",
+        "--image-size",
+        "32",
+        "--format",
+        "json",
+        "--out",
+        tmp_path / "b.json",
+        "--plot",
+        tmp_path / "b.png",
+    )
+    assert r.code == 0, r
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert [s["macro_nodes"] for s in doc["sizes"]] == [4, 9]
+    assert [s["micro_nodes"] for s in doc["sizes"]] == [16, 36]
+    for s in doc["sizes"]:
+        assert set(s["step_ms"]) == {"extract", "localize", "total"}
+        t = s["step_ms"]["total"]
+        assert 0 < t["min"] <= t["median"] <= t["max"]
+    assert (tmp_path / "b.png").stat().st_size > 5000
+
+
+def test_internal_error_is_one_line_exit_1(cli, tiny_dataset, tmp_path):
+    class _Broken(Localizer):
+        name = "broken"
+
+        def prepare(self, graph):
+            raise RuntimeError("boom")
+
+        def step(self, frame):
+            return None
+
+    register(_Broken)
+    try:
+        r = cli("localize", "--backend", "broken", tiny_dataset, "--out", tmp_path / "p.csv")
+        assert r.code == 1 and "\nerror: internal error: RuntimeError: boom\n" in r.err
+        assert "Traceback" not in r.err and not (tmp_path / "p.csv").exists()
+        r = cli(
+            "--debug", "localize", "--backend", "broken", tiny_dataset, "--out", tmp_path / "p.csv"
+        )
+        assert "Traceback" in r.err
+    finally:
+        unregister("broken")

@@ -1,0 +1,129 @@
+"""Metric definitions of DESIGN §6 on hand-built graphs; every expectation worked out here."""
+
+import math
+
+import numpy as np
+import pytest
+from conftest import make_graph
+
+from topocli.backend import rank_scores
+from topocli.eval import metrics as M
+from topocli.eval.runner import SequenceRun, env_metrics
+
+
+def test_hop_distances_path_cycle_and_disconnected():
+    path = make_graph(4, [(0, 1), (1, 2), (2, 3)])
+    assert path.hop_distances[0].tolist() == [0, 1, 2, 3]
+    cycle = make_graph(5, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 0)])
+    # On a 5-cycle, node 0 reaches 2 and 3 in two hops either way round.
+    assert cycle.hop_distances[0].tolist() == [0, 1, 2, 2, 1]
+    split = make_graph(4, [(0, 1), (2, 3)])
+    assert math.isinf(split.hop_distances[0, 2]) and split.hop_distances[2, 3] == 1
+
+
+def test_mna_oha_on_path_graph():
+    hops = make_graph(4, [(0, 1), (1, 2), (2, 3)]).hop_distances
+    gt = np.array([0, 1, 2, 3])
+    pred = np.array([0, 2, 0, 3])  # right, 1 hop off, 2 hops off, right
+    assert M.macro_node_accuracy(pred, gt) == pytest.approx(2 / 4)
+    assert M.one_hop_accuracy(pred, gt, hops) == pytest.approx(3 / 4)
+
+
+def test_oha_disconnected_component_counts_as_miss():
+    hops = make_graph(4, [(0, 1), (2, 3)]).hop_distances
+    # Frame at 1 predicted at 2: unreachable (inf hops) is never within one hop.
+    assert M.one_hop_accuracy(np.array([2, 0]), np.array([1, 1]), hops) == pytest.approx(0.5)
+
+
+def test_hop_recall_at_n_on_cycle():
+    hops = make_graph(6, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 0)]).hop_distances
+    ranked = np.array(
+        [
+            [3, 2, 1],  # gt 0: 3 hops, 2 hops, then 1 is a neighbour -> hit at rank 3
+            [5, 0, 0],  # gt 0: 5 is a neighbour on the cycle -> hit at rank 1
+            [3, 3, 3],  # gt 0: never within one hop
+        ]
+    )
+    gt = np.array([0, 0, 0])
+    r = M.hop_recall_at_n(ranked, gt, hops, [1, 2, 3, 10])
+    assert r == {
+        1: pytest.approx(1 / 3),
+        2: pytest.approx(1 / 3),
+        3: pytest.approx(2 / 3),
+        10: pytest.approx(2 / 3),
+    }
+    # R@1 is OHA by definition.
+    assert r[1] == M.one_hop_accuracy(ranked[:, 0], gt, hops)
+
+
+def test_metric_recall_at_n_by_metres():
+    macro_pos = np.array([[0.0, 0, 0], [2.0, 0, 0], [4.0, 0, 0]])
+    frames = np.array([[1.9, 0, 0], [3.2, 0, 0], [np.nan, np.nan, np.nan]])
+    ranked = np.array([[0, 1], [0, 2], [0, 1]])
+    r = M.metric_recall_at_n(ranked, frames, macro_pos, 1.0, [1, 2])
+    # Frame 0: node 0 is 1.9 m away (miss), node 1 0.1 m (hit at 2); frame 1: node 2 0.8 m (hit at 2);
+    # frame 2 has no position and is excluded.
+    assert r == {1: 0.0, 2: 1.0}
+    assert M.metric_recall_at_n(ranked, frames, macro_pos, 2.0, [1]) == {1: 0.5}
+
+
+def test_micro_and_top1_place_accuracy():
+    assert M.micro_accuracy(np.array([4, 5, 6]), np.array([4, 7, 6])) == pytest.approx(2 / 3)
+    assert M.top1_place_accuracy(np.array([1, 1, 2, 3]), np.array([1, 2, 2, 0])) == pytest.approx(
+        0.5
+    )
+
+
+def test_ties_rank_lower_id_first():
+    scores = np.array([0.5, 0.9, 0.9, 0.1, 0.9], dtype=np.float32)
+    assert rank_scores(scores, 4).tolist() == [1, 2, 4, 0]
+
+
+def test_mean_std_is_population_std():
+    mean, std = M.mean_std({"a": 0.5, "b": 1.0, "c": 0.0})
+    assert mean == pytest.approx(0.5)
+    assert std == pytest.approx(math.sqrt(((0.0) ** 2 + 0.5**2 + 0.5**2) / 3))
+    assert M.mean_std([0.7]) == (pytest.approx(0.7), 0.0)
+
+
+def test_latency_summary():
+    s = M.latency_summary([0.01, 0.02, 0.03, 0.04, 1.0])
+    assert s["median"] == pytest.approx(0.03)
+    assert s["p95"] == pytest.approx(0.04 + 0.8 * (1.0 - 0.04))
+    assert s["n"] == 5
+
+
+def test_metric_inputs_are_checked():
+    with pytest.raises(AssertionError):
+        M.macro_node_accuracy(np.array([1, 2]), np.array([1]))
+    with pytest.raises(AssertionError):
+        M.macro_node_accuracy(np.array([]), np.array([]))
+
+
+def test_env_metrics_maps_micro_to_macro_and_skips_frames_without_gt():
+    # Path 0-1-2 with two views per macro node: micro 2k, 2k+1 belong to macro k.
+    g = make_graph(3, [(0, 1), (1, 2)], views=2)
+    ranking = np.full((3, 10), -1)
+    ranking[:, :6] = [[1, 0, 2, 3, 4, 5], [5, 4, 3, 2, 1, 0], [0, 1, 2, 3, 4, 5]]
+    run = SequenceRun(
+        env_id="e",
+        seq_id="s",
+        split="test",
+        frame=np.arange(3),
+        t=np.zeros(3),
+        ranking=ranking,
+        scores=np.zeros((3, 10), np.float32),
+        gt_micro=np.array([0, 2, -1]),
+        gt_macro=np.array([0, 1, -1]),
+        positions=np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]),
+    )
+    m = env_metrics(g, [run], radius_m=0.5)
+    # Frame 0: top-1 micro 1 -> macro 0 (MNA hit, micro miss); frame 1: micro 5 -> macro 2, one hop
+    # from 1 (MNA miss, OHA hit); frame 2 has no ground truth.
+    assert m["frames"] == 2
+    assert m["mna"] == pytest.approx(0.5)
+    assert m["oha"] == pytest.approx(1.0)
+    assert m["micro"] == pytest.approx(0.0)
+    assert m["recall@1@rho"] == pytest.approx(0.5)  # frame 1 predicted 1 m away
+    assert m["recall@3@rho"] == pytest.approx(1.0)  # micro 3 (macro 1) at rank 3
+    assert "top1" not in m  # only for class-style (cell) graphs

@@ -1,0 +1,28 @@
+"""topocli: vision-based topological localization toolkit.
+
+Public API for backends and users: the graph model, the data model, the Localizer interface and
+the metric suite. Plugins import only from here and from the modules named in docs/backends.md.
+"""
+
+from topocli.backend import FitReport, Localizer, Prediction
+from topocli.data.model import Dataset, Environment, Frame, Sequence
+from topocli.errors import TopocliError
+from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Dataset",
+    "Edge",
+    "Environment",
+    "FitReport",
+    "Frame",
+    "Localizer",
+    "MacroNode",
+    "MicroNode",
+    "Prediction",
+    "Sequence",
+    "TopoGraph",
+    "TopocliError",
+    "__version__",
+]

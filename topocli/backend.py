@@ -1,0 +1,315 @@
+"""The Localizer interface, Prediction, and the entry-point registry (DESIGN §5).
+
+A backend is one :class:`Localizer` subclass with a ``Config`` dataclass; it registers under
+the entry-point group ``topocli.backends``. Variants of a method (``patchnetvlad:5``,
+``grnn:nogc``) are named config overrides in ``variants``; the registry is the only place that
+maps names to classes.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import json
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from topocli.errors import BackendError
+
+if TYPE_CHECKING:
+    from topocli.data.model import Dataset, Frame, Sequence
+    from topocli.graph.model import TopoGraph
+
+ENTRY_POINT_GROUP = "topocli.backends"
+TOP_K = 10
+STAGES = ("extract", "localize", "rerank")
+
+
+def rank_scores(scores: np.ndarray, k: int = TOP_K) -> np.ndarray:
+    """Micro ids by descending score; ties go to the lower id (a stable, reproducible order)."""
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    return order[: min(k, len(order))].astype(np.int64)
+
+
+@dataclass
+class Prediction:
+    """A backend's answer for one frame.
+
+    ``scores``: float32, one per micro node, higher is better. ``ranking``: micro ids, best
+    first, at least the top 10 (or every node when fewer). ``timings``: seconds per stage.
+    """
+
+    scores: np.ndarray
+    ranking: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def from_scores(
+        cls, scores: np.ndarray, timings: dict[str, float] | None = None, k: int = TOP_K
+    ):
+        scores = np.asarray(scores, dtype=np.float32)
+        return cls(scores=scores, ranking=rank_scores(scores, k), timings=dict(timings or {}))
+
+
+@dataclass
+class FitReport:
+    """What training did: epochs, wall time, per-epoch history and final validation metrics."""
+
+    epochs: int = 0
+    seconds: float = 0.0
+    history: list[dict[str, float]] = field(default_factory=list)
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class NoConfig:
+    """A backend without hyperparameters."""
+
+
+class Localizer(abc.ABC):
+    """Base class of every localizer backend.
+
+    Subclasses set the class attributes and implement :meth:`prepare` (embed the map once),
+    :meth:`reset` (a new sequence begins) and :meth:`step` (one frame online). Trainable
+    backends implement :meth:`fit` and :meth:`state_dict` / :meth:`load_state_dict`.
+    """
+
+    name: ClassVar[str]
+    modalities: ClassVar[frozenset[str]] = frozenset({"rgb"})
+    temporal: ClassVar[bool] = False
+    trainable: ClassVar[bool] = False
+    Config: ClassVar[type] = NoConfig
+    variants: ClassVar[dict[str, dict[str, Any]]] = {}
+    version: ClassVar[str] = "1"
+
+    def __init__(self, config: Any = None, *, device: str = "cpu", seed: int = 0):
+        self.config = config if config is not None else self.Config()
+        if not isinstance(self.config, self.Config):
+            raise TypeError(f"{self.name}: config must be a {self.Config.__name__}")
+        self.device = device
+        self.seed = seed
+        self.variant: str | None = None
+        self.train_info: dict[str, Any] = {}
+
+    # -- configuration ----------------------------------------------------------------------
+    @classmethod
+    def config_for(cls, variant: str | None = None, overrides: dict[str, Any] | None = None):
+        """The Config of ``variant`` (``None`` = defaults) with ``overrides`` applied."""
+        values: dict[str, Any] = {}
+        if variant is not None:
+            if variant not in cls.variants:
+                known = ", ".join(sorted(cls.variants)) or "none"
+                raise BackendError(
+                    f"backend {cls.name!r} has no variant {variant!r} (variants: {known})"
+                )
+            values.update(cls.variants[variant])
+        values.update(overrides or {})
+        return config_from_dict(cls.Config, values, f"backend {cls.name}")
+
+    # -- lifecycle --------------------------------------------------------------------------
+    def fit(
+        self, data: Dataset, sets: Iterable[str] = ("train",), progress: Callable | None = None
+    ) -> FitReport:
+        raise BackendError(
+            f"backend {self.name!r} is training-free: there is nothing to train",
+            hint=f"run it directly: topocli localize --backend {self.name} DATASET",
+        )
+
+    @abc.abstractmethod
+    def prepare(self, graph: TopoGraph) -> None:
+        """Embed the map once (everything that does not depend on the current frame)."""
+
+    def reset(self) -> None:  # noqa: B027 - stateless backends need no reset
+        """A new sequence begins: clear any temporal state."""
+
+    @abc.abstractmethod
+    def step(self, frame: Frame) -> Prediction:
+        """Localize one frame online."""
+
+    def localize(self, seq: Sequence) -> list[Prediction]:
+        self.reset()
+        return [self.step(f) for f in seq.frames(self.modalities)]
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Learned arrays to store in weights.safetensors (none for training-free backends)."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if state:
+            raise BackendError(
+                f"backend {self.name!r} has no weights but the checkpoint carries some"
+            )
+
+    def save(
+        self, path: str | Path, metrics: dict[str, Any] | None = None, overwrite: bool = True
+    ) -> Path:
+        """A checkpoint directory: config.json + weights.safetensors, written atomically."""
+        from safetensors.numpy import save_file
+
+        from topocli.storage import atomic_directory, write_json_atomic
+
+        path = Path(path)
+        with atomic_directory(path, overwrite=overwrite) as tmp:
+            doc = {
+                "schema": "topocli.checkpoint/1",
+                "backend": self.name,
+                "backend_version": self.version,
+                "variant": self.variant,
+                "seed": self.seed,
+                "config": dataclasses.asdict(self.config),
+                "train": self.train_info,
+                "metrics": metrics or {},
+            }
+            write_json_atomic(tmp / "config.json", doc)
+            state = {k: np.ascontiguousarray(v) for k, v in self.state_dict().items()}
+            save_file(state, str(tmp / "weights.safetensors"))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu") -> Localizer:
+        from safetensors import SafetensorError
+        from safetensors.numpy import load_file
+
+        path = Path(path)
+        cfile = path / "config.json"
+        if not cfile.is_file():
+            raise BackendError(f"{cfile}: checkpoint config.json not found")
+        try:
+            doc = json.loads(cfile.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise BackendError(f"{cfile}: not valid JSON ({exc})") from None
+        if doc.get("backend") != cls.name:
+            raise BackendError(
+                f"{cfile}: checkpoint is for backend {doc.get('backend')!r}, not {cls.name!r}"
+            )
+        config = config_from_dict(cls.Config, doc.get("config", {}), str(cfile))
+        obj = cls(config, device=device, seed=int(doc.get("seed", 0)))
+        obj.variant = doc.get("variant")
+        obj.train_info = dict(doc.get("train", {}))
+        wfile = path / "weights.safetensors"
+        if not wfile.is_file():
+            raise BackendError(f"{wfile}: checkpoint weights not found")
+        try:
+            state = load_file(str(wfile))
+        except (SafetensorError, OSError) as exc:
+            raise BackendError(f"{wfile}: unreadable weights ({exc})") from None
+        obj.load_state_dict(state)
+        return obj
+
+
+def config_from_dict(config_cls: type, values: dict[str, Any], where: str):
+    """Build a Config dataclass, refusing unknown keys with a message naming ``where``."""
+    names = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise BackendError(f"{where}: unknown config field(s) {unknown} (known: {sorted(names)})")
+    try:
+        return config_cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise BackendError(f"{where}: invalid config ({exc})") from None
+
+
+# -- registry -------------------------------------------------------------------------------
+_extra: dict[str, type[Localizer]] = {}
+
+
+def register(cls: type[Localizer]) -> type[Localizer]:
+    """Register a backend class in-process (tests, notebooks); packages use entry points."""
+    _extra[cls.name] = cls
+    return cls
+
+
+def unregister(name: str) -> None:
+    _extra.pop(name, None)
+
+
+def installed_backends() -> dict[str, str]:
+    """Backend name → where it comes from (``module:attr`` of its entry point)."""
+    out = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    for name, cls in _extra.items():
+        out[name] = f"{cls.__module__}:{cls.__qualname__}"
+    return dict(sorted(out.items()))
+
+
+def backend_class(name: str) -> type[Localizer]:
+    if name in _extra:
+        return _extra[name]
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name == name:
+            cls = ep.load()
+            if not (isinstance(cls, type) and issubclass(cls, Localizer)):
+                raise BackendError(
+                    f"entry point {ep.value!r} for backend {name!r} is not a Localizer"
+                )
+            return cls
+    names = ", ".join(installed_backends()) or "none"
+    raise BackendError(
+        f"unknown backend {name!r} (installed: {names})", hint="list them with `topocli backends`"
+    )
+
+
+def parse_spec(spec: str) -> tuple[str, str | None]:
+    """``"name:variant"`` → (name, variant); ``"name"`` → (name, None)."""
+    spec = spec.strip()
+    if not spec:
+        raise BackendError("empty backend name")
+    name, _, variant = spec.partition(":")
+    return name, (variant or None)
+
+
+def create_backend(
+    spec: str, checkpoint: str | Path | None = None, seed: int = 0, device: str = "cpu"
+) -> Localizer:
+    """Instantiate ``name[:variant]``, from a checkpoint when given."""
+    name, variant = parse_spec(spec)
+    cls = backend_class(name)
+    if checkpoint is not None:
+        obj = cls.load(checkpoint, device=device)
+        if variant is not None and variant != obj.variant:
+            # A variant on the command line overrides the checkpoint's inference settings.
+            cls.config_for(variant)  # validates the variant name first
+            obj.config = dataclasses.replace(obj.config, **cls.variants[variant])
+            obj.variant = variant
+        return obj
+    obj = cls(cls.config_for(variant), device=device, seed=seed)
+    obj.variant = variant
+    return obj
+
+
+def check_modalities(cls: type[Localizer], available: frozenset[str], where: str) -> None:
+    """Refuse, before any work starts, a backend that needs a modality the data lacks."""
+    missing = sorted(set(cls.modalities) - set(available))
+    if missing:
+        raise BackendError(
+            f"backend {cls.name!r} needs {', '.join(missing)}, which {where} lacks "
+            f"(has: {', '.join(sorted(available)) or 'nothing'})"
+        )
+
+
+class StageTimer:
+    """Collects seconds per stage: ``with timer("extract"): ...``."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+        self._stage = ""
+        self._t0 = 0.0
+
+    def __call__(self, stage: str) -> StageTimer:
+        self._stage = stage
+        return self
+
+    def __enter__(self) -> StageTimer:
+        self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.timings[self._stage] = (
+            self.timings.get(self._stage, 0.0) + time.perf_counter() - self._t0
+        )

@@ -1,0 +1,1 @@
+"""The ``topocli`` command line: one module per command."""

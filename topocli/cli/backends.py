@@ -1,0 +1,35 @@
+"""``topocli backends``: what is installed."""
+
+from __future__ import annotations
+
+import click
+from rich.table import Table
+
+from topocli.backend import backend_class, installed_backends
+from topocli.cli.console import out
+
+
+@click.command("backends")
+def backends_cmd() -> None:
+    """List installed localizer backends (entry-point group topocli.backends)."""
+    t = Table(title="Installed backends", title_justify="left")
+    for col in ("name", "variants", "modalities", "trainable", "temporal", "package"):
+        t.add_column(col)
+    for name, where in installed_backends().items():
+        try:
+            cls = backend_class(name)
+        except Exception as exc:  # noqa: BLE001 - a broken plugin is listed, not fatal
+            t.add_row(name, "", "", "", "", f"[red]failed to load: {exc}[/red]")
+            continue
+        t.add_row(
+            name,
+            ", ".join(sorted(cls.variants)) or "—",
+            ", ".join(sorted(cls.modalities)),
+            "yes" if cls.trainable else "no",
+            "yes" if cls.temporal else "no",
+            where.split(":")[0],
+        )
+    out.print(t)
+
+
+COMMANDS = [backends_cmd]

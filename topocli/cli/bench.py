@@ -1,0 +1,112 @@
+"""``topocli bench``: prepare and step latency per stage on synthetic graphs of given sizes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from topocli.cli.common import split_list
+from topocli.cli.console import info, out
+from topocli.errors import InputError
+from topocli.eval.bench import bench_backend, plot_bench
+from topocli.storage import write_json_atomic
+
+
+@click.command("bench")
+@click.option(
+    "--backend", "specs", required=True, help="Backend(s), comma-separated name[:variant]."
+)
+@click.option(
+    "--nodes", default="20,50,300", show_default=True, help="Macro-node counts of the graphs."
+)
+@click.option(
+    "--repeats", type=click.IntRange(1), default=9, show_default=True, help="Runs per size."
+)
+@click.option(
+    "--frames", type=click.IntRange(1), default=20, show_default=True, help="Steps per run."
+)
+@click.option("--image-size", type=click.IntRange(16, 512), default=64, show_default=True)
+@click.option("--checkpoint", type=click.Path(path_type=Path), default=None)
+@click.option(
+    "--format", "fmt", type=click.Choice(["rich", "json"]), default="rich", show_default=True
+)
+@click.option(
+    "--out", "out_path", type=click.Path(path_type=Path), default=None, help="Also write JSON here."
+)
+@click.option(
+    "--plot",
+    "plot_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Latency vs size PNG.",
+)
+@click.option("--seed", type=int, default=0, show_default=True)
+def bench_cmd(
+    specs: str,
+    nodes: str,
+    repeats: int,
+    frames: int,
+    image_size: int,
+    checkpoint: Path | None,
+    fmt: str,
+    out_path: Path | None,
+    plot_path: Path | None,
+    seed: int,
+) -> None:
+    """Measure prepare and per-stage step latency (median, min, max over repeated runs)."""
+    try:
+        sizes = [int(n) for n in split_list(nodes) or []]
+    except ValueError:
+        raise InputError(f"--nodes {nodes!r}: expected comma-separated integers") from None
+    if not sizes or min(sizes) < 2:
+        raise InputError("--nodes needs sizes of at least 2 macro nodes")
+    results = []
+    for spec in split_list(specs) or []:
+        results.append(
+            bench_backend(
+                spec,
+                sizes,
+                repeats,
+                frames,
+                image_size,
+                seed,
+                str(checkpoint) if checkpoint else None,
+                on_size=lambda m, spec=spec: info(f"bench: {spec} at {m} macro nodes"),
+            )
+        )
+    doc = results[0] if len(results) == 1 else {"schema": "topocli.bench-set/1", "results": results}
+    if out_path:
+        write_json_atomic(out_path, doc)
+    if plot_path:
+        plot_bench(results, plot_path)
+    if fmt == "json":
+        click.echo(json.dumps(doc, indent=2))
+        return
+    for res in results:
+        stages = sorted(
+            {s for size in res["sizes"] for s in size["step_ms"]}, key=lambda s: (s == "total", s)
+        )
+        t = Table(
+            title=f"{res['backend']}: latency over {res['repeats']} runs × {res['frames']} steps, "
+            f"{res['image_size']}² images, {res['machine']['cpus']} CPUs",
+            title_justify="left",
+        )
+        t.add_column("macro")
+        t.add_column("micro")
+        t.add_column("prepare [s]", justify="right")
+        for s in stages:
+            t.add_column(f"{s} [ms]\nmedian (min–max)", justify="right")
+        for size in res["sizes"]:
+            p = size["prepare_s"]
+            cells = [f"{p['median']:.3f}"]
+            for s in stages:
+                v = size["step_ms"].get(s)
+                cells.append(f"{v['median']:.2f} ({v['min']:.2f}–{v['max']:.2f})" if v else "—")
+            t.add_row(str(size["macro_nodes"]), str(size["micro_nodes"]), *cells)
+        out.print(t)
+
+
+COMMANDS = [bench_cmd]

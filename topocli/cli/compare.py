@@ -1,0 +1,143 @@
+"""``topocli compare`` (head-to-head tables, results.json, plots) and ``topocli report``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from topocli.backend import installed_backends
+from topocli.cli.common import default_eval_sets, parse_checkpoints, safe_name, split_list
+from topocli.cli.console import info, out, progress_bar
+from topocli.data.native import load_dataset
+from topocli.errors import InputError
+from topocli.eval.compare import compare
+from topocli.eval.predictions import write_predictions
+from topocli.eval.report import FORMATS, load_results, plot_recall, render
+from topocli.storage import atomic_directory, write_json_atomic, write_text_atomic
+
+
+def print_tables(results: dict, fmt: str) -> None:
+    rendered = render(results, fmt)
+    if fmt == "rich":
+        for t in rendered:
+            out.print(t)
+    else:
+        click.echo(rendered, nl=False)
+
+
+@click.command("compare")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option(
+    "--backends",
+    default=None,
+    help="Comma-separated name[:variant] list (default: every installed backend).",
+)
+@click.option("--sets", default=None, help="Comma-separated sets (default: every set but train).")
+@click.option("--checkpoint", "checkpoints", multiple=True, help="BACKEND=DIR, repeatable.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Output directory (default: runs/<dataset>-compare); replaced atomically.",
+)
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="rich", show_default=True)
+@click.option("--plot", is_flag=True, help="Also write recall.png (R@N curves, N = 1..10).")
+@click.option(
+    "--radius", type=float, default=None, help="Recall@N@ρ radius in metres (default: dataset's)."
+)
+@click.option(
+    "--recall-set", default=None, help="Set of the R@N table and plot (default: the last set)."
+)
+@click.option("--seed", type=int, default=0, show_default=True)
+def compare_cmd(
+    dataset: Path,
+    backends: str | None,
+    sets: str | None,
+    checkpoints: tuple[str, ...],
+    out_dir: Path | None,
+    fmt: str,
+    plot: bool,
+    radius: float | None,
+    recall_set: str | None,
+    seed: int,
+) -> None:
+    """Compare backends on DATASET: Table I-style accuracy table and recall/latency table."""
+    if radius is not None and radius <= 0:
+        raise InputError("--radius must be positive")
+    ds = load_dataset(dataset)
+    specs = split_list(backends) or list(installed_backends())
+    chosen = split_list(sets) or default_eval_sets(ds)
+    if recall_set and recall_set not in chosen:
+        raise InputError(
+            f"--recall-set {recall_set!r} is not among the compared sets ({', '.join(chosen)})"
+        )
+    out_dir = out_dir or Path("runs") / f"{safe_name(ds.name)}-compare"
+    runs: dict = {}
+    total = len(specs) * sum(len(s) for s in ds.sequences(chosen))
+    with (
+        atomic_directory(out_dir, overwrite=True) as tmp,
+        progress_bar("compare", total) as advance,
+    ):
+        results = compare(
+            ds,
+            specs,
+            chosen,
+            parse_checkpoints(checkpoints),
+            radius,
+            recall_set,
+            seed,
+            on_start=lambda spec, n: info(
+                f"compare: running {spec} on {', '.join(chosen)} ({n} frames)"
+            ),
+            on_frame=advance,
+            keep_runs=runs,
+        )
+        write_json_atomic(tmp / "results.json", results)
+        write_text_atomic(tmp / "tables.md", render_md_tables(results))
+        for spec, run in runs.items():
+            write_predictions(run.sequences, tmp / "predictions" / f"{safe_name(spec)}.csv")
+        if plot:
+            plot_recall(results, tmp / "recall.png")
+    print_tables(results, fmt)
+    info(f"wrote {out_dir}/results.json" + (f", {out_dir}/recall.png" if plot else ""))
+
+
+def render_md_tables(results: dict) -> str:
+    d = results["dataset"]
+    head = f"Dataset `{d['name']}` (fingerprint {d['fingerprint']}), sets {', '.join(results['sets'])}, seed {results['seed']}.\n\n"
+    return head + render(results, "md")
+
+
+@click.command("report")
+@click.argument("results_file", type=click.Path(path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="rich", show_default=True)
+@click.option(
+    "--plot",
+    "plot_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Write R@N curves PNG here.",
+)
+@click.option("--recall-set", default=None, help="Set for the recall table and plot.")
+def report_cmd(
+    results_file: Path, fmt: str, plot_path: Path | None, recall_set: str | None
+) -> None:
+    """Re-render the tables (and plot) of a results.json without recomputing."""
+    results = load_results(results_file)
+    if recall_set:
+        if recall_set not in results["sets"]:
+            raise InputError(
+                f"{results_file}: no set {recall_set!r} (has: {', '.join(results['sets'])})"
+            )
+        results = json.loads(json.dumps(results))
+        results["recall_set"] = recall_set
+    print_tables(results, fmt)
+    if plot_path:
+        plot_recall(results, plot_path)
+        info(f"wrote {plot_path}")
+
+
+COMMANDS = [compare_cmd, report_cmd]

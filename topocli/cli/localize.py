@@ -1,0 +1,92 @@
+"""``topocli localize``: per-frame predictions of one backend."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from topocli.backend import backend_class, check_modalities, create_backend, parse_spec
+from topocli.cli.common import default_eval_sets, safe_name
+from topocli.cli.console import info, out, progress_bar
+from topocli.data.native import load_dataset
+from topocli.errors import InputError
+from topocli.eval.compare import results_entry
+from topocli.eval.predictions import write_predictions
+from topocli.eval.report import render_rich, table_accuracy
+from topocli.eval.runner import run_backend
+
+
+@click.command("localize")
+@click.option("--backend", "spec", required=True, help="Backend name, optionally name:variant.")
+@click.option(
+    "--checkpoint", type=click.Path(path_type=Path), default=None, help="Checkpoint directory."
+)
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--set", "split", default=None, help="Evaluation set (default: every set but train).")
+@click.option(
+    "--sequence",
+    "seq_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="One sequence directory of the dataset instead of a set.",
+)
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Predictions CSV (default: runs/<dataset>/<backend>/predictions.csv).",
+)
+@click.option(
+    "--radius", type=float, default=None, help="Recall@N@ρ radius in metres (default: dataset's)."
+)
+@click.option("--seed", type=int, default=0, show_default=True)
+def localize_cmd(
+    spec: str,
+    checkpoint: Path | None,
+    dataset: Path,
+    split: str | None,
+    seq_path: Path | None,
+    out_path: Path | None,
+    radius: float | None,
+    seed: int,
+) -> None:
+    """Localize every frame; write predictions and print metrics where ground truth exists."""
+    if split and seq_path:
+        raise InputError("give either --set or --sequence, not both")
+    ds = load_dataset(dataset)
+    if seq_path is not None:
+        target = (seq_path.parent if seq_path.name == "frames.csv" else seq_path).resolve()
+        seqs = [s for s in ds.sequences() if s.root and s.root.resolve() == target]
+        if not seqs:
+            raise InputError(f"{seq_path}: not a sequence of dataset {ds.root}")
+        sets = [seqs[0].split]
+    else:
+        sets = [split] if split else default_eval_sets(ds)
+        seqs = ds.sequences(sets)
+    check_modalities(
+        backend_class(parse_spec(spec)[0]), ds.modalities(sequences=seqs), f"dataset {ds.root}"
+    )
+    backend = create_backend(spec, checkpoint=checkpoint, seed=seed)
+    total = sum(len(s) for s in seqs)
+    info(f"localize: {spec} on {len(seqs)} sequences, {total} frames")
+    with progress_bar(f"localize {spec}", total) as advance:
+        run = run_backend(backend, ds, seqs, spec=spec, on_frame=advance)
+    out_path = out_path or Path("runs") / safe_name(ds.name) / safe_name(spec) / "predictions.csv"
+    write_predictions(run.sequences, out_path)
+    info(f"wrote {out_path}")
+    entry = results_entry(spec, ds, run, sets, radius, str(checkpoint) if checkpoint else None)
+    if any(v["n_envs"] for v in entry["sets"].values()):
+        results = {"sets": sets, "backends": [entry]}
+        for t in render_rich([table_accuracy(results)]):
+            out.print(t)
+        tot = entry["latency"]["total"]
+        out.print(
+            f"step latency: median {tot['median'] * 1e3:.2f} ms, p95 {tot['p95'] * 1e3:.2f} ms"
+        )
+    else:
+        out.print("no ground truth in these sequences: predictions only")
+
+
+COMMANDS = [localize_cmd]

@@ -1,0 +1,42 @@
+"""``topocli train``: fit a trainable backend and save a checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from topocli.backend import create_backend
+from topocli.cli.common import split_list
+from topocli.cli.console import info, out
+from topocli.data.native import load_dataset
+
+
+@click.command("train")
+@click.option("--backend", "spec", required=True, help="Backend name, optionally name:variant.")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option(
+    "--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Checkpoint directory."
+)
+@click.option("--sets", default="train", show_default=True, help="Comma-separated training sets.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def train_cmd(spec: str, dataset: Path, out_dir: Path, sets: str, seed: int) -> None:
+    """Train a backend on DATASET and write config.json + weights.safetensors to --out."""
+    ds = load_dataset(dataset)
+    train_sets = split_list(sets) or ["train"]
+    ds.sequences(train_sets)
+    backend = create_backend(spec, seed=seed)
+    if not backend.trainable:
+        backend.fit(ds, train_sets)  # raises the training-free message
+    report = backend.fit(ds, train_sets, progress=lambda msg: info(str(msg)))
+    backend.train_info = {
+        "dataset": ds.name,
+        "sets": train_sets,
+        "epochs": report.epochs,
+        "seconds": report.seconds,
+    }
+    backend.save(out_dir, metrics=report.metrics)
+    out.print(f"wrote checkpoint {out_dir} ({report.epochs} epochs, {report.seconds:.1f} s)")
+
+
+COMMANDS = [train_cmd]

@@ -1,0 +1,83 @@
+"""Image io: RGB PNG/JPEG, 16-bit depth PNG in millimetres, semantics PNG of class ids.
+
+Every failure names the file: a missing, unreadable or truncated image is a DatasetError.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from topocli.errors import DatasetError
+from topocli.storage import write_bytes_atomic
+
+DEPTH_SCALE_MM = 1000.0  # depth PNGs store millimetres
+
+
+def _decode(path: Path, flags: int) -> np.ndarray:
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: image file not found") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read image ({exc.strerror})") from None
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+    if img is None:
+        raise DatasetError(f"{path}: unreadable or truncated image")
+    return img
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """H × W × 3 uint8, RGB order."""
+    img = _decode(Path(path), cv2.IMREAD_COLOR)
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def read_depth(path: str | Path) -> np.ndarray:
+    """H × W float32 metres from a 16-bit PNG of millimetres (0 = no measurement)."""
+    path = Path(path)
+    img = _decode(path, cv2.IMREAD_UNCHANGED)
+    if img.ndim != 2 or img.dtype != np.uint16:
+        raise DatasetError(f"{path}: depth must be a single-channel 16-bit PNG of millimetres")
+    return img.astype(np.float32) / DEPTH_SCALE_MM
+
+
+def read_semantics(path: str | Path) -> np.ndarray:
+    """H × W int32 class ids from a single-channel 8- or 16-bit PNG."""
+    path = Path(path)
+    img = _decode(path, cv2.IMREAD_UNCHANGED)
+    if img.ndim != 2:
+        raise DatasetError(f"{path}: semantics must be a single-channel PNG of class ids")
+    return img.astype(np.int32)
+
+
+_READERS = {"rgb": read_rgb, "depth": read_depth, "semantics": read_semantics}
+
+
+def read_modality(path: str | Path, modality: str) -> np.ndarray:
+    return _READERS[modality](path)
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:  # pragma: no cover - cv2 fails only on unsupported dtypes
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def write_rgb(path: str | Path, rgb: np.ndarray) -> Path:
+    assert rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
+    return write_bytes_atomic(path, encode_png(np.ascontiguousarray(rgb[:, :, ::-1])))
+
+
+def write_depth(path: str | Path, depth_m: np.ndarray) -> Path:
+    mm = np.clip(np.round(np.nan_to_num(depth_m, nan=0.0) * DEPTH_SCALE_MM), 0, 65535)
+    return write_bytes_atomic(path, encode_png(mm.astype(np.uint16)))
+
+
+def write_semantics(path: str | Path, classes: np.ndarray) -> Path:
+    assert classes.min(initial=0) >= 0 and classes.max(initial=0) < 65536
+    dtype = np.uint8 if classes.max(initial=0) < 256 else np.uint16
+    return write_bytes_atomic(path, encode_png(classes.astype(dtype)))

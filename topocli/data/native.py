@@ -1,0 +1,288 @@
+"""The native dataset format (DESIGN §4).
+
+::
+
+    dataset.json                       schema topocli.dataset/1
+    envs/<env>/graph/graph.json        the environment's TopoGraph and its view images
+    envs/<env>/occupancy.npz           optional voxel map
+    envs/<env>/sequences/<seq>/frames.csv
+
+frames.csv columns: ``frame,t,x,y,z,yaw,rgb,depth,semantics,gt_micro,gt_macro``; image paths
+are relative to the sequence directory and must stay inside the dataset root; empty cells mean
+"absent" (no pose, no depth, no ground truth).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from topocli.data.model import NO_GT, Dataset, Environment, FrameRecord, Sequence
+from topocli.errors import DatasetError
+from topocli.storage import write_json_atomic, write_text_atomic
+
+DATASET_SCHEMA = "topocli.dataset/1"
+FRAME_COLUMNS = [
+    "frame",
+    "t",
+    "x",
+    "y",
+    "z",
+    "yaw",
+    "rgb",
+    "depth",
+    "semantics",
+    "gt_micro",
+    "gt_macro",
+]
+DEFAULT_SET_ORDER = ["train", "tr-t", "tr-a", "test", "test-shift"]
+
+
+def _inside(root: Path, base: Path, rel: str, where: str) -> Path:
+    p = Path(rel)
+    if p.is_absolute():
+        raise DatasetError(f"{where}: path {rel!r} is absolute; paths must be relative")
+    full = (base / p).resolve()
+    try:
+        full.relative_to(root.resolve())
+    except ValueError:
+        raise DatasetError(f"{where}: path {rel!r} escapes the dataset root {root}") from None
+    return full
+
+
+def _float(cell: str, where: str, column: str) -> float | None:
+    if cell == "":
+        return None
+    try:
+        val = float(cell)
+    except ValueError:
+        raise DatasetError(f"{where}: column {column!r} is not a number: {cell!r}") from None
+    if not math.isfinite(val):
+        raise DatasetError(f"{where}: column {column!r} is not finite: {cell!r}")
+    return val
+
+
+def _int(cell: str, where: str, column: str) -> int:
+    if cell == "":
+        return NO_GT
+    try:
+        return int(cell)
+    except ValueError:
+        raise DatasetError(f"{where}: column {column!r} is not an integer: {cell!r}") from None
+
+
+def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> list[FrameRecord]:
+    if not path.is_file():
+        raise DatasetError(f"{path}: frames.csv not found")
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        missing = {"frame", "t", "rgb"} - set(reader.fieldnames or [])
+        if missing:
+            raise DatasetError(f"{path}: frames.csv lacks columns {sorted(missing)}")
+        records = []
+        for lineno, row in enumerate(reader, start=2):
+            where = f"{path}:{lineno}"
+            xyz = [_float(row.get(c, ""), where, c) for c in ("x", "y", "z", "yaw")]
+            pose = None if any(v is None for v in xyz) else tuple(xyz)
+            paths: dict[str, Path | None] = {}
+            for mod in ("rgb", "depth", "semantics"):
+                rel = row.get(mod) or ""
+                if not rel:
+                    if mod == "rgb":
+                        raise DatasetError(f"{where}: frame has no rgb image")
+                    paths[mod] = None
+                    continue
+                full = _inside(root, path.parent, rel, where)
+                if check_files and not full.is_file():
+                    raise DatasetError(f"{where}: {mod} file {rel!r} does not exist")
+                paths[mod] = full
+            t = _float(row.get("t", ""), where, "t")
+            records.append(
+                FrameRecord(
+                    index=_int(row.get("frame", ""), where, "frame"),
+                    t=0.0 if t is None else t,
+                    pose=pose,  # type: ignore[arg-type]
+                    rgb=paths["rgb"],  # type: ignore[arg-type]
+                    depth=paths["depth"],
+                    semantics=paths["semantics"],
+                    gt_micro=_int(row.get("gt_micro", ""), where, "gt_micro"),
+                    gt_macro=_int(row.get("gt_macro", ""), where, "gt_macro"),
+                )
+            )
+    if not records:
+        raise DatasetError(f"{path}: sequence is empty (no frames)")
+    return records
+
+
+def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
+    """Load and validate a native dataset directory (or its ``dataset.json``)."""
+    path = Path(path)
+    dfile = path if path.suffix == ".json" else path / "dataset.json"
+    if not dfile.is_file():
+        raise DatasetError(
+            f"{dfile}: dataset.json not found",
+            hint="generate one with `topocli simulate` or convert yours with `topocli import`",
+        )
+    root = dfile.parent
+    try:
+        doc = json.loads(dfile.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{dfile}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("schema") != DATASET_SCHEMA:
+        got = doc.get("schema") if isinstance(doc, dict) else None
+        raise DatasetError(f"{dfile}: unsupported schema {got!r} (expected {DATASET_SCHEMA!r})")
+    envs_doc = doc.get("environments")
+    if not isinstance(envs_doc, list) or not envs_doc:
+        raise DatasetError(f"{dfile}: 'environments' must be a non-empty list")
+    envs: dict[str, Environment] = {}
+    for k, e in enumerate(envs_doc):
+        where = f"{dfile}: environments[{k}]"
+        if not isinstance(e, dict) or not isinstance(e.get("id"), str):
+            raise DatasetError(f"{where} must be an object with a string 'id'")
+        env_id = e["id"]
+        if env_id in envs:
+            raise DatasetError(f"{dfile}: duplicate environment id {env_id!r}")
+        graph_dir = _inside(root, root, e.get("graph", f"envs/{env_id}/graph"), where)
+        occ = e.get("occupancy")
+        env = Environment(
+            id=env_id,
+            graph_dir=graph_dir,
+            occupancy_path=_inside(root, root, occ, where) if occ else None,
+        )
+        seq_ids = set()
+        for j, s in enumerate(e.get("sequences", [])):
+            swhere = f"{where}.sequences[{j}]"
+            if not isinstance(s, dict) or not isinstance(s.get("id"), str):
+                raise DatasetError(f"{swhere} must be an object with a string 'id'")
+            if s["id"] in seq_ids:
+                raise DatasetError(f"{swhere}: duplicate sequence id {s['id']!r} in {env_id}")
+            seq_ids.add(s["id"])
+            sdir = _inside(root, root, s.get("path", f"envs/{env_id}/sequences/{s['id']}"), swhere)
+            records = read_frames_csv(sdir / "frames.csv", root, check_files=check_files)
+            env.sequences.append(
+                Sequence(
+                    id=s["id"],
+                    env_id=env_id,
+                    split=str(s.get("set", "test")),
+                    records=records,
+                    root=sdir,
+                )
+            )
+        envs[env_id] = env
+    radius = doc.get("recall_radius_m", 1.0)
+    if not isinstance(radius, int | float) or isinstance(radius, bool) or not radius > 0:
+        raise DatasetError(f"{dfile}: recall_radius_m must be a positive number")
+    order = doc.get("sets") or DEFAULT_SET_ORDER
+    ds = Dataset(
+        root=root,
+        name=str(doc.get("name", root.name)),
+        environments=envs,
+        recall_radius_m=float(radius),
+        ground_truth=dict(doc.get("ground_truth", {})),
+        meta=dict(doc.get("meta", {})),
+        set_order=[str(s) for s in order],
+    )
+    if check_files:
+        for env in envs.values():
+            env.graph  # noqa: B018 - validate every graph at load time
+    return ds
+
+
+def dataset_fingerprint(path: str | Path) -> str:
+    """SHA-256 over dataset.json, every graph.json and every frames.csv (not the images)."""
+    root = Path(path)
+    h = hashlib.sha256()
+    for f in sorted(
+        [
+            root / "dataset.json",
+            *root.glob("envs/*/graph/graph.json"),
+            *root.glob("envs/*/sequences/*/frames.csv"),
+        ]
+    ):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+class DatasetWriter:
+    """Builds a native dataset directory: call the ``add_*`` methods, then :meth:`finish`.
+
+    Writers put image files where :meth:`env_dir` / :meth:`sequence_dir` say, then register the
+    graph and sequences here; ``finish`` writes dataset.json last so a dataset without it is
+    recognisably incomplete. Use inside :func:`topocli.storage.atomic_directory`.
+    """
+
+    def __init__(self, root: str | Path, name: str, recall_radius_m: float = 1.0, **meta: Any):
+        self.root = Path(root)
+        self.doc: dict[str, Any] = {
+            "schema": DATASET_SCHEMA,
+            "name": name,
+            "recall_radius_m": float(recall_radius_m),
+            "ground_truth": {"policy": "nearest-node", "unmatched": "excluded"},
+            "sets": list(DEFAULT_SET_ORDER),
+            "meta": dict(meta),
+            "environments": [],
+        }
+        self._envs: dict[str, dict] = {}
+
+    def env_dir(self, env_id: str) -> Path:
+        return self.root / "envs" / env_id
+
+    def sequence_dir(self, env_id: str, seq_id: str) -> Path:
+        return self.env_dir(env_id) / "sequences" / seq_id
+
+    def add_environment(self, env_id: str, has_occupancy: bool = False, **extra: Any) -> None:
+        entry: dict[str, Any] = {"id": env_id, "graph": f"envs/{env_id}/graph", "sequences": []}
+        if has_occupancy:
+            entry["occupancy"] = f"envs/{env_id}/occupancy.npz"
+        entry.update(extra)
+        self._envs[env_id] = entry
+        self.doc["environments"].append(entry)
+
+    def add_sequence(
+        self, env_id: str, seq_id: str, split: str, rows: list[dict[str, Any]]
+    ) -> None:
+        """``rows``: dicts with FRAME_COLUMNS keys (paths relative to the sequence dir)."""
+        sdir = self.sequence_dir(env_id, seq_id)
+        sdir.mkdir(parents=True, exist_ok=True)
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=FRAME_COLUMNS, lineterminator="\n")
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: _cell(row.get(k)) for k in FRAME_COLUMNS})
+        write_text_atomic(sdir / "frames.csv", buf.getvalue())
+        self._envs[env_id]["sequences"].append(
+            {
+                "id": seq_id,
+                "set": split,
+                "path": f"envs/{env_id}/sequences/{seq_id}",
+                "frames": len(rows),
+            }
+        )
+
+    def finish(self, **counts: Any) -> Path:
+        per_set: dict[str, dict[str, int]] = {}
+        for e in self.doc["environments"]:
+            for s in e["sequences"]:
+                c = per_set.setdefault(s["set"], {"environments": 0, "sequences": 0, "frames": 0})
+                c["sequences"] += 1
+                c["frames"] += s["frames"]
+        for name, c in per_set.items():
+            c["environments"] = sum(
+                any(s["set"] == name for s in e["sequences"]) for e in self.doc["environments"]
+            )
+        self.doc["counts"] = {"per_set": per_set, **counts}
+        return write_json_atomic(self.root / "dataset.json", self.doc)
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.6f}"
+    return str(v)

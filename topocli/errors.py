@@ -1,0 +1,39 @@
+"""Errors with a one-line message and an optional hint (DESIGN §7).
+
+The CLI prints ``error: <message>`` (and ``hint: <hint>``) to stderr and exits with
+``exit_code``: 2 for bad input, 1 for an internal failure.
+"""
+
+from __future__ import annotations
+
+
+class TopocliError(Exception):
+    """Base class: something the user can act on."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, hint: str | None = None):
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class InputError(TopocliError):
+    """Bad input: a file, an argument or a dataset that cannot be used as given."""
+
+    exit_code = 2
+
+
+class GraphError(InputError):
+    """An invalid topological graph (graph.json or its files)."""
+
+
+class DatasetError(InputError):
+    """An invalid dataset (dataset.json, frames.csv or images)."""
+
+
+class BackendError(InputError):
+    """An unknown backend, variant, checkpoint, or a backend that cannot run on the given data."""

@@ -1,0 +1,1 @@
+"""Metrics, the runner (backend × sequences), reports and benchmarks."""

@@ -1,0 +1,149 @@
+"""Latency benchmark behind every latency figure (`topocli bench`).
+
+For each graph size a toy world with that many macro nodes (4 views each) is generated, the
+backend's ``prepare`` is timed, then ``step`` is timed over ``frames`` preloaded frames, ``repeats``
+times (Fig. 4 of 000_e5fb82e85a2544a6.txt used nine runs per size). Each run's value is its
+median step; the report gives the median, min and max of those per stage.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from topocli.backend import create_backend
+from topocli.data.model import FrameRecord, Sequence
+from topocli.sim.toy import Camera, make_world
+from topocli.sim.toy_dataset import write_flight, write_world_graph
+
+BENCH_SCHEMA = "topocli.bench/1"
+
+
+def synthetic_environment(
+    n_macro: int, directory: Path, image_size: int = 64, frames: int = 20, seed: int = 0
+):
+    """A toy graph with ``n_macro`` macro nodes and one flight, written under ``directory``."""
+    rng = np.random.default_rng(seed)
+    world = make_world(rng, n_places=n_macro)
+    cam = Camera(width=image_size, height=image_size)
+    graph = write_world_graph(world, directory / "graph", cam, rng, f"bench-{n_macro}")
+    seq_dir = directory / "seq"
+    rows = write_flight(world, graph, seq_dir, cam, rng, frames)
+    records = [
+        FrameRecord(
+            index=r["frame"],
+            t=r["t"],
+            pose=(r["x"], r["y"], r["z"], r["yaw"]),
+            rgb=seq_dir / r["rgb"],
+            depth=seq_dir / r["depth"],
+            semantics=seq_dir / r["semantics"],
+            gt_micro=r["gt_micro"],
+            gt_macro=r["gt_macro"],
+        )
+        for r in rows
+    ]
+    return graph, Sequence(
+        id="bench", env_id=f"bench-{n_macro}", split="bench", records=records, root=seq_dir
+    )
+
+
+def _summary(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=np.float64)
+    return {"median": float(np.median(a)), "min": float(a.min()), "max": float(a.max())}
+
+
+def bench_backend(
+    spec: str,
+    nodes: list[int],
+    repeats: int = 9,
+    frames: int = 20,
+    image_size: int = 64,
+    seed: int = 0,
+    checkpoint: str | None = None,
+    prepare_repeats: int = 3,
+    on_size: Callable[[int], None] | None = None,
+) -> dict:
+    sizes = []
+    with tempfile.TemporaryDirectory(prefix="topocli-bench-") as tmp:
+        for m in nodes:
+            if on_size:
+                on_size(m)
+            graph, seq = synthetic_environment(m, Path(tmp) / f"m{m}", image_size, frames, seed)
+            backend = create_backend(spec, checkpoint=checkpoint, seed=seed)
+            loaded = list(seq.frames(backend.modalities))
+            prep = []
+            for _ in range(prepare_repeats):
+                t0 = time.perf_counter()
+                backend.prepare(graph)
+                prep.append(time.perf_counter() - t0)
+            per_stage: dict[str, list[float]] = {}
+            for _ in range(repeats):
+                backend.reset()
+                steps: dict[str, list[float]] = {"total": []}
+                for f in loaded:
+                    t0 = time.perf_counter()
+                    pred = backend.step(f)
+                    steps["total"].append(time.perf_counter() - t0)
+                    for stage, sec in pred.timings.items():
+                        steps.setdefault(stage, []).append(sec)
+                for stage, vals in steps.items():
+                    per_stage.setdefault(stage, []).append(float(np.median(vals)))
+            sizes.append(
+                {
+                    "macro_nodes": graph.n_macro,
+                    "micro_nodes": graph.n_micro,
+                    "prepare_s": _summary(prep),
+                    "step_ms": {
+                        s: {k: v * 1e3 for k, v in _summary(v).items()}
+                        for s, v in per_stage.items()
+                    },
+                }
+            )
+    return {
+        "schema": BENCH_SCHEMA,
+        "backend": spec,
+        "repeats": repeats,
+        "frames": frames,
+        "image_size": image_size,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+        },
+        "sizes": sizes,
+    }
+
+
+def plot_bench(results: list[dict], out: str | Path) -> Path:
+    """Step latency (median with min–max bars) against graph size, one line per backend."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from topocli.storage import write_bytes_atomic
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    for res in results:
+        x = [s["macro_nodes"] for s in res["sizes"]]
+        med = np.array([s["step_ms"]["total"]["median"] for s in res["sizes"]])
+        lo = med - np.array([s["step_ms"]["total"]["min"] for s in res["sizes"]])
+        hi = np.array([s["step_ms"]["total"]["max"] for s in res["sizes"]]) - med
+        ax.errorbar(x, med, yerr=[lo, hi], marker="o", capsize=3, label=res["backend"])
+    ax.set_xlabel("macro nodes in the graph")
+    ax.set_ylabel("step latency [ms]")
+    ax.set_title("Per-frame step latency (median, min–max over runs)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return write_bytes_atomic(out, buf.getvalue())

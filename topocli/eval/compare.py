@@ -1,0 +1,102 @@
+"""Head-to-head comparison: every backend over the same sets, one results document."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from topocli.backend import backend_class, create_backend, parse_spec
+from topocli.data.model import Dataset
+from topocli.data.native import dataset_fingerprint
+from topocli.errors import TopocliError
+from topocli.eval.report import RESULTS_SCHEMA
+from topocli.eval.runner import BackendRun, evaluate, latency, run_backend
+
+
+def results_entry(
+    spec: str,
+    dataset: Dataset,
+    run: BackendRun,
+    sets: list[str],
+    radius: float | None,
+    checkpoint: str | None = None,
+) -> dict:
+    name, variant = parse_spec(spec)
+    return {
+        "spec": spec,
+        "name": name,
+        "variant": variant,
+        "checkpoint": checkpoint,
+        "status": "ok",
+        "error": None,
+        "sets": evaluate(dataset, run, sets, radius),
+        "latency": latency(run),
+        "prepare_s": run.prepare_s,
+    }
+
+
+def failed_entry(spec: str, error: str) -> dict:
+    name, variant = parse_spec(spec)
+    return {
+        "spec": spec,
+        "name": name,
+        "variant": variant,
+        "checkpoint": None,
+        "status": "error",
+        "error": error,
+        "sets": {},
+        "latency": {},
+        "prepare_s": {},
+    }
+
+
+def compare(
+    dataset: Dataset,
+    specs: list[str],
+    sets: list[str],
+    checkpoints: dict[str, str] | None = None,
+    radius: float | None = None,
+    recall_set: str | None = None,
+    seed: int = 0,
+    on_start: Callable[[str, int], None] | None = None,
+    on_frame: Callable[[], None] | None = None,
+    keep_runs: dict[str, BackendRun] | None = None,
+) -> dict:
+    """Run every backend; a backend that cannot run on this data becomes a row saying why.
+
+    Unknown backend names fail before any work starts (they are typos, not results).
+    """
+    checkpoints = checkpoints or {}
+    for spec in specs:
+        backend_class(parse_spec(spec)[0])
+    dataset.sequences(sets)  # unknown set names fail here
+    n_frames = sum(len(s) for s in dataset.sequences(sets))
+    entries = []
+    for spec in specs:
+        if on_start:
+            on_start(spec, n_frames)
+        ckpt = checkpoints.get(spec) or checkpoints.get(parse_spec(spec)[0])
+        try:
+            backend = create_backend(spec, checkpoint=ckpt, seed=seed)
+            run = run_backend(
+                backend, dataset, dataset.sequences(sets), spec=spec, on_frame=on_frame
+            )
+        except TopocliError as exc:
+            entries.append(failed_entry(spec, exc.message))
+            continue
+        if keep_runs is not None:
+            keep_runs[spec] = run
+        entries.append(results_entry(spec, dataset, run, sets, radius, str(ckpt) if ckpt else None))
+    return {
+        "schema": RESULTS_SCHEMA,
+        "dataset": {
+            "name": dataset.name,
+            "path": str(Path(dataset.root).resolve()),
+            "fingerprint": dataset_fingerprint(dataset.root),
+            "recall_radius_m": radius or dataset.recall_radius_m,
+        },
+        "sets": list(sets),
+        "recall_set": recall_set or sets[-1],
+        "seed": seed,
+        "backends": entries,
+    }

@@ -1,0 +1,116 @@
+"""The metric suite of DESIGN §6, as pure numpy functions.
+
+For frame k with ground-truth micro node g (macro G) and a ranking r1, r2, … of micro ids, with
+``macro(r)`` the macro node of micro node r and ``hop(a, b)`` the hop distance on the macro graph
+(unreachable = inf):
+
+- MNA, macro-node accuracy: macro(r1) = G                      (000_e5fb82e85a2544a6.txt §IV-C)
+- OHA, one-hop accuracy: hop(macro(r1), G) <= 1                (§IV-C)
+- R@N, hop recall: some n <= N has hop(macro(rn), G) <= 1; R@1 = OHA   (§IV-C)
+- Recall@N@ρ, metric recall: some n <= N has a macro position within ρ metres of the frame
+- micro accuracy: r1 = g
+- top-1 place accuracy (class-style datasets, 004_fbef92ff8774d780.txt): predicted place = true place
+
+Each function takes arrays for the frames of one environment and returns a fraction in [0, 1];
+:func:`mean_std` then aggregates per-environment values as the papers do (population std).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+
+import numpy as np
+
+
+def _frames(*arrays: np.ndarray) -> int:
+    n = len(arrays[0])
+    assert n > 0, "metrics need at least one frame"
+    assert all(len(a) == n for a in arrays), "per-frame arrays must have equal length"
+    return n
+
+
+def macro_node_accuracy(pred_macro: np.ndarray, gt_macro: np.ndarray) -> float:
+    """Fraction of frames whose top-1 macro node is the ground-truth macro node."""
+    pred_macro, gt_macro = np.asarray(pred_macro), np.asarray(gt_macro)
+    _frames(pred_macro, gt_macro)
+    return float(np.mean(pred_macro == gt_macro))
+
+
+def one_hop_accuracy(pred_macro: np.ndarray, gt_macro: np.ndarray, hops: np.ndarray) -> float:
+    """Fraction of frames whose top-1 macro node is at most one hop from the ground truth."""
+    pred_macro, gt_macro = np.asarray(pred_macro), np.asarray(gt_macro)
+    _frames(pred_macro, gt_macro)
+    assert hops.ndim == 2 and hops.shape[0] == hops.shape[1], "hops must be M x M"
+    return float(np.mean(hops[pred_macro, gt_macro] <= 1))
+
+
+def hop_recall_at_n(
+    ranked_macro: np.ndarray, gt_macro: np.ndarray, hops: np.ndarray, ns: Iterable[int]
+) -> dict[int, float]:
+    """R@N for each N in ``ns``: some of the top-N predictions is within one hop of the truth.
+
+    ``ranked_macro`` is K × L (macro node of each ranked micro node); N > L uses all L.
+    """
+    ranked_macro, gt_macro = np.asarray(ranked_macro), np.asarray(gt_macro)
+    _frames(ranked_macro, gt_macro)
+    assert ranked_macro.ndim == 2 and ranked_macro.shape[1] >= 1
+    hit = hops[ranked_macro, gt_macro[:, None]] <= 1
+    cum = np.logical_or.accumulate(hit, axis=1)
+    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+
+
+def metric_recall_at_n(
+    ranked_macro: np.ndarray,
+    frame_positions: np.ndarray,
+    macro_positions: np.ndarray,
+    radius_m: float,
+    ns: Iterable[int],
+) -> dict[int, float]:
+    """Recall@N@ρ: some of the top-N predicted macro positions lies within ``radius_m`` metres.
+
+    Frames without a position (NaN) are excluded; an all-NaN input returns NaN.
+    """
+    ranked_macro = np.asarray(ranked_macro)
+    frame_positions = np.asarray(frame_positions, dtype=np.float64)
+    _frames(ranked_macro, frame_positions)
+    assert radius_m > 0
+    ok = np.all(np.isfinite(frame_positions), axis=1)
+    ns = list(ns)
+    if not ok.any():
+        return {n: float("nan") for n in ns}
+    d = np.linalg.norm(macro_positions[ranked_macro[ok]] - frame_positions[ok][:, None, :], axis=2)
+    cum = np.logical_or.accumulate(d <= radius_m, axis=1)
+    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+
+
+def micro_accuracy(pred_micro: np.ndarray, gt_micro: np.ndarray) -> float:
+    """Fraction of frames whose top-1 micro node (place and heading) is the ground truth."""
+    pred_micro, gt_micro = np.asarray(pred_micro), np.asarray(gt_micro)
+    _frames(pred_micro, gt_micro)
+    return float(np.mean(pred_micro == gt_micro))
+
+
+def top1_place_accuracy(pred_place: np.ndarray, gt_place: np.ndarray) -> float:
+    """Top-1 accuracy over place classes (e.g. grid cells): the top class is the true class."""
+    pred_place, gt_place = np.asarray(pred_place), np.asarray(gt_place)
+    _frames(pred_place, gt_place)
+    return float(np.mean(pred_place == gt_place))
+
+
+def mean_std(per_env: Mapping[str, float] | Iterable[float]) -> tuple[float, float]:
+    """Mean and population standard deviation over environments (NaNs ignored)."""
+    vals = np.array(
+        list(per_env.values() if isinstance(per_env, Mapping) else per_env), dtype=np.float64
+    )
+    vals = vals[np.isfinite(vals)]
+    if vals.size == 0:
+        return float("nan"), float("nan")
+    return float(vals.mean()), float(vals.std(ddof=0))
+
+
+def latency_summary(seconds: Iterable[float]) -> dict[str, float]:
+    """Median and 95th percentile (linear interpolation) of per-step latencies, in seconds."""
+    s = np.asarray(list(seconds), dtype=np.float64)
+    if s.size == 0:
+        return {"median": float("nan"), "p95": float("nan"), "n": 0}
+    return {"median": float(np.median(s)), "p95": float(np.percentile(s, 95)), "n": int(s.size)}

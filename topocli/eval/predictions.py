@@ -1,0 +1,38 @@
+"""Per-frame prediction files: one CSV row per frame with the top-10 micro ids, their scores and
+the ground truth (``-1`` = unknown)."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+from topocli.backend import TOP_K
+from topocli.eval.runner import SequenceRun
+from topocli.storage import write_text_atomic
+
+COLUMNS = (
+    ["env", "sequence", "set", "frame", "t"]
+    + [f"rank{k}" for k in range(1, TOP_K + 1)]
+    + [f"score{k}" for k in range(1, TOP_K + 1)]
+    + ["gt_micro", "gt_macro", "step_ms"]
+)
+
+
+def predictions_csv(runs: list[SequenceRun]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for r in runs:
+        for k in range(len(r.frame)):
+            w.writerow(
+                [r.env_id, r.seq_id, r.split, int(r.frame[k]), f"{r.t[k]:.6f}"]
+                + [int(v) for v in r.ranking[k]]
+                + [f"{v:.6g}" for v in r.scores[k]]
+                + [int(r.gt_micro[k]), int(r.gt_macro[k]), f"{r.timings['total'][k] * 1e3:.3f}"]
+            )
+    return buf.getvalue()
+
+
+def write_predictions(runs: list[SequenceRun], path: str | Path) -> Path:
+    return write_text_atomic(path, predictions_csv(runs))

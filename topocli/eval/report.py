@@ -1,0 +1,289 @@
+"""Results documents and their tables and plots.
+
+``results.json`` (schema ``topocli.results/1``) holds everything needed to re-render: per backend
+and set the per-environment metrics, their mean ± std, the R@N curves, and latency per stage.
+Tables are laid out like Table I of 000_e5fb82e85a2544a6.txt (rows = backends, column groups =
+sets, MNA and OHA as mean ± std), plus a second table with R@1/5/10, Recall@1@ρ and latency.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from topocli.errors import InputError
+from topocli.storage import write_bytes_atomic
+
+RESULTS_SCHEMA = "topocli.results/1"
+FORMATS = ("rich", "md", "csv", "latex", "json")
+SET_LABELS = {
+    "train": "Train",
+    "tr-t": "Tr-T",
+    "tr-a": "Tr-A",
+    "test": "Test",
+    "test-shift": "Test-Shift",
+}
+
+
+@dataclass
+class Table:
+    """A two-level table: column groups (label, sub-columns) and rows of cells.
+
+    A cell is a float, a (mean, std) pair, a string, or None; a row whose backend failed has a
+    ``note`` that spans the value columns instead.
+    """
+
+    title: str
+    stub: str
+    groups: list[tuple[str, list[str]]]
+    rows: list[tuple[str, list[Any], str | None]]
+
+    @property
+    def columns(self) -> list[str]:
+        return [f"{g} {c}".strip() for g, cols in self.groups for c in cols]
+
+
+def _fmt(cell: Any, digits: int = 2) -> str:
+    if cell is None:
+        return "—"
+    if isinstance(cell, tuple):
+        m, s = cell
+        return "—" if math.isnan(m) else f"{m:.{digits}f} ± {s:.{digits}f}"
+    if isinstance(cell, float):
+        return "—" if math.isnan(cell) else f"{cell:.{digits}f}"
+    return str(cell)
+
+
+def _metric(res: dict, split: str, name: str) -> tuple[float, float] | None:
+    m = res.get("sets", {}).get(split, {}).get("metrics", {}).get(name)
+    return None if m is None else (m["mean"], m["std"])
+
+
+def _note(b: dict) -> str | None:
+    return None if b["status"] == "ok" else f"not run: {b['error']}"
+
+
+def table_accuracy(results: dict) -> Table:
+    """Table I layout: MNA and OHA, mean ± std over the environments of each set."""
+    sets = results["sets"]
+    groups = [(SET_LABELS.get(s, s), ["MNA", "OHA"]) for s in sets]
+    rows = []
+    for b in results["backends"]:
+        cells = [_metric(b, s, k) for s in sets for k in ("mna", "oha")]
+        rows.append((b["spec"], cells, _note(b)))
+    return Table(
+        "Macro-node accuracy (MNA) and one-hop accuracy (OHA), mean ± std over environments",
+        "Backend",
+        groups,
+        rows,
+    )
+
+
+def table_recall(results: dict) -> Table:
+    """R@1/5/10 and Recall@1@ρ on the recall set, then step latency (ms) over all sets."""
+    split = results["recall_set"]
+    rho = results["dataset"]["recall_radius_m"]
+    label = SET_LABELS.get(split, split)
+    groups = [
+        (label, ["R@1", "R@5", "R@10", f"Recall@1@{rho:g}m"]),
+        ("Latency per step [ms]", ["median", "p95"]),
+    ]
+    rows = []
+    for b in results["backends"]:
+        cells: list[Any] = [_metric(b, split, k) for k in ("r@1", "r@5", "r@10", "recall@1@rho")]
+        total = b.get("latency", {}).get("total")
+        cells += [total["median"] * 1e3, total["p95"] * 1e3] if total else [None, None]
+        rows.append((b["spec"], cells, _note(b)))
+    return Table(
+        f"Recall on {label} (mean ± std over environments) and latency", "Backend", groups, rows
+    )
+
+
+def render_rich(tables: list[Table]):
+    from rich.table import Table as RichTable
+
+    out = []
+    for t in tables:
+        rt = RichTable(title=t.title, title_justify="left", show_lines=False)
+        rt.add_column(t.stub, style="bold")
+        for g, cols in t.groups:
+            for c in cols:
+                rt.add_column(f"{g}\n{c}", justify="right")
+        ncols = len(t.columns)
+        for name, cells, note in t.rows:
+            if note:
+                rt.add_row(name, f"[red]{note}[/red]", *[""] * (ncols - 1))
+            else:
+                digits = [2] * ncols
+                rt.add_row(name, *[_fmt(c, d) for c, d in zip(cells, digits, strict=True)])
+        out.append(rt)
+    return out
+
+
+def render_md(tables: list[Table]) -> str:
+    parts = []
+    for t in tables:
+        lines = [
+            f"**{t.title}**",
+            "",
+            "| " + " | ".join([t.stub, *t.columns]) + " |",
+            "|" + "---|" + "---:|" * len(t.columns),
+        ]
+        for name, cells, note in t.rows:
+            vals = [note] + [""] * (len(t.columns) - 1) if note else [_fmt(c) for c in cells]
+            lines.append("| " + " | ".join([name, *vals]) + " |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"
+
+
+def render_csv(tables: list[Table]) -> str:
+    """One block per table; mean and std in separate numeric columns."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    for k, t in enumerate(tables):
+        if k:
+            buf.write("\n")
+        header = ["table", t.stub]
+        for col in t.columns:
+            header += [f"{col} mean", f"{col} std"]
+        w.writerow([*header, "note"])
+        for name, cells, note in t.rows:
+            row = [k + 1, name]
+            for c in cells:
+                if isinstance(c, tuple):
+                    row += [f"{c[0]:.6f}", f"{c[1]:.6f}"]
+                elif isinstance(c, float):
+                    row += [f"{c:.6f}", ""]
+                else:
+                    row += ["", ""]
+            w.writerow([*row, note or ""])
+    return buf.getvalue()
+
+
+def _latex_escape(s: str) -> str:
+    for a, b in (
+        ("\\", r"\textbackslash{}"),
+        ("&", r"\&"),
+        ("%", r"\%"),
+        ("_", r"\_"),
+        ("#", r"\#"),
+        ("@", "@"),
+    ):
+        s = s.replace(a, b)
+    return s
+
+
+def render_latex(tables: list[Table]) -> str:
+    parts = []
+    for t in tables:
+        ncols = len(t.columns)
+        lines = [
+            r"\begin{table}[t]",
+            r"\centering",
+            r"\begin{tabular}{l" + "c" * ncols + "}",
+            r"\toprule",
+        ]
+        lines.append(
+            " & ".join(
+                [""]
+                + [rf"\multicolumn{{{len(c)}}}{{c}}{{{_latex_escape(g)}}}" for g, c in t.groups]
+            )
+            + r" \\"
+        )
+        lines.append(
+            " & ".join(
+                [_latex_escape(t.stub)] + [_latex_escape(c) for _, cols in t.groups for c in cols]
+            )
+            + r" \\"
+        )
+        lines.append(r"\midrule")
+        for name, cells, note in t.rows:
+            if note:
+                lines.append(
+                    f"{_latex_escape(name)} & \\multicolumn{{{ncols}}}{{l}}{{{_latex_escape(note)}}} \\\\"
+                )
+            else:
+                vals = [_fmt(c).replace("±", r"$\pm$").replace("—", "--") for c in cells]
+                lines.append(" & ".join([_latex_escape(name), *vals]) + r" \\")
+        lines += [
+            r"\bottomrule",
+            r"\end{tabular}",
+            rf"\caption{{{_latex_escape(t.title)}}}",
+            r"\end{table}",
+        ]
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"
+
+
+def tables_for(results: dict) -> list[Table]:
+    return [table_accuracy(results), table_recall(results)]
+
+
+def render(results: dict, fmt: str) -> str | list:
+    """Render both tables; ``rich`` returns renderables, the others text."""
+    tables = tables_for(results)
+    if fmt == "rich":
+        return render_rich(tables)
+    if fmt == "md":
+        return render_md(tables)
+    if fmt == "csv":
+        return render_csv(tables)
+    if fmt == "latex":
+        return render_latex(tables)
+    if fmt == "json":
+        return json.dumps(results, indent=2) + "\n"
+    raise InputError(f"unknown format {fmt!r} (one of {', '.join(FORMATS)})")
+
+
+def load_results(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: results file not found")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("schema") != RESULTS_SCHEMA:
+        raise InputError(f"{path}: not a topocli results file (expected schema {RESULTS_SCHEMA!r})")
+    for key in ("sets", "backends", "recall_set", "dataset"):
+        if key not in doc:
+            raise InputError(f"{path}: results file lacks {key!r}")
+    return doc
+
+
+def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Path:
+    """R@N curves (N = 1..10) on one set, one line per backend, like Fig. 6 of the MAV paper."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    split = split or results["recall_set"]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    rho = results["dataset"]["recall_radius_m"]
+    for b in results["backends"]:
+        s = b.get("sets", {}).get(split)
+        if b["status"] != "ok" or not s or not s["hop_recall_curve"]:
+            continue
+        n = list(range(1, len(s["hop_recall_curve"]) + 1))
+        axes[0].plot(n, s["hop_recall_curve"], marker="o", label=b["spec"])
+        axes[1].plot(n, s["metric_recall_curve"], marker="o", label=b["spec"])
+    label = SET_LABELS.get(split, split)
+    axes[0].set_title(f"R@N (≤ 1 hop) on {label}")
+    axes[1].set_title(f"Recall@N@{rho:g} m on {label}")
+    for ax in axes:
+        ax.set_xlabel("N")
+        ax.set_ylabel("recall")
+        ax.set_ylim(0, 1.02)
+        ax.set_xticks(range(1, 11))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return write_bytes_atomic(out, buf.getvalue())

@@ -1,0 +1,220 @@
+"""The topological graph of DESIGN §3: macro nodes (places) holding micro nodes (views), and
+undirected edges between macro nodes.
+
+Micro ids are global and contiguous (0..N-1) so that a backend's score vector indexes them
+directly; ``graph.macro_of[micro]`` maps a micro node back to its macro node.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from topocli.errors import GraphError
+
+MACRO_KINDS = frozenset({"end", "corner", "branch", "region", "cell", "keyframe"})
+EDGE_KINDS = frozenset({"free-line", "odometry", "adjacent"})
+VIEW_MODALITIES = ("rgb", "depth", "semantics")
+
+
+@dataclass(frozen=True)
+class MicroNode:
+    """One view of a place: a heading ``yaw`` (radians) and the files captured there."""
+
+    id: int
+    macro: int
+    yaw: float
+    image: str | None = None
+    depth: str | None = None
+    semantics: str | None = None
+
+    def path_of(self, modality: str) -> str | None:
+        return {"rgb": self.image, "depth": self.depth, "semantics": self.semantics}[modality]
+
+
+@dataclass
+class MacroNode:
+    """A place: ``position`` [x, y, z] in metres, a ``kind`` and its views (micro nodes)."""
+
+    id: int
+    position: tuple[float, float, float]
+    kind: str
+    views: list[MicroNode] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Edge:
+    """Undirected adjacency between two macro nodes, ``length`` in metres."""
+
+    source: int
+    target: int
+    length: float
+    kind: str = "free-line"
+
+
+class TopoGraph:
+    """A validated topological graph.
+
+    Construction checks structure (ids, kinds, edges); :func:`topocli.graph.load_graph` also
+    checks the files on disk. ``root`` is the graph directory that view paths are relative to.
+    """
+
+    def __init__(
+        self,
+        macro_nodes: Sequence[MacroNode],
+        edges: Sequence[Edge],
+        meta: dict[str, Any] | None = None,
+        root: str | Path | None = None,
+        source: str = "<graph>",
+    ):
+        self.macro_nodes = list(macro_nodes)
+        self.edges = list(edges)
+        self.meta = dict(meta or {})
+        self.root = Path(root) if root is not None else None
+        self.source = source
+        self._validate()
+        self.micro_nodes: list[MicroNode] = [v for m in self.macro_nodes for v in m.views]
+        self.micro_nodes.sort(key=lambda v: v.id)
+        self.macro_of = np.array([v.macro for v in self.micro_nodes], dtype=np.int64)
+        self.micro_yaw = np.array([v.yaw for v in self.micro_nodes], dtype=np.float64)
+        self.positions = np.array([m.position for m in self.macro_nodes], dtype=np.float64).reshape(
+            -1, 3
+        )
+
+    # -- validation -------------------------------------------------------------------------
+    def _fail(self, problem: str) -> None:
+        raise GraphError(f"{self.source}: {problem}")
+
+    def _validate(self) -> None:
+        if not self.macro_nodes:
+            self._fail("graph has no macro nodes")
+        ids = [m.id for m in self.macro_nodes]
+        if len(set(ids)) != len(ids):
+            dup = sorted({i for i in ids if ids.count(i) > 1})
+            self._fail(f"duplicate macro node id {dup[0]}")
+        if sorted(ids) != list(range(len(ids))):
+            self._fail(f"macro node ids must be contiguous 0..{len(ids) - 1}")
+        self.macro_nodes.sort(key=lambda m: m.id)
+        micro_ids: list[int] = []
+        for m in self.macro_nodes:
+            if m.kind not in MACRO_KINDS:
+                self._fail(
+                    f"macro node {m.id}: unknown kind {m.kind!r} (one of {sorted(MACRO_KINDS)})"
+                )
+            if len(m.position) != 3 or not np.all(np.isfinite(m.position)):
+                self._fail(f"macro node {m.id}: position must be 3 finite numbers")
+            if not m.views:
+                self._fail(f"macro node {m.id} has no views (micro nodes)")
+            for v in m.views:
+                if v.macro != m.id:
+                    self._fail(
+                        f"micro node {v.id} is listed under macro node {m.id} but says {v.macro}"
+                    )
+                if not np.isfinite(v.yaw):
+                    self._fail(f"micro node {v.id}: yaw must be finite")
+                micro_ids.append(v.id)
+        if len(set(micro_ids)) != len(micro_ids):
+            dup = sorted({i for i in micro_ids if micro_ids.count(i) > 1})
+            self._fail(f"duplicate micro node id {dup[0]}")
+        if sorted(micro_ids) != list(range(len(micro_ids))):
+            self._fail(f"micro node ids must be global and contiguous 0..{len(micro_ids) - 1}")
+        seen: set[tuple[int, int]] = set()
+        n = len(self.macro_nodes)
+        for e in self.edges:
+            for end in (e.source, e.target):
+                if not (0 <= end < n):
+                    self._fail(f"edge {e.source}-{e.target} refers to missing macro node {end}")
+            if e.source == e.target:
+                self._fail(f"edge {e.source}-{e.target} is a self-loop")
+            key = (min(e.source, e.target), max(e.source, e.target))
+            if key in seen:
+                self._fail(f"duplicate edge {key[0]}-{key[1]}")
+            seen.add(key)
+            if e.kind not in EDGE_KINDS:
+                self._fail(f"edge {e.source}-{e.target}: unknown kind {e.kind!r}")
+            if not (np.isfinite(e.length) and e.length >= 0):
+                self._fail(f"edge {e.source}-{e.target}: length must be a finite number >= 0")
+
+    # -- structure --------------------------------------------------------------------------
+    @property
+    def n_macro(self) -> int:
+        return len(self.macro_nodes)
+
+    @property
+    def n_micro(self) -> int:
+        return len(self.micro_nodes)
+
+    @functools.cached_property
+    def adjacency(self):
+        """Symmetric macro-node adjacency as a scipy CSR matrix of edge lengths."""
+        from scipy.sparse import csr_matrix
+
+        if not self.edges:
+            return csr_matrix((self.n_macro, self.n_macro))
+        src = np.array([e.source for e in self.edges] + [e.target for e in self.edges])
+        dst = np.array([e.target for e in self.edges] + [e.source for e in self.edges])
+        w = np.array([e.length for e in self.edges] * 2, dtype=np.float64)
+        return csr_matrix((np.maximum(w, 1e-9), (src, dst)), shape=(self.n_macro, self.n_macro))
+
+    @functools.cached_property
+    def hop_distances(self) -> np.ndarray:
+        """All-pairs hop counts between macro nodes (M × M float, ``inf`` when unreachable)."""
+        from scipy.sparse.csgraph import shortest_path
+
+        hops = shortest_path(self.adjacency, method="D", directed=False, unweighted=True)
+        hops.setflags(write=False)
+        return hops
+
+    def neighbors(self, macro: int) -> np.ndarray:
+        a = self.adjacency
+        return np.sort(a.indices[a.indptr[macro] : a.indptr[macro + 1]])
+
+    def to_networkx(self):
+        """A ``networkx.Graph`` over macro nodes with position, kind, views and edge lengths."""
+        import networkx as nx
+
+        g = nx.Graph(**self.meta)
+        for m in self.macro_nodes:
+            g.add_node(
+                m.id,
+                position=tuple(m.position),
+                kind=m.kind,
+                micro_ids=[v.id for v in m.views],
+                yaws=[v.yaw for v in m.views],
+            )
+        for e in self.edges:
+            g.add_edge(e.source, e.target, length=e.length, kind=e.kind)
+        return g
+
+    # -- files ------------------------------------------------------------------------------
+    @property
+    def modalities(self) -> frozenset[str]:
+        """Modalities that every micro node has a file for."""
+        return frozenset(
+            mod for mod in VIEW_MODALITIES if all(v.path_of(mod) for v in self.micro_nodes)
+        )
+
+    def view_path(self, micro: int, modality: str = "rgb") -> Path:
+        rel = self.micro_nodes[micro].path_of(modality)
+        if rel is None:
+            raise GraphError(f"{self.source}: micro node {micro} has no {modality} file")
+        if self.root is None:
+            raise GraphError(f"{self.source}: graph has no directory to load images from")
+        return self.root / rel
+
+    def load_view(self, micro: int, modality: str = "rgb") -> np.ndarray:
+        """Load one micro node's image (RGB uint8, depth float32 metres, semantics int32)."""
+        from topocli.data.images import read_modality
+
+        return read_modality(self.view_path(micro, modality), modality)
+
+    def __repr__(self) -> str:
+        return (
+            f"TopoGraph({self.n_macro} macro nodes, {self.n_micro} micro nodes, "
+            f"{len(self.edges)} edges, source={self.source!r})"
+        )

@@ -1,0 +1,72 @@
+"""Top-down plot of a topological graph: nodes coloured by kind (Fig. 2 of
+000_e5fb82e85a2544a6.txt: end light blue, corner green, branch red), edges, node ids, and an
+optional occupancy underlay.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from topocli.graph.model import TopoGraph
+from topocli.storage import write_bytes_atomic
+
+KIND_COLOURS = {
+    "end": "#5bc0eb",
+    "corner": "#2ca02c",
+    "branch": "#d62728",
+    "region": "#9467bd",
+    "cell": "#ff7f0e",
+    "keyframe": "#7f7f7f",
+}
+
+
+def plot_graph(graph: TopoGraph, out: str | Path, occupancy=None, show_ids: bool = True) -> Path:
+    """Write a PNG of the graph seen from above (x right, y up)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
+    if occupancy is not None:
+        # Any occupied voxel in a column darkens the underlay (a z max-projection).
+        proj = occupancy.occupied.any(axis=0)
+        x0, x1, y0, y1 = occupancy.extent_xy
+        ax.imshow(proj, origin="lower", extent=(x0, x1, y0, y1), cmap="Greys", alpha=0.6, zorder=0)
+    pos = graph.positions
+    for e in graph.edges:
+        a, b = pos[e.source], pos[e.target]
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="#555555", lw=1.2, zorder=1)
+    kinds = [m.kind for m in graph.macro_nodes]
+    for kind in sorted(set(kinds)):
+        idx = np.array([k == kind for k in kinds])
+        ax.scatter(
+            pos[idx, 0],
+            pos[idx, 1],
+            s=60,
+            c=KIND_COLOURS[kind],
+            edgecolors="black",
+            linewidths=0.6,
+            label=f"{kind} ({int(idx.sum())})",
+            zorder=2,
+        )
+    if show_ids and graph.n_macro <= 400:
+        for m in graph.macro_nodes:
+            ax.annotate(
+                str(m.id), m.position[:2], fontsize=6, xytext=(3, 3), textcoords="offset points"
+            )
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    env = graph.meta.get("environment", "")
+    ax.set_title(
+        f"{env} {graph.n_macro} macro / {graph.n_micro} micro nodes, {len(graph.edges)} edges"
+    )
+    ax.legend(loc="best", fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return write_bytes_atomic(out, buf.getvalue())
