@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/topocli simulate --preset toy --out demo/toy --seed 0
+	$(BIN)/topocli simulate --preset toy --out demo/toy --seed 0 --overwrite
 	$(BIN)/topocli compare demo/toy --out demo/results --plot
 
 test: $(STAMP)

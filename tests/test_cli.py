@@ -259,3 +259,15 @@ def test_internal_error_is_one_line_exit_1(cli, tiny_dataset, tmp_path):
         assert "Traceback" in r.err
     finally:
         unregister("broken")
+
+
+def test_truncated_frame_image_is_named_and_nothing_is_written(cli, tiny_dataset, tmp_path):
+    img = next(tiny_dataset.glob("envs/test-*/sequences/seq-000/images/00003.png"))
+    data = img.read_bytes()
+    img.write_bytes(data[: len(data) // 3])
+    r = cli(
+        "localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", tmp_path / "p.csv"
+    )
+    assert r.code == 2, r
+    assert f"error: {img}: unreadable or truncated image" in r.err
+    assert not (tmp_path / "p.csv").exists()
