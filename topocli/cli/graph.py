@@ -105,17 +105,31 @@ def show_cmd(path: Path, nodes: bool) -> None:
     help="occupancy.npz underlay (default: the one beside the graph directory, if any).",
 )
 @click.option("--no-ids", is_flag=True, help="Do not print node ids.")
-def plot_cmd(path: Path, out_path: Path, occupancy: Path | None, no_ids: bool) -> None:
+@click.option(
+    "--3d", "view_3d", is_flag=True, help="A 3D view (for voxel graphs) instead of top-down."
+)
+def plot_cmd(
+    path: Path, out_path: Path, occupancy: Path | None, no_ids: bool, view_3d: bool
+) -> None:
     """Write a top-down PNG: nodes coloured by kind, edges, ids, optional occupancy."""
     from topocli.data.occupancy import load_occupancy
     from topocli.graph.plot import plot_graph
 
     g = load_graph(path, check_files=False)
     if occupancy is None:
-        guess = Path(g.source).parent.parent / "occupancy.npz"
-        occupancy = guess if guess.is_file() else None
+        gdir = Path(g.source).parent
+        # build-graph keeps the map in the graph directory; datasets keep it beside it.
+        occupancy = next(
+            (p for p in (gdir / "occupancy.npz", gdir.parent / "occupancy.npz") if p.is_file()),
+            None,
+        )
     occ = load_occupancy(occupancy) if occupancy else None
-    plot_graph(g, out_path, occupancy=occ, show_ids=not no_ids)
+    if view_3d:
+        from topocli.graph.plot import plot_graph_3d
+
+        plot_graph_3d(g, out_path)
+    else:
+        plot_graph(g, out_path, occupancy=occ, show_ids=not no_ids)
     out.print(f"wrote {out_path}")
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from topocli.errors import GraphError
 
-MACRO_KINDS = frozenset({"end", "corner", "branch", "region", "cell", "keyframe"})
+MACRO_KINDS = frozenset({"end", "corner", "branch", "waypoint", "region", "cell", "keyframe"})
 EDGE_KINDS = frozenset({"free-line", "odometry", "adjacent"})
 VIEW_MODALITIES = ("rgb", "depth", "semantics")
 

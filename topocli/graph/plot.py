@@ -20,6 +20,7 @@ KIND_COLOURS = {
     "region": "#9467bd",
     "cell": "#ff7f0e",
     "keyframe": "#7f7f7f",
+    "waypoint": "#bcbd22",
 }
 
 
@@ -32,8 +33,8 @@ def plot_graph(graph: TopoGraph, out: str | Path, occupancy=None, show_ids: bool
 
     fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
     if occupancy is not None:
-        # Any occupied voxel in a column darkens the underlay (a z max-projection).
-        proj = occupancy.occupied.any(axis=0)
+        # Fraction of occupied voxels per column: walls are dark, rooms light (slabs count a little).
+        proj = occupancy.occupied.mean(axis=0)
         x0, x1, y0, y1 = occupancy.extent_xy
         ax.imshow(proj, origin="lower", extent=(x0, x1, y0, y1), cmap="Greys", alpha=0.6, zorder=0)
     pos = graph.positions
@@ -66,6 +67,44 @@ def plot_graph(graph: TopoGraph, out: str | Path, occupancy=None, show_ids: bool
         f"{env} {graph.n_macro} macro / {graph.n_micro} micro nodes, {len(graph.edges)} edges"
     )
     ax.legend(loc="best", fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return write_bytes_atomic(out, buf.getvalue())
+
+
+def plot_graph_3d(graph: TopoGraph, out: str | Path) -> Path:
+    """Write a PNG of the graph in 3D (nodes coloured by kind, edges), for multi-storey maps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(7, 6), dpi=110)
+    ax = fig.add_subplot(projection="3d")
+    pos = graph.positions
+    for e in graph.edges:
+        a, b = pos[e.source], pos[e.target]
+        ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], color="#555555", lw=1.0)
+    kinds = [m.kind for m in graph.macro_nodes]
+    for kind in sorted(set(kinds)):
+        idx = np.array([k == kind for k in kinds])
+        ax.scatter(
+            pos[idx, 0],
+            pos[idx, 1],
+            pos[idx, 2],
+            s=30,
+            c=KIND_COLOURS[kind],
+            edgecolors="black",
+            linewidths=0.5,
+            label=f"{kind} ({int(idx.sum())})",
+            depthshade=False,
+        )
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.set_title(f"{graph.n_macro} macro / {graph.n_micro} micro nodes, {len(graph.edges)} edges")
+    ax.legend(loc="upper left", fontsize=8)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     plt.close(fig)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from topocli.graph.model import Edge, MacroNode, MicroNode
+from topocli.sim.maze import spanning_tree_with_loops
 
 SEM_WALL, SEM_FLOOR, SEM_CEILING, SEM_PICTURE = 1, 2, 3, 11
 RES = 0.1  # occupancy resolution in metres
@@ -162,27 +163,7 @@ def make_world(
             q = index.get((i + di, j + dj))
             if q is not None:
                 cand.append((k, q))
-    # Random spanning tree (randomised Kruskal with union-find), then some loop edges.
-    order = rng.permutation(len(cand))
-    parent = list(range(n_places))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    tree, rest = [], []
-    for k in order:
-        a, b = cand[k]
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            parent[ra] = rb
-            tree.append(cand[k])
-        else:
-            rest.append(cand[k])
-    n_loops = int(round(loop_fraction * len(rest)))
-    edges = sorted(tree + rest[:n_loops])
+    edges = spanning_tree_with_loops(range(n_places), cand, rng, loop_fraction)
 
     gx = max(i for i, _ in places) + 1
     gy = max(j for _, j in places) + 1

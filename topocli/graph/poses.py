@@ -1,0 +1,169 @@
+"""Posed trajectories: a CSV of poses (with image paths) or a TUM RGB-D ``groundtruth.txt``.
+
+CSV columns: ``x, y, z`` and ``yaw`` (radians) or a quaternion ``qx, qy, qz, qw``; optional ``t``
+(or ``timestamp``), ``image`` (or ``rgb``), ``depth``, ``semantics``; image paths are relative to
+the CSV's folder. TUM: ``timestamp tx ty tz qx qy qz qw`` per line, ``#`` comments; images come
+from ``rgb.txt`` / ``depth.txt`` beside it, associated by nearest timestamp within ``max_dt``.
+
+Yaw from a quaternion is the heading of the camera's forward axis projected on the x-y plane
+(z up): body x for CSV poses, the optical z axis for TUM recordings.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from topocli.errors import InputError
+
+
+@dataclass(frozen=True)
+class PoseRecord:
+    t: float
+    x: float
+    y: float
+    z: float
+    yaw: float
+    rgb: Path | None = None
+    depth: Path | None = None
+    semantics: Path | None = None
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.array([self.x, self.y, self.z])
+
+
+def quaternion_yaw(qx: float, qy: float, qz: float, qw: float, forward: str = "x") -> float:
+    """Heading (radians, atan2 in the x-y plane) of the rotated ``forward`` axis."""
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    if n == 0:
+        raise ValueError("zero quaternion")
+    qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
+    if forward == "x":  # first column of R
+        fx, fy = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy + qw * qz)
+    else:  # third column of R (optical axis)
+        fx, fy = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx)
+    return math.atan2(fy, fx)
+
+
+def _num(row: dict, key: str, where: str) -> float:
+    try:
+        v = float(row[key])
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{where}: column {key!r} missing or not a number") from None
+    if not math.isfinite(v):
+        raise InputError(f"{where}: column {key!r} is not finite")
+    return v
+
+
+def _image(base: Path, rel: str | None, where: str) -> Path | None:
+    if not rel:
+        return None
+    p = (base / rel).resolve()
+    if not p.is_file():
+        raise InputError(f"{where}: image {rel!r} does not exist")
+    return p
+
+
+def read_pose_csv(path: Path) -> list[PoseRecord]:
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        cols = set(reader.fieldnames or [])
+        if not {"x", "y", "z"} <= cols:
+            raise InputError(
+                f"{path}: pose CSV needs columns x, y, z (has: {', '.join(sorted(cols))})"
+            )
+        has_q = {"qx", "qy", "qz", "qw"} <= cols
+        if "yaw" not in cols and not has_q:
+            raise InputError(f"{path}: pose CSV needs a yaw column or a quaternion qx, qy, qz, qw")
+        out = []
+        for k, row in enumerate(reader):
+            where = f"{path}:{k + 2}"
+            if "yaw" in cols and row.get("yaw", "") != "":
+                yaw = _num(row, "yaw", where)
+            else:
+                yaw = quaternion_yaw(*(_num(row, q, where) for q in ("qx", "qy", "qz", "qw")))
+            t_key = "t" if "t" in cols else ("timestamp" if "timestamp" in cols else None)
+            out.append(
+                PoseRecord(
+                    t=_num(row, t_key, where) if t_key else float(k),
+                    x=_num(row, "x", where),
+                    y=_num(row, "y", where),
+                    z=_num(row, "z", where),
+                    yaw=yaw,
+                    rgb=_image(path.parent, row.get("image") or row.get("rgb"), where),
+                    depth=_image(path.parent, row.get("depth"), where),
+                    semantics=_image(path.parent, row.get("semantics"), where),
+                )
+            )
+    return out
+
+
+def _tum_lines(path: Path, ncols: int) -> list[list[str]]:
+    rows = []
+    for k, line in enumerate(path.read_text(encoding="utf-8").splitlines()):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < ncols:
+            raise InputError(f"{path}:{k + 1}: expected {ncols} columns, got {len(parts)}")
+        rows.append(parts)
+    return rows
+
+
+def _associate(times: np.ndarray, list_file: Path, max_dt: float) -> list[Path | None]:
+    """Nearest-timestamp association of ``times`` with the entries of a TUM rgb.txt / depth.txt."""
+    if not list_file.is_file():
+        return [None] * len(times)
+    rows = _tum_lines(list_file, 2)
+    stamps = np.array([float(r[0]) for r in rows])
+    order = np.argsort(stamps)
+    stamps = stamps[order]
+    out: list[Path | None] = []
+    for t in times:
+        i = int(np.clip(np.searchsorted(stamps, t), 1, len(stamps) - 1)) if len(stamps) > 1 else 0
+        best = min(
+            (j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - t)
+        )
+        out.append(
+            (list_file.parent / rows[order[best]][1]) if abs(stamps[best] - t) <= max_dt else None
+        )
+    return out
+
+
+def read_tum(path: Path, max_dt: float = 0.02) -> list[PoseRecord]:
+    rows = _tum_lines(path, 8)
+    try:
+        vals = np.array([[float(v) for v in r[:8]] for r in rows])
+    except ValueError as exc:
+        raise InputError(f"{path}: not a TUM trajectory ({exc})") from None
+    rgb = _associate(vals[:, 0], path.parent / "rgb.txt", max_dt)
+    depth = _associate(vals[:, 0], path.parent / "depth.txt", max_dt)
+    return [
+        PoseRecord(
+            t=v[0],
+            x=v[1],
+            y=v[2],
+            z=v[3],
+            yaw=quaternion_yaw(v[4], v[5], v[6], v[7], forward="z"),
+            rgb=r,
+            depth=d,
+        )
+        for v, r, d in zip(vals, rgb, depth, strict=True)
+    ]
+
+
+def read_trajectory(path: str | Path) -> list[PoseRecord]:
+    """Read a pose CSV (``.csv``) or a TUM trajectory (anything else, e.g. groundtruth.txt)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: trajectory file not found")
+    poses = read_pose_csv(path) if path.suffix.lower() == ".csv" else read_tum(path)
+    if len(poses) < 2:
+        raise InputError(f"{path}: a trajectory needs at least two poses")
+    return poses
