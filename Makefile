@@ -14,8 +14,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/topocli simulate --preset toy --out demo/toy --seed 0 --overwrite
-	$(BIN)/topocli compare demo/toy --out demo/results --plot
+	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview
+	$(BIN)/topocli compare demo/data --out demo/results --plot
 
 test: $(STAMP)
 	$(BIN)/ruff check .

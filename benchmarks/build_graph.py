@@ -30,7 +30,7 @@ def main() -> None:
     for _ in range(args.repeats):
         t0 = time.perf_counter()
         g = build_voxel_graph(occ, VoxelGraphParams())
-        runs.append({"total_s": time.perf_counter() - t0, **g.meta["timings_s"]})
+        runs.append({"total_s": time.perf_counter() - t0, **g.build_timings})
     keys = list(runs[0])
     summary = {
         k: {

@@ -308,12 +308,9 @@ def test_cli_build_graph_from_trajectory_grid_and_voxels(cli, tmp_path):
     assert r.code == 0, r
     assert "branch 1, end 3" in r.out and "thinning" in r.err
     vg = load_graph(tmp_path / "vg")
-    assert set(vg.meta["timings_s"]) == {
-        "distance_transform",
-        "thinning",
-        "classification",
-        "edges",
-    }
+    assert "timings_s" not in vg.meta  # wall-clock times would break byte-identical outputs
+    for stage in ("distance_transform", "thinning", "classification", "edges"):
+        assert stage in r.err
     assert cli("graph", "plot", tmp_path / "vg", "--3d", "--out", tmp_path / "vg3d.png").code == 0
     assert (tmp_path / "vg3d.png").stat().st_size > 5000
 

@@ -144,7 +144,7 @@ def build_graph_cmd(
             )
             graph = build_voxel_graph(occ, params, source=str(voxels))
             occ.save(tmp / "occupancy.npz")
-            t = graph.meta["timings_s"]
+            t = graph.build_timings
             info("build-graph: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
         else:
             from topocli.graph.poses import read_trajectory

@@ -2,22 +2,28 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
 
 from topocli.cli.console import info, out, progress_bar
-from topocli.sim.toy_dataset import TOY_PRESETS, generate_toy_dataset
+from topocli.errors import InputError
+from topocli.sim.indoor import INDOOR_PRESETS
+from topocli.sim.toy_dataset import TOY_PRESETS
 from topocli.storage import atomic_directory
+
+PRESETS = sorted(INDOOR_PRESETS) + sorted(TOY_PRESETS)
 
 
 @click.command("simulate")
 @click.option(
     "--preset",
-    type=click.Choice(sorted(TOY_PRESETS)),
-    default="toy",
+    type=click.Choice(PRESETS),
+    default="demo",
     show_default=True,
-    help="toy: ray-cast corridor mazes (seconds); tiny: the smallest, for tests.",
+    help="demo/default/paper: pybullet indoor scenes (about a minute / tens of minutes / the paper's "
+    "scale); toy/tiny: ray-cast corridor mazes for tests (seconds).",
 )
 @click.option(
     "--out",
@@ -30,35 +36,104 @@ from topocli.storage import atomic_directory
 @click.option(
     "--image-size", type=click.IntRange(16, 512), default=None, help="Square image side in pixels."
 )
-@click.option("--frames-per-scene", type=click.IntRange(1), default=None, help="Frames per flight.")
+@click.option(
+    "--scenes",
+    type=click.IntRange(1),
+    default=None,
+    help="Training scenes (tr-a and test get a quarter each); pybullet presets only.",
+)
+@click.option(
+    "--frames-per-scene",
+    type=click.IntRange(1),
+    default=None,
+    help="Training frames per scene (toy: frames per flight).",
+)
+@click.option(
+    "--markers", is_flag=True, help="Paste the thesis's ID markers on walls (pybullet presets)."
+)
+@click.option(
+    "--workers", type=click.IntRange(1), default=None, help="Processes (default: one per CPU)."
+)
+@click.option(
+    "--preview",
+    is_flag=True,
+    help="Also write preview-<style>.png contact sheets into the dataset.",
+)
 @click.option("--overwrite", is_flag=True, help="Replace an existing dataset directory.")
 def simulate_cmd(
     preset: str,
     out_dir: Path | None,
     seed: int,
     image_size: int | None,
+    scenes: int | None,
     frames_per_scene: int | None,
+    markers: bool,
+    workers: int | None,
+    preview: bool,
     overwrite: bool,
 ) -> None:
     """Generate worlds, graphs and flights in the native dataset format."""
     out_dir = out_dir or Path("data") / preset
-    p = TOY_PRESETS[preset]
-    total = p.train_worlds + p.tra_worlds + p.test_worlds + 1
-    with (
-        atomic_directory(out_dir, overwrite=overwrite) as tmp,
-        progress_bar(f"simulate {preset}", total) as advance,
-    ):
-        generate_toy_dataset(
-            tmp, preset, seed, image_size, frames_per_scene, progress=lambda done, n: advance()
-        )
+    t0 = time.perf_counter()
+    if preset in TOY_PRESETS:
+        if scenes is not None or markers:
+            raise InputError(
+                f"--scenes and --markers need a pybullet preset ({', '.join(sorted(INDOOR_PRESETS))})"
+            )
+        p = TOY_PRESETS[preset]
+        total = p.train_worlds + p.tra_worlds + p.test_worlds + 1
+        with (
+            atomic_directory(out_dir, overwrite=overwrite) as tmp,
+            progress_bar(f"simulate {preset}", total) as advance,
+        ):
+            from topocli.sim.toy_dataset import generate_toy_dataset
+
+            generate_toy_dataset(
+                tmp, preset, seed, image_size, frames_per_scene, progress=lambda done, n: advance()
+            )
+        styles = ["A", "B", "C"] if preview else []
+    else:
+        from topocli.sim.indoor import generate_indoor_dataset, plan_environments, resolve_preset
+
+        with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+            n = len(plan_environments(resolve_preset(preset, scenes, frames_per_scene), seed))
+            with progress_bar(f"simulate {preset}", n) as advance:
+                generate_indoor_dataset(
+                    tmp,
+                    preset,
+                    seed,
+                    image_size,
+                    scenes,
+                    frames_per_scene,
+                    markers,
+                    workers,
+                    progress=lambda done, total: advance(),
+                )
+            if preview:
+                _previews(tmp)
+        styles = []
+    if styles:
+        _previews(out_dir)
     from topocli.data.native import load_dataset
 
     ds = load_dataset(out_dir)
     counts = ", ".join(
         f"{k}: {len(v)} seq / {sum(len(s) for s in v)} frames" for k, v in ds.sets.items()
     )
-    info(f"simulated {len(ds.environments)} environments ({counts})")
+    info(
+        f"simulated {len(ds.environments)} environments in {time.perf_counter() - t0:.1f} s ({counts})"
+    )
     out.print(f"wrote {out_dir}")
+
+
+def _previews(root: Path) -> None:
+    import json
+
+    from topocli.sim.indoor import contact_sheet
+
+    doc = json.loads((root / "dataset.json").read_text())
+    for style in sorted({e.get("style", "A") for e in doc["environments"]}):
+        contact_sheet(root, root / f"preview-{style}.png", style)
 
 
 COMMANDS = [simulate_cmd]

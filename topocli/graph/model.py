@@ -77,6 +77,7 @@ class TopoGraph:
         self.meta = dict(meta or {})
         self.root = Path(root) if root is not None else None
         self.source = source
+        self.build_timings: dict[str, float] = {}  # seconds per builder stage (not saved)
         self._validate()
         self.micro_nodes: list[MicroNode] = [v for m in self.macro_nodes for v in m.views]
         self.micro_nodes.sort(key=lambda v: v.id)

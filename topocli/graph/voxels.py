@@ -1,7 +1,8 @@
 """Topological graphs from 3D voxel maps, after §III-A of 000_e5fb82e85a2544a6.txt (following
 Oleynikova et al., "Sparse 3D topological graphs for MAV planning", IROS 2018).
 
-Pipeline (each stage timed in ``meta["timings_s"]``):
+Pipeline (each stage timed in ``graph.build_timings``, seconds; kept out of ``meta`` so that the
+same input always gives a byte-identical graph.json):
 
 1. *free space*: voxels that are not occupied, inside the map (the map border counts as an
    obstacle), at least ``clearance`` metres from the nearest obstacle surface (Euclidean distance
@@ -317,10 +318,13 @@ def skeletonize_free_space(
     far = safe & (ndi.distance_transform_edt(~skel) > reach_vox)
     far_labels, _ = ndi.label(far, structure=_S26)
     shape = np.array(safe.shape)
-    for sl in ndi.find_objects(far_labels):
+    for cluster_id, sl in enumerate(ndi.find_objects(far_labels), start=1):
         if sl is None:
             continue
-        comp_id = labels[tuple(s.start for s in sl)] or np.max(labels[sl][far[sl]])
+        members = far_labels[sl] == cluster_id
+        if not (far[sl] & members).any():
+            continue  # covered by an earlier cluster's branches
+        comp_id = int(labels[sl][members].max())
         pad = int(math.ceil(2 * reach_vox)) + 2
         while True:
             lo = np.maximum([s.start - pad for s in sl], 0)
@@ -330,8 +334,6 @@ def skeletonize_free_space(
             if (skel[win] & region).any() or (np.all(lo == 0) and np.all(hi == shape)):
                 break
             pad *= 2
-        if not far[win][region].any():
-            continue  # covered by an earlier cluster's branches
         skel[win] |= _cover(region, edt[win], skel[win] & region, reach_vox)
         far[win] &= ndi.distance_transform_edt(~skel[win]) > reach_vox
         repaired += 1
@@ -591,9 +593,10 @@ def _assemble(
         "coverage_max_m": float(d_cov.max()) if len(d_cov) else 0.0,
         "coverage_p95_m": float(np.percentile(d_cov, 95)) if len(d_cov) else 0.0,
         "max_clearance_m": float(edt[safe].max()),
-        "timings_s": {k: round(v, 4) for k, v in timings.items()},
     }
-    return TopoGraph(macros, out_edges, meta=meta, source=source)
+    graph = TopoGraph(macros, out_edges, meta=meta, source=source)
+    graph.build_timings = dict(timings)
+    return graph
 
 
 def file_fingerprint(path: str | Path) -> str:

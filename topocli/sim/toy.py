@@ -285,11 +285,9 @@ def render(
     if rng is not None and st.noise_std > 0:
         rgb = rgb + rng.normal(0.0, st.noise_std, rgb.shape)
     rgb8 = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
-    # Depth is the Euclidean distance along each pixel's ray (z-buffer style, metres).
-    ray_scale = np.sqrt(1.0 + rows[:, None] ** 2 + (cols**2)[None, :])
+    # Depth in metres along the optical axis (as depth cameras and the pybullet renderer report).
     depth_axis = np.where(on_wall, perp[None, :], np.where(below, d_floor, d_ceil))
-    depth_axis = np.minimum(depth_axis, cam.max_range)
-    depth = (depth_axis * ray_scale).astype(np.float32)
+    depth = np.minimum(depth_axis, cam.max_range).astype(np.float32)
     sem = np.where(
         on_wall, np.where(pic, SEM_PICTURE, SEM_WALL), np.where(below, SEM_FLOOR, SEM_CEILING)
     )

@@ -1,0 +1,359 @@
+"""``topocli simulate`` presets built on pybullet: procedural indoor scenes, skeleton graphs with
+rendered micro views, MAV flights, and the evaluation sets of 000_e5fb82e85a2544a6.txt §IV-A.
+
+Every environment is generated from its own seed (spawned from ``--seed`` by its index), in a
+worker process with its own pybullet client, so the output is byte-identical for a seed whatever
+the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from topocli.data.images import write_depth, write_rgb, write_semantics
+from topocli.data.native import DatasetWriter
+from topocli.graph.io import save_graph
+from topocli.graph.model import MicroNode, TopoGraph
+from topocli.graph.voxels import VoxelGraphParams, _segment_blocked, build_voxel_graph
+from topocli.sim.flight import FlightPlanner
+from topocli.sim.render import Camera, PybulletScene
+from topocli.sim.scene import CLASSES, STYLES, generate_scene, scene_occupancy
+from topocli.storage import write_json_atomic
+
+GRAPH_PARAMS = VoxelGraphParams(
+    clearance=0.35, merge_radius=1.2, max_edge_length=4.0, coverage_radius=2.0
+)
+MAX_FLIGHT_FRAMES = 150
+
+
+@dataclass(frozen=True)
+class IndoorPreset:
+    image_size: int = 128
+    train_scenes: int = 3
+    tra_scenes: int = 2
+    test_scenes: int = 2
+    frames_per_scene: int = 120  # training frames per scene (flights of <= 150 frames)
+    trt_frames: int = 60  # tr-t frames per training scene
+    eval_frames: int = 60  # frames per tr-a / test scene
+    shift_frames: int = 120
+    trt_scenes: int | None = None  # training scenes that get tr-t flights (default: all)
+
+
+INDOOR_PRESETS = {
+    "demo": IndoorPreset(),
+    "default": IndoorPreset(
+        train_scenes=40,
+        tra_scenes=10,
+        test_scenes=10,
+        frames_per_scene=400,
+        trt_frames=100,
+        eval_frames=200,
+        shift_frames=400,
+        trt_scenes=10,
+    ),
+    "paper": IndoorPreset(
+        image_size=512,
+        train_scenes=400,
+        tra_scenes=20,
+        test_scenes=20,
+        frames_per_scene=390,
+        trt_frames=410,
+        eval_frames=300,
+        shift_frames=356,
+        trt_scenes=20,
+    ),
+}
+
+
+def plan_environments(preset: IndoorPreset, seed: int) -> list[dict]:
+    """One task per environment: id, style, seed, flights [(split, frames)]."""
+    seeds = np.random.SeedSequence(seed).spawn(
+        preset.train_scenes + preset.tra_scenes + preset.test_scenes + 1
+    )
+    tasks = []
+
+    def flights(split: str, total: int) -> list[tuple[str, int]]:
+        n = max(1, math.ceil(total / MAX_FLIGHT_FRAMES))
+        return [(split, total // n + (1 if k < total % n else 0)) for k in range(n)]
+
+    k = 0
+    trt = preset.train_scenes if preset.trt_scenes is None else preset.trt_scenes
+    for i in range(preset.train_scenes):
+        f = flights("train", preset.frames_per_scene) + (
+            flights("tr-t", preset.trt_frames) if i < trt else []
+        )
+        tasks.append({"env": f"train-{i:03d}", "style": "A", "seed": seeds[k], "flights": f})
+        k += 1
+    for i in range(preset.tra_scenes):
+        tasks.append(
+            {
+                "env": f"tra-{i:03d}",
+                "style": "A",
+                "seed": seeds[k],
+                "flights": flights("tr-a", preset.eval_frames),
+            }
+        )
+        k += 1
+    for i in range(preset.test_scenes):
+        tasks.append(
+            {
+                "env": f"test-{i:03d}",
+                "style": "B",
+                "seed": seeds[k],
+                "flights": flights("test", preset.eval_frames),
+            }
+        )
+        k += 1
+    tasks.append(
+        {
+            "env": "shift-000",
+            "style": "C",
+            "seed": seeds[k],
+            "flights": flights("test-shift", preset.shift_frames),
+        }
+    )
+    return tasks
+
+
+def label_pose(graph: TopoGraph, occ, pose, views_per_macro: list[np.ndarray]) -> tuple[int, int]:
+    """(gt_micro, gt_macro): the nearest macro node with an obstacle-free line of sight (nearest
+    overall if none is visible), then its view with the heading closest to the camera yaw."""
+    p = np.array(pose[:3])
+    order = np.argsort(np.linalg.norm(graph.positions - p[None], axis=1), kind="stable")
+    macro = int(order[0])
+    for m in order[:12]:
+        if not _segment_blocked(occ.occupied, occ.origin, occ.voxel_size, p, graph.positions[m]):
+            macro = int(m)
+            break
+    ids = views_per_macro[macro]
+    yaws = graph.micro_yaw[ids]
+    diff = np.abs(np.angle(np.exp(1j * (yaws - pose[3]))))
+    return int(ids[int(np.argmin(diff))]), macro
+
+
+def _write_frame(img_dir: Path, stem: str, rgb, depth, sem) -> dict[str, str]:
+    write_rgb(img_dir / f"{stem}.png", rgb)
+    write_depth(img_dir / f"{stem}_depth.png", depth)
+    write_semantics(img_dir / f"{stem}_sem.png", sem)
+    return {
+        "rgb": f"images/{stem}.png",
+        "depth": f"images/{stem}_depth.png",
+        "semantics": f"images/{stem}_sem.png",
+    }
+
+
+def simulate_environment(task: dict) -> dict:
+    """Generate, render and write one environment under ``task['root']``; return its record."""
+    rng = np.random.default_rng(task["seed"])
+    style = STYLES[task["style"]]
+    spec = generate_scene(
+        rng, style, markers=task.get("markers", False), marker_base=task.get("marker_base", 0)
+    )
+    cam = Camera(task["image_size"])
+    env_dir = Path(task["root"]) / "envs" / task["env"]
+    with PybulletScene(spec) as scene:
+        occ = scene_occupancy(spec)
+        graph = build_voxel_graph(occ, GRAPH_PARAMS, source=f"{task['env']}/occupancy")
+        gdir = env_dir / "graph"
+        (gdir / "images").mkdir(parents=True, exist_ok=True)
+        for m in graph.macro_nodes:
+            new = []
+            for j, v in enumerate(m.views):
+                files = _write_frame(
+                    gdir / "images", f"{m.id:03d}_{j}", *scene.render((*m.position, v.yaw), cam)
+                )
+                new.append(
+                    MicroNode(
+                        v.id, v.macro, v.yaw, files["rgb"], files["depth"], files["semantics"]
+                    )
+                )
+            m.views = new
+        graph = TopoGraph(
+            graph.macro_nodes,
+            graph.edges,
+            meta={
+                **graph.meta,
+                "environment": task["env"],
+                "style": task["style"],
+                "camera": cam.intrinsics(),
+            },
+            root=gdir,
+            source=str(gdir / "graph.json"),
+        )
+        save_graph(graph, gdir)
+        occ.save(env_dir / "occupancy.npz")
+        views_per_macro = [np.array([v.id for v in m.views]) for m in graph.macro_nodes]
+        planner = FlightPlanner(occ)
+        sequences = []
+        for f, (split, n_frames) in enumerate(task["flights"]):
+            poses = None
+            for _ in range(5):
+                poses = planner.fly(rng, n_frames)
+                if poses is not None:
+                    break
+            if poses is None:
+                raise RuntimeError(f"{task['env']}: no flight of {n_frames} frames found")
+            seq_id = f"seq-{f:03d}"
+            sdir = env_dir / "sequences" / seq_id
+            (sdir / "images").mkdir(parents=True, exist_ok=True)
+            rows = []
+            for k, pose in enumerate(poses):
+                files = _write_frame(sdir / "images", f"{k:05d}", *scene.render(pose, cam))
+                gt_micro, gt_macro = label_pose(graph, occ, pose, views_per_macro)
+                rows.append(
+                    {
+                        "frame": k,
+                        "t": k * 0.1,
+                        "x": pose[0],
+                        "y": pose[1],
+                        "z": pose[2],
+                        "yaw": pose[3],
+                        **files,
+                        "gt_micro": gt_micro,
+                        "gt_macro": gt_macro,
+                    }
+                )
+            sequences.append((seq_id, split, rows))
+    scene_doc = {
+        "style": task["style"],
+        "size_m": list(spec.size),
+        "ceiling_m": spec.ceiling,
+        "rooms": spec.rooms,
+        "doors": spec.doors,
+        "light": {
+            "direction": list(spec.light_direction),
+            "colour": list(spec.light_colour),
+            "ambient": spec.ambient,
+            "diffuse": spec.diffuse,
+        },
+        "classes": CLASSES,
+        "markers": spec.markers,
+        "objects": len(spec.parts) + len(spec.small_objects),
+    }
+    write_json_atomic(env_dir / "scene.json", scene_doc)
+    return {
+        "env": task["env"],
+        "style": task["style"],
+        "sequences": sequences,
+        "macro_nodes": graph.n_macro,
+        "micro_nodes": graph.n_micro,
+    }
+
+
+def resolve_preset(
+    preset: str | IndoorPreset, scenes: int | None = None, frames_per_scene: int | None = None
+) -> IndoorPreset:
+    """A preset (by name or as given) with the ``--scenes`` / ``--frames-per-scene`` overrides."""
+    p = INDOOR_PRESETS[preset] if isinstance(preset, str) else preset
+    if scenes is not None:
+        p = replace(
+            p,
+            train_scenes=scenes,
+            tra_scenes=max(1, scenes // 4),
+            test_scenes=max(1, scenes // 4),
+            trt_scenes=None if p.trt_scenes is None else min(p.trt_scenes, scenes),
+        )
+    if frames_per_scene is not None:
+        p = replace(p, frames_per_scene=frames_per_scene)
+    return p
+
+
+def generate_indoor_dataset(
+    out: Path,
+    preset: str | IndoorPreset = "demo",
+    seed: int = 0,
+    image_size: int | None = None,
+    scenes: int | None = None,
+    frames_per_scene: int | None = None,
+    markers: bool = False,
+    workers: int | None = None,
+    progress=None,
+) -> Path:
+    """Write a complete pybullet dataset into ``out``."""
+    p = resolve_preset(preset, scenes, frames_per_scene)
+    size = image_size or p.image_size
+    tasks = plan_environments(p, seed)
+    for k, t in enumerate(tasks):
+        t.update(root=str(out), image_size=size, markers=markers, marker_base=9 * k)
+    workers = workers or min(len(tasks), os.cpu_count() or 1)
+    results = []
+    if workers <= 1:
+        for t in tasks:
+            results.append(simulate_environment(t))
+            if progress:
+                progress(len(results), len(tasks))
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for r in pool.imap(simulate_environment, tasks):
+                results.append(r)
+                if progress:
+                    progress(len(results), len(tasks))
+    name = preset if isinstance(preset, str) else "custom"
+    writer = DatasetWriter(
+        out,
+        name=f"indoor-{name}",
+        recall_radius_m=1.0,
+        source="pybullet",
+        preset=name,
+        seed=seed,
+        image_size=size,
+        camera=Camera(size).intrinsics(),
+        markers=markers,
+        styles={k: v.name for k, v in STYLES.items()},
+    )
+    writer.doc["ground_truth"] = {"policy": "nearest-visible-node", "unmatched": "excluded"}
+    for r in results:
+        writer.add_environment(
+            r["env"],
+            has_occupancy=True,
+            style=r["style"],
+            macro_nodes=r["macro_nodes"],
+            micro_nodes=r["micro_nodes"],
+        )
+        for seq_id, split, rows in r["sequences"]:
+            writer.add_sequence(r["env"], seq_id, split, rows)
+    writer.finish(
+        environments=len(results),
+        macro_nodes=sum(r["macro_nodes"] for r in results),
+        micro_nodes=sum(r["micro_nodes"] for r in results),
+    )
+    return out
+
+
+def contact_sheet(dataset: Path, out: Path, style: str, n: int = 12, thumb: int = 128) -> Path:
+    """A PNG grid of frames from the environments of one style, for people to look at."""
+    import cv2
+
+    from topocli.data.images import encode_png, read_rgb
+    from topocli.data.native import load_dataset
+    from topocli.storage import write_bytes_atomic
+
+    ds = load_dataset(dataset, check_files=False)
+    doc = json.loads((Path(dataset) / "dataset.json").read_text())
+    envs = [e["id"] for e in doc["environments"] if e.get("style") == style]
+    frames = []
+    for env_id in envs:
+        for seq in ds.environments[env_id].sequences:
+            idx = np.linspace(0, len(seq) - 1, max(1, n // max(1, len(envs)))).astype(int)
+            frames += [read_rgb(seq.records[i].rgb) for i in idx]
+    frames = frames[:n] or [np.zeros((thumb, thumb, 3), np.uint8)]
+    frames = [cv2.resize(f, (thumb, thumb), interpolation=cv2.INTER_AREA) for f in frames]
+    cols = 6
+    while len(frames) % cols:
+        frames.append(np.zeros_like(frames[0]))
+    grid = np.concatenate(
+        [
+            np.concatenate(frames[r * cols : (r + 1) * cols], axis=1)
+            for r in range(len(frames) // cols)
+        ],
+        axis=0,
+    )
+    return write_bytes_atomic(out, encode_png(np.ascontiguousarray(grid[:, :, ::-1])))

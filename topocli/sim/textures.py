@@ -1,0 +1,137 @@
+"""Procedural texture families for walls, floors, ceilings and pictures.
+
+Each family draws a seamless tile (RGB uint8) from a generator and a palette; a tile covers
+``TILE_M`` metres of surface, and meshes repeat it by world-scaled UVs. Families are grouped per
+appearance style so that the test styles use textures the training style never saw.
+"""
+
+from __future__ import annotations
+
+import colorsys
+
+import numpy as np
+
+TILE_PX = 64
+TILE_M = 1.0
+
+
+def _rgb(h: float, s: float, v: float) -> np.ndarray:
+    return np.array(colorsys.hsv_to_rgb(h % 1.0, np.clip(s, 0, 1), np.clip(v, 0, 1))) * 255.0
+
+
+def _palette(
+    rng: np.random.Generator, hue_range, sat_range, val_range, n: int = 2
+) -> list[np.ndarray]:
+    h = rng.uniform(*hue_range)
+    out = []
+    for _ in range(n):
+        out.append(
+            _rgb(h + rng.uniform(-0.06, 0.06), rng.uniform(*sat_range), rng.uniform(*val_range))
+        )
+    return out
+
+
+def _smooth_noise(rng: np.random.Generator, cells: int, px: int = TILE_PX) -> np.ndarray:
+    """Seamless value noise in [0, 1]: a periodic random grid upsampled by cosine interpolation."""
+    g = rng.random((cells, cells))
+    t = np.arange(px) * cells / px
+    i0 = np.floor(t).astype(int) % cells
+    i1 = (i0 + 1) % cells
+    f = (1 - np.cos(np.pi * (t - np.floor(t)))) / 2
+    rows = (
+        g[i0][:, None] * (1 - f)[:, None, None] + g[i1][:, None] * f[:, None, None]
+    )  # (px, 1, cells)
+    rows = rows[:, 0, :]
+    return rows[:, i0] * (1 - f)[None, :] + rows[:, i1] * f[None, :]
+
+
+def tile(
+    family: str,
+    rng: np.random.Generator,
+    hue_range=(0.0, 1.0),
+    sat_range=(0.2, 0.6),
+    val_range=(0.5, 0.9),
+) -> np.ndarray:
+    """One TILE_PX × TILE_PX seamless RGB tile of ``family``."""
+    a, b = _palette(rng, hue_range, sat_range, val_range)
+    y, x = np.mgrid[0:TILE_PX, 0:TILE_PX] / TILE_PX
+    if family == "plain":
+        img = a[None, None] * (0.94 + 0.06 * _smooth_noise(rng, 8))[:, :, None]
+    elif family == "stripes":
+        n = int(rng.integers(2, 7))
+        img = np.where(((x * n) % 1.0 < rng.uniform(0.3, 0.7))[:, :, None], a, b)
+    elif family == "diagonal":
+        n = int(rng.integers(2, 6))
+        img = np.where((((x + y) * n) % 1.0 < 0.5)[:, :, None], a, b)
+    elif family == "checker":
+        n = int(rng.choice([2, 4]))
+        img = np.where((((np.floor(x * n) + np.floor(y * n)) % 2) == 0)[:, :, None], a, b)
+    elif family == "brick":
+        rows = 4
+        r = np.floor(y * rows)
+        shifted = (x * 2 + 0.5 * (r % 2)) % 1.0
+        mortar = ((y * rows) % 1.0 < 0.1) | (shifted < 0.05)
+        img = np.where(
+            mortar[:, :, None],
+            np.array([205.0, 200, 190]),
+            a * (0.85 + 0.15 * _smooth_noise(rng, 16))[:, :, None],
+        )
+    elif family == "tiles":
+        n = int(rng.choice([2, 4]))
+        grout = ((x * n) % 1.0 < 0.06) | ((y * n) % 1.0 < 0.06)
+        img = np.where(
+            grout[:, :, None], b * 0.6, a * (0.92 + 0.08 * _smooth_noise(rng, 8))[:, :, None]
+        )
+    elif family == "wood":
+        planks = 4
+        p = np.floor(y * planks)
+        grain = (
+            np.sin(2 * np.pi * (x * rng.uniform(2, 5) + 3 * _smooth_noise(rng, 4) + p * 0.37)) * 0.5
+            + 0.5
+        )
+        seam = (y * planks) % 1.0 < 0.04
+        img = np.where(seam[:, :, None], a * 0.5, (a * (0.75 + 0.25 * grain)[:, :, None]))
+    elif family == "marble":
+        v = np.sin(2 * np.pi * (x + 2.5 * _smooth_noise(rng, 4) + 1.5 * _smooth_noise(rng, 8)))
+        img = a[None, None] * (0.8 + 0.2 * v)[:, :, None] + b[None, None] * 0.0
+    elif family == "wallpaper":
+        n = 4
+        cx, cy = (x * n) % 1.0 - 0.5, (y * n) % 1.0 - 0.5
+        motif = (np.abs(cx) + np.abs(cy)) < 0.22
+        img = np.where(motif[:, :, None], b, a)
+    elif family == "dots":
+        n = 5
+        cx, cy = (x * n) % 1.0 - 0.5, (y * n) % 1.0 - 0.5
+        img = np.where((cx**2 + cy**2 < 0.07)[:, :, None], b, a)
+    elif family == "noise":
+        img = a[None, None] * (0.55 + 0.45 * _smooth_noise(rng, 16))[:, :, None]
+    else:
+        raise ValueError(f"unknown texture family {family!r}")
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def marker_image(marker_id: int, px: int = 96) -> np.ndarray:
+    """The thesis's visual marker (003_c733fd39a2eeff5e.txt §3.1): three concentric black square
+    outlines with equal spacing around a 3 × 3 grid of cells, each filled (bit 1) or empty (bit 0),
+    encoding a 9-bit id (0..511), row by row from the top left."""
+    if not 0 <= marker_id < 512:
+        raise ValueError("marker ids are 9-bit (0..511)")
+    img = np.full((px, px), 255, dtype=np.uint8)
+    u = px / 16.0  # 16 units: 3 rings of 1 unit with 1-unit gaps, a 4-unit centre, 1-unit margin
+    for ring in range(3):
+        o = int(round((1 + 2 * ring) * u))
+        img[o : px - o, o : px - o] = 0
+        i = int(round((2 + 2 * ring) * u))
+        img[i : px - i, i : px - i] = 255
+    c0 = 6 * u
+    cell = 4 * u / 3
+    for k in range(9):
+        if (marker_id >> (8 - k)) & 1:
+            r, c = divmod(k, 3)
+            y0, x0 = int(round(c0 + r * cell + 0.2 * cell)), int(round(c0 + c * cell + 0.2 * cell))
+            y1, x1 = (
+                int(round(c0 + (r + 1) * cell - 0.2 * cell)),
+                int(round(c0 + (c + 1) * cell - 0.2 * cell)),
+            )
+            img[y0:y1, x0:x1] = 0
+    return np.repeat(img[:, :, None], 3, axis=2)
