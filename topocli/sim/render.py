@@ -45,32 +45,12 @@ class Camera:
         }
 
 
-def _import_pybullet():
-    """Import pybullet without its build-time banner on stdout (it prints from C at import)."""
-    import os
-    import sys
-
-    if "pybullet" in sys.modules:
-        return sys.modules["pybullet"]
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-            import pybullet
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-    return pybullet
-
-
 class PybulletScene:
     """One scene in its own pybullet DIRECT client (one per process)."""
 
     def __init__(self, spec: SceneSpec):
+        import pybullet as p
         import pybullet_data
-
-        p = _import_pybullet()
 
         self.p = p
         self.spec = spec
