@@ -25,15 +25,36 @@ def _tmp_sibling(path: Path, is_dir: bool) -> Path:
     return Path(name)
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` via a temporary sibling and ``os.replace``."""
+def write_bytes_atomic(path: str | os.PathLike, data: bytes, fsync: bool = True) -> Path:
+    """Write ``data`` to ``path`` via a temporary sibling and ``os.replace``.
+
+    ``fsync=False`` skips forcing the data to disk (for caches whose readers validate what they
+    read and recompute on damage): readers still never see a partial file.
+    """
     path = Path(path)
     tmp = _tmp_sibling(path, is_dir=False)
     try:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
-            os.fsync(fh.fileno())
+            if fsync:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_with_atomic(path: str | os.PathLike, writer, fsync: bool = True) -> Path:
+    """Let ``writer(tmp_path)`` write a temporary sibling, then rename it to ``path``."""
+    path = Path(path)
+    tmp = _tmp_sibling(path, is_dir=False)
+    try:
+        writer(tmp)
+        if fsync:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -23,9 +23,19 @@ def cli(debug: bool) -> None:
 
 
 def _register() -> None:
-    from topocli.cli import backends, bench, build_graph, compare, graph, localize, simulate, train
+    from topocli.cli import (
+        backends,
+        bench,
+        build_graph,
+        compare,
+        features,
+        graph,
+        localize,
+        simulate,
+        train,
+    )
 
-    for mod in (backends, build_graph, graph, simulate, localize, train, compare, bench):
+    for mod in (backends, build_graph, graph, simulate, features, localize, train, compare, bench):
         for cmd in mod.COMMANDS:
             cli.add_command(cmd)
 

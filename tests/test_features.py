@@ -1,0 +1,163 @@
+"""Backbones, multi-level features, PCA, the feature cache and the diagnostics."""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from topocli.errors import InputError
+from topocli.features.backbones import create_backbone
+from topocli.features.cache import FeatureCache
+from topocli.features.diagnostics import flip_difference, imagenet_top5
+from topocli.features.extract import FeatureExtractor, FeatureSpec
+from topocli.features.pca import PCAProjection
+
+
+@pytest.fixture(scope="module")
+def lite0():
+    return create_backbone("efficientnet-lite0")
+
+
+def test_pretrained_efficientnet_lite0_recognises_sample_photos(lite0):
+    import skimage.data
+
+    cat = imagenet_top5(lite0, skimage.data.chelsea())
+    assert cat[0][0] in range(281, 286), cat  # tabby / tiger / Persian / Siamese / Egyptian cat
+    coffee = imagenet_top5(lite0, skimage.data.coffee())
+    assert coffee[0][0] in (967, 968, 504), coffee  # espresso, cup, coffee mug
+    assert coffee[0][2] > 0.5
+    assert sum(p.numel() for p in lite0.parameters()) == 4_652_008
+
+
+@pytest.mark.parametrize(
+    "name, n_params, keys",
+    [
+        (
+            "resnet18",
+            11_689_512,
+            [
+                "conv1.weight",
+                "layer1.0.conv2.weight",
+                "layer2.0.downsample.1.running_var",
+                "fc.bias",
+            ],
+        ),
+        (
+            "resnet50",
+            25_557_032,
+            ["layer1.0.conv3.weight", "layer4.2.bn3.weight", "layer1.0.downsample.0.weight"],
+        ),
+        ("vgg16", 138_357_544, ["features.0.weight", "features.28.bias", "classifier.6.weight"]),
+    ],
+)
+def test_torchvision_key_names_round_trip(tmp_path, name, n_params, keys):
+    with pytest.warns(UserWarning, match="RANDOM initialisation"):
+        model = create_backbone(name)
+    state = model.state_dict()
+    assert all(k in state for k in keys)
+    assert sum(p.numel() for p in model.parameters()) == n_params  # torchvision's published counts
+    torch.save(state, tmp_path / "w.pth")
+    again = create_backbone(name, tmp_path / "w.pth")
+    assert all(torch.equal(again.state_dict()[k], v) for k, v in state.items())
+    assert again.weights_id != "random-seed0"
+
+
+def test_wrong_checkpoint_is_a_clear_error(tmp_path):
+    torch.save({"nope.weight": torch.zeros(1)}, tmp_path / "bad.pth")
+    with pytest.raises(InputError, match="does not match resnet18"):
+        create_backbone("resnet18", tmp_path / "bad.pth")
+    with pytest.raises(InputError, match="weights file not found"):
+        create_backbone("vgg16", tmp_path / "missing.pth")
+
+
+def test_stage_shapes_and_mlf_dimensions(lite0):
+    ex = FeatureExtractor(FeatureSpec(), backbone=lite0)
+    shapes = ex.stage_shapes(224)
+    assert shapes["block2"] == (24, 56, 56) and shapes["block4"] == (40, 28, 28)
+    assert shapes["block10"] == (112, 14, 14) and shapes["block15"] == (320, 7, 7)
+    feats = ex.forward(np.zeros((2, 128, 128, 3), np.uint8))
+    assert feats.shape == (
+        2,
+        16 * sum(c for c, _, _ in shapes.values()),
+    )  # stem + 16 blocks at 4 x 4
+    with pytest.warns(UserWarning):
+        r50 = create_backbone("resnet50")
+    assert len(r50.block_stages()) == 17  # the 17 blocks of §III-B1
+    mlf = FeatureExtractor(FeatureSpec(backbone="resnet50"), backbone=r50).forward(
+        np.zeros((1, 64, 64, 3), np.uint8)
+    )
+    assert mlf.shape == (1, 242_688)  # the paper's vector length
+
+
+def test_pca_projection_round_trip():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(600, 20)) @ rng.normal(size=(20, 700))  # rank 20
+    pca = PCAProjection.fit(x, dim=32)
+    y = pca.transform(x)
+    assert y.shape == (600, 32)
+    assert np.allclose(pca.components @ pca.components.T, np.eye(32), atol=1e-4)
+    assert pca.explained_variance_ratio.sum() > 0.999  # 32 components hold all of a rank-20 set
+    back = PCAProjection.from_state_dict(pca.state_dict())
+    assert np.allclose(back.transform(x[:5]), y[:5], atol=1e-4)
+    with pytest.raises(InputError, match="needs at least 512 training samples"):
+        PCAProjection.fit(x[:100], dim=512)
+
+
+def test_feature_cache_reuses_resumes_and_recomputes_changed_images(tiny_dataset, lite0):
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset)
+    g = ds.environments["test-000"].graph
+    paths = [g.view_path(i) for i in range(g.n_micro)]
+    ex = FeatureExtractor(FeatureSpec(layers=("block15",)), backbone=lite0)
+    cache = FeatureCache(ds.root, ex)
+    first = cache.get(paths)
+    assert cache.computed == len(paths) and cache.reused == 0
+    exact = ex.extract(paths)
+    assert np.array_equal(first, exact.astype(np.float16).astype(np.float32))
+    again = FeatureCache(ds.root, ex)
+    assert (
+        np.array_equal(again.get(paths), first)
+        and again.computed == 0
+        and again.reused == len(paths)
+    )
+    # A changed image is recomputed, nothing else.
+    st = paths[3].stat()
+    os.utime(paths[3], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    third = FeatureCache(ds.root, ex)
+    third.get(paths)
+    assert third.computed == 1
+    # A damaged shard (interrupted copy, disk error) is never trusted: its entries are recomputed.
+    shard = next(cache.dir.glob("part-00000.safetensors"))
+    shard.write_bytes(shard.read_bytes()[:100])
+    fourth = FeatureCache(ds.root, ex)
+    # Recomputed in a batch of another size: equal up to float16 rounding.
+    assert np.allclose(fourth.get(paths), first, rtol=2e-3, atol=2e-3)
+    assert fourth.computed == len(paths) - 1  # the changed image lives in the newer, intact shard
+
+
+def test_flip_difference_is_zero_for_a_mirror_symmetric_image(lite0):
+    rng = np.random.default_rng(0)
+    half = rng.integers(0, 256, (96, 48, 3), dtype=np.uint8)
+    sym = np.concatenate([half, half[:, ::-1]], axis=1)
+    asym = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
+    res_sym = flip_difference(lite0, [sym])
+    res_asym = flip_difference(lite0, [asym])
+    assert res_sym["D_rel_norm"]["mean"] < 1e-3
+    assert res_asym["D_rel_norm"]["mean"] > 0.01
+    assert res_asym["dims"] == 1280 and res_asym["stage"] == "head"
+
+
+def test_features_cli(cli, tiny_dataset):
+    r = cli("features", "check")
+    assert r.code == 0 and "Egyptian cat" in r.out and "espresso" in r.out
+    r = cli("features", "extract", tiny_dataset, "--layers", "block15", "--sets", "test")
+    assert r.code == 0, r
+    assert "0 reused" in r.err
+    r = cli("features", "extract", tiny_dataset, "--layers", "block15", "--sets", "test")
+    assert "0 computed" in r.err
+    r = cli("features", "flipcheck", "--dataset", tiny_dataset, "--limit", "4")
+    assert r.code == 0 and "D_rel_norm" in r.out
+    r = cli("features", "extract", tiny_dataset, "--layers", "block99")
+    assert r.code == 2 and "unknown stage(s) ['block99']" in r.err

@@ -1,0 +1,130 @@
+"""The on-disk feature cache (DESIGN §7): backbone outputs computed once per (dataset, backbone,
+weights, layers, image size) and reused by every backend and every ``compare`` run.
+
+Layout under the dataset: ``.topocli-cache/features/<key>/`` with ``spec.json`` and shards
+``part-NNNNN.safetensors`` + ``part-NNNNN.json`` (the image paths, relative to the dataset, and
+their fingerprints: size and modification time). A shard's index is written, atomically, only
+after its array file, so an interrupted run leaves nothing that a reader would trust; re-running
+computes only what is missing. Entries whose image changed (new fingerprint) are recomputed.
+Storage is float16 unless ``dtype="float32"`` (the loss is measured in docs/features.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from topocli.features.extract import FeatureExtractor
+from topocli.storage import write_json_atomic, write_with_atomic
+
+CACHE_DIR = ".topocli-cache/features"
+SHARD = 2048
+
+
+def image_fingerprint(path: Path) -> str:
+    st = path.stat()
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+class FeatureCache:
+    """Features of a dataset's images for one :class:`FeatureSpec`."""
+
+    def __init__(
+        self, dataset_root: str | Path, extractor: FeatureExtractor, dtype: str = "float16"
+    ):
+        self.root = Path(dataset_root)
+        self.extractor = extractor
+        self.dtype = dtype
+        key_doc = {**extractor.spec.as_dict(), "weights_id": extractor.weights_id, "dtype": dtype}
+        self.key = hashlib.sha256(json.dumps(key_doc, sort_keys=True).encode()).hexdigest()[:16]
+        self.dir = self.root / CACHE_DIR / f"{extractor.spec.backbone}-{self.key}"
+        self.key_doc = key_doc
+        self._index: dict[str, tuple[int, int, str]] | None = None
+        self._arrays: dict[int, np.ndarray] = {}
+        self.computed = 0
+        self.reused = 0
+
+    def _shards(self) -> list[int]:
+        return sorted(int(p.stem.split("-")[1]) for p in self.dir.glob("part-*.json"))
+
+    @property
+    def index(self) -> dict[str, tuple[int, int, str]]:
+        """relative path → (shard, row, fingerprint), newest shard wins."""
+        if self._index is None:
+            self._index = {}
+            for s in self._shards():
+                if not (self.dir / f"part-{s:05d}.safetensors").is_file():
+                    continue
+                entries = json.loads((self.dir / f"part-{s:05d}.json").read_text())
+                for row, (rel, fp) in enumerate(entries):
+                    self._index[rel] = (s, row, fp)
+        return self._index
+
+    def _shard(self, s: int) -> np.ndarray | None:
+        """A shard's array, or None when its file is damaged (its entries are then recomputed)."""
+        if s not in self._arrays:
+            from safetensors import SafetensorError
+            from safetensors.numpy import load_file
+
+            try:
+                self._arrays[s] = load_file(str(self.dir / f"part-{s:05d}.safetensors"))["features"]
+            except (SafetensorError, OSError, KeyError):
+                self._arrays[s] = None
+        return self._arrays[s]
+
+    def _write_shard(self, rels: list[str], fps: list[str], feats: np.ndarray) -> None:
+        from safetensors.numpy import save_file
+
+        self.dir.mkdir(parents=True, exist_ok=True)
+        if not (self.dir / "spec.json").is_file():
+            write_json_atomic(self.dir / "spec.json", self.key_doc)
+        s = (max(self._shards(), default=-1)) + 1
+        stored = np.ascontiguousarray(feats, dtype=self.dtype)
+        write_with_atomic(
+            self.dir / f"part-{s:05d}.safetensors",
+            lambda tmp: save_file({"features": stored}, str(tmp)),
+            fsync=False,
+        )
+        write_json_atomic(
+            self.dir / f"part-{s:05d}.json", [[r, f] for r, f in zip(rels, fps, strict=True)]
+        )
+        self._arrays[s] = stored
+        for row, (r, f) in enumerate(zip(rels, fps, strict=True)):
+            self.index[r] = (s, row, f)
+
+    def get(
+        self, paths: Sequence[Path], on_image: Callable[[int], None] | None = None
+    ) -> np.ndarray:
+        """Features (N × D float32) of ``paths``, computing and storing whatever is missing."""
+        paths = [Path(p) for p in paths]
+        root = self.root.resolve()
+        rels = [str(p.resolve().relative_to(root)) for p in paths]
+        fps = [image_fingerprint(p) for p in paths]
+        index = self.index
+        for r in rels:  # entries of a damaged shard count as missing
+            if r in index and self._shard(index[r][0]) is None:
+                del index[r]
+        first = {
+            r: k for k, r in reversed(list(enumerate(rels)))
+        }  # one computation per distinct image
+        missing = [k for r, k in first.items() if index.get(r, (0, 0, ""))[2] != fps[k]]
+        if on_image:
+            on_image(len(paths) - len(missing))
+        for start in range(0, len(missing), SHARD):
+            chunk = missing[start : start + SHARD]
+            feats = self.extractor.extract(
+                [paths[k] for k in chunk], on_batch=on_image, dtype=self.dtype
+            )
+            self._write_shard([rels[k] for k in chunk], [fps[k] for k in chunk], feats)
+        self.computed += len(missing)
+        self.reused += len(paths) - len(missing)
+        rows = [self.index[r] for r in rels]
+        dim = self._shard(rows[0][0]).shape[1] if rows else 0
+        out = np.empty((len(paths), dim), dtype=np.float32)
+        for k, (s, row, _) in enumerate(rows):
+            out[k] = self._shard(s)[row]
+        return out

@@ -1,0 +1,131 @@
+"""Feature extraction: multi-level features (MLF) and stage feature maps, batched and fast.
+
+MLF, exactly as §III-B1 / §III-C2 of 000_e5fb82e85a2544a6.txt: every block's output (the stem
+and each residual / MBConv block — 17 for ResNet-50 and for EfficientNet-Lite0) is average-pooled
+to 4 × 4, flattened, and concatenated (242,688 values for ResNet-50 at any input size); PCA to
+512 follows (:mod:`topocli.features.pca`). Stage maps are the raw outputs of named stages (e.g.
+``block15`` or ``conv5_3`` for NetVLAD).
+
+Speed: batches under ``torch.inference_mode``, channels-last memory, intra-op threads = CPU
+count, and, on machines with more than two cores, image decoding on a thread pool that runs ahead
+of the network (OpenCV releases the GIL).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from topocli.data.images import read_rgb
+from topocli.features.backbones import Backbone, create_backbone
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """What to extract. ``layers = ("mlf",)`` for multi-level features, else stage names."""
+
+    backbone: str = "efficientnet-lite0"
+    weights: str | None = None
+    layers: tuple[str, ...] = ("mlf",)
+    pool: int = 4  # MLF pooling grid
+    image_size: int | None = None  # square resize before the network; None keeps the image size
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def set_threads() -> None:
+    """Use every core for intra-op parallelism (torch defaults may leave some idle)."""
+    n = os.cpu_count() or 1
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+class FeatureExtractor:
+    """Runs a backbone on uint8 RGB images and returns one float32 array per image."""
+
+    def __init__(self, spec: FeatureSpec, batch_size: int = 32, backbone: Backbone | None = None):
+        set_threads()
+        self.spec = spec
+        self.batch_size = batch_size
+        self.model = backbone or create_backbone(spec.backbone, spec.weights)
+        self.model = self.model.to(memory_format=torch.channels_last)
+        self.stages = self.model.block_stages() if spec.layers == ("mlf",) else list(spec.layers)
+
+    @property
+    def weights_id(self) -> str:
+        return self.model.weights_id
+
+    def resize(self, img: np.ndarray) -> np.ndarray:
+        s = self.spec.image_size
+        if s is None or img.shape[:2] == (s, s):
+            return img
+        return cv2.resize(img, (s, s), interpolation=cv2.INTER_AREA)
+
+    @torch.inference_mode()
+    def forward(self, batch: np.ndarray) -> np.ndarray:
+        """N × H × W × 3 uint8 → N × D float32 (MLF vector, or the stage maps flattened)."""
+        x = self.model.preprocess(batch).contiguous(memory_format=torch.channels_last)
+        outs = self.model.forward_stages(x, self.stages)
+        if self.spec.layers == ("mlf",):
+            parts = [
+                torch.nn.functional.adaptive_avg_pool2d(outs[s], self.spec.pool).flatten(1)
+                for s in self.stages
+            ]
+        else:
+            parts = [outs[s].contiguous().flatten(1) for s in self.stages]
+        return torch.cat(parts, dim=1).float().numpy()
+
+    def stage_shapes(self, size: int) -> dict[str, tuple[int, ...]]:
+        """Output shape (C, H, W) of each requested stage for a ``size``² input."""
+        with torch.inference_mode():
+            outs = self.model.forward_stages(
+                self.model.preprocess(np.zeros((1, size, size, 3), np.uint8)), self.stages
+            )
+        return {s: tuple(v.shape[1:]) for s, v in outs.items()}
+
+    def batches(self, paths: Sequence[Path], prefetch: int = 2) -> Iterator[tuple[int, np.ndarray]]:
+        """(start index, decoded batch) with decoding running ahead on a thread pool."""
+
+        def load(p: Path) -> np.ndarray:
+            return self.resize(read_rgb(p))
+
+        starts = list(range(0, len(paths), self.batch_size))
+        if (os.cpu_count() or 1) <= 2:
+            # Measured on 2 cores: a decoding thread only competes with the network's threads
+            # (end to end 88 % of the bare forward synchronously, 84 % threaded, at 128²).
+            for s in starts:
+                yield s, np.stack([load(p) for p in paths[s : s + self.batch_size]])
+            return
+        with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+            pending = []
+            for k, s in enumerate(starts):
+                pending.append((s, [pool.submit(load, p) for p in paths[s : s + self.batch_size]]))
+                if k >= prefetch or k == len(starts) - 1:
+                    while pending and (len(pending) > prefetch or k == len(starts) - 1):
+                        s0, futs = pending.pop(0)
+                        yield s0, np.stack([f.result() for f in futs])
+
+    def extract(
+        self,
+        paths: Sequence[Path],
+        on_batch: Callable[[int], None] | None = None,
+        dtype: str = "float32",
+    ) -> np.ndarray:
+        """Features of image files (N × D, ``dtype``: casting per batch saves a pass)."""
+        out = None
+        for s, batch in self.batches(paths):
+            feats = self.forward(batch)
+            if out is None:
+                out = np.empty((len(paths), feats.shape[1]), dtype=dtype)
+            out[s : s + len(feats)] = feats
+            if on_batch:
+                on_batch(len(feats))
+        return out if out is not None else np.zeros((0, 0), np.float32)

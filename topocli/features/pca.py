@@ -1,0 +1,58 @@
+"""PCA projection of features (§III-C2 of 000_e5fb82e85a2544a6.txt: MLF reduced to 512
+dimensions, fitted only on the node features of training graphs), stored as plain arrays so that
+a backend saves it inside its safetensors checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from topocli.errors import InputError
+
+
+@dataclass
+class PCAProjection:
+    mean: np.ndarray  # (D,)
+    components: np.ndarray  # (k, D), rows orthonormal
+    explained_variance_ratio: np.ndarray  # (k,)
+
+    @classmethod
+    def fit(cls, x: np.ndarray, dim: int = 512, seed: int = 0) -> PCAProjection:
+        """Fit on N × D features (scikit-learn's randomized SVD when it pays, exact otherwise)."""
+        from sklearn.decomposition import PCA
+
+        x = np.asarray(x, dtype=np.float32)
+        k = min(dim, x.shape[0], x.shape[1])
+        if k < dim:
+            raise InputError(
+                f"PCA to {dim} dimensions needs at least {dim} training samples, got {x.shape[0]}",
+                hint="use more training graphs or a smaller --pca-dim",
+            )
+        solver = "randomized" if min(x.shape) > 2 * k else "full"
+        pca = PCA(n_components=k, svd_solver=solver, random_state=seed).fit(x)
+        return cls(
+            pca.mean_.astype(np.float32),
+            pca.components_.astype(np.float32),
+            pca.explained_variance_ratio_.astype(np.float32),
+        )
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        return ((np.asarray(x, dtype=np.float32) - self.mean) @ self.components.T).astype(
+            np.float32
+        )
+
+    def state_dict(self, prefix: str = "pca.") -> dict[str, np.ndarray]:
+        return {
+            f"{prefix}mean": self.mean,
+            f"{prefix}components": self.components,
+            f"{prefix}explained_variance_ratio": self.explained_variance_ratio,
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, np.ndarray], prefix: str = "pca.") -> PCAProjection:
+        return cls(
+            state[f"{prefix}mean"],
+            state[f"{prefix}components"],
+            state[f"{prefix}explained_variance_ratio"],
+        )
