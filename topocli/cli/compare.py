@@ -94,6 +94,10 @@ def compare_cmd(
             ),
             on_frame=advance,
             keep_runs=runs,
+            on_train=lambda spec: info(
+                f"compare: training {spec} on the train set (no --checkpoint given)"
+            ),
+            on_train_progress=lambda msg: info(str(msg)),
         )
         write_json_atomic(tmp / "results.json", results)
         write_text_atomic(tmp / "tables.md", render_md_tables(results))

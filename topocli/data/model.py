@@ -36,6 +36,7 @@ class Frame:
     gt_micro: int | None = None
     gt_macro: int | None = None
     index: int = 0
+    path: Path | None = None  # the RGB file, when the frame came from disk (feature-cache key)
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,7 @@ class Sequence:
             gt_micro=r.gt_micro if r.gt_micro != NO_GT else None,
             gt_macro=r.gt_macro if r.gt_macro != NO_GT else None,
             index=r.index,
+            path=r.rgb,
         )
 
     def frames(self, modalities: frozenset[str] | set[str] | None = None) -> Iterator[Frame]:

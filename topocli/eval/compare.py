@@ -61,10 +61,14 @@ def compare(
     on_start: Callable[[str, int], None] | None = None,
     on_frame: Callable[[], None] | None = None,
     keep_runs: dict[str, BackendRun] | None = None,
+    on_train: Callable[[str], None] | None = None,
+    on_train_progress: Callable[[str], None] | None = None,
 ) -> dict:
     """Run every backend; a backend that cannot run on this data becomes a row saying why.
 
-    Unknown backend names fail before any work starts (they are typos, not results).
+    Unknown backend names fail before any work starts (they are typos, not results). A trainable
+    backend given no checkpoint is first trained on the dataset's ``train`` set (recorded in its
+    entry as ``trained``).
     """
     checkpoints = checkpoints or {}
     for spec in specs:
@@ -78,6 +82,13 @@ def compare(
         ckpt = checkpoints.get(spec) or checkpoints.get(parse_spec(spec)[0])
         try:
             backend = create_backend(spec, checkpoint=ckpt, seed=seed)
+            trained = None
+            if backend.trainable and ckpt is None and "train" in dataset.sets:
+                # No checkpoint given: train briefly on this dataset's training set first.
+                if on_train:
+                    on_train(spec)
+                report = backend.fit(dataset, ["train"], progress=on_train_progress)
+                trained = {"sets": ["train"], "epochs": report.epochs, "seconds": report.seconds}
             run = run_backend(
                 backend, dataset, dataset.sequences(sets), spec=spec, on_frame=on_frame
             )
@@ -86,7 +97,9 @@ def compare(
             continue
         if keep_runs is not None:
             keep_runs[spec] = run
-        entries.append(results_entry(spec, dataset, run, sets, radius, str(ckpt) if ckpt else None))
+        entry = results_entry(spec, dataset, run, sets, radius, str(ckpt) if ckpt else None)
+        entry["trained"] = trained
+        entries.append(entry)
     return {
         "schema": RESULTS_SCHEMA,
         "dataset": {

@@ -1,0 +1,94 @@
+"""The netvlad backend: training-free and trained modes, checkpoints, ranking."""
+
+import numpy as np
+import pytest
+
+from topocli.backend import create_backend
+from topocli.data.native import load_dataset
+from topocli.eval.compare import compare
+
+SMALL = {
+    "image_size": 64,
+    "stage": "block10",
+    "clusters": 8,
+    "epochs": 3,
+    "queries_per_epoch": 200,
+    "negatives": 4,
+}
+
+
+@pytest.fixture
+def small_netvlad():
+    from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
+
+    def make(**over):
+        return NetVLADLocalizer(NetVLADConfig(**{**SMALL, **over}), seed=0)
+
+    return make
+
+
+def test_node_images_retrieve_their_own_view(tiny_dataset, small_netvlad):
+    ds = load_dataset(tiny_dataset)
+    g = ds.environments["test-000"].graph
+    b = small_netvlad(train=False)
+    b.prepare(g)
+    from topocli.data.model import Frame
+
+    hits = sum(int(b.step(Frame(rgb=g.load_view(i))).ranking[0] == i) for i in range(g.n_micro))
+    assert hits >= 0.9 * g.n_micro
+    pred = b.step(Frame(rgb=g.load_view(0)))
+    assert pred.scores.shape == (g.n_micro,) and set(pred.timings) == {"extract", "localize"}
+
+
+def test_training_lowers_the_ranking_loss_and_checkpoints_round_trip(
+    tiny_dataset, small_netvlad, tmp_path
+):
+    ds = load_dataset(tiny_dataset)
+    b = small_netvlad()
+    report = b.fit(ds, ["train"])
+    losses = [h["loss"] for h in report.history]
+    assert len(losses) == 3 and losses[-1] < losses[0]
+    b.save(tmp_path / "ck")
+    back = create_backend("netvlad", checkpoint=tmp_path / "ck")
+    g = ds.environments["test-000"].graph
+    b.prepare(g)
+    back.prepare(g)
+    from topocli.data.model import Frame
+
+    f = Frame(rgb=ds.sets["test"][0].frame(0).rgb)
+    assert np.allclose(b.step(f).scores, back.step(f).scores, atol=1e-5)
+
+
+def test_netvlad_beats_sad_on_the_tiny_world(tiny_dataset):
+    from dataclasses import dataclass
+
+    from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
+
+    from topocli.backend import register, unregister
+
+    @dataclass
+    class SmallConfig(NetVLADConfig):
+        image_size: int = 64
+        stage: str = "block10"
+        clusters: int = 8
+        train: bool = False
+
+    class Small(NetVLADLocalizer):
+        name = "netvlad-small"
+        Config = SmallConfig
+
+    register(Small)
+    try:
+        res = compare(
+            load_dataset(tiny_dataset),
+            ["sad", "netvlad-small"],
+            ["tr-t", "tr-a", "test", "test-shift"],
+        )
+    finally:
+        unregister("netvlad-small")
+    sad, nv = (
+        [b["sets"][s]["metrics"]["mna"]["mean"] for s in ("tr-t", "tr-a", "test", "test-shift")]
+        for b in res["backends"]
+    )
+    assert np.mean(nv) > np.mean(sad), (sad, nv)
+    assert res["backends"][1]["trained"]["sets"] == ["train"]  # k-means on the training maps

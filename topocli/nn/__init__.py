@@ -1,0 +1,1 @@
+"""Neural building blocks shared by several backends (NetVLAD pooling, graph layers, losses)."""
