@@ -27,7 +27,7 @@ from topocli.sim.toy import STYLES, Camera, make_world, random_flight, render
 def make_images(root: Path, n: int, size: int) -> list[Path]:
     rng = np.random.default_rng(0)
     world = make_world(rng, n_places=25, style=STYLES["A"])
-    cam = Camera(width=size, height=size)
+    cam = Camera(size)
     paths = []
     for k, pose in enumerate(random_flight(world, rng, n)):
         p = root / f"{k:05d}.png"

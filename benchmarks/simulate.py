@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from topocli.data.images import write_frame_images
 from topocli.sim.flight import FlightPlanner
-from topocli.sim.indoor import _write_frame
 from topocli.sim.render import Camera, PybulletScene
 from topocli.sim.scene import STYLES, generate_scene, scene_occupancy
 
@@ -50,7 +50,7 @@ def main() -> None:
             render_s = (time.perf_counter() - t0) / len(poses)
             t0 = time.perf_counter()
             for k, pose in enumerate(poses):
-                _write_frame(Path(tmp), f"{size}_{k:05d}", *scene.render(pose, cam))
+                write_frame_images(Path(tmp), f"{size}_{k:05d}", *scene.render(pose, cam))
             total_s = (time.perf_counter() - t0) / len(poses)
             doc["sizes"][size] = {
                 "render_ms": render_s * 1e3,

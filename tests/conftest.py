@@ -64,6 +64,18 @@ def make_graph(
     return g
 
 
+def tree_digest(root: Path) -> str:
+    """SHA-256 over every file's relative path and bytes (byte-identical output checks)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(Path(root).rglob("*")):
+        if f.is_file():
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 class CliResult:
     def __init__(self, code: int, out: str, err: str):
         self.code, self.out, self.err = code, out, err

@@ -1,12 +1,12 @@
 """Native dataset format: loading, lazy images, validation errors."""
 
 import csv
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tree_digest
 
 from topocli.data.images import (
     read_depth,
@@ -111,17 +111,8 @@ def test_bad_number_in_frames_csv(tiny_dataset):
         load_dataset(tiny_dataset)
 
 
-def _tree_digest(root: Path) -> str:
-    h = hashlib.sha256()
-    for f in sorted(root.rglob("*")):
-        if f.is_file():
-            h.update(str(f.relative_to(root)).encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()
-
-
 def test_same_seed_gives_byte_identical_dataset(tmp_path, tiny_dataset_master):
     generate_toy_dataset(tmp_path / "again", "tiny", seed=0)
-    assert _tree_digest(tmp_path / "again") == _tree_digest(tiny_dataset_master)
+    assert tree_digest(tmp_path / "again") == tree_digest(tiny_dataset_master)
     generate_toy_dataset(tmp_path / "other", "tiny", seed=1)
-    assert _tree_digest(tmp_path / "other") != _tree_digest(tiny_dataset_master)
+    assert tree_digest(tmp_path / "other") != tree_digest(tiny_dataset_master)

@@ -1,12 +1,12 @@
 """The pybullet indoor simulator: occupancy agrees with rendered depth, flights are collision
 free, labels are the nearest visible node, outputs are byte-identical per seed."""
 
-import hashlib
 import json
 import math
 
 import numpy as np
 import pytest
+from conftest import tree_digest
 
 from topocli.data.native import load_dataset
 from topocli.graph.voxels import _segment_blocked
@@ -135,18 +135,9 @@ def test_dataset_counts_sets_and_markers(indoor_dataset):
     assert all(len(m.views) == 4 for m in g.macro_nodes)
 
 
-def _digest(root):
-    h = hashlib.sha256()
-    for f in sorted(root.rglob("*")):
-        if f.is_file():
-            h.update(str(f.relative_to(root)).encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()
-
-
 def test_same_seed_byte_identical_whatever_the_workers(indoor_dataset, tmp_path):
     generate_indoor_dataset(tmp_path / "again", TINY, seed=0, workers=2, markers=True)
-    assert _digest(tmp_path / "again") == _digest(indoor_dataset)
+    assert tree_digest(tmp_path / "again") == tree_digest(indoor_dataset)
 
 
 def test_marker_encodes_nine_bits():

@@ -31,19 +31,7 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, fsync: bool = True)
     ``fsync=False`` skips forcing the data to disk (for caches whose readers validate what they
     read and recompute on damage): readers still never see a partial file.
     """
-    path = Path(path)
-    tmp = _tmp_sibling(path, is_dir=False)
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            if fsync:
-                os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return write_with_atomic(path, lambda tmp: Path(tmp).write_bytes(data), fsync=fsync)
 
 
 def write_with_atomic(path: str | os.PathLike, writer, fsync: bool = True) -> Path:

@@ -31,20 +31,25 @@ def dataset_images(ds, sets: list[str] | None) -> list[Path]:
     return paths
 
 
+def backbone_options(fn):
+    """--backbone and --weights, shared by every features command."""
+    fn = click.option(
+        "--weights",
+        type=click.Path(path_type=Path),
+        default=None,
+        help="Local checkpoint (resnet / vgg16).",
+    )(fn)
+    return click.option(
+        "--backbone",
+        type=click.Choice(sorted(BACKBONES)),
+        default="efficientnet-lite0",
+        show_default=True,
+    )(fn)
+
+
 @features_group.command("extract")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option(
-    "--backbone",
-    type=click.Choice(sorted(BACKBONES)),
-    default="efficientnet-lite0",
-    show_default=True,
-)
-@click.option(
-    "--weights",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Local checkpoint (resnet/vgg).",
-)
+@backbone_options
 @click.option(
     "--layers",
     default="mlf",
@@ -98,13 +103,7 @@ def extract_cmd(
 
 @features_group.command("check")
 @click.argument("images", nargs=-1, type=click.Path(path_type=Path))
-@click.option(
-    "--backbone",
-    type=click.Choice(sorted(BACKBONES)),
-    default="efficientnet-lite0",
-    show_default=True,
-)
-@click.option("--weights", type=click.Path(path_type=Path), default=None)
+@backbone_options
 def check_cmd(images: tuple[Path, ...], backbone: str, weights: Path | None) -> None:
     """ImageNet top-5 for photos (default: scikit-image's cat and coffee), to confirm that
     weights and preprocessing are right."""
@@ -140,13 +139,7 @@ def check_cmd(images: tuple[Path, ...], backbone: str, weights: Path | None) -> 
     help="Use (up to --limit) images of a dataset.",
 )
 @click.option("--limit", type=click.IntRange(1), default=64, show_default=True)
-@click.option(
-    "--backbone",
-    type=click.Choice(sorted(BACKBONES)),
-    default="efficientnet-lite0",
-    show_default=True,
-)
-@click.option("--weights", type=click.Path(path_type=Path), default=None)
+@backbone_options
 @click.option("--stage", default=None, help="Stage to test (default: the last).")
 def flipcheck_cmd(images, dataset, limit, backbone, weights, stage) -> None:
     """Geometric invariance test (thesis §5.5.1): features of images vs. their mirror images."""

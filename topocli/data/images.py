@@ -81,3 +81,20 @@ def write_semantics(path: str | Path, classes: np.ndarray) -> Path:
     assert classes.min(initial=0) >= 0 and classes.max(initial=0) < 65536
     dtype = np.uint8 if classes.max(initial=0) < 256 else np.uint16
     return write_bytes_atomic(path, encode_png(classes.astype(dtype)))
+
+
+def write_frame_images(
+    directory: Path, stem: str, rgb: np.ndarray, depth: np.ndarray, semantics: np.ndarray
+) -> dict[str, str]:
+    """Write ``stem.png``, ``stem_depth.png`` and ``stem_sem.png``; return paths relative to the
+    directory's parent (``images/stem.png`` for a directory named images)."""
+    directory = Path(directory)
+    write_rgb(directory / f"{stem}.png", rgb)
+    write_depth(directory / f"{stem}_depth.png", depth)
+    write_semantics(directory / f"{stem}_sem.png", semantics)
+    rel = directory.name
+    return {
+        "rgb": f"{rel}/{stem}.png",
+        "depth": f"{rel}/{stem}_depth.png",
+        "semantics": f"{rel}/{stem}_sem.png",
+    }

@@ -31,7 +31,7 @@ def synthetic_environment(
     """A toy graph with ``n_macro`` macro nodes and one flight, written under ``directory``."""
     rng = np.random.default_rng(seed)
     world = make_world(rng, n_places=n_macro)
-    cam = Camera(width=image_size, height=image_size)
+    cam = Camera(image_size)
     graph = write_world_graph(world, directory / "graph", cam, rng, f"bench-{n_macro}")
     seq_dir = directory / "seq"
     rows = write_flight(world, graph, seq_dir, cam, rng, frames)
@@ -122,14 +122,11 @@ def bench_backend(
 
 def plot_bench(results: list[dict], out: str | Path) -> Path:
     """Step latency (median with min–max bars) against graph size, one line per backend."""
-    import io
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from topocli.storage import write_bytes_atomic
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
     for res in results:
@@ -143,7 +140,6 @@ def plot_bench(results: list[dict], out: str | Path) -> Path:
     ax.set_title("Per-frame step latency (median, min–max over runs)")
     ax.grid(alpha=0.3)
     ax.legend()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return write_bytes_atomic(out, buf.getvalue())
+    from topocli.graph.plot import save_png
+
+    return save_png(fig, out)

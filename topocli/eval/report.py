@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 from topocli.errors import InputError
-from topocli.storage import write_bytes_atomic
 
 RESULTS_SCHEMA = "topocli.results/1"
 FORMATS = ("rich", "md", "csv", "latex", "json")
@@ -283,7 +282,6 @@ def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Pat
         ax.set_xticks(range(1, 11))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return write_bytes_atomic(out, buf.getvalue())
+    from topocli.graph.plot import save_png
+
+    return save_png(fig, out)

@@ -13,6 +13,17 @@ import numpy as np
 from topocli.graph.model import TopoGraph
 from topocli.storage import write_bytes_atomic
 
+
+def save_png(fig, out: str | Path) -> Path:
+    """Render a matplotlib figure to PNG, write it atomically, and close it."""
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return write_bytes_atomic(out, buf.getvalue())
+
+
 KIND_COLOURS = {
     "end": "#5bc0eb",
     "corner": "#2ca02c",
@@ -67,10 +78,7 @@ def plot_graph(graph: TopoGraph, out: str | Path, occupancy=None, show_ids: bool
         f"{env} {graph.n_macro} macro / {graph.n_micro} micro nodes, {len(graph.edges)} edges"
     )
     ax.legend(loc="best", fontsize=8)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return write_bytes_atomic(out, buf.getvalue())
+    return save_png(fig, out)
 
 
 def plot_graph_3d(graph: TopoGraph, out: str | Path) -> Path:
@@ -105,7 +113,4 @@ def plot_graph_3d(graph: TopoGraph, out: str | Path) -> Path:
     ax.set_zlabel("z [m]")
     ax.set_title(f"{graph.n_macro} macro / {graph.n_micro} micro nodes, {len(graph.edges)} edges")
     ax.legend(loc="upper left", fontsize=8)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return write_bytes_atomic(out, buf.getvalue())
+    return save_png(fig, out)

@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.data.images import write_depth, write_rgb, write_semantics
+from topocli.data.images import write_frame_images
 from topocli.data.native import DatasetWriter
 from topocli.graph.io import save_graph
 from topocli.graph.model import MicroNode, TopoGraph
 from topocli.graph.voxels import VoxelGraphParams, _segment_blocked, build_voxel_graph
 from topocli.sim.flight import FlightPlanner
-from topocli.sim.render import Camera, PybulletScene
+from topocli.sim.render import FAR, NEAR, Camera, PybulletScene
 from topocli.sim.scene import CLASSES, STYLES, generate_scene, scene_occupancy
 from topocli.storage import write_json_atomic
 
@@ -137,17 +137,6 @@ def label_pose(graph: TopoGraph, occ, pose, views_per_macro: list[np.ndarray]) -
     return int(ids[int(np.argmin(diff))]), macro
 
 
-def _write_frame(img_dir: Path, stem: str, rgb, depth, sem) -> dict[str, str]:
-    write_rgb(img_dir / f"{stem}.png", rgb)
-    write_depth(img_dir / f"{stem}_depth.png", depth)
-    write_semantics(img_dir / f"{stem}_sem.png", sem)
-    return {
-        "rgb": f"images/{stem}.png",
-        "depth": f"images/{stem}_depth.png",
-        "semantics": f"images/{stem}_sem.png",
-    }
-
-
 def simulate_environment(task: dict) -> dict:
     """Generate, render and write one environment under ``task['root']``; return its record."""
     rng = np.random.default_rng(task["seed"])
@@ -165,7 +154,7 @@ def simulate_environment(task: dict) -> dict:
         for m in graph.macro_nodes:
             new = []
             for j, v in enumerate(m.views):
-                files = _write_frame(
+                files = write_frame_images(
                     gdir / "images", f"{m.id:03d}_{j}", *scene.render((*m.position, v.yaw), cam)
                 )
                 new.append(
@@ -181,7 +170,7 @@ def simulate_environment(task: dict) -> dict:
                 **graph.meta,
                 "environment": task["env"],
                 "style": task["style"],
-                "camera": cam.intrinsics(),
+                "camera": {**cam.intrinsics(), "near": NEAR, "far": FAR},
             },
             root=gdir,
             source=str(gdir / "graph.json"),
@@ -204,7 +193,7 @@ def simulate_environment(task: dict) -> dict:
             (sdir / "images").mkdir(parents=True, exist_ok=True)
             rows = []
             for k, pose in enumerate(poses):
-                files = _write_frame(sdir / "images", f"{k:05d}", *scene.render(pose, cam))
+                files = write_frame_images(sdir / "images", f"{k:05d}", *scene.render(pose, cam))
                 gt_micro, gt_macro = label_pose(graph, occ, pose, views_per_macro)
                 rows.append(
                     {
@@ -305,7 +294,7 @@ def generate_indoor_dataset(
         preset=name,
         seed=seed,
         image_size=size,
-        camera=Camera(size).intrinsics(),
+        camera={**Camera(size).intrinsics(), "near": NEAR, "far": FAR},
         markers=markers,
         styles={k: v.name for k, v in STYLES.items()},
     )

@@ -13,36 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
+from topocli.sim.camera import Camera
 from topocli.sim.scene import CLASSES, SceneSpec
+
+__all__ = ["Camera", "PybulletScene"]
 
 NEAR, FAR = 0.05, 40.0
 SMALL_OBJECT_SIZE_M = 0.25  # pybullet_data objects are scaled to this largest extent
-
-
-class Camera:
-    """A square pinhole camera with a horizontal (= vertical) field of view in degrees."""
-
-    def __init__(self, size: int = 128, fov_deg: float = 90.0):
-        self.size = size
-        self.fov_deg = fov_deg
-
-    @property
-    def focal(self) -> float:
-        return 0.5 * self.size / math.tan(math.radians(self.fov_deg) / 2)
-
-    def intrinsics(self) -> dict:
-        return {
-            "fx": self.focal,
-            "fy": self.focal,
-            "cx": self.size / 2,
-            "cy": self.size / 2,
-            "width": self.size,
-            "height": self.size,
-            "fov_deg": self.fov_deg,
-            "depth": "metres along the optical axis",
-            "near": NEAR,
-            "far": FAR,
-        }
 
 
 class PybulletScene:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from topocli.graph.model import Edge, MacroNode, MicroNode
+from topocli.sim.camera import Camera
 from topocli.sim.maze import spanning_tree_with_loops
 
 SEM_WALL, SEM_FLOOR, SEM_CEILING, SEM_PICTURE = 1, 2, 3, 11
@@ -203,28 +204,6 @@ def make_world(
     )
 
 
-@dataclass
-class Camera:
-    width: int = 64
-    height: int = 64
-    hfov_deg: float = 90.0
-    max_range: float = 30.0
-
-    @property
-    def focal(self) -> float:
-        return 0.5 * self.width / math.tan(math.radians(self.hfov_deg) / 2)
-
-    def intrinsics(self) -> dict[str, float]:
-        return {
-            "fx": self.focal,
-            "fy": self.focal,
-            "cx": self.width / 2,
-            "cy": self.height / 2,
-            "width": self.width,
-            "height": self.height,
-        }
-
-
 def render(
     world: ToyWorld,
     pose: tuple[float, float, float, float],
@@ -233,7 +212,7 @@ def render(
 ):
     """Render (rgb uint8 H×W×3, depth float32 metres H×W, semantics int32 H×W) at ``pose``."""
     x, y, z, yaw = pose
-    W, H, f = cam.width, cam.height, cam.focal
+    W, H, f = cam.width, cam.h, cam.focal
     cols = (np.arange(W) + 0.5 - W / 2) / f
     ang = yaw - np.arctan(cols)  # image x grows to the right = clockwise from the heading
     dx, dy = np.cos(ang), np.sin(ang)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.data.images import write_depth, write_rgb, write_semantics
+from topocli.data.images import write_frame_images
 from topocli.data.native import DatasetWriter
 from topocli.data.occupancy import Occupancy
 from topocli.graph.io import save_graph
@@ -82,20 +82,12 @@ def write_world_graph(
     for m in macros:
         new_views = []
         for v in m.views:
-            rgb, depth, sem = render(world, (*m.position, v.yaw), cam, rng)
             stem = f"{m.id:03d}_{v.id - m.views[0].id}"
-            write_rgb(img_dir / f"{stem}.png", rgb)
-            write_depth(img_dir / f"{stem}_depth.png", depth)
-            write_semantics(img_dir / f"{stem}_sem.png", sem)
+            files = write_frame_images(
+                img_dir, stem, *render(world, (*m.position, v.yaw), cam, rng)
+            )
             new_views.append(
-                type(v)(
-                    v.id,
-                    v.macro,
-                    v.yaw,
-                    f"images/{stem}.png",
-                    f"images/{stem}_depth.png",
-                    f"images/{stem}_sem.png",
-                )
+                type(v)(v.id, v.macro, v.yaw, files["rgb"], files["depth"], files["semantics"])
             )
         m.views = new_views
     meta = {
@@ -126,10 +118,7 @@ def write_flight(
     img_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for k, pose in enumerate(random_flight(world, rng, n_frames)):
-        rgb, depth, sem = render(world, pose, cam, rng)
-        write_rgb(img_dir / f"{k:05d}.png", rgb)
-        write_depth(img_dir / f"{k:05d}_depth.png", depth)
-        write_semantics(img_dir / f"{k:05d}_sem.png", sem)
+        files = write_frame_images(img_dir, f"{k:05d}", *render(world, pose, cam, rng))
         gt_micro, gt_macro = label_frame(world, graph.positions, graph.micro_yaw, views, pose)
         rows.append(
             {
@@ -139,9 +128,7 @@ def write_flight(
                 "y": pose[1],
                 "z": pose[2],
                 "yaw": pose[3],
-                "rgb": f"images/{k:05d}.png",
-                "depth": f"images/{k:05d}_depth.png",
-                "semantics": f"images/{k:05d}_sem.png",
+                **files,
                 "gt_micro": gt_micro,
                 "gt_macro": gt_macro,
             }
@@ -161,7 +148,7 @@ def generate_toy_dataset(
     p = TOY_PRESETS[preset]
     size = image_size or p.image_size
     n_frames = frames_per_flight or p.frames_per_flight
-    cam = Camera(width=size, height=size)
+    cam = Camera(size)
     root = np.random.SeedSequence(seed)
     writer = DatasetWriter(
         out,
