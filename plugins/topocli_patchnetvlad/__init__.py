@@ -1,0 +1,65 @@
+"""``patchnetvlad``: Patch-NetVLAD (Hausler et al., CVPR 2021) as the MAV paper's strongest
+baseline (000_e5fb82e85a2544a6.txt §IV-B): NetVLAD retrieval, then the candidates re-ranked by
+geometric consistency of multi-scale patch-level NetVLAD descriptors (``topocli.rerank``).
+
+Variants as in §IV-B: ``patchnetvlad`` re-ranks every node image, ``patchnetvlad:5`` the NetVLAD
+top-5, ``patchnetvlad:s`` re-ranks every node image with rapid spatial scoring (no RANSAC).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from topocli.backend import Prediction, StageTimer
+from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
+from topocli.rerank.verifier import GeometricVerifier, RerankConfig
+
+
+@dataclass
+class PatchNetVLADConfig(NetVLADConfig):
+    pca_dim: int = 4096  # WPCA of the global descriptor, reused for patches (performance config)
+    rerank_top: int = 0  # candidates to re-rank (0: every micro node)
+    patch_sizes: tuple[int, ...] = (2, 5, 8)  # in feature-map cells
+    patch_weights: tuple[float, ...] = (0.45, 0.15, 0.4)
+    patch_stride: int = 1
+    scorer: str = "ransac"  # "ransac" (GC) or "rapid" (s-GC)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.patch_sizes = tuple(self.patch_sizes)
+        self.patch_weights = tuple(self.patch_weights)
+
+
+class PatchNetVLADLocalizer(NetVLADBase):
+    name = "patchnetvlad"
+    Config = PatchNetVLADConfig
+    variants = {"5": {"rerank_top": 5}, "s": {"scorer": "rapid"}}
+
+    def prepare(self, graph) -> None:
+        super().prepare(graph)
+        c = self.config
+        cell_px = c.image_size / self.map_shape[1]
+        rc = RerankConfig(c.patch_sizes, c.patch_weights, c.patch_stride, c.scorer)
+        self.verifier = GeometricVerifier(
+            self.layer, self.map_shape, cell_px, rc, self.pca_mean, self.pca_proj
+        )
+        self.verifier.prepare(self.db_maps.reshape(-1, *self.map_shape))
+
+    def step(self, frame) -> Prediction:
+        timer = StageTimer()
+        qmap, scores = self.retrieve(frame, timer)
+        with timer("rerank"):
+            n = (
+                len(scores)
+                if self.config.rerank_top <= 0
+                else min(self.config.rerank_top, len(scores))
+            )
+            cand = np.argsort(-scores, kind="stable")[:n]
+            fused = self.verifier.score(self.verifier.describe(qmap.reshape(self.map_shape)), cand)
+            order = cand[np.argsort(-fused, kind="stable")]
+            # Re-ranked candidates first, in geometric-consistency order, then the rest by NetVLAD.
+            out = scores.astype(np.float32) - 4.0
+            out[order] = 4.0 - np.arange(len(order), dtype=np.float32) / max(len(order), 1)
+        return Prediction.from_scores(out, timer.timings)

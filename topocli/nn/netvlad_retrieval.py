@@ -1,0 +1,249 @@
+"""NetVLAD retrieval as a Localizer base, shared by the ``netvlad`` and ``patchnetvlad`` backends
+(DESIGN §2: building blocks two backends use live once in ``topocli/nn``).
+
+Local descriptors are a backbone stage's feature map, read from the shared feature cache; the
+NetVLAD layer is initialised by k-means on local descriptors of the map images and, when
+``train`` is on, trained as in the NetVLAD paper: graph node images as the database, flight frames
+as queries, the weakly supervised triplet ranking loss with hard-negative mining (positives: the
+views of the ground-truth macro node; negatives: views of macro nodes more than
+``neg_min_hops - 1`` hops away, the ``negatives`` closest under the current model). The backbone
+stays frozen so that training runs on cached features. Retrieval is exact inner-product search
+with faiss, optionally after PCA-whitening.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from topocli.backend import FitReport, Localizer, Prediction, StageTimer
+from topocli.errors import BackendError
+from topocli.features.extract import FeatureSpec
+from topocli.features.provider import FeatureProvider
+from topocli.graph.model import TopoGraph
+from topocli.nn.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
+
+
+@dataclass
+class NetVLADConfig:
+    backbone: str = "efficientnet-lite0"
+    weights: str | None = None  # local backbone checkpoint (resnet / vgg16)
+    stage: str = "block15"  # local descriptors: this stage's feature map
+    image_size: int = 256  # square resize before the backbone
+    clusters: int = 64  # K (NetVLAD: 64)
+    alpha: float = 100.0  # soft-assignment sharpness of the k-means initialisation
+    pca_dim: int = 0  # PCA-whitening to this many dimensions (0: none; Patch-NetVLAD 4096/512/128)
+    kmeans_descriptors: int = 50_000  # local descriptors sampled for k-means
+    train: bool = True  # False: training-free (k-means clusters only)
+    epochs: int = 8
+    lr: float = 1e-4  # Adam (Patch-NetVLAD's training uses 1e-4)
+    margin: float = 0.1  # triplet margin m of the NetVLAD paper
+    batch_size: int = 16  # queries per step
+    negatives: int = 10  # hardest negatives per query (NetVLAD: 10)
+    neg_min_hops: int = 3  # negatives lie more than 2 hops from the ground-truth node
+    queries_per_epoch: int = 2000  # sampled training frames per epoch
+
+    def __post_init__(self) -> None:
+        if self.clusters < 2:
+            raise ValueError("clusters must be >= 2")
+
+
+class NetVLADBase(Localizer):
+    """NetVLAD retrieval over micro-node images; subclasses set ``name`` and ``variants``."""
+
+    modalities = frozenset({"rgb"})
+    temporal = False
+    trainable = True
+    Config = NetVLADConfig
+
+    def __init__(self, config=None, *, device="cpu", seed=0):
+        super().__init__(config, device=device, seed=seed)
+        c = self.config
+        self.provider = FeatureProvider(
+            FeatureSpec(
+                backbone=c.backbone, weights=c.weights, layers=(c.stage,), image_size=c.image_size
+            )
+        )
+        self.map_shape = self.provider.stage_shape(c.image_size)
+        self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha)
+        self.initialised = False
+        self.pca_mean: np.ndarray | None = None
+        self.pca_proj: np.ndarray | None = None
+
+    # -- descriptors ------------------------------------------------------------------------
+    def _maps(self, feats: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(feats).reshape(-1, *self.map_shape)
+
+    @torch.no_grad()
+    def describe(self, feats: np.ndarray, batch: int = 256) -> np.ndarray:
+        """NetVLAD (then PCA-whitened, L2-normalised) descriptors of flattened stage maps."""
+        self.layer.eval()
+        out = np.concatenate(
+            [
+                self.layer(self._maps(feats[s : s + batch])).numpy()
+                for s in range(0, len(feats), batch)
+            ]
+        )
+        if self.pca_proj is not None:
+            out = (out - self.pca_mean) @ self.pca_proj
+            out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+        return out.astype(np.float32)
+
+    def _init_clusters(self, db_feats: np.ndarray) -> None:
+        rng = np.random.default_rng(self.seed)
+        local = (
+            self._maps(db_feats).flatten(2).transpose(1, 2).reshape(-1, self.map_shape[0]).numpy()
+        )
+        pick = rng.choice(
+            len(local), size=min(len(local), self.config.kmeans_descriptors), replace=False
+        )
+        self.layer.init_from_centroids(
+            kmeans_centroids(local[pick], self.config.clusters, seed=self.seed)
+        )
+        self.initialised = True
+
+    # -- training ---------------------------------------------------------------------------
+    def fit(self, data, sets=("train",), progress=None) -> FitReport:
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        t0 = time.perf_counter()
+        seqs = data.sequences(list(sets))
+        envs = list(dict.fromkeys(s.env_id for s in seqs))
+        db, queries = {}, []
+        for env_id in envs:
+            g = data.environments[env_id].graph
+            db[env_id] = (g, self.provider.for_paths([g.view_path(i) for i in range(g.n_micro)]))
+        for s in seqs if self.config.train else ():  # training-free mode needs only the maps
+            keep = [r for r in s.records if r.gt_macro >= 0]
+            if keep:
+                queries.append(
+                    (
+                        s.env_id,
+                        np.array([r.gt_macro for r in keep]),
+                        self.provider.for_paths([r.rgb for r in keep]),
+                    )
+                )
+        if self.config.train and not queries:
+            raise BackendError("netvlad: the training sets have no frames with ground truth")
+        self._init_clusters(np.concatenate([f for _, f in db.values()]))
+        history = []
+        if self.config.train:
+            opt = torch.optim.Adam(self.layer.parameters(), lr=self.config.lr)
+            flat = [
+                (e, int(m), f)
+                for e, macros, feats in queries
+                for m, f in zip(macros, feats, strict=True)
+            ]
+            for epoch in range(self.config.epochs):
+                loss = self._epoch(db, flat, rng, opt)
+                history.append({"epoch": epoch + 1, "loss": loss})
+                if progress:
+                    progress(f"netvlad epoch {epoch + 1}/{self.config.epochs}: loss {loss:.4f}")
+        if self.config.pca_dim:
+            self._fit_pca(np.concatenate([f for _, f in db.values()]))
+        self.train_info = {
+            "queries": sum(len(m) for _, m, _ in queries),
+            "environments": len(envs),
+            "mode": "triplet" if self.config.train else "kmeans",
+        }
+        return FitReport(epochs=len(history), seconds=time.perf_counter() - t0, history=history)
+
+    def _epoch(self, db, flat, rng, opt) -> float:
+        c = self.config
+        pick = rng.choice(len(flat), size=min(len(flat), c.queries_per_epoch), replace=False)
+        desc = {e: self.describe(f) for e, (_, f) in db.items()}
+        qdesc = self.describe(np.stack([flat[k][2] for k in pick]))
+        triplets = []
+        for q, k in zip(qdesc, pick, strict=True):
+            env, macro, qf = flat[k]
+            g, feats = db[env]
+            hops = g.hop_distances[macro][g.macro_of]
+            pos = np.flatnonzero(g.macro_of == macro)
+            neg = np.flatnonzero(hops >= c.neg_min_hops)
+            if len(neg) == 0:
+                continue
+            hardest = neg[np.argsort(-(desc[env][neg] @ q), kind="stable")[: c.negatives]]
+            if len(hardest) < c.negatives:
+                hardest = np.resize(hardest, c.negatives)
+            triplets.append((qf, feats[pos], feats[hardest]))
+        self.layer.train()
+        total, n = 0.0, 0
+        for s in range(0, len(triplets), c.batch_size):
+            chunk = triplets[s : s + c.batch_size]
+            npos = min(len(t[1]) for t in chunk)
+            qs = self.layer(self._maps(np.stack([t[0] for t in chunk])))
+            ps = self.layer(self._maps(np.concatenate([t[1][:npos] for t in chunk]))).reshape(
+                len(chunk), npos, -1
+            )
+            ns = self.layer(self._maps(np.concatenate([t[2] for t in chunk]))).reshape(
+                len(chunk), c.negatives, -1
+            )
+            loss = triplet_ranking_loss(qs, ps, ns, c.margin)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(chunk)
+            n += len(chunk)
+        return total / max(n, 1)
+
+    def _fit_pca(self, db_feats: np.ndarray) -> None:
+        """PCA-whitening learnt on the map images' descriptors (Patch-NetVLAD's configurations)."""
+        from topocli.features.pca import PCAProjection
+
+        self.pca_proj = None
+        desc = self.describe(db_feats)
+        dim = min(self.config.pca_dim, desc.shape[0] - 1, desc.shape[1])
+        pca = PCAProjection.fit(desc, dim, seed=self.seed)
+        var = np.maximum(pca.explained_variance_ratio * desc.var(axis=0).sum(), 1e-12)
+        self.pca_mean = pca.mean
+        self.pca_proj = (pca.components.T / np.sqrt(var)[None, :]).astype(np.float32)
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        state = {f"netvlad.{k}": v.detach().numpy() for k, v in self.layer.state_dict().items()}
+        if self.pca_proj is not None:
+            state.update({"pca.mean": self.pca_mean, "pca.projection": self.pca_proj})
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.layer.load_state_dict(
+            {
+                k.removeprefix("netvlad."): torch.as_tensor(v)
+                for k, v in state.items()
+                if k.startswith("netvlad.")
+            }
+        )
+        if "pca.mean" in state:
+            self.pca_mean, self.pca_proj = state["pca.mean"], state["pca.projection"]
+        self.initialised = True
+
+    # -- inference --------------------------------------------------------------------------
+    def prepare(self, graph: TopoGraph) -> None:
+        import faiss
+
+        feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
+        if not self.initialised:  # training-free: k-means on this map's own images
+            self._init_clusters(feats)
+        self.db_maps = feats
+        self.db = self.describe(feats)
+        self.index = faiss.IndexFlatIP(self.db.shape[1])
+        self.index.add(self.db)
+
+    def retrieve(self, frame, timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
+        """(the frame's stage map, NetVLAD similarity of every micro node)."""
+        with timer("extract"):
+            qmap = self.provider.for_frame(frame.rgb, frame.path)
+            q = self.describe(qmap)
+        with timer("localize"):
+            sims, ids = self.index.search(q, self.index.ntotal)
+            scores = np.empty(self.index.ntotal, dtype=np.float32)
+            scores[ids[0]] = sims[0]
+        return qmap[0], scores
+
+    def step(self, frame) -> Prediction:
+        timer = StageTimer()
+        _, scores = self.retrieve(frame, timer)
+        return Prediction.from_scores(scores, timer.timings)

@@ -1,0 +1,62 @@
+"""Patch-level NetVLAD descriptors (Hausler et al., Patch-NetVLAD, CVPR 2021, §3.2).
+
+Each p × p window (stride s) of a feature map gets its own NetVLAD vector: the soft-assigned
+residuals a_k(x_l)(x_l − c_k) summed over the window's locations, intra-normalised, L2-normalised,
+then projected by the global descriptor's PCA-whitening and L2-normalised again, as Patch-NetVLAD
+reuses the global WPCA for patches. Window sums are computed for all windows at once by box
+filtering (average pooling times p²) over the K·D × H × W residual maps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from topocli.nn.netvlad import NetVLAD
+
+
+def patch_grid(
+    h: int, w: int, size: int, stride: int, cell_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(grid indices P × 2 as (x, y), window centres P × 2 in image pixels) of the windows."""
+    ys = np.arange(0, h - size + 1, stride)
+    xs = np.arange(0, w - size + 1, stride)
+    gy, gx = np.meshgrid(ys, xs, indexing="ij")
+    idx = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    centres = (idx + size / 2.0) * cell_px
+    return idx, centres
+
+
+@torch.no_grad()
+def patch_descriptors(
+    layer: NetVLAD,
+    fmap: torch.Tensor,
+    sizes: tuple[int, ...],
+    stride: int = 1,
+    pca_mean: np.ndarray | None = None,
+    pca_proj: np.ndarray | None = None,
+) -> list[np.ndarray]:
+    """For one D × H × W map: per patch size, a P × d float32 array of patch descriptors
+    (windows larger than the map are clipped to the map)."""
+    x = fmap[None]
+    if layer.normalize_input:
+        x = F.normalize(x, dim=1)
+    a = F.softmax(layer.conv(x), dim=1)  # 1 × K × H × W
+    k, d = layer.num_clusters, layer.dim
+    h, w = x.shape[2:]
+    # Residual contributions a_k(x_l) (x_l - c_k) as a (K·D) × H × W stack.
+    res = a[:, :, None] * (x[:, None] - layer.centroids[None, :, :, None, None])
+    res = res.reshape(1, k * d, h, w)
+    out = []
+    for p in sizes:
+        p = min(p, h, w)
+        v = F.avg_pool2d(res, kernel_size=p, stride=stride) * (p * p)  # window sums
+        v = v.reshape(k, d, -1).permute(2, 0, 1)  # P × K × D
+        v = F.normalize(v, dim=2).reshape(v.shape[0], -1)
+        v = F.normalize(v, dim=1).numpy()
+        if pca_proj is not None:
+            v = (v - pca_mean) @ pca_proj
+            v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        out.append(np.ascontiguousarray(v, dtype=np.float32))
+    return out

@@ -1,0 +1,72 @@
+"""The geometric-consistency module: precomputes candidate patch descriptors in ``prepare`` and
+re-scores a query's candidates (GC = RANSAC, s-GC = rapid spatial scoring)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from topocli.nn.netvlad import NetVLAD
+from topocli.rerank.patches import patch_descriptors, patch_grid
+from topocli.rerank.scoring import (
+    fuse_scales,
+    mutual_nearest_neighbours,
+    ransac_score,
+    rapid_spatial_score,
+)
+
+
+@dataclass
+class RerankConfig:
+    patch_sizes: tuple[int, ...] = (2, 5, 8)  # Patch-NetVLAD performance configuration
+    patch_weights: tuple[float, ...] = (0.45, 0.15, 0.4)
+    stride: int = 1
+    scorer: str = "ransac"  # "ransac" (GC) or "rapid" (s-GC)
+    ransac_threshold_cells: float = 1.5  # reprojection threshold: 1.5 × stride, in feature cells
+
+
+class GeometricVerifier:
+    def __init__(
+        self,
+        layer: NetVLAD,
+        map_shape: tuple[int, int, int],
+        cell_px: float,
+        cfg: RerankConfig,
+        pca_mean: np.ndarray | None = None,
+        pca_proj: np.ndarray | None = None,
+    ):
+        if len(cfg.patch_sizes) != len(cfg.patch_weights):
+            raise ValueError("one weight per patch size")
+        if cfg.scorer not in ("ransac", "rapid"):
+            raise ValueError("scorer must be 'ransac' or 'rapid'")
+        self.layer, self.cfg, self.pca = layer, cfg, (pca_mean, pca_proj)
+        _, h, w = map_shape
+        self.grids = [patch_grid(h, w, min(p, h, w), cfg.stride, cell_px) for p in cfg.patch_sizes]
+        self.cell_px = cell_px
+        self.db: list[list[np.ndarray]] = []
+
+    def describe(self, fmap: np.ndarray) -> list[np.ndarray]:
+        return patch_descriptors(
+            self.layer, torch.as_tensor(fmap), self.cfg.patch_sizes, self.cfg.stride, *self.pca
+        )
+
+    def prepare(self, maps: np.ndarray) -> None:
+        """Patch descriptors of every candidate (micro-node) map, computed once per graph."""
+        self.db = [self.describe(m) for m in maps]
+
+    def score(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
+        """Fused geometric-consistency scores (higher better) of ``candidates`` for a query."""
+        per = np.zeros((len(candidates), len(self.cfg.patch_sizes)))
+        for s, (idx, centres) in enumerate(self.grids):
+            qd = query[s]
+            gmax = (int(idx[:, 0].max()), int(idx[:, 1].max()))
+            for ci, cand in enumerate(candidates):
+                i, j = mutual_nearest_neighbours(qd, self.db[cand][s])
+                if self.cfg.scorer == "ransac":
+                    thr = self.cfg.ransac_threshold_cells * self.cfg.stride * self.cell_px
+                    per[ci, s] = ransac_score(centres[i], centres[j], len(qd), thr)
+                else:
+                    per[ci, s] = rapid_spatial_score(idx[i], idx[j], len(qd), gmax)
+        return fuse_scales(per, self.cfg.patch_weights)
