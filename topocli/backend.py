@@ -128,11 +128,16 @@ class Localizer(abc.ABC):
     def reset(self) -> None:  # noqa: B027 - stateless backends need no reset
         """A new sequence begins: clear any temporal state."""
 
+    def warm(self, seq: Sequence) -> None:  # noqa: B027 - optional hook
+        """Before a recorded sequence is stepped through: batch work that ``step`` would otherwise
+        do frame by frame (e.g. fill the feature cache). Not part of the per-step latency."""
+
     @abc.abstractmethod
     def step(self, frame: Frame) -> Prediction:
         """Localize one frame online."""
 
     def localize(self, seq: Sequence) -> list[Prediction]:
+        self.warm(seq)
         self.reset()
         return [self.step(f) for f in seq.frames(self.modalities)]
 

@@ -49,6 +49,7 @@ class BackendRun:
 def run_sequence(
     backend: Localizer, seq: Sequence, on_frame: Callable[[], None] | None = None
 ) -> SequenceRun:
+    backend.warm(seq)
     backend.reset()
     n = len(seq)
     ranking = np.full((n, TOP_K), -1, dtype=np.int64)

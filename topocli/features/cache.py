@@ -45,6 +45,7 @@ class FeatureCache:
         self.key_doc = key_doc
         self._index: dict[str, tuple[int, int, str]] | None = None
         self._arrays: dict[int, np.ndarray] = {}
+        self._next_shard: int | None = None
         self.computed = 0
         self.reused = 0
 
@@ -82,7 +83,10 @@ class FeatureCache:
         self.dir.mkdir(parents=True, exist_ok=True)
         if not (self.dir / "spec.json").is_file():
             write_json_atomic(self.dir / "spec.json", self.key_doc)
-        s = (max(self._shards(), default=-1)) + 1
+        if self._next_shard is None:
+            self._next_shard = max(self._shards(), default=-1) + 1
+        s = self._next_shard
+        self._next_shard += 1
         stored = np.ascontiguousarray(feats, dtype=self.dtype)
         write_with_atomic(
             self.dir / f"part-{s:05d}.safetensors",

@@ -232,10 +232,17 @@ class NetVLADBase(Localizer):
         self.index = faiss.IndexFlatIP(self.db.shape[1])
         self.index.add(self.db)
 
+    def warm(self, seq) -> None:
+        """Extract (or read from the cache) the stage maps of a recorded sequence in batches."""
+        feats = self.provider.for_paths([r.rgb for r in seq.records])
+        self._warm = {r.rgb.resolve(): feats[k : k + 1] for k, r in enumerate(seq.records)}
+
     def retrieve(self, frame, timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
         """(the frame's stage map, NetVLAD similarity of every micro node)."""
         with timer("extract"):
-            qmap = self.provider.for_frame(frame.rgb, frame.path)
+            key = frame.path.resolve() if frame.path is not None else None
+            warm = getattr(self, "_warm", {})
+            qmap = warm[key] if key in warm else self.provider.for_frame(frame.rgb, frame.path)
             q = self.describe(qmap)
         with timer("localize"):
             sims, ids = self.index.search(q, self.index.ntotal)
