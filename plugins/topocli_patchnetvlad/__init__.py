@@ -19,7 +19,7 @@ from topocli.rerank.verifier import GeometricVerifier, RerankConfig
 
 @dataclass
 class PatchNetVLADConfig(NetVLADConfig):
-    pca_dim: int = 4096  # WPCA of the global descriptor, reused for patches (performance config)
+    pca_dim: int = 512  # WPCA of the global descriptor, reused for patches (the speed config's 512)
     rerank_top: int = 0  # candidates to re-rank (0: every micro node)
     patch_sizes: tuple[int, ...] = (2, 5, 8)  # in feature-map cells
     patch_weights: tuple[float, ...] = (0.45, 0.15, 0.4)
