@@ -225,8 +225,10 @@ class NetVLADBase(Localizer):
         import faiss
 
         feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
-        if not self.initialised:  # training-free: k-means on this map's own images
+        if not self.initialised:  # training-free: k-means (and WPCA) on this map's own images
             self._init_clusters(feats)
+            if self.config.pca_dim:
+                self._fit_pca(feats)
         self.db_maps = feats
         self.db = self.describe(feats)
         self.index = faiss.IndexFlatIP(self.db.shape[1])
