@@ -280,6 +280,24 @@ class DatasetWriter:
         return write_json_atomic(self.root / "dataset.json", self.doc)
 
 
+def frame_row(
+    k: int, pose, files: dict[str, str], gt_micro: int, gt_macro: int, dt: float = 0.1
+) -> dict[str, Any]:
+    """One frames.csv row of a simulated frame ``k`` taken every ``dt`` seconds at ``pose``."""
+    x, y, z, yaw = pose
+    return {
+        "frame": k,
+        "t": k * dt,
+        "x": x,
+        "y": y,
+        "z": z,
+        "yaw": yaw,
+        **files,
+        "gt_micro": gt_micro,
+        "gt_macro": gt_macro,
+    }
+
+
 def _cell(v: Any) -> str:
     if v is None:
         return ""

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from topocli.data.images import write_frame_images
-from topocli.data.native import DatasetWriter
+from topocli.data.native import DatasetWriter, frame_row
 from topocli.graph.io import save_graph
 from topocli.graph.model import MicroNode, TopoGraph
 from topocli.graph.voxels import VoxelGraphParams, _segment_blocked, build_voxel_graph
@@ -195,19 +195,7 @@ def simulate_environment(task: dict) -> dict:
             for k, pose in enumerate(poses):
                 files = write_frame_images(sdir / "images", f"{k:05d}", *scene.render(pose, cam))
                 gt_micro, gt_macro = label_pose(graph, occ, pose, views_per_macro)
-                rows.append(
-                    {
-                        "frame": k,
-                        "t": k * 0.1,
-                        "x": pose[0],
-                        "y": pose[1],
-                        "z": pose[2],
-                        "yaw": pose[3],
-                        **files,
-                        "gt_micro": gt_micro,
-                        "gt_macro": gt_macro,
-                    }
-                )
+                rows.append(frame_row(k, pose, files, gt_micro, gt_macro))
             sequences.append((seq_id, split, rows))
     scene_doc = {
         "style": task["style"],

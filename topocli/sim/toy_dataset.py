@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from topocli.data.images import write_frame_images
-from topocli.data.native import DatasetWriter
+from topocli.data.native import DatasetWriter, frame_row
 from topocli.data.occupancy import Occupancy
 from topocli.graph.io import save_graph
 from topocli.graph.model import TopoGraph
@@ -120,19 +120,7 @@ def write_flight(
     for k, pose in enumerate(random_flight(world, rng, n_frames)):
         files = write_frame_images(img_dir, f"{k:05d}", *render(world, pose, cam, rng))
         gt_micro, gt_macro = label_frame(world, graph.positions, graph.micro_yaw, views, pose)
-        rows.append(
-            {
-                "frame": k,
-                "t": k * 0.1,
-                "x": pose[0],
-                "y": pose[1],
-                "z": pose[2],
-                "yaw": pose[3],
-                **files,
-                "gt_micro": gt_micro,
-                "gt_macro": gt_macro,
-            }
-        )
+        rows.append(frame_row(k, pose, files, gt_micro, gt_macro))
     return rows
 
 
