@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from topocli.backend import backend_class, check_modalities, create_backend, parse_spec
+from topocli.backend import create_backend
 from topocli.cli.common import default_eval_sets, safe_name
 from topocli.cli.console import info, out, progress_bar
 from topocli.data.native import load_dataset
@@ -65,9 +65,6 @@ def localize_cmd(
     else:
         sets = [split] if split else default_eval_sets(ds)
         seqs = ds.sequences(sets)
-    check_modalities(
-        backend_class(parse_spec(spec)[0]), ds.modalities(sequences=seqs), f"dataset {ds.root}"
-    )
     backend = create_backend(spec, checkpoint=checkpoint, seed=seed)
     total = sum(len(s) for s in seqs)
     info(f"localize: {spec} on {len(seqs)} sequences, {total} frames")

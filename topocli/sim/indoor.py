@@ -82,42 +82,31 @@ def plan_environments(preset: IndoorPreset, seed: int) -> list[dict]:
         n = max(1, math.ceil(total / MAX_FLIGHT_FRAMES))
         return [(split, total // n + (1 if k < total % n else 0)) for k in range(n)]
 
-    k = 0
     trt = preset.train_scenes if preset.trt_scenes is None else preset.trt_scenes
-    for i in range(preset.train_scenes):
-        f = flights("train", preset.frames_per_scene) + (
-            flights("tr-t", preset.trt_frames) if i < trt else []
-        )
-        tasks.append({"env": f"train-{i:03d}", "style": "A", "seed": seeds[k], "flights": f})
-        k += 1
-    for i in range(preset.tra_scenes):
-        tasks.append(
-            {
-                "env": f"tra-{i:03d}",
-                "style": "A",
-                "seed": seeds[k],
-                "flights": flights("tr-a", preset.eval_frames),
-            }
-        )
-        k += 1
-    for i in range(preset.test_scenes):
-        tasks.append(
-            {
-                "env": f"test-{i:03d}",
-                "style": "B",
-                "seed": seeds[k],
-                "flights": flights("test", preset.eval_frames),
-            }
-        )
-        k += 1
-    tasks.append(
-        {
-            "env": "shift-000",
-            "style": "C",
-            "seed": seeds[k],
-            "flights": flights("test-shift", preset.shift_frames),
-        }
-    )
+    groups = [  # (environment prefix, style, scenes, flights of scene i) in seed order
+        (
+            "train",
+            "A",
+            preset.train_scenes,
+            lambda i: (
+                flights("train", preset.frames_per_scene)
+                + (flights("tr-t", preset.trt_frames) if i < trt else [])
+            ),
+        ),
+        ("tra", "A", preset.tra_scenes, lambda i: flights("tr-a", preset.eval_frames)),
+        ("test", "B", preset.test_scenes, lambda i: flights("test", preset.eval_frames)),
+        ("shift", "C", 1, lambda i: flights("test-shift", preset.shift_frames)),
+    ]
+    for prefix, style, n, make in groups:
+        for i in range(n):
+            tasks.append(
+                {
+                    "env": f"{prefix}-{i:03d}",
+                    "style": style,
+                    "seed": seeds[len(tasks)],
+                    "flights": make(i),
+                }
+            )
     return tasks
 
 
