@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from topocli.errors import InputError
-from topocli.features.backbones import create_backbone
+from topocli.features.backbones import create_backbone, fold_batchnorm
 from topocli.features.cache import FeatureCache
 from topocli.features.diagnostics import flip_difference, imagenet_top5
 from topocli.features.extract import FeatureExtractor, FeatureSpec
@@ -88,6 +88,52 @@ def test_stage_shapes_and_mlf_dimensions(lite0):
         np.zeros((1, 64, 64, 3), np.uint8)
     )
     assert mlf.shape == (1, 242_688)  # the paper's vector length
+
+
+@pytest.mark.parametrize("name", ["efficientnet-lite0", "resnet18", "resnet50", "vgg16"])
+def test_folding_batchnorm_into_convolutions_keeps_every_stage_output(name):
+    import copy
+    import warnings
+
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = create_backbone(name).eval()
+    n_bn = 0
+    for m in model.modules():  # non-trivial statistics, so a wrong fold cannot pass
+        if isinstance(m, torch.nn.BatchNorm2d):
+            n_bn += 1
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.5, 2)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.5, 0.5)
+    x = model.preprocess(np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), np.uint8))
+    stages = model.block_stages()
+    folded = fold_batchnorm(copy.deepcopy(model))
+    assert sum(getattr(m, "folded", False) for m in folded.modules()) == n_bn
+    with torch.no_grad():
+        a, b = model.forward_stages(x, stages), folded.forward_stages(x, stages)
+    for s in stages:
+        assert torch.allclose(a[s], b[s], rtol=1e-4, atol=1e-4 * float(a[s].abs().max())), s
+    assert set(model.state_dict()) <= set(folded.state_dict())  # folding adds conv biases
+
+
+def test_extractor_runs_batches_in_order_and_restores_threads(tmp_path, lite0):
+    from topocli.data.images import write_rgb
+
+    rng = np.random.default_rng(1)
+    imgs = rng.integers(0, 256, (70, 32, 32, 3), np.uint8)
+    paths = []
+    for k, im in enumerate(imgs):
+        paths.append(tmp_path / f"{k}.png")
+        write_rgb(paths[-1], im)
+    ex = FeatureExtractor(FeatureSpec(layers=("block4",)), batch_size=16, backbone=lite0)
+    threads = torch.get_num_threads()
+    feats = ex.extract(paths)
+    assert torch.get_num_threads() == threads
+    assert feats.shape[0] == 70
+    for k in (0, 17, 69):  # each row is its own image, whatever batch and thread ran it
+        assert np.allclose(feats[k], ex.forward(imgs[k : k + 1])[0], rtol=1e-4, atol=1e-4)
 
 
 def test_pca_projection_round_trip():

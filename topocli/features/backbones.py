@@ -92,6 +92,44 @@ class Backbone(nn.Module):
         raise NotImplementedError
 
 
+class BatchNorm2d(nn.BatchNorm2d):
+    """BatchNorm that :func:`fold_batchnorm` can merge into the convolution before it.
+
+    Once folded it passes its input through unchanged (the conv carries scale and shift), which
+    removes the op entirely: measured on 2 cores at 128², batch norm was 40 % of
+    EfficientNet-Lite0's forward time. State-dict keys are those of ``nn.BatchNorm2d``.
+    """
+
+    folded: bool = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x if self.folded else super().forward(x)
+
+
+@torch.no_grad()
+def fold_batchnorm(model: Backbone) -> Backbone:
+    """Merge every eval-mode BatchNorm into the convolution registered just before it, in place.
+
+    y = γ (W x + b − μ) / √(σ² + ε) + β  becomes  W' x + b'  with  W' = W γ / √(σ² + ε) and
+    b' = β + (b − μ) γ / √(σ² + ε). For inference only: the folded model's state dict no longer
+    matches a checkpoint, and training it would train the wrong thing (call on a copy).
+    """
+    prev: nn.Conv2d | None = None
+    for module in model.modules():
+        if isinstance(module, nn.Conv2d):
+            prev = module
+        elif isinstance(module, BatchNorm2d) and not module.folded:
+            if prev is None or prev.out_channels != module.num_features:
+                raise RuntimeError(f"{model.name}: a BatchNorm without its convolution")
+            scale = module.weight / torch.sqrt(module.running_var + module.eps)
+            bias = prev.bias if prev.bias is not None else torch.zeros_like(module.running_mean)
+            prev.weight.mul_(scale.view(-1, 1, 1, 1))
+            prev.bias = nn.Parameter(module.bias + (bias - module.running_mean) * scale)
+            module.folded = True
+            prev = None
+    return model.eval()
+
+
 # -- EfficientNet-Lite0 ---------------------------------------------------------------------
 _LITE0 = [  # expand, kernel, stride, in, out, repeats (EfficientNet-B0 stage table)
     (1, 3, 1, 32, 16, 1),
@@ -105,7 +143,7 @@ _LITE0 = [  # expand, kernel, stride, in, out, repeats (EfficientNet-B0 stage ta
 
 
 def _bn(c: int, eps: float) -> nn.BatchNorm2d:
-    return nn.BatchNorm2d(c, eps=eps, momentum=0.01)
+    return BatchNorm2d(c, eps=eps, momentum=0.01)
 
 
 class _MBConv(nn.Module):
@@ -188,12 +226,12 @@ class _BasicBlock(nn.Module):
     def __init__(self, cin: int, planes: int, stride: int):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(planes)
+        self.bn1 = BatchNorm2d(planes)
         self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(planes)
+        self.bn2 = BatchNorm2d(planes)
         self.relu = nn.ReLU(inplace=True)
         self.downsample = (
-            nn.Sequential(nn.Conv2d(cin, planes, 1, stride, bias=False), nn.BatchNorm2d(planes))
+            nn.Sequential(nn.Conv2d(cin, planes, 1, stride, bias=False), BatchNorm2d(planes))
             if stride != 1 or cin != planes
             else None
         )
@@ -211,14 +249,14 @@ class _Bottleneck(nn.Module):
         super().__init__()
         out = planes * 4
         self.conv1 = nn.Conv2d(cin, planes, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(planes)
+        self.bn1 = BatchNorm2d(planes)
         self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(planes)
+        self.bn2 = BatchNorm2d(planes)
         self.conv3 = nn.Conv2d(planes, out, 1, bias=False)
-        self.bn3 = nn.BatchNorm2d(out)
+        self.bn3 = BatchNorm2d(out)
         self.relu = nn.ReLU(inplace=True)
         self.downsample = (
-            nn.Sequential(nn.Conv2d(cin, out, 1, stride, bias=False), nn.BatchNorm2d(out))
+            nn.Sequential(nn.Conv2d(cin, out, 1, stride, bias=False), BatchNorm2d(out))
             if stride != 1 or cin != out
             else None
         )
@@ -236,7 +274,7 @@ class ResNet(Backbone):
         block, layers = {18: (_BasicBlock, [2, 2, 2, 2]), 50: (_Bottleneck, [3, 4, 6, 3])}[depth]
         self.name = f"resnet{depth}"
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.bn1 = BatchNorm2d(64)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         self._add("stem", _Seq(self.conv1, self.bn1, self.relu, self.maxpool))

@@ -6,13 +6,15 @@ to 4 × 4, flattened, and concatenated (242,688 values for ResNet-50 at any inpu
 512 follows (:mod:`topocli.features.pca`). Stage maps are the raw outputs of named stages (e.g.
 ``block15`` or ``conv5_3`` for NetVLAD).
 
-Speed: batches under ``torch.inference_mode``, channels-last memory, intra-op threads = CPU
-count, and, on machines with more than two cores, image decoding on a thread pool that runs ahead
-of the network (OpenCV releases the GIL).
+Speed: batch norm folded into the convolutions, batches under ``torch.inference_mode``,
+channels-last memory; on two cores two batches run side by side on one thread each, decoding
+their own images (see :attr:`FeatureExtractor.pipelines`); on more cores one batch at a time on
+every core, with image decoding on a thread pool that runs ahead (OpenCV releases the GIL).
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -24,7 +26,7 @@ import numpy as np
 import torch
 
 from topocli.data.images import read_rgb
-from topocli.features.backbones import Backbone, create_backbone
+from topocli.features.backbones import Backbone, create_backbone, fold_batchnorm
 
 
 @dataclass(frozen=True)
@@ -55,8 +57,10 @@ class FeatureExtractor:
         set_threads()
         self.spec = spec
         self.batch_size = batch_size
-        self.model = backbone or create_backbone(spec.backbone, spec.weights)
-        self.model = self.model.to(memory_format=torch.channels_last)
+        model = copy.deepcopy(backbone) if backbone is not None else None
+        model = model or create_backbone(spec.backbone, spec.weights)
+        # inference only: batch norm folded into the convolutions (a copy; see fold_batchnorm)
+        self.model = fold_batchnorm(model.eval()).to(memory_format=torch.channels_last)
         self.stages = self.model.block_stages() if spec.layers == ("mlf",) else list(spec.layers)
 
     @property
@@ -70,8 +74,8 @@ class FeatureExtractor:
         return cv2.resize(img, (s, s), interpolation=cv2.INTER_AREA)
 
     @torch.inference_mode()
-    def forward(self, batch: np.ndarray) -> np.ndarray:
-        """N × H × W × 3 uint8 → N × D float32 (MLF vector, or the stage maps flattened)."""
+    def forward(self, batch: np.ndarray, dtype: str = "float32") -> np.ndarray:
+        """N × H × W × 3 uint8 → N × D ``dtype`` (MLF vector, or the stage maps flattened)."""
         x = self.model.preprocess(batch).contiguous(memory_format=torch.channels_last)
         outs = self.model.forward_stages(x, self.stages)
         if self.spec.layers == ("mlf",):
@@ -81,7 +85,7 @@ class FeatureExtractor:
             ]
         else:
             parts = [outs[s].contiguous().flatten(1) for s in self.stages]
-        return torch.cat(parts, dim=1).float().numpy()
+        return torch.cat(parts, dim=1).to(getattr(torch, dtype)).numpy()
 
     def stage_shapes(self, size: int) -> dict[str, tuple[int, ...]]:
         """Output shape (C, H, W) of each requested stage for a ``size``² input."""
@@ -91,23 +95,46 @@ class FeatureExtractor:
             )
         return {s: tuple(v.shape[1:]) for s, v in outs.items()}
 
+    @property
+    def pipelines(self) -> int:
+        """Batches run side by side, each on ``cores / pipelines`` intra-op threads.
+
+        Measured on 2 cores at 128² (EfficientNet-Lite0 MLF, batch 32): two one-thread
+        pipelines run the bare network 12 % faster than one two-thread pipeline (small tensors
+        leave intra-op threads waiting at every op), and each pipeline's PNG decoding then
+        fills the other's gaps instead of competing with a team of threads. On more cores one
+        pipeline uses all of them and a thread pool decodes ahead.
+        """
+        return 2 if (os.cpu_count() or 1) <= 2 else 1
+
+    def _load(self, p: Path) -> np.ndarray:
+        return self.resize(read_rgb(p))
+
+    def map_batches(
+        self, starts: Sequence[int], work: Callable[[int], np.ndarray]
+    ) -> Iterator[tuple[int, np.ndarray]]:
+        """(start, work(start)) in order, ``work`` running on :attr:`pipelines` threads."""
+        if self.pipelines == 1:
+            for s in starts:
+                yield s, work(s)
+            return
+        n = os.cpu_count() or 1
+        torch.set_num_threads(max(1, n // self.pipelines))
+        try:
+            with ThreadPoolExecutor(max_workers=self.pipelines) as pool:
+                yield from zip(starts, pool.map(work, starts), strict=True)
+        finally:
+            set_threads()
+
     def batches(self, paths: Sequence[Path], prefetch: int = 2) -> Iterator[tuple[int, np.ndarray]]:
         """(start index, decoded batch) with decoding running ahead on a thread pool."""
-
-        def load(p: Path) -> np.ndarray:
-            return self.resize(read_rgb(p))
-
         starts = list(range(0, len(paths), self.batch_size))
-        if (os.cpu_count() or 1) <= 2:
-            # Measured on 2 cores: a decoding thread only competes with the network's threads
-            # (end to end 88 % of the bare forward synchronously, 84 % threaded, at 128²).
-            for s in starts:
-                yield s, np.stack([load(p) for p in paths[s : s + self.batch_size]])
-            return
-        with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+        with ThreadPoolExecutor(max_workers=max(1, min(4, (os.cpu_count() or 1) // 2))) as pool:
             pending = []
             for k, s in enumerate(starts):
-                pending.append((s, [pool.submit(load, p) for p in paths[s : s + self.batch_size]]))
+                pending.append(
+                    (s, [pool.submit(self._load, p) for p in paths[s : s + self.batch_size]])
+                )
                 if k >= prefetch or k == len(starts) - 1:
                     while pending and (len(pending) > prefetch or k == len(starts) - 1):
                         s0, futs = pending.pop(0)
@@ -120,9 +147,18 @@ class FeatureExtractor:
         dtype: str = "float32",
     ) -> np.ndarray:
         """Features of image files (N × D, ``dtype``: casting per batch saves a pass)."""
+        bs = self.batch_size
+        if self.pipelines == 1:
+            results = ((s, self.forward(b, dtype)) for s, b in self.batches(paths))
+        else:
+            starts = range(0, len(paths), bs)
+
+            def work(s: int) -> np.ndarray:
+                return self.forward(np.stack([self._load(p) for p in paths[s : s + bs]]), dtype)
+
+            results = self.map_batches(starts, work)
         out = None
-        for s, batch in self.batches(paths):
-            feats = self.forward(batch)
+        for s, feats in results:
             if out is None:
                 out = np.empty((len(paths), feats.shape[1]), dtype=dtype)
             out[s : s + len(feats)] = feats
