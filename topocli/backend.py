@@ -86,6 +86,9 @@ class Localizer(abc.ABC):
     trainable: ClassVar[bool] = False
     Config: ClassVar[type] = NoConfig
     variants: ClassVar[dict[str, dict[str, Any]]] = {}
+    # Config fields that only change inference: variants differing only in these share one
+    # training (``compare`` trains once and loads the weights into the others).
+    inference_fields: ClassVar[frozenset[str]] = frozenset()
     version: ClassVar[str] = "1"
 
     def __init__(self, config: Any = None, *, device: str = "cpu", seed: int = 0):
@@ -96,6 +99,7 @@ class Localizer(abc.ABC):
         self.seed = seed
         self.variant: str | None = None
         self.train_info: dict[str, Any] = {}
+        self.work_dir: Path | None = None  # where fit() may keep a resumable training state
 
     # -- configuration ----------------------------------------------------------------------
     @classmethod
@@ -111,6 +115,14 @@ class Localizer(abc.ABC):
             values.update(cls.variants[variant])
         values.update(overrides or {})
         return config_from_dict(cls.Config, values, f"backend {cls.name}")
+
+    def training_key(self) -> tuple:
+        """Equal for two backends whose fit() would learn the same weights."""
+        cfg = dataclasses.asdict(self.config)
+        defaults = dataclasses.asdict(self.Config())
+        for f in self.inference_fields:
+            cfg[f] = defaults[f]
+        return (self.name, self.seed, json.dumps(cfg, sort_keys=True, default=str))
 
     # -- lifecycle --------------------------------------------------------------------------
     def fit(

@@ -36,6 +36,7 @@ class PatchNetVLADLocalizer(NetVLADBase):
     name = "patchnetvlad"
     Config = PatchNetVLADConfig
     variants = {"5": {"rerank_top": 5}, "s": {"scorer": "rapid"}}
+    inference_fields = frozenset({"rerank_top", "scorer"})
 
     def prepare(self, graph) -> None:
         super().prepare(graph)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import click
@@ -28,6 +29,8 @@ def train_cmd(spec: str, dataset: Path, out_dir: Path, sets: str, seed: int) -> 
     backend = create_backend(spec, seed=seed)
     if not backend.trainable:
         backend.fit(ds, train_sets)  # raises the training-free message
+    # Resumable training state beside the checkpoint: an interrupted run continues from it.
+    backend.work_dir = out_dir.parent / f".{out_dir.name}.training"
     report = backend.fit(ds, train_sets, progress=lambda msg: info(str(msg)))
     backend.train_info = {
         "dataset": ds.name,
@@ -36,6 +39,7 @@ def train_cmd(spec: str, dataset: Path, out_dir: Path, sets: str, seed: int) -> 
         "seconds": report.seconds,
     }
     backend.save(out_dir, metrics=report.metrics)
+    shutil.rmtree(backend.work_dir, ignore_errors=True)
     out.print(f"wrote checkpoint {out_dir} ({report.epochs} epochs, {report.seconds:.1f} s)")
 
 

@@ -76,6 +76,7 @@ def compare(
     dataset.sequences(sets)  # unknown set names fail here
     n_frames = sum(len(s) for s in dataset.sequences(sets))
     entries = []
+    trained_by_key: dict[tuple, tuple[str, dict, dict, dict]] = {}
     for spec in specs:
         if on_start:
             on_start(spec, n_frames)
@@ -85,10 +86,22 @@ def compare(
             trained = None
             if backend.trainable and ckpt is None and "train" in dataset.sets:
                 # No checkpoint given: train briefly on this dataset's training set first.
-                if on_train:
-                    on_train(spec)
-                report = backend.fit(dataset, ["train"], progress=on_train_progress)
-                trained = {"sets": ["train"], "epochs": report.epochs, "seconds": report.seconds}
+                key = backend.training_key()
+                if key in trained_by_key:  # a variant that learns the same weights: reuse them
+                    first, state, info, trained = trained_by_key[key]
+                    backend.load_state_dict(state)
+                    backend.train_info = dict(info)
+                    trained = {**trained, "shared_with": first}
+                else:
+                    if on_train:
+                        on_train(spec)
+                    report = backend.fit(dataset, ["train"], progress=on_train_progress)
+                    trained = {
+                        "sets": ["train"],
+                        "epochs": report.epochs,
+                        "seconds": report.seconds,
+                    }
+                    trained_by_key[key] = (spec, backend.state_dict(), backend.train_info, trained)
             run = run_backend(
                 backend, dataset, dataset.sequences(sets), spec=spec, on_frame=on_frame
             )

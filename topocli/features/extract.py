@@ -31,7 +31,9 @@ from topocli.features.backbones import Backbone, create_backbone, fold_batchnorm
 
 @dataclass(frozen=True)
 class FeatureSpec:
-    """What to extract. ``layers = ("mlf",)`` for multi-level features, else stage names."""
+    """What to extract: ``layers = ("mlf",)`` for multi-level features, ``("last",)`` for the last
+    block alone pooled the same way (the MAV paper's ablation without MLF), else stage names
+    (raw maps)."""
 
     backbone: str = "efficientnet-lite0"
     weights: str | None = None
@@ -61,7 +63,12 @@ class FeatureExtractor:
         model = model or create_backbone(spec.backbone, spec.weights)
         # inference only: batch norm folded into the convolutions (a copy; see fold_batchnorm)
         self.model = fold_batchnorm(model.eval()).to(memory_format=torch.channels_last)
-        self.stages = self.model.block_stages() if spec.layers == ("mlf",) else list(spec.layers)
+        if spec.layers == ("mlf",):
+            self.stages = self.model.block_stages()
+        elif spec.layers == ("last",):
+            self.stages = self.model.block_stages()[-1:]
+        else:
+            self.stages = list(spec.layers)
 
     @property
     def weights_id(self) -> str:
@@ -78,7 +85,7 @@ class FeatureExtractor:
         """N × H × W × 3 uint8 → N × D ``dtype`` (MLF vector, or the stage maps flattened)."""
         x = self.model.preprocess(batch).contiguous(memory_format=torch.channels_last)
         outs = self.model.forward_stages(x, self.stages)
-        if self.spec.layers == ("mlf",):
+        if self.spec.layers in (("mlf",), ("last",)):
             parts = [
                 torch.nn.functional.adaptive_avg_pool2d(outs[s], self.spec.pool).flatten(1)
                 for s in self.stages

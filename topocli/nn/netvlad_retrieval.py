@@ -239,12 +239,16 @@ class NetVLADBase(Localizer):
         feats = self.provider.for_paths([r.rgb for r in seq.records])
         self._warm = {r.rgb.resolve(): feats[k : k + 1] for k, r in enumerate(seq.records)}
 
+    def query_map(self, frame) -> np.ndarray:
+        """The frame's flattened stage map (1 × D): from :meth:`warm`, the cache, or live."""
+        key = frame.path.resolve() if frame.path is not None else None
+        warm = getattr(self, "_warm", {})
+        return warm[key] if key in warm else self.provider.for_frame(frame.rgb, frame.path)
+
     def retrieve(self, frame, timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
         """(the frame's stage map, NetVLAD similarity of every micro node)."""
         with timer("extract"):
-            key = frame.path.resolve() if frame.path is not None else None
-            warm = getattr(self, "_warm", {})
-            qmap = warm[key] if key in warm else self.provider.for_frame(frame.rgb, frame.path)
+            qmap = self.query_map(frame)
             q = self.describe(qmap)
         with timer("localize"):
             sims, ids = self.index.search(q, self.index.ntotal)

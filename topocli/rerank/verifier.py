@@ -57,7 +57,18 @@ class GeometricVerifier:
         self.db = [self.describe(m) for m in maps]
 
     def score(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
-        """Fused geometric-consistency scores (higher better) of ``candidates`` for a query."""
+        """Fused geometric-consistency scores (higher better) of ``candidates`` for a query:
+        each patch size standardised over the candidates, then weighted (Patch-NetVLAD)."""
+        return fuse_scales(self.per_scale(query, candidates), self.cfg.patch_weights)
+
+    def consistency(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
+        """Non-negative consistency s^g in [0, 1] per candidate: the weighted per-scale scores
+        without standardisation (RANSAC: inlier fraction; rapid: score over its maximum), for
+        multiplying with a probability as GRNN does (§III-B5)."""
+        return self.per_scale(query, candidates) @ np.asarray(self.cfg.patch_weights)
+
+    def per_scale(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
+        """C × S scores in [0, 1], one column per patch size."""
         per = np.zeros((len(candidates), len(self.cfg.patch_sizes)))
         for s, (idx, centres) in enumerate(self.grids):
             qd = query[s]
@@ -68,5 +79,6 @@ class GeometricVerifier:
                     thr = self.cfg.ransac_threshold_cells * self.cfg.stride * self.cell_px
                     per[ci, s] = ransac_score(centres[i], centres[j], len(qd), thr)
                 else:
-                    per[ci, s] = rapid_spatial_score(idx[i], idx[j], len(qd), gmax)
-        return fuse_scales(per, self.cfg.patch_weights)
+                    top = max(gmax[0] ** 2 + gmax[1] ** 2, 1)
+                    per[ci, s] = rapid_spatial_score(idx[i], idx[j], len(qd), gmax) / top
+        return per

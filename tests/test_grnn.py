@@ -1,0 +1,201 @@
+"""GRNN (000_e5fb82e85a2544a6.txt §III): modules, precomputed inference, training, checkpoints."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import make_graph
+from scipy import sparse
+from topocli_grnn import GRNNConfig, GRNNLocalizer
+from topocli_grnn.model import GRNN, PreparedGraph
+
+from topocli.backend import Localizer, register, unregister
+from topocli.data.native import load_dataset
+from topocli.eval.compare import compare
+from topocli.eval.runner import evaluate, run_backend
+from topocli.nn.graph import GraphBatch, _to_torch, gcn_operator_scipy, neighbourhood_mean_scipy
+
+SMALL = dict(feature_dim=16, hidden=32, phi_v_out=8, rerank="none", gc_train=False, dropout=0.0)
+
+
+def test_graph_operators_follow_the_paper():
+    # path 0-1-2, two views each (yaw 0 and pi)
+    g = make_graph(3, [(0, 1), (1, 2)], views=2)
+    mean = neighbourhood_mean_scipy(g).toarray()
+    # micro 0 (macro 0): itself and both views of macro 1
+    assert np.allclose(mean[0], [1 / 3, 0, 1 / 3, 1 / 3, 0, 0])
+    # micro 2 (macro 1): itself and the views of macros 0 and 2
+    assert np.allclose(mean[2], [0.2, 0.2, 0.2, 0, 0.2, 0.2])
+    assert np.allclose(mean.sum(axis=1), 1)
+    gcn = gcn_operator_scipy(g).toarray()
+    deg = np.array([2, 3, 2])  # with self loops
+    assert gcn[0, 0] == pytest.approx(1 / 2)
+    assert gcn[0, 2] == pytest.approx(1 / np.sqrt(2 * 3))  # same heading of the neighbour
+    assert gcn[0, 3] == 0  # the opposite heading does not exchange state
+    assert np.allclose(gcn, gcn.T) and deg.sum() == 7
+
+
+def test_batch_softmax_is_per_graph_and_shapes_hold():
+    torch.manual_seed(0)
+    g1, g2 = make_graph(3, [(0, 1), (1, 2)], views=4), make_graph(5, [(0, 1), (1, 2), (3, 4)], 4)
+    batch = GraphBatch.of([g1, g2])
+    model = GRNN(d=16, hidden=32, phi_v_out=8).eval()
+    x = torch.randn(g1.n_micro + g2.n_micro, 16)
+    u = torch.randn(2, 16)
+    logp, z = model(x, u, batch)
+    assert logp.shape == (32,) and z.shape == (32, 16)
+    assert torch.allclose(logp[:12].exp().sum(), torch.tensor(1.0), atol=1e-5)
+    assert torch.allclose(logp[12:].exp().sum(), torch.tensor(1.0), atol=1e-5)
+
+
+def _permuted_batch(batch: GraphBatch, perm: np.ndarray) -> GraphBatch:
+    def p(op):
+        return _to_torch(sparse.csr_matrix(op.to_dense().numpy()[np.ix_(perm, perm)]))
+
+    return GraphBatch(
+        p(batch.mean_op), p(batch.gcn_op), batch.segment, batch.offsets, batch.macro_of[perm]
+    )
+
+
+def test_grnn_is_permutation_equivariant_over_nodes():
+    torch.manual_seed(1)
+    g = make_graph(6, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 0), (1, 4)], views=4)
+    batch = GraphBatch.of([g])
+    model = GRNN(d=16, hidden=32, phi_v_out=8).eval()
+    x, u = torch.randn(g.n_micro, 16), torch.randn(1, 16)
+    perm = np.random.default_rng(0).permutation(g.n_micro)
+    pb = _permuted_batch(batch, perm)
+    with torch.no_grad():
+        a1, z1 = model(x, u, batch)
+        a2, z2 = model(x, u, batch, z1)
+        b1, w1 = model(x[perm], u, pb)
+        b2, _ = model(x[perm], u, pb, w1)
+    assert torch.allclose(a1[perm], b1, atol=1e-5)
+    assert torch.allclose(a2[perm], b2, atol=1e-5)  # the temporal GCN too
+
+
+def test_precomputed_step_equals_the_network_and_counts_its_flops():
+    torch.manual_seed(2)
+    g = make_graph(5, [(0, 1), (1, 2), (2, 3), (3, 4)], views=4)
+    batch = GraphBatch.of([g])
+    model = GRNN(d=16, hidden=32, phi_v_out=8).eval()
+    x = torch.randn(g.n_micro, 16)
+    prep = PreparedGraph(model, x, batch)
+    z_ref = z = None
+    for _ in range(3):
+        u = torch.randn(1, 16)
+        with torch.no_grad():
+            ref, z_ref = model(x, u, batch, z_ref)
+        got, z = prep.step(u, z)
+        assert torch.allclose(ref, got, atol=1e-5)
+    d, h, hv, dv = 16, 32, 32, 8
+    per_node = h * d + d * (hv + h) + hv * dv + dv * h + h * d + d * d + d
+    assert prep.flops_per_step() == 2 * g.n_micro * per_node
+
+
+def test_temporal_state_matters_and_reset_clears_it(tiny_dataset):
+    ds = load_dataset(tiny_dataset)
+    loc = GRNNLocalizer(GRNNConfig(**SMALL, epochs=2))
+    loc.fit(ds, ["train"])
+    seq = ds.sequences(["test"])[0]
+    loc.prepare(ds.environments[seq.env_id].graph)
+    frames = list(seq.frames(loc.modalities))
+    first = [loc.step(f).scores for f in frames[:4]]
+    loc.reset()
+    again = [loc.step(f).scores for f in frames[:4]]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    loc.reset()
+    alone = loc.step(frames[3]).scores  # frame 3 without its history
+    assert not np.allclose(alone, first[3])
+    notc = GRNNLocalizer(GRNNConfig(**{**SMALL, "temporal": False}, epochs=1))
+    notc.fit(ds, ["train"])
+    notc.prepare(ds.environments[seq.env_id].graph)
+    hist = [notc.step(f).scores for f in frames[:4]][3]
+    notc.reset()
+    assert np.allclose(notc.step(frames[3]).scores, hist)  # without TC, history is irrelevant
+
+
+def test_tiny_grnn_overfits_two_environments(tiny_dataset):
+    ds = load_dataset(tiny_dataset)
+    sets = ["train", "tr-a"]
+    assert len({s.env_id for s in ds.sequences(sets)}) == 2
+    cfg = GRNNConfig(**SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0)
+    loc = GRNNLocalizer(cfg)
+    report = loc.fit(ds, sets)
+    assert report.history[-1]["loss"] < 0.05 < report.history[0]["loss"]
+    res = evaluate(ds, run_backend(loc, ds, ds.sequences(sets)), sets)
+    for split in sets:
+        assert res[split]["metrics"]["mna"]["mean"] == 1.0
+
+
+def test_checkpoint_round_trip_and_resumed_training(tiny_dataset, tmp_path):
+    ds = load_dataset(tiny_dataset)
+    straight = GRNNLocalizer(GRNNConfig(**SMALL, epochs=3))
+    straight.fit(ds, ["train"])
+    part = GRNNLocalizer(GRNNConfig(**SMALL, epochs=2))
+    part.work_dir = tmp_path / "work"
+    part.fit(ds, ["train"])
+    resumed = GRNNLocalizer(GRNNConfig(**SMALL, epochs=3))
+    resumed.work_dir = tmp_path / "work"
+    report = resumed.fit(ds, ["train"])
+    assert [h["epoch"] for h in report.history] == [1, 2, 3]
+    for k, v in straight.model.state_dict().items():
+        assert torch.allclose(v, resumed.model.state_dict()[k], atol=1e-6), k
+    resumed.save(tmp_path / "ckpt")
+    back = GRNNLocalizer.load(tmp_path / "ckpt")
+    seq = ds.sequences(["test"])[0]
+    g = ds.environments[seq.env_id].graph
+    resumed.prepare(g)
+    back.prepare(g)
+    a = [p.scores for p in resumed.localize(seq)]
+    b = [p.scores for p in back.localize(seq)]
+    assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
+
+
+class _Counting(Localizer):
+    name = "counting-test"
+    trainable = True
+    fits = 0
+
+    from dataclasses import dataclass as _dc
+
+    @_dc
+    class Config:
+        weight: float = 1.0
+        flip: bool = False  # inference only
+
+    inference_fields = frozenset({"flip"})
+    variants = {"flip": {"flip": True}, "heavy": {"weight": 2.0}}
+
+    def fit(self, data, sets=("train",), progress=None):
+        from topocli.backend import FitReport
+
+        type(self).fits += 1
+        self.w = np.array([self.config.weight * 10], np.float32)
+        return FitReport(epochs=1)
+
+    def state_dict(self):
+        return {"w": self.w}
+
+    def load_state_dict(self, state):
+        self.w = state["w"]
+
+    def prepare(self, graph):
+        self.n = graph.n_micro
+
+    def step(self, frame):
+        from topocli.backend import Prediction
+
+        s = np.arange(self.n, dtype=np.float64) * float(self.w[0])
+        return Prediction.from_scores(-s if self.config.flip else s)
+
+
+def test_compare_trains_variants_that_share_weights_once(tiny_dataset):
+    register(_Counting)
+    try:
+        ds = load_dataset(tiny_dataset)
+        doc = compare(ds, ["counting-test", "counting-test:flip", "counting-test:heavy"], ["test"])
+        trained = [e["trained"] for e in doc["backends"]]
+        assert _Counting.fits == 2
+        assert trained[1]["shared_with"] == "counting-test" and "shared_with" not in trained[2]
+    finally:
+        unregister("counting-test")
