@@ -199,3 +199,48 @@ def test_compare_trains_variants_that_share_weights_once(tiny_dataset):
         assert trained[1]["shared_with"] == "counting-test" and "shared_with" not in trained[2]
     finally:
         unregister("counting-test")
+
+
+def test_a_variant_that_changes_learned_settings_cannot_reuse_a_checkpoint(tmp_path, tiny_dataset):
+    from topocli.backend import create_backend
+    from topocli.errors import BackendError
+
+    register(_Counting)
+    try:
+        b = create_backend("counting-test")
+        b.fit(load_dataset(tiny_dataset))
+        b.save(tmp_path / "ck")
+        flipped = create_backend("counting-test:flip", checkpoint=tmp_path / "ck")
+        assert flipped.config.flip and flipped.w[0] == 10
+        with pytest.raises(BackendError, match="changes what training learns"):
+            create_backend("counting-test:heavy", checkpoint=tmp_path / "ck")
+    finally:
+        unregister("counting-test")
+
+
+def test_train_cli_applies_overrides_and_rejects_bad_ones(cli, tiny_dataset, tmp_path):
+    import json
+
+    out = tmp_path / "ck"
+    r = cli(
+        "train", "--backend", "grnn:nogc", tiny_dataset, "--out", out,
+        "--set", "epochs=1", "--set", "feature_dim=16", "--set", "hidden=32",
+        "--set", "gc_train=false",
+    )  # fmt: skip
+    assert r.code == 0, r.err
+    cfg = json.loads((out / "config.json").read_text())["config"]
+    assert cfg["epochs"] == 1 and cfg["feature_dim"] == 16 and cfg["rerank"] == "none"
+    assert not (tmp_path / ".ck.training").exists()  # the resumable state is gone once saved
+    bad = cli("train", "--backend", "grnn", tiny_dataset, "--out", out, "--set", "nosuch=1")
+    assert bad.code != 0 and "nosuch" in bad.err and "Traceback" not in bad.err
+
+
+def test_bench_reports_flops_against_a_matmul_peak():
+    from topocli.eval.bench import bench_backend
+
+    doc = bench_backend("grnn:nogc", [4, 8], repeats=1, frames=2, prepare_repeats=1)
+    assert doc["matmul_peak_gflops"] > 1
+    small, big = doc["sizes"]
+    assert big["gflop_per_step"] == pytest.approx(2 * small["gflop_per_step"])  # linear in N
+    assert 0 < big["roofline_fraction"] < 1.5
+    assert set(big["step_ms"]) >= {"extract", "localize", "total"}

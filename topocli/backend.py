@@ -133,6 +133,15 @@ class Localizer(abc.ABC):
             hint=f"run it directly: topocli localize --backend {self.name} DATASET",
         )
 
+    def init_untrained(self) -> None:  # noqa: B027 - most backends run untrained as they are
+        """Make an untrained instance runnable with random weights, for latency benchmarks only
+        (``topocli bench`` without ``--checkpoint``); its predictions mean nothing."""
+
+    def flops_per_step(self) -> int | None:
+        """Floating-point operations of one ``step``'s network work on the prepared graph, where
+        the backend can count them (``topocli bench`` reports them against a matmul peak)."""
+        return None
+
     @abc.abstractmethod
     def prepare(self, graph: TopoGraph) -> None:
         """Embed the map once (everything that does not depend on the current frame)."""
@@ -292,7 +301,17 @@ def create_backend(
         if variant is not None and variant != obj.variant:
             # A variant on the command line overrides the checkpoint's inference settings.
             cls.config_for(variant)  # validates the variant name first
-            obj.config = dataclasses.replace(obj.config, **cls.variants[variant])
+            changes = {
+                k: v for k, v in cls.variants[variant].items() if getattr(obj.config, k) != v
+            }
+            learned = sorted(set(changes) - cls.inference_fields)
+            if learned:
+                raise BackendError(
+                    f"{checkpoint}: variant {spec!r} changes what training learns "
+                    f"({', '.join(learned)}); train it separately",
+                    hint=f"topocli train --backend {spec} DATASET --out DIR",
+                )
+            obj.config = dataclasses.replace(obj.config, **changes)
             obj.variant = variant
         return obj
     obj = cls(cls.config_for(variant), device=device, seed=seed)

@@ -191,6 +191,7 @@ class GRNNLocalizer(Localizer):
                 x = torch.cat([nodes[seqs[k].env_id] for k, _ in chunk])
                 offsets = torch.from_numpy(batch.offsets[:-1])
                 z, loss, n = None, 0.0, 0
+                pre = self.model.precompute(x, batch)  # frame-independent, once per window
                 for t in range(c.window):
                     alive = [
                         j for j, (k, s) in enumerate(chunk) if s + t < len(seqs[k])
@@ -198,7 +199,7 @@ class GRNNLocalizer(Localizer):
                     if not alive:
                         break
                     u = torch.stack([frames[k][min(s + t, len(seqs[k]) - 1)] for k, s in chunk])
-                    logp, z = self.model(x, u, batch, z)
+                    logp, z = self.model(x, u, batch, z, pre)
                     tgt = torch.tensor(
                         [int(targets[k][s + t]) if s + t < len(seqs[k]) else -1 for k, s in chunk]
                     )
@@ -339,6 +340,23 @@ class GRNNLocalizer(Localizer):
         gc = {k.removeprefix("gc."): v for k, v in state.items() if k.startswith("gc.")}
         if gc:
             self.gc.load_state_dict(gc)
+
+    def init_untrained(self) -> None:
+        """Random orthonormal projection in place of the PCA (benchmarks only)."""
+        if self.pca is not None:
+            return
+        dim = self.provider.extractor.forward(np.zeros((1, 64, 64, 3), np.uint8)).shape[1]
+        rng = np.random.default_rng(self.seed)
+        q, _ = np.linalg.qr(rng.normal(size=(dim, self.config.feature_dim)))
+        self.pca = PCAProjection(
+            np.zeros(dim, np.float32),
+            q.T.astype(np.float32),
+            np.full(self.config.feature_dim, 1.0 / self.config.feature_dim, np.float32),
+        )
+
+    def flops_per_step(self) -> int | None:
+        prepared = getattr(self, "prepared", None)
+        return prepared.flops_per_step() if prepared is not None else None
 
     # -- inference --------------------------------------------------------------------------
     def prepare(self, graph: TopoGraph) -> None:

@@ -68,9 +68,26 @@ class GRNN(nn.Module):
         self.gcn = nn.Linear(d, d)  # GCN(Z) = Â Z W + b (Kipf & Welling), one layer
         self.out = nn.Linear(d, 1)  # Eq. (3): W Z + b per micro node, softmax over the graph
 
-    def spatial(self, x: torch.Tensor, u: torch.Tensor, batch: GraphBatch) -> torch.Tensor:
-        """Alg. 1 → X''."""
-        x1 = self.node1(x, u, batch)
+    def precompute(self, x: torch.Tensor, batch: GraphBatch) -> torch.Tensor:
+        """The frame-independent part of the first Node Model: Φ^v(X), its aggregation, and the
+        X and aggregate terms of Φ^{v,u}'s first layer (N × hidden). Computed once per sequence
+        window in training and once per graph in inference."""
+        wx, wa, _, b = self.node1.split_first_layer()
+        return torch.addmm(b, x, wx.T) + self.node1.aggregate(x, batch) @ wa.T
+
+    def spatial(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        batch: GraphBatch,
+        pre: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Alg. 1 → X''. ``pre``: :meth:`precompute`'s result for these nodes."""
+        if pre is None:
+            pre = self.precompute(x, batch)
+        mlp = self.node1.phi_vu
+        wu = self.node1.split_first_layer()[2]
+        x1 = mlp[3](mlp[2](mlp[1](pre + batch.broadcast(u @ wu.T))))  # = NodeModel₁(X, u)
         u1 = self.glob(x1, u, batch)
         return self.node2(x1, u1, batch)
 
@@ -91,10 +108,11 @@ class GRNN(nn.Module):
         u: torch.Tensor,
         batch: GraphBatch,
         z_prev: torch.Tensor | None = None,
+        pre: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """One timestep for every graph of the batch: (log-probabilities over each graph's
         micro nodes (N), new state Z (N × d))."""
-        z = self.temporal_step(self.spatial(x, u, batch), z_prev, batch)
+        z = self.temporal_step(self.spatial(x, u, batch, pre), z_prev, batch)
         return batch.log_softmax(self.out(z).squeeze(1)), z
 
 
@@ -112,10 +130,8 @@ class PreparedGraph:
         model.eval()
         with torch.inference_mode():
             n1, n2 = model.node1, model.node2
-            wx, wa, wu, b = n1.split_first_layer()
-            agg1 = n1.aggregate(x, batch)
-            self.p1 = torch.addmm(b, x, wx.T) + agg1 @ wa.T  # N × hidden
-            self.w1u = wu.T.contiguous()
+            self.p1 = model.precompute(x, batch)  # N × hidden
+            self.w1u = n1.split_first_layer()[2].T.contiguous()
             self.l12 = (n1.phi_vu[3].weight.T.contiguous(), n1.phi_vu[3].bias)
             self.glob = model.glob.phi_u
             wx2, wa2, wu2, b2 = n2.split_first_layer()

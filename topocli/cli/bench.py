@@ -99,12 +99,21 @@ def bench_cmd(
         t.add_column("prepare [s]", justify="right")
         for s in stages:
             t.add_column(f"{s} [ms]\nmedian (min–max)", justify="right")
+        roof = "matmul_peak_gflops" in res
+        if roof:
+            t.add_column("GFLOP\nper step", justify="right")
+            t.add_column(f"% of {res['matmul_peak_gflops']:.0f}\nGFLOPS peak", justify="right")
         for size in res["sizes"]:
             p = size["prepare_s"]
             cells = [f"{p['median']:.3f}"]
             for s in stages:
                 v = size["step_ms"].get(s)
                 cells.append(f"{v['median']:.2f} ({v['min']:.2f}–{v['max']:.2f})" if v else "—")
+            if roof:
+                cells += [
+                    f"{size.get('gflop_per_step', 0):.3f}",
+                    f"{100 * size.get('roofline_fraction', 0):.0f} %",
+                ]
             t.add_row(str(size["macro_nodes"]), str(size["micro_nodes"]), *cells)
         out.print(t)
 

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import click
 
-from topocli.backend import create_backend
+from topocli.backend import create_backend, parse_spec
 from topocli.cli.common import split_list
 from topocli.cli.console import info, out
 from topocli.data.native import load_dataset
+from topocli.errors import InputError
 
 
 @click.command("train")
@@ -20,13 +21,27 @@ from topocli.data.native import load_dataset
     "--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Checkpoint directory."
 )
 @click.option("--sets", default="train", show_default=True, help="Comma-separated training sets.")
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a config field (JSON value, e.g. --set epochs=12 --set lr=1e-3); repeatable.",
+)
 @click.option("--seed", type=int, default=0, show_default=True)
-def train_cmd(spec: str, dataset: Path, out_dir: Path, sets: str, seed: int) -> None:
+def train_cmd(
+    spec: str, dataset: Path, out_dir: Path, sets: str, overrides: tuple[str, ...], seed: int
+) -> None:
     """Train a backend on DATASET and write config.json + weights.safetensors to --out."""
     ds = load_dataset(dataset)
     train_sets = split_list(sets) or ["train"]
     ds.sequences(train_sets)
     backend = create_backend(spec, seed=seed)
+    if overrides:
+        values = parse_overrides(overrides)
+        name, variant = parse_spec(spec)
+        backend = type(backend)(type(backend).config_for(variant, values), seed=seed)
+        backend.variant = variant
     if not backend.trainable:
         backend.fit(ds, train_sets)  # raises the training-free message
     # Resumable training state beside the checkpoint: an interrupted run continues from it.
@@ -41,6 +56,22 @@ def train_cmd(spec: str, dataset: Path, out_dir: Path, sets: str, seed: int) -> 
     backend.save(out_dir, metrics=report.metrics)
     shutil.rmtree(backend.work_dir, ignore_errors=True)
     out.print(f"wrote checkpoint {out_dir} ({report.epochs} epochs, {report.seconds:.1f} s)")
+
+
+def parse_overrides(items: tuple[str, ...]) -> dict:
+    """``KEY=VALUE`` pairs; VALUE is JSON where it parses (numbers, booleans, lists), else text."""
+    import json
+
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    return out
 
 
 COMMANDS = [train_cmd]

@@ -70,12 +70,15 @@ def bench_backend(
     on_size: Callable[[int], None] | None = None,
 ) -> dict:
     sizes = []
+    peak: float | None = None
     with tempfile.TemporaryDirectory(prefix="topocli-bench-") as tmp:
         for m in nodes:
             if on_size:
                 on_size(m)
             graph, seq = synthetic_environment(m, Path(tmp) / f"m{m}", image_size, frames, seed)
             backend = create_backend(spec, checkpoint=checkpoint, seed=seed)
+            if checkpoint is None:
+                backend.init_untrained()
             loaded = list(seq.frames(backend.modalities))
             prep = []
             for _ in range(prepare_repeats):
@@ -94,17 +97,23 @@ def bench_backend(
                         steps.setdefault(stage, []).append(sec)
                 for stage, vals in steps.items():
                     per_stage.setdefault(stage, []).append(float(np.median(vals)))
-            sizes.append(
-                {
-                    "macro_nodes": graph.n_macro,
-                    "micro_nodes": graph.n_micro,
-                    "prepare_s": _summary(prep),
-                    "step_ms": {
-                        s: {k: v * 1e3 for k, v in _summary(v).items()}
-                        for s, v in per_stage.items()
-                    },
-                }
-            )
+            entry = {
+                "macro_nodes": graph.n_macro,
+                "micro_nodes": graph.n_micro,
+                "prepare_s": _summary(prep),
+                "step_ms": {
+                    s: {k: v * 1e3 for k, v in _summary(v).items()} for s, v in per_stage.items()
+                },
+            }
+            flops = backend.flops_per_step()
+            if flops:
+                if peak is None:
+                    peak = matmul_peak_gflops()
+                sec = entry["step_ms"]["localize"]["median"] / 1e3
+                entry["gflop_per_step"] = flops / 1e9
+                entry["localize_gflops"] = flops / 1e9 / sec
+                entry["roofline_fraction"] = entry["localize_gflops"] / peak
+            sizes.append(entry)
     return {
         "schema": BENCH_SCHEMA,
         "backend": spec,
@@ -117,7 +126,23 @@ def bench_backend(
             "python": platform.python_version(),
         },
         "sizes": sizes,
+        **({"matmul_peak_gflops": peak} if peak else {}),
     }
+
+
+def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
+    """Dense fp32 matmul throughput on this machine now (best of ``repeats``), the roofline that
+    a step's network work is compared against."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
 
 
 def plot_bench(results: list[dict], out: str | Path) -> Path:

@@ -38,9 +38,14 @@ class PCAProjection:
         )
 
     def transform(self, x: np.ndarray) -> np.ndarray:
-        return ((np.asarray(x, dtype=np.float32) - self.mean) @ self.components.T).astype(
-            np.float32
-        )
+        """N × D → N × k. The product runs in torch, on the same threads as the networks: numpy's
+        BLAS threads keep spinning after a call and slowed the next GRNN step 2.3× on 2 cores."""
+        import torch
+
+        x = torch.from_numpy(np.asarray(x, dtype=np.float32))
+        with torch.inference_mode():
+            out = (x - torch.from_numpy(self.mean)) @ torch.from_numpy(self.components).T
+        return out.numpy()
 
     def state_dict(self, prefix: str = "pca.") -> dict[str, np.ndarray]:
         return {

@@ -52,19 +52,7 @@ def plot_graph(graph: TopoGraph, out: str | Path, occupancy=None, show_ids: bool
     for e in graph.edges:
         a, b = pos[e.source], pos[e.target]
         ax.plot([a[0], b[0]], [a[1], b[1]], color="#555555", lw=1.2, zorder=1)
-    kinds = [m.kind for m in graph.macro_nodes]
-    for kind in sorted(set(kinds)):
-        idx = np.array([k == kind for k in kinds])
-        ax.scatter(
-            pos[idx, 0],
-            pos[idx, 1],
-            s=60,
-            c=KIND_COLOURS[kind],
-            edgecolors="black",
-            linewidths=0.6,
-            label=f"{kind} ({int(idx.sum())})",
-            zorder=2,
-        )
+    _scatter_kinds(ax, graph, dims=2, s=60, linewidths=0.6, zorder=2)
     if show_ids and graph.n_macro <= 400:
         for m in graph.macro_nodes:
             ax.annotate(
@@ -81,6 +69,21 @@ def plot_graph(graph: TopoGraph, out: str | Path, occupancy=None, show_ids: bool
     return save_png(fig, out)
 
 
+def _scatter_kinds(ax, graph: TopoGraph, dims: int, **style) -> None:
+    """Macro nodes as points coloured by kind, one legend entry per kind with its count."""
+    kinds = np.array([m.kind for m in graph.macro_nodes])
+    for kind in sorted(set(kinds)):
+        idx = kinds == kind
+        coords = [graph.positions[idx, d] for d in range(dims)]
+        ax.scatter(
+            *coords,
+            c=KIND_COLOURS[kind],
+            edgecolors="black",
+            label=f"{kind} ({idx.sum()})",
+            **style,
+        )
+
+
 def plot_graph_3d(graph: TopoGraph, out: str | Path) -> Path:
     """Write a PNG of the graph in 3D (nodes coloured by kind, edges), for multi-storey maps."""
     import matplotlib
@@ -94,20 +97,7 @@ def plot_graph_3d(graph: TopoGraph, out: str | Path) -> Path:
     for e in graph.edges:
         a, b = pos[e.source], pos[e.target]
         ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], color="#555555", lw=1.0)
-    kinds = [m.kind for m in graph.macro_nodes]
-    for kind in sorted(set(kinds)):
-        idx = np.array([k == kind for k in kinds])
-        ax.scatter(
-            pos[idx, 0],
-            pos[idx, 1],
-            pos[idx, 2],
-            s=30,
-            c=KIND_COLOURS[kind],
-            edgecolors="black",
-            linewidths=0.5,
-            label=f"{kind} ({int(idx.sum())})",
-            depthshade=False,
-        )
+    _scatter_kinds(ax, graph, dims=3, s=30, linewidths=0.5, depthshade=False)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")

@@ -87,9 +87,11 @@ class NetVLADBase(Localizer):
                 for s in range(0, len(feats), batch)
             ]
         )
-        if self.pca_proj is not None:
-            out = (out - self.pca_mean) @ self.pca_proj
-            out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+        if self.pca_proj is not None:  # in torch: see PCAProjection.transform
+            t = (torch.from_numpy(out) - torch.from_numpy(self.pca_mean)) @ torch.from_numpy(
+                self.pca_proj
+            )
+            out = torch.nn.functional.normalize(t, dim=1, eps=1e-12).numpy()
         return out.astype(np.float32)
 
     def _init_clusters(self, db_feats: np.ndarray) -> None:

@@ -54,9 +54,8 @@ def patch_descriptors(
         v = F.avg_pool2d(res, kernel_size=p, stride=stride) * (p * p)  # window sums
         v = v.reshape(k, d, -1).permute(2, 0, 1)  # P × K × D
         v = F.normalize(v, dim=2).reshape(v.shape[0], -1)
-        v = F.normalize(v, dim=1).numpy()
-        if pca_proj is not None:
-            v = (v - pca_mean) @ pca_proj
-            v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-        out.append(np.ascontiguousarray(v, dtype=np.float32))
+        v = F.normalize(v, dim=1)
+        if pca_proj is not None:  # torch, not numpy's BLAS (see PCAProjection.transform)
+            v = F.normalize((v - torch.from_numpy(pca_mean)) @ torch.from_numpy(pca_proj), dim=1)
+        out.append(np.ascontiguousarray(v.numpy(), dtype=np.float32))
     return out
