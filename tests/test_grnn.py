@@ -244,3 +244,19 @@ def test_bench_reports_flops_against_a_matmul_peak():
     assert big["gflop_per_step"] == pytest.approx(2 * small["gflop_per_step"])  # linear in N
     assert 0 < big["roofline_fraction"] < 1.5
     assert set(big["step_ms"]) >= {"extract", "localize", "total"}
+
+
+def test_a_map_smaller_than_the_pca_shrinks_it_and_says_so(tiny_dataset, tmp_path):
+    ds = load_dataset(tiny_dataset)
+    said = []
+    loc = GRNNLocalizer(GRNNConfig(**{**SMALL, "feature_dim": 2_000}, epochs=1))
+    loc.fit(ds, ["train"], progress=said.append)
+    n_nodes = ds.environments[ds.sequences(["train"])[0].env_id].graph.n_micro
+    assert loc.config.feature_dim == n_nodes
+    assert any(f"PCA to {n_nodes} dimensions instead of 2000" in m for m in said)
+    loc.save(tmp_path / "ck")
+    back = GRNNLocalizer.load(tmp_path / "ck")
+    assert back.config.feature_dim == n_nodes
+    other = GRNNLocalizer(GRNNConfig(**{**SMALL, "feature_dim": 2_000}))
+    other.load_state_dict(loc.state_dict())  # compare's shared training path
+    assert other.config.feature_dim == n_nodes

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -154,10 +154,20 @@ class GRNNLocalizer(Localizer):
             e: self.provider.for_paths([g.view_path(i) for i in range(g.n_micro)])
             for e, g in graphs.items()
         }
-        # PCA fitted only on node features of the training graphs (§III-C2).
-        self.pca = PCAProjection.fit(
-            np.concatenate(list(raw_nodes.values())), c.feature_dim, seed=self.seed
-        )
+        # PCA fitted only on node features of the training graphs (§III-C2). A map too small
+        # for feature_dim components gets as many as it has node images, said out loud and
+        # recorded in the saved config.
+        node_stack = np.concatenate(list(raw_nodes.values()))
+        if len(node_stack) < c.feature_dim:
+            say(
+                f"grnn: only {len(node_stack)} training node images: PCA to {len(node_stack)} "
+                f"dimensions instead of {c.feature_dim}"
+            )
+            self.config = c = replace(c, feature_dim=len(node_stack))
+            torch.manual_seed(self.seed)
+            self.model = GRNN(c.feature_dim, c.hidden, c.phi_v_out, c.dropout, c.temporal)
+        self.pca = PCAProjection.fit(node_stack, c.feature_dim, seed=self.seed)
+        del node_stack
         nodes = {e: torch.from_numpy(self._project(f)) for e, f in raw_nodes.items()}
         del raw_nodes
         say(f"grnn: features of {sum(len(s) for s in seqs)} training frames")
@@ -289,8 +299,7 @@ class GRNNLocalizer(Localizer):
             "epoch": len(history),
             "history": history,
             "scheduler": sched.state_dict(),
-            "pca": {k: v.tolist() for k, v in self.pca.state_dict().items()},
-        }
+        }  # the PCA is not stored: fit() refits it deterministically before resuming
         write_json_atomic(paths[1], doc)
 
     def _resume(self, opt, sched, history) -> int:
@@ -329,6 +338,10 @@ class GRNNLocalizer(Localizer):
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        dim = int(state["pca.components"].shape[0]) if "pca.components" in state else None
+        if dim is not None and dim != self.config.feature_dim:  # fit() shrank the PCA
+            c = self.config = replace(self.config, feature_dim=dim)
+            self.model = GRNN(c.feature_dim, c.hidden, c.phi_v_out, c.dropout, c.temporal)
         self.model.load_state_dict(
             {
                 k.removeprefix("grnn."): torch.as_tensor(v)
