@@ -107,3 +107,23 @@ def test_patchnetvlad_backend_reranks_only_its_top_candidates(tiny_dataset):
         pred.ranking[5:].tolist()
         == [i for i in np.argsort(-glob, kind="stable") if i not in top5][:5]
     )
+
+
+def test_batched_patch_descriptors_equal_one_map_at_a_time():
+    import torch
+
+    from topocli.nn.netvlad import NetVLAD
+    from topocli.rerank.patches import patch_descriptors, patch_descriptors_batch
+
+    torch.manual_seed(0)
+    layer = NetVLAD(4, 8)
+    maps = torch.randn(3, 8, 6, 6)
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=32).astype(np.float32)
+    proj = rng.normal(size=(32, 5)).astype(np.float32)
+    batched = patch_descriptors_batch(layer, maps, (2, 5), 1, mean, proj)
+    for i in range(3):
+        single = patch_descriptors(layer, maps[i], (2, 5), 1, mean, proj)
+        for a, b in zip(single, batched[i], strict=True):
+            assert a.shape == b.shape and np.allclose(a, b, atol=1e-5)
+    assert batched[0][0].shape == (25, 5) and batched[0][1].shape == (4, 5)

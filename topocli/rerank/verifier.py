@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from topocli.nn.netvlad import NetVLAD
-from topocli.rerank.patches import patch_descriptors, patch_grid
+from topocli.rerank.patches import patch_descriptors, patch_descriptors_batch, patch_grid
 from topocli.rerank.scoring import (
     fuse_scales,
     mutual_nearest_neighbours,
@@ -54,7 +54,17 @@ class GeometricVerifier:
 
     def prepare(self, maps: np.ndarray) -> None:
         """Patch descriptors of every candidate (micro-node) map, computed once per graph."""
-        self.db = [self.describe(m) for m in maps]
+        self.db = []
+        for s in range(0, len(maps), 32):
+            self.db.extend(
+                patch_descriptors_batch(
+                    self.layer,
+                    torch.as_tensor(maps[s : s + 32]),
+                    self.cfg.patch_sizes,
+                    self.cfg.stride,
+                    *self.pca,
+                )
+            )
 
     def score(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
         """Fused geometric-consistency scores (higher better) of ``candidates`` for a query:
