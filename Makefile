@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview
-	$(BIN)/topocli compare demo/data --backends sad,netvlad:kmeans,netvlad,patchnetvlad:5,grnn:nogc,grnn --out demo/results --plot
+	$(BIN)/topocli compare demo/data --backends sad,netvlad:kmeans,netvlad,patchnetvlad:5 --out demo/results --plot
 
 test: $(STAMP)
 	$(BIN)/ruff check .
