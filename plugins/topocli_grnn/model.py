@@ -115,6 +115,9 @@ class GRNN(nn.Module):
         z = self.temporal_step(self.spatial(x, u, batch, pre), z_prev, batch)
         return batch.log_softmax(self.out(z).squeeze(1)), z
 
+    def prepare(self, x: torch.Tensor, batch: GraphBatch) -> PreparedGraph:
+        return PreparedGraph(self, x, batch)
+
 
 class PreparedGraph:
     """GRNN inference on one graph with every frame-independent product precomputed (§III-C3).

@@ -7,6 +7,9 @@ A topological graph enters a network as fixed sparse operators over its micro no
 - :func:`gcn_operator` — Kipf & Welling's D̃^{-1/2} (A + I) D̃^{-1/2} over the *macro* graph, lifted
   to micro nodes so that view (i, j) exchanges state with the view of each neighbour macro node
   that looks the same way (nearest yaw): one GCN shared across the views;
+- :func:`micro_adjacency` and :func:`scaled_laplacian` — the micro-node graph of GOLN's message
+  passing and ST-GLN's Chebyshev filters (views of one place connected, plus the nearest-heading
+  view of each adjacent place);
 - :class:`GraphBatch` — several graphs as one block-diagonal graph (no padding), with the segment
   bookkeeping that per-graph means and per-graph softmaxes need.
 
@@ -64,31 +67,71 @@ def neighbourhood_mean_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     return sparse.diags(1.0 / np.asarray(m.sum(axis=1)).ravel()) @ m
 
 
+def _lift(graph: TopoGraph, macro: sparse.csr_matrix, same_place: str) -> sparse.csr_matrix:
+    """Lift an M × M macro matrix to micro nodes: entry ((i, a), (z, b)) = macro[i, z] where b is
+    the view of z whose yaw is closest to a's. For z = i, ``same_place`` says which views: "self"
+    (a itself) or "others" (every other view of i, the views of one place being all related)."""
+    members = _macro_members(graph)
+    yaw = graph.micro_yaw
+    rows, cols, vals = [], [], []
+    for i in range(graph.n_macro):
+        for p in range(macro.indptr[i], macro.indptr[i + 1]):
+            z, w = macro.indices[p], macro.data[p]
+            src, dst = members[i], members[z]
+            if z != i:  # wrapped angular difference, nearest heading of z for each view of i
+                diff = np.abs(np.angle(np.exp(1j * (yaw[src, None] - yaw[None, dst]))))
+                r, c = src, dst[np.argmin(diff, axis=1)]
+            elif same_place == "self":
+                r, c = src, src
+            else:
+                r, c = np.repeat(src, len(src)), np.tile(src, len(src))
+                r, c = r[r != c], c[r != c]
+            rows.append(r)
+            cols.append(c)
+            vals.append(np.full(len(r), w, np.float32))
+    if not rows:
+        return sparse.csr_matrix((graph.n_micro,) * 2, dtype=np.float32)
+    return sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(graph.n_micro,) * 2,
+    )
+
+
 def gcn_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     """N × N lift of the macro GCN operator Â = D̃^{-1/2}(A + I)D̃^{-1/2}: entry ((i, a), (z, b))
     = Â[i, z] where b is the view of z whose yaw is closest to a's (a itself when z = i)."""
     a = (graph.adjacency > 0).astype(np.float32) + sparse.eye(graph.n_macro, dtype=np.float32)
     d = 1.0 / np.sqrt(np.asarray(a.sum(axis=1)).ravel())
     a_hat = sparse.csr_matrix(sparse.diags(d) @ a @ sparse.diags(d))
-    members = _macro_members(graph)
-    yaw = graph.micro_yaw
-    rows, cols, vals = [], [], []
-    for i in range(graph.n_macro):
-        for p in range(a_hat.indptr[i], a_hat.indptr[i + 1]):
-            z, w = a_hat.indices[p], a_hat.data[p]
-            src, dst = members[i], members[z]
-            if z == i:
-                match = src
-            else:  # wrapped angular difference, nearest heading of z for each view of i
-                diff = np.abs(np.angle(np.exp(1j * (yaw[src, None] - yaw[None, dst]))))
-                match = dst[np.argmin(diff, axis=1)]
-            rows.append(src)
-            cols.append(match)
-            vals.append(np.full(len(src), w, np.float32))
-    return sparse.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(graph.n_micro,) * 2,
-    )
+    return _lift(graph, a_hat, "self")
+
+
+def micro_adjacency_scipy(graph: TopoGraph) -> sparse.csr_matrix:
+    """Binary symmetric N × N micro-node graph: the views of one place are all connected, and a
+    view connects to the nearest-heading view of every adjacent place (both directions). The
+    graph of GOLN's message passing and ST-GLN's Chebyshev filters."""
+    a = (graph.adjacency > 0).astype(np.float32) + sparse.eye(graph.n_macro, dtype=np.float32)
+    m = _lift(graph, sparse.csr_matrix(a), "others")
+    m = ((m + m.T) > 0).astype(np.float32)
+    return sparse.csr_matrix(m)
+
+
+def scaled_laplacian_scipy(graph: TopoGraph) -> sparse.csr_matrix:
+    """Chebyshev's rescaled Laplacian L̃ = 2L/λ_max − I of the micro adjacency, with the symmetric
+    normalised L = I − D^{-1/2} A D^{-1/2} and λ_max = 2 (Defferrard et al.'s usual bound, as in
+    Seo et al.'s GCRN): L̃ = −D^{-1/2} A D^{-1/2}. Isolated nodes get a zero row."""
+    a = micro_adjacency_scipy(graph)
+    deg = np.asarray(a.sum(axis=1)).ravel()
+    d = np.where(deg > 0, 1.0 / np.sqrt(np.maximum(deg, 1e-12)), 0.0).astype(np.float32)
+    return sparse.csr_matrix(-(sparse.diags(d) @ a @ sparse.diags(d)))
+
+
+OPERATORS = {
+    "mean": neighbourhood_mean_scipy,
+    "gcn": gcn_operator_scipy,
+    "adj": micro_adjacency_scipy,
+    "cheb": scaled_laplacian_scipy,
+}
 
 
 def neighbourhood_mean(graph: TopoGraph) -> torch.Tensor:
@@ -99,40 +142,73 @@ def gcn_operator(graph: TopoGraph) -> torch.Tensor:
     return _to_torch(gcn_operator_scipy(graph))
 
 
+def micro_adjacency(graph: TopoGraph) -> torch.Tensor:
+    return _to_torch(micro_adjacency_scipy(graph))
+
+
+def scaled_laplacian(graph: TopoGraph) -> torch.Tensor:
+    return _to_torch(scaled_laplacian_scipy(graph))
+
+
 @dataclass
 class GraphBatch:
-    """Graphs stacked block-diagonally: node features are concatenated along dim 0."""
+    """Graphs stacked block-diagonally: node features are concatenated along dim 0.
 
-    mean_op: torch.Tensor  # sparse N × N, block diagonal
-    gcn_op: torch.Tensor  # sparse N × N, block diagonal
+    ``ops`` names the operators to build (:data:`OPERATORS`): GRNN uses ``mean`` and ``gcn``,
+    GOLN ``adj`` (its edges), ST-GLN ``cheb``; the ones not asked for are ``None``."""
+
+    mean_op: torch.Tensor | None  # sparse N × N, block diagonal
+    gcn_op: torch.Tensor | None  # sparse N × N, block diagonal
     segment: torch.Tensor  # N, graph index of each micro node
     offsets: np.ndarray  # G + 1 start rows
     macro_of: np.ndarray  # N, macro id within its own graph
+    adj_op: torch.Tensor | None = None  # sparse binary micro adjacency
+    cheb_op: torch.Tensor | None = None  # sparse rescaled Laplacian L̃
+    position: torch.Tensor | None = None  # N × 3 position of each micro node's place [m]
+    yaw: torch.Tensor | None = None  # N heading of each micro node [rad]
 
     @property
     def n_graphs(self) -> int:
         return len(self.offsets) - 1
 
+    @property
+    def n_nodes(self) -> int:
+        return int(self.offsets[-1])
+
     @classmethod
-    def of(cls, graphs: list[TopoGraph], cache: dict | None = None) -> GraphBatch:
-        """``cache`` (keyed by ``id(graph)``) keeps each graph's scipy operators between calls."""
+    def of(
+        cls,
+        graphs: list[TopoGraph],
+        cache: dict | None = None,
+        ops: tuple[str, ...] = ("mean", "gcn"),
+    ) -> GraphBatch:
+        """``cache`` (keyed by ``(id(graph), op)``) keeps each graph's scipy operators between
+        calls."""
         cache = {} if cache is None else cache
-        means, gcns, sizes = [], [], []
+        built: dict[str, list] = {op: [] for op in ops}
         for g in graphs:
-            if id(g) not in cache:
-                cache[id(g)] = (neighbourhood_mean_scipy(g), gcn_operator_scipy(g))
-            m, c = cache[id(g)]
-            means.append(m)
-            gcns.append(c)
-            sizes.append(g.n_micro)
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
+            for op in ops:
+                if (id(g), op) not in cache:
+                    cache[(id(g), op)] = OPERATORS[op](g)
+                built[op].append(cache[(id(g), op)])
+        sizes = [g.n_micro for g in graphs]
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         segment = torch.from_numpy(np.repeat(np.arange(len(graphs)), sizes))
+        stacked = {op: _to_torch(sparse.block_diag(m, format="csr")) for op, m in built.items()}
+        position = torch.from_numpy(
+            np.concatenate([g.positions[g.macro_of] for g in graphs]).astype(np.float32)
+        )
+        yaw = torch.from_numpy(np.concatenate([g.micro_yaw for g in graphs]).astype(np.float32))
         return cls(
-            _to_torch(sparse.block_diag(means, format="csr")),
-            _to_torch(sparse.block_diag(gcns, format="csr")),
+            stacked.get("mean"),
+            stacked.get("gcn"),
             segment,
             offsets,
             np.concatenate([g.macro_of for g in graphs]),
+            stacked.get("adj"),
+            stacked.get("cheb"),
+            position,
+            yaw,
         )
 
     def segment_mean(self, x: torch.Tensor) -> torch.Tensor:

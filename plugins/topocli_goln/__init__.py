@@ -1,0 +1,112 @@
+"""``goln``: a GOLN-like graph-network localizer, as the MAV paper (000_e5fb82e85a2544a6.txt,
+§IV-B) adapted GOLN (Felicioni et al., ICAR 2021) for its comparison.
+
+GOLN localizes with a graph network in the style of Battaglia et al. 2018 (edge, node and global
+blocks) over a map graph; the MAV paper drops GOLN's object-based map ("we do not assume the
+availability of a 3D object detector") and runs it on the same topological graph and training
+data as GRNN. Here, per frame and with no state between frames:
+
+- node attributes: each micro node's image features (MLF + PCA to 512, as GRNN's — the inputs
+  the MAV paper's adaptation would share; GOLN's own object features are not available);
+- edge attributes: the geometry of each micro-graph edge (:func:`topocli.nn.gn.edge_geometry`);
+- global attribute: the current frame's features;
+- encode (one MLP each) → ``blocks`` full graph-network blocks with residual connections →
+  a node decoder MLP → one logit per micro node → softmax over the graph.
+
+What the papers leave open and we chose (``GOLNConfig``): latent size 128, hidden size 256, two
+message-passing blocks, mean aggregators, dropout 0.2, and the training of §III-C2 (GRNN's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from topocli.nn.gn import EDGE_FEATURES, EdgeSet, GNBlock, edge_geometry
+from topocli.nn.graph import MLP, GraphBatch
+from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, count_flops
+
+
+@dataclass
+class GOLNConfig(GraphTrainingConfig):
+    latent: int = 128
+    hidden: int = 256
+    blocks: int = 2
+    dropout: float = 0.2
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.blocks < 1:
+            raise ValueError("blocks must be >= 1")
+
+
+class GOLN(nn.Module):
+    """Encode → graph-network blocks → node decoder (Battaglia et al.'s encode-process-decode)."""
+
+    def __init__(self, d: int, latent: int = 128, hidden: int = 256, blocks: int = 2, dropout=0.2):
+        super().__init__()
+        self.enc_v = MLP(d, hidden, latent, dropout)
+        self.enc_e = MLP(EDGE_FEATURES, hidden, latent, dropout)
+        self.enc_u = MLP(d, hidden, latent, dropout)
+        self.blocks = nn.ModuleList(GNBlock(latent, hidden, dropout) for _ in range(blocks))
+        self.dec = MLP(latent, hidden, 1, dropout)
+
+    def precompute(self, x: torch.Tensor, batch: GraphBatch) -> dict:
+        """Node and edge encodings and the first block's frame-independent pre-activations."""
+        edges = EdgeSet.of(batch)
+        v = self.enc_v(x)
+        e = self.enc_e(edge_geometry(batch, edges))
+        return {"edges": edges, "v": v, "e": e, "first": self.blocks[0].precompute(v, e, edges)}
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        batch: GraphBatch,
+        state=None,
+        pre: dict | None = None,
+    ) -> tuple[torch.Tensor, None]:
+        """Log-probabilities over each graph's micro nodes; no temporal state (``None``)."""
+        pre = pre if pre is not None else self.precompute(x, batch)
+        v, e, g = pre["v"], pre["e"], self.enc_u(u)
+        for i, block in enumerate(self.blocks):
+            v, e, g = block(v, e, g, batch, pre["edges"], pre["first"] if i == 0 else None)
+        return batch.log_softmax(self.dec(v).squeeze(1)), None
+
+    def prepare(self, x: torch.Tensor, batch: GraphBatch) -> PreparedGOLN:
+        return PreparedGOLN(self, x, batch)
+
+
+class PreparedGOLN:
+    """GOLN on one graph with the encodings and the first block's u-free terms precomputed."""
+
+    def __init__(self, model: GOLN, x: torch.Tensor, batch: GraphBatch):
+        model.eval()
+        self.model, self.x, self.batch = model, x, batch
+        with torch.inference_mode():
+            self.pre = model.precompute(x, batch)
+        self._flops: int | None = None
+
+    @torch.inference_mode()
+    def step(self, u: torch.Tensor, state=None) -> tuple[torch.Tensor, None]:
+        return self.model(self.x, u, self.batch, None, self.pre)
+
+    def flops_per_step(self) -> int:
+        if self._flops is None:
+            d = self.model.enc_u[0].in_features
+            self._flops = count_flops(self.step, torch.zeros(1, d))
+        return self._flops
+
+
+class GOLNLocalizer(GraphLocalizer):
+    name = "goln"
+    modalities = frozenset({"rgb"})
+    temporal = False
+    Config = GOLNConfig
+    graph_ops = ("adj",)
+
+    def build_model(self) -> GOLN:
+        c = self.config
+        return GOLN(c.feature_dim, c.latent, c.hidden, c.blocks, c.dropout)

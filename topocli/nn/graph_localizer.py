@@ -1,0 +1,421 @@
+"""The training and inference frame shared by the learned graph localizers (GRNN, GOLN, ST-GLN).
+
+All three read a frame's CNN features and every micro node's, project both with a PCA fitted on
+the training graphs' node features, and run a network over the topological graph that gives a
+log-probability per micro node (softmax over the graph), optionally carrying a state from frame
+to frame. They differ only in the network, which implements :class:`GraphModel`:
+
+- ``precompute(x, batch)`` — everything that does not depend on the frame (once per sequence
+  window in training, once per graph in ``prepare``);
+- ``forward(x, u, batch, state, pre)`` → ``(log-probabilities N, new state)`` for every graph of
+  a block-diagonal :class:`~topocli.nn.graph.GraphBatch`;
+- ``prepare(x, batch)`` → an object whose ``step(u, state)`` is the same computation for one
+  graph with the precomputed terms, and whose ``flops_per_step()`` counts it.
+
+Training follows the MAV paper's §III-C2 for all of them (the paper trains its baselines on the
+same data): cross-entropy on each frame's ground-truth micro node, batches of sequence windows
+whose graphs are stacked block-diagonally (no padding), each sequence stepped from its first
+frame to its last with the state carried and truncated back-propagation every ``window``
+frames, Adam with weight decay, a step learning-
+rate decay, a held-out tenth of the sequences giving a validation MNA per epoch, and a resumable
+state (model, optimiser, scheduler, history) in ``work_dir`` saved after every epoch.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+import torch
+
+from topocli.backend import FitReport, Localizer, Prediction, StageTimer
+from topocli.errors import BackendError
+from topocli.features.extract import FeatureSpec
+from topocli.features.pca import PCAProjection
+from topocli.features.provider import FeatureProvider
+from topocli.graph.model import TopoGraph
+from topocli.nn.graph import GraphBatch
+from topocli.storage import write_json_atomic, write_with_atomic
+
+
+class GraphModel(Protocol):
+    def precompute(self, x: torch.Tensor, batch: GraphBatch) -> Any: ...
+
+    def forward(
+        self, x: torch.Tensor, u: torch.Tensor, batch: GraphBatch, state: Any, pre: Any
+    ) -> tuple[torch.Tensor, Any]: ...
+
+    def prepare(self, x: torch.Tensor, batch: GraphBatch) -> Any: ...
+
+
+@dataclass
+class GraphTrainingConfig:
+    """Fields every graph localizer has: features and training (§III-C2 of the MAV paper)."""
+
+    backbone: str = "efficientnet-lite0"
+    weights: str | None = None
+    image_size: int | None = None  # None: the images' own size
+    feature_dim: int = 512  # PCA output
+    epochs: int = 20
+    lr: float = 1e-4
+    lr_decay: float = 0.7
+    lr_step: int = 20  # epochs between decays
+    weight_decay: float = 1e-3
+    batch_sequences: int = 32
+    window: int = 8  # frames between truncated back-propagation steps (state carried over)
+    validation: float = 0.1  # share of training sequences held out for the per-epoch MNA
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or self.batch_sequences < 1:
+            raise ValueError("window and batch_sequences must be >= 1")
+
+
+class GraphLocalizer(Localizer):
+    """Base of the learned graph localizers; subclasses give the features and the network."""
+
+    trainable = True
+    graph_ops: ClassVar[tuple[str, ...]] = ("mean", "gcn")  # GraphBatch operators the net uses
+
+    def __init__(self, config=None, *, device="cpu", seed=0):
+        super().__init__(config, device=device, seed=seed)
+        self.provider = FeatureProvider(self.feature_spec())
+        torch.manual_seed(seed)
+        self.model = self.build_model()
+        self.pca: PCAProjection | None = None
+        self.prepared: Any = None
+        self._state: Any = None
+        self._warm: dict[Path, np.ndarray] = {}
+
+    # -- what a subclass provides -----------------------------------------------------------
+    def feature_spec(self) -> FeatureSpec:
+        c = self.config
+        return FeatureSpec(backbone=c.backbone, weights=c.weights, image_size=c.image_size)
+
+    def build_model(self) -> torch.nn.Module:
+        raise NotImplementedError
+
+    def fit_extra(self, data, sets, progress) -> dict[str, Any]:
+        """Training after the network's (GRNN's geometric-consistency module); train_info."""
+        return {}
+
+    # -- features ---------------------------------------------------------------------------
+    def _project(self, feats: np.ndarray) -> np.ndarray:
+        return self.pca.transform(feats)
+
+    def node_features(self, graph: TopoGraph) -> np.ndarray:
+        return self._project(
+            self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
+        )
+
+    def _batch(self, graphs: list[TopoGraph], cache: dict | None = None) -> GraphBatch:
+        return GraphBatch.of(graphs, cache, self.graph_ops)
+
+    # -- training ---------------------------------------------------------------------------
+    def fit(self, data, sets=("train",), progress=None) -> FitReport:
+        c = self.config
+        t0 = time.perf_counter()
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        seqs = [s for s in data.sequences(list(sets)) if any(r.gt_micro >= 0 for r in s.records)]
+        if not seqs:
+            raise BackendError(f"{self.name}: the training sets have no frames with ground truth")
+        envs = list(dict.fromkeys(s.env_id for s in seqs))
+        graphs = {e: data.environments[e].graph for e in envs}
+        say = progress or (lambda msg: None)
+        say(f"{self.name}: features of {sum(g.n_micro for g in graphs.values())} node images")
+        raw_nodes = {
+            e: self.provider.for_paths([g.view_path(i) for i in range(g.n_micro)])
+            for e, g in graphs.items()
+        }
+        # PCA fitted only on node features of the training graphs (§III-C2). A map too small
+        # for feature_dim components gets as many as it has node images, said out loud and
+        # recorded in the saved config.
+        node_stack = np.concatenate(list(raw_nodes.values()))
+        if len(node_stack) < c.feature_dim:
+            say(
+                f"{self.name}: only {len(node_stack)} training node images: PCA to "
+                f"{len(node_stack)} dimensions instead of {c.feature_dim}"
+            )
+            self.config = c = replace(c, feature_dim=len(node_stack))
+            torch.manual_seed(self.seed)
+            self.model = self.build_model()
+        self.pca = PCAProjection.fit(node_stack, c.feature_dim, seed=self.seed)
+        del node_stack
+        nodes = {e: torch.from_numpy(self._project(f)) for e, f in raw_nodes.items()}
+        del raw_nodes
+        say(f"{self.name}: features of {sum(len(s) for s in seqs)} training frames")
+        frames = [
+            torch.from_numpy(self._project(self.provider.for_paths([r.rgb for r in s.records])))
+            for s in seqs
+        ]
+        targets = [torch.tensor([r.gt_micro for r in s.records]) for s in seqs]
+        # Hold out whole sequences for validation.
+        order = rng.permutation(len(seqs))
+        n_val = int(round(c.validation * len(seqs))) if len(seqs) > 1 else 0
+        val, train = order[:n_val], order[n_val:]
+        opt = torch.optim.Adam(self.model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c.lr_step, gamma=c.lr_decay)
+        history: list[dict] = []
+        self._data_key = {"dataset": str(Path(data.root).resolve()), "sequences": len(seqs)}
+        start_epoch = self._resume(opt, sched, history)
+        op_cache: dict = {}
+        for epoch in range(start_epoch, c.epochs):
+            te = time.perf_counter()
+            self.model.train()
+            perm = np.random.default_rng(self.seed + epoch).permutation(train)
+            total, count = 0.0, 0
+            for b in range(0, len(perm), c.batch_sequences):
+                total_b, count_b = self._train_batch(
+                    [int(k) for k in perm[b : b + c.batch_sequences]],
+                    seqs,
+                    graphs,
+                    nodes,
+                    frames,
+                    targets,
+                    opt,
+                    op_cache,
+                )
+                total += total_b
+                count += count_b
+            sched.step()
+            rec = {
+                "epoch": epoch + 1,
+                "loss": total / max(count, 1),
+                "seconds": time.perf_counter() - te,
+            }
+            if len(val):
+                rec["val_mna"] = self._validate(
+                    [seqs[k] for k in val], [frames[k] for k in val], graphs, nodes, op_cache
+                )
+            history.append(rec)
+            extra = f", validation MNA {rec['val_mna']:.3f}" if "val_mna" in rec else ""
+            say(
+                f"{self.name} epoch {epoch + 1}/{c.epochs}: loss {rec['loss']:.4f}{extra} "
+                f"({rec['seconds']:.0f} s)"
+            )
+            self._save_state(opt, sched, history)
+        self.train_info = {
+            "sequences": len(train),
+            "validation_sequences": len(val),
+            "environments": len(envs),
+            **self.fit_extra(data, sets, progress),
+        }
+        metrics = (
+            {"val_mna": history[-1]["val_mna"]} if history and "val_mna" in history[-1] else {}
+        )
+        return FitReport(
+            epochs=len(history), seconds=time.perf_counter() - t0, history=history, metrics=metrics
+        )
+
+    def _train_batch(self, chunk, seqs, graphs, nodes, frames, targets, opt, op_cache):
+        """One batch of whole sequences, stepped frame by frame with the state carried along;
+        every ``window`` frames the loss is back-propagated and the state detached (truncated
+        back-propagation through time), so training sees states as long as inference does."""
+        c = self.config
+        batch = self._batch([graphs[seqs[k].env_id] for k in chunk], op_cache)
+        x = torch.cat([nodes[seqs[k].env_id] for k in chunk])
+        offsets = torch.from_numpy(batch.offsets[:-1])
+        lengths = [len(seqs[k]) for k in chunk]
+        state, total, count = None, 0.0, 0
+        for t0 in range(0, max(lengths), c.window):
+            pre = self.model.precompute(x, batch)  # frame-independent, once per window
+            loss, n = 0.0, 0
+            for t in range(t0, min(t0 + c.window, max(lengths))):
+                # a sequence that has ended repeats its last frame without a target: its graph
+                # stays in the batch, it no longer contributes to the loss
+                u = torch.stack(
+                    [frames[k][min(t, n_k - 1)] for k, n_k in zip(chunk, lengths, strict=True)]
+                )
+                logp, state = self.model(x, u, batch, state, pre)
+                tgt = torch.tensor(
+                    [
+                        int(targets[k][t]) if t < n_k else -1
+                        for k, n_k in zip(chunk, lengths, strict=True)
+                    ]
+                )
+                ok = tgt >= 0
+                if ok.any():
+                    loss = loss - logp[(offsets + tgt.clamp(min=0))[ok]].sum()
+                    n += int(ok.sum())
+            if n:
+                opt.zero_grad()
+                (loss / n).backward()
+                opt.step()
+                total += float(loss.detach())
+                count += n
+            state = _detach(state)
+        return total, count
+
+    def _validate(self, seqs, frames, graphs, nodes, op_cache) -> float:
+        hits, n = 0, 0
+        for s, f in zip(seqs, frames, strict=True):
+            g = graphs[s.env_id]
+            prep = self.model.prepare(nodes[s.env_id], self._batch([g], op_cache))
+            state = None
+            for k, r in enumerate(s.records):
+                logp, state = prep.step(f[k : k + 1], state)
+                if r.gt_macro >= 0:
+                    hits += int(g.macro_of[int(torch.argmax(logp))] == r.gt_macro)
+                    n += 1
+        self.model.train()
+        return hits / max(n, 1)
+
+    # Resumable training state (model, optimiser, scheduler, history) in ``self.work_dir``,
+    # which ``topocli train`` sets; a state of another configuration or dataset is ignored.
+    def _state_paths(self) -> tuple[Path, Path] | None:
+        if self.work_dir is None:
+            return None
+        return (
+            self.work_dir / f"{self.name}-train.safetensors",
+            self.work_dir / f"{self.name}-train.json",
+        )
+
+    def _save_state(self, opt, sched, history) -> None:
+        paths = self._state_paths()
+        if paths is None:
+            return
+        from safetensors.torch import save_file
+
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        tensors = {
+            f"model.{k}": v.detach().contiguous() for k, v in self.model.state_dict().items()
+        }
+        osd = opt.state_dict()
+        for pid, st in osd["state"].items():
+            for name, v in st.items():
+                tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).contiguous()
+        write_with_atomic(paths[0], lambda tmp: save_file(tensors, str(tmp)))
+        doc = {
+            "config": asdict(self.config),
+            "seed": self.seed,
+            "data": self._data_key,
+            "epoch": len(history),
+            "history": history,
+            "scheduler": sched.state_dict(),
+        }  # the PCA is not stored: fit() refits it deterministically before resuming
+        write_json_atomic(paths[1], doc)
+
+    def _resume(self, opt, sched, history) -> int:
+        paths = self._state_paths()
+        if paths is None or not all(p.is_file() for p in paths):
+            return 0
+        from safetensors.torch import load_file
+
+        doc = json.loads(paths[1].read_text())
+        # Any configuration but the epoch count must match (a longer run may extend a shorter).
+        mine = {**asdict(self.config), "epochs": None}
+        same = ({**doc.get("config", {}), "epochs": None}, doc.get("seed"), doc.get("data"))
+        if same != (mine, self.seed, self._data_key):
+            return 0  # another configuration's state: start afresh
+        tensors = load_file(str(paths[0]))
+        self.model.load_state_dict(
+            {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
+        )
+        osd = opt.state_dict()
+        for pid in range(len(osd["param_groups"][0]["params"])):
+            st = {k.split(".", 2)[2]: v for k, v in tensors.items() if k.startswith(f"opt.{pid}.")}
+            if st:
+                osd["state"][pid] = st
+        opt.load_state_dict(osd)
+        sched.load_state_dict(doc["scheduler"])
+        history.extend(doc["history"])
+        return int(doc["epoch"])
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        if self.pca is None:
+            raise BackendError(
+                f"{self.name}: not trained (no PCA, no weights): run topocli train first"
+            )
+        state = {f"{self.name}.{k}": v.detach().numpy() for k, v in self.model.state_dict().items()}
+        state.update(self.pca.state_dict("pca."))
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        dim = int(state["pca.components"].shape[0]) if "pca.components" in state else None
+        if dim is not None and dim != self.config.feature_dim:  # fit() shrank the PCA
+            self.config = replace(self.config, feature_dim=dim)
+            self.model = self.build_model()
+        prefix = f"{self.name}."
+        self.model.load_state_dict(
+            {
+                k.removeprefix(prefix): torch.as_tensor(v)
+                for k, v in state.items()
+                if k.startswith(prefix)
+            }
+        )
+        self.pca = PCAProjection.from_state_dict(state, "pca.")
+
+    def init_untrained(self) -> None:
+        """Random orthonormal projection in place of the PCA (benchmarks only)."""
+        if self.pca is not None:
+            return
+        dim = self.provider.extractor.forward(np.zeros((1, 64, 64, 3), np.uint8)).shape[1]
+        rng = np.random.default_rng(self.seed)
+        q, _ = np.linalg.qr(rng.normal(size=(dim, self.config.feature_dim)))
+        self.pca = PCAProjection(
+            np.zeros(dim, np.float32),
+            q.T.astype(np.float32),
+            np.full(self.config.feature_dim, 1.0 / self.config.feature_dim, np.float32),
+        )
+
+    def flops_per_step(self) -> int | None:
+        return self.prepared.flops_per_step() if self.prepared is not None else None
+
+    # -- inference --------------------------------------------------------------------------
+    def prepare(self, graph: TopoGraph) -> None:
+        if self.pca is None:
+            raise BackendError(f"{self.name}: not trained: run topocli train or give a checkpoint")
+        x = torch.from_numpy(self.node_features(graph))
+        self.graph = graph
+        self.prepared = self.model.prepare(x, self._batch([graph]))
+        self.reset()
+
+    def reset(self) -> None:
+        self._state = None
+
+    def warm(self, seq) -> None:
+        feats = self._project(self.provider.for_paths([r.rgb for r in seq.records]))
+        self._warm = {r.rgb.resolve(): feats[k : k + 1] for k, r in enumerate(seq.records)}
+
+    def frame_features(self, frame) -> np.ndarray:
+        key = frame.path.resolve() if frame.path is not None else None
+        if key in self._warm:
+            return self._warm[key]
+        return self._project(self.provider.for_frame(frame.rgb, frame.path))
+
+    def network_step(self, frame, timer: StageTimer) -> np.ndarray:
+        """Features and one step of the network: the micro-node probabilities."""
+        with timer("extract"):
+            u = torch.from_numpy(self.frame_features(frame))
+        with timer("localize"):
+            logp, self._state = self.prepared.step(u, self._state)
+            return logp.exp().numpy().astype(np.float64)
+
+    def step(self, frame) -> Prediction:
+        timer = StageTimer()
+        p = self.network_step(frame, timer)
+        return Prediction.from_scores(p, timer.timings)
+
+
+def _detach(state: Any) -> Any:
+    """A recurrent state (tensor, tuple of tensors or None) cut from the autograd graph."""
+    if isinstance(state, torch.Tensor):
+        return state.detach()
+    if isinstance(state, tuple):
+        return tuple(_detach(s) for s in state)
+    return state
+
+
+def count_flops(fn, *args) -> int:
+    """Floating-point operations of ``fn(*args)`` (dense products, as torch's FlopCounterMode
+    counts them: 2 per multiply-add; sparse products are not counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn(*args)
+    return int(counter.get_total_flops())
