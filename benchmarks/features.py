@@ -72,13 +72,13 @@ def main() -> None:
                 if rep:
                     shutil.rmtree(root / ".topocli-cache")
                 cache = FeatureCache(root, ex, dtype="float16")
-                t0 = time.perf_counter()
-                f16 = cache.get(paths)
+                t0 = time.perf_counter()  # what `features extract` does: compute and store
+                cache.ensure(paths)
                 e2es.append(time.perf_counter() - t0)
             bare, e2e = float(np.median(bares)), float(np.median(e2es))
             t0 = time.perf_counter()
             cache2 = FeatureCache(root, ex, dtype="float16")
-            cache2.get(paths)
+            f16 = cache2.get(paths)  # a backend's read: index, fingerprints, gather
             hit = time.perf_counter() - t0
             f32 = ex.extract(paths)
             rel = float(np.linalg.norm(f16 - f32) / np.linalg.norm(f32))

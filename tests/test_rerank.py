@@ -127,3 +127,15 @@ def test_batched_patch_descriptors_equal_one_map_at_a_time():
         for a, b in zip(single, batched[i], strict=True):
             assert a.shape == b.shape and np.allclose(a, b, atol=1e-5)
     assert batched[0][0].shape == (25, 5) and batched[0][1].shape == (4, 5)
+
+
+def test_every_patch_descriptor_is_netvlad_of_its_window():
+    torch.manual_seed(3)
+    layer = NetVLAD(num_clusters=4, dim=8)
+    layer.init_from_centroids(np.random.default_rng(2).normal(size=(4, 8)))
+    fmap = torch.randn(8, 5, 6)
+    for p, got in zip((2, 3), patch_descriptors(layer, fmap, (2, 3)), strict=True):
+        idx, _ = patch_grid(5, 6, p, 1, 1.0)
+        with torch.no_grad():
+            want = np.stack([layer(fmap[None, :, y : y + p, x : x + p])[0].numpy() for x, y in idx])
+        assert np.allclose(got, want, atol=1e-5)

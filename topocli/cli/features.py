@@ -92,13 +92,13 @@ def extract_cmd(
     paths = dataset_images(ds, split_list(sets))
     t0 = time.perf_counter()
     with progress_bar(f"features {backbone}", len(paths)) as advance:
-        feats = cache.get(paths, on_image=advance)
+        keys = cache.ensure(paths, on_image=advance)
     dt = time.perf_counter() - t0
     rate = cache.computed / dt if cache.computed else 0.0
     info(
         f"features: {cache.computed} computed ({rate:.1f} images/s), {cache.reused} reused from the cache"
     )
-    out.print(f"{len(paths)} images × {feats.shape[1]} dims in {cache.dir}")
+    out.print(f"{len(paths)} images × {cache.dim(keys)} dims in {cache.dir}")
 
 
 @features_group.command("check")

@@ -109,6 +109,13 @@ class FeatureCache:
         self, paths: Sequence[Path], on_image: Callable[[int], None] | None = None
     ) -> np.ndarray:
         """Features (N × D float32) of ``paths``, computing and storing whatever is missing."""
+        return self._gather(self.ensure(paths, on_image))
+
+    def ensure(
+        self, paths: Sequence[Path], on_image: Callable[[int], None] | None = None
+    ) -> list[str]:
+        """Compute and store the features of ``paths`` that are missing or stale, without reading
+        them back (``topocli features extract``); returns the cache keys of ``paths``."""
         paths = [Path(p) for p in paths]
         root = self.root.resolve()
         rels = [str(p.resolve().relative_to(root)) for p in paths]
@@ -131,9 +138,15 @@ class FeatureCache:
             self._write_shard([rels[k] for k in chunk], [fps[k] for k in chunk], feats)
         self.computed += len(missing)
         self.reused += len(paths) - len(missing)
+        return rels
+
+    def dim(self, rels: list[str]) -> int:
+        return self._shard(self.index[rels[0]][0]).shape[1] if rels else 0
+
+    def _gather(self, rels: list[str]) -> np.ndarray:
         rows = np.array([self.index[r][:2] for r in rels], dtype=np.int64).reshape(-1, 2)
         dim = self._shard(int(rows[0, 0])).shape[1] if len(rows) else 0
-        out = np.empty((len(paths), dim), dtype=np.float32)
+        out = np.empty((len(rels), dim), dtype=np.float32)
         out_t = torch.from_numpy(out)
         for s in np.unique(rows[:, 0]):  # one gather per shard; torch converts fp16 4× faster
             at = np.flatnonzero(rows[:, 0] == s)

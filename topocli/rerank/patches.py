@@ -3,8 +3,8 @@
 Each p × p window (stride s) of a feature map gets its own NetVLAD vector: the soft-assigned
 residuals a_k(x_l)(x_l − c_k) summed over the window's locations, intra-normalised, L2-normalised,
 then projected by the global descriptor's PCA-whitening and L2-normalised again, as Patch-NetVLAD
-reuses the global WPCA for patches. Window sums are computed for all windows at once by box
-filtering (average pooling times p²) over the K·D × H × W residual maps.
+reuses the global WPCA for patches. The window sums of all windows of a size come from one
+matrix product per map (see :func:`patch_descriptors_batch`).
 """
 
 from __future__ import annotations
@@ -52,29 +52,51 @@ def patch_descriptors_batch(
     pca_proj: np.ndarray | None = None,
 ) -> list[list[np.ndarray]]:
     """:func:`patch_descriptors` of B maps (B × D × H × W) at once: one WPCA product per patch
-    size for the whole batch. Measured on 2 cores: per map, the product with the 20,480 × 512
-    WPCA matrix read the matrix from memory for only 49 rows; batching 32 maps makes it a real
-    matrix product."""
+    size for the whole batch (per map, the product with the 20,480 × 512 WPCA matrix read the
+    matrix from memory for only 49 rows; batching makes it a real matrix product).
+
+    A window's residual sum Σ_l a_k(x_l)(x_l − c_k) = Σ_l a_k(x_l) x_l − c_k Σ_l a_k(x_l) is one
+    matrix product per map, (S ⊙ a) x^T with the P × L window-membership matrix S, so the
+    K·D × H × W residual maps are never formed: 9× faster than box-filtering them on 2 cores
+    (8 × 8 maps, K = 64, D = 320)."""
     x = fmaps
     if layer.normalize_input:
         x = F.normalize(x, dim=1)
-    a = F.softmax(layer.conv(x), dim=1)  # B × K × H × W
     k, d = layer.num_clusters, layer.dim
     b, _, h, w = x.shape
-    # Residual contributions a_k(x_l) (x_l - c_k) as a B × (K·D) × H × W stack.
-    res = (a[:, :, None] * (x[:, None] - layer.centroids[None, :, :, None, None])).reshape(
-        b, k * d, h, w
-    )
+    a = F.softmax(layer.conv(x), dim=1).flatten(2)  # B × K × L
+    xt = x.flatten(2).transpose(1, 2)  # B × L × D
     out: list[list[np.ndarray]] = [[] for _ in range(b)]
     for p in sizes:
         p = min(p, h, w)
-        v = F.avg_pool2d(res, kernel_size=p, stride=stride) * (p * p)  # window sums
-        n_patch = v.shape[2] * v.shape[3]
-        v = v.reshape(b, k, d, n_patch).permute(0, 3, 1, 2)  # B × P × K × D
-        v = F.normalize(v, dim=3).reshape(b * n_patch, k * d)
-        v = F.normalize(v, dim=1)
+        idx, _ = patch_grid(h, w, p, stride, 1.0)
+        member = np.zeros((len(idx), h, w), np.float32)
+        for j, (x0, y0) in enumerate(idx):
+            member[j, y0 : y0 + p, x0 : x0 + p] = 1.0
+        sm = torch.from_numpy(member.reshape(len(idx), h * w))  # P × L
+        n_patch = len(idx)
+        chunk = max(1, int(64e6 // (n_patch * k * h * w * 4)))  # keep S ⊙ a under 64 MB
+        parts = []
+        for c0 in range(0, b, chunk):
+            ac = a[c0 : c0 + chunk]
+            weighted = sm[None, :, None, :] * ac[:, None]  # b' × P × K × L
+            v = torch.bmm(weighted.reshape(len(ac), n_patch * k, h * w), xt[c0 : c0 + chunk])
+            mass = torch.einsum("pl,bkl->bpk", sm, ac)  # Σ_l a_k over each window
+            v = v.reshape(len(ac), n_patch, k, d)
+            v.addcmul_(mass[..., None], layer.centroids.expand_as(v), value=-1.0)
+            parts.append(v)
+        v = torch.cat(parts) if len(parts) > 1 else parts[0]  # B × P × K × D
+        # Intra-normalisation and the global L2 in one pass: the global norm after intra-
+        # normalisation follows from the block norms alone.
+        norms = torch.linalg.vector_norm(v, dim=3, keepdim=True)
+        intra = 1.0 / norms.clamp(min=1e-12)
+        total = (norms * intra).square().sum(dim=2, keepdim=True).sqrt().clamp(min=1e-12)
+        v.mul_(intra / total)
+        v = v.reshape(b * n_patch, k * d)
         if pca_proj is not None:  # torch, not numpy's BLAS (see PCAProjection.transform)
-            v = F.normalize((v - torch.from_numpy(pca_mean)) @ torch.from_numpy(pca_proj), dim=1)
+            proj = torch.from_numpy(pca_proj)
+            shift = torch.from_numpy(pca_mean)[None] @ proj  # (v − μ)W = vW − μW
+            v = F.normalize(v @ proj - shift, dim=1)
         v = v.reshape(b, n_patch, -1).numpy()
         for i in range(b):
             out[i].append(np.ascontiguousarray(v[i], dtype=np.float32))
