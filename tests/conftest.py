@@ -99,3 +99,16 @@ def cli(capsys):
         return CliResult(code, captured.out, captured.err)
 
     return run
+
+
+def assert_checkpoint_reproduces(loc, ds, path: Path) -> None:
+    """Saving ``loc`` and loading it back gives the same scores on the first test sequence."""
+    loc.save(path)
+    back = type(loc).load(path)
+    seq = ds.sequences(["test"])[0]
+    g = ds.environments[seq.env_id].graph
+    loc.prepare(g)
+    back.prepare(g)
+    a = [p.scores for p in loc.localize(seq)]
+    b = [p.scores for p in back.localize(seq)]
+    assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))

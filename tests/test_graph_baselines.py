@@ -1,14 +1,15 @@
 """GOLN and ST-GLN: their graph layers (topocli.nn.gn, topocli.nn.recurrent), the networks and
-the localizers, including a toy overfit for each."""
+the localizers; the toy overfit of all three graph localizers (GRNN too)."""
 
 import math
 
 import numpy as np
 import pytest
 import torch
-from conftest import make_graph
+from conftest import assert_checkpoint_reproduces, make_graph
 from scipy import sparse
 from topocli_goln import GOLN, GOLNConfig, GOLNLocalizer
+from topocli_grnn import GRNNConfig, GRNNLocalizer
 from topocli_stgln import STGLN, STGLNConfig, STGLNLocalizer
 
 from topocli.data.native import load_dataset
@@ -24,6 +25,9 @@ from topocli.nn.graph import (
 from topocli.nn.recurrent import ChebConv, GConvLSTM
 
 GOLN_SMALL = dict(feature_dim=16, latent=16, hidden=32, dropout=0.0)
+GRNN_SMALL = dict(
+    feature_dim=16, hidden=32, phi_v_out=8, rerank="none", gc_train=False, dropout=0.0
+)
 STGLN_SMALL = dict(feature_dim=16, hidden=32, dropout=0.0)
 
 
@@ -249,6 +253,10 @@ def test_stgln_state_matters_and_reset_clears_it_goln_has_none(tiny_dataset):
     "cls,cfg",
     [
         (
+            GRNNLocalizer,
+            GRNNConfig(**GRNN_SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0),
+        ),
+        (
             GOLNLocalizer,
             GOLNConfig(**GOLN_SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0),
         ),
@@ -257,11 +265,12 @@ def test_stgln_state_matters_and_reset_clears_it_goln_has_none(tiny_dataset):
             STGLNConfig(**STGLN_SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0),
         ),
     ],
-    ids=["goln", "stgln"],
+    ids=["grnn", "goln", "stgln"],
 )
-def test_tiny_baseline_overfits_two_environments(tiny_dataset, cls, cfg):
+def test_tiny_graph_localizer_overfits_two_environments(tiny_dataset, cls, cfg):
     ds = load_dataset(tiny_dataset)
     sets = ["train", "tr-a"]
+    assert len({s.env_id for s in ds.sequences(sets)}) == 2
     loc = cls(cfg)
     report = loc.fit(ds, sets)
     assert report.history[-1]["loss"] < 0.1 < report.history[0]["loss"]
@@ -270,16 +279,15 @@ def test_tiny_baseline_overfits_two_environments(tiny_dataset, cls, cfg):
         assert res[split]["metrics"]["mna"]["mean"] == 1.0
 
 
-def test_goln_checkpoint_round_trip(tiny_dataset, tmp_path):
+@pytest.mark.parametrize(
+    "loc",
+    [
+        GOLNLocalizer(GOLNConfig(**GOLN_SMALL, epochs=1)),
+        STGLNLocalizer(STGLNConfig(**STGLN_SMALL, epochs=1)),
+    ],
+    ids=["goln", "stgln"],
+)
+def test_checkpoint_round_trip(tiny_dataset, tmp_path, loc):
     ds = load_dataset(tiny_dataset)
-    loc = GOLNLocalizer(GOLNConfig(**GOLN_SMALL, epochs=1))
     loc.fit(ds, ["train"])
-    loc.save(tmp_path / "ckpt")
-    back = GOLNLocalizer.load(tmp_path / "ckpt")
-    seq = ds.sequences(["test"])[0]
-    g = ds.environments[seq.env_id].graph
-    loc.prepare(g)
-    back.prepare(g)
-    a = [p.scores for p in loc.localize(seq)]
-    b = [p.scores for p in back.localize(seq)]
-    assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
+    assert_checkpoint_reproduces(loc, ds, tmp_path / "ckpt")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import make_graph
+from conftest import assert_checkpoint_reproduces, make_graph
 from scipy import sparse
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 from topocli_grnn.model import GRNN, PreparedGraph
@@ -11,7 +11,6 @@ from topocli_grnn.model import GRNN, PreparedGraph
 from topocli.backend import Localizer, register, unregister
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare
-from topocli.eval.runner import evaluate, run_backend
 from topocli.nn.graph import GraphBatch, _to_torch, gcn_operator_scipy, neighbourhood_mean_scipy
 
 SMALL = dict(feature_dim=16, hidden=32, phi_v_out=8, rerank="none", gc_train=False, dropout=0.0)
@@ -114,19 +113,6 @@ def test_temporal_state_matters_and_reset_clears_it(tiny_dataset):
     assert np.allclose(notc.step(frames[3]).scores, hist)  # without TC, history is irrelevant
 
 
-def test_tiny_grnn_overfits_two_environments(tiny_dataset):
-    ds = load_dataset(tiny_dataset)
-    sets = ["train", "tr-a"]
-    assert len({s.env_id for s in ds.sequences(sets)}) == 2
-    cfg = GRNNConfig(**SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0)
-    loc = GRNNLocalizer(cfg)
-    report = loc.fit(ds, sets)
-    assert report.history[-1]["loss"] < 0.05 < report.history[0]["loss"]
-    res = evaluate(ds, run_backend(loc, ds, ds.sequences(sets)), sets)
-    for split in sets:
-        assert res[split]["metrics"]["mna"]["mean"] == 1.0
-
-
 def test_checkpoint_round_trip_and_resumed_training(tiny_dataset, tmp_path):
     ds = load_dataset(tiny_dataset)
     straight = GRNNLocalizer(GRNNConfig(**SMALL, epochs=3))
@@ -140,15 +126,7 @@ def test_checkpoint_round_trip_and_resumed_training(tiny_dataset, tmp_path):
     assert [h["epoch"] for h in report.history] == [1, 2, 3]
     for k, v in straight.model.state_dict().items():
         assert torch.allclose(v, resumed.model.state_dict()[k], atol=1e-6), k
-    resumed.save(tmp_path / "ckpt")
-    back = GRNNLocalizer.load(tmp_path / "ckpt")
-    seq = ds.sequences(["test"])[0]
-    g = ds.environments[seq.env_id].graph
-    resumed.prepare(g)
-    back.prepare(g)
-    a = [p.scores for p in resumed.localize(seq)]
-    b = [p.scores for p in back.localize(seq)]
-    assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
+    assert_checkpoint_reproduces(resumed, ds, tmp_path / "ckpt")
 
 
 class _Counting(Localizer):

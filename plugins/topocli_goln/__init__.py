@@ -26,7 +26,7 @@ from torch import nn
 
 from topocli.nn.gn import EDGE_FEATURES, EdgeSet, GNBlock, edge_geometry
 from topocli.nn.graph import MLP, GraphBatch
-from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, count_flops
+from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
 
 
 @dataclass
@@ -75,29 +75,8 @@ class GOLN(nn.Module):
             v, e, g = block(v, e, g, batch, pre["edges"], pre["first"] if i == 0 else None)
         return batch.log_softmax(self.dec(v).squeeze(1)), None
 
-    def prepare(self, x: torch.Tensor, batch: GraphBatch) -> PreparedGOLN:
-        return PreparedGOLN(self, x, batch)
-
-
-class PreparedGOLN:
-    """GOLN on one graph with the encodings and the first block's u-free terms precomputed."""
-
-    def __init__(self, model: GOLN, x: torch.Tensor, batch: GraphBatch):
-        model.eval()
-        self.model, self.x, self.batch = model, x, batch
-        with torch.inference_mode():
-            self.pre = model.precompute(x, batch)
-        self._flops: int | None = None
-
-    @torch.inference_mode()
-    def step(self, u: torch.Tensor, state=None) -> tuple[torch.Tensor, None]:
-        return self.model(self.x, u, self.batch, None, self.pre)
-
-    def flops_per_step(self) -> int:
-        if self._flops is None:
-            d = self.model.enc_u[0].in_features
-            self._flops = count_flops(self.step, torch.zeros(1, d))
-        return self._flops
+    def prepare(self, x: torch.Tensor, batch: GraphBatch) -> PreparedModel:
+        return PreparedModel(self, x, batch)
 
 
 class GOLNLocalizer(GraphLocalizer):

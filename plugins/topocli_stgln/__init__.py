@@ -28,7 +28,7 @@ from torch import nn
 
 from topocli.features.extract import FeatureSpec
 from topocli.nn.graph import GraphBatch
-from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, count_flops
+from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
 from topocli.nn.recurrent import GConvLSTM, chebyshev_basis
 
 
@@ -80,29 +80,8 @@ class STGLN(nn.Module):
         h, c = self.lstm.cell(self.input_gates(u, batch, pre), state, batch.cheb_op)
         return batch.log_softmax(self.out(self.drop(h)).squeeze(1)), (h, c)
 
-    def prepare(self, x: torch.Tensor, batch: GraphBatch) -> PreparedSTGLN:
-        return PreparedSTGLN(self, x, batch)
-
-
-class PreparedSTGLN:
-    def __init__(self, model: STGLN, x: torch.Tensor, batch: GraphBatch):
-        model.eval()
-        self.model, self.x, self.batch = model, x, batch
-        with torch.inference_mode():
-            self.pre = model.precompute(x, batch)
-        self._flops: int | None = None
-
-    @torch.inference_mode()
-    def step(self, u: torch.Tensor, state=None):
-        return self.model(self.x, u, self.batch, state, self.pre)
-
-    def flops_per_step(self) -> int:
-        """A step with a non-zero state (the recurrent convolution included)."""
-        if self._flops is None:
-            u = torch.zeros(1, self.model.d)
-            _, state = self.step(u, None)
-            self._flops = count_flops(self.step, u, state)
-        return self._flops
+    def prepare(self, x: torch.Tensor, batch: GraphBatch) -> PreparedModel:
+        return PreparedModel(self, x, batch)
 
 
 class STGLNLocalizer(GraphLocalizer):

@@ -402,6 +402,30 @@ class GraphLocalizer(Localizer):
         return Prediction.from_scores(p, timer.timings)
 
 
+class PreparedModel:
+    """A network's step on one graph with its :meth:`precompute` terms computed once: the
+    generic ``prepare`` of a :class:`GraphModel` (GRNN has its own, fused further)."""
+
+    def __init__(self, model: torch.nn.Module, x: torch.Tensor, batch: GraphBatch):
+        model.eval()
+        self.model, self.x, self.batch = model, x, batch
+        with torch.inference_mode():
+            self.pre = model.precompute(x, batch)
+        self._flops: int | None = None
+
+    @torch.inference_mode()
+    def step(self, u: torch.Tensor, state: Any = None) -> tuple[torch.Tensor, Any]:
+        return self.model(self.x, u, self.batch, state, self.pre)
+
+    def flops_per_step(self) -> int:
+        """A step from a non-initial state (a recurrent network's state products included)."""
+        if self._flops is None:
+            u = torch.zeros(1, self.x.shape[1])
+            _, state = self.step(u, None)
+            self._flops = count_flops(self.step, u, state)
+        return self._flops
+
+
 def _detach(state: Any) -> Any:
     """A recurrent state (tensor, tuple of tensors or None) cut from the autograd graph."""
     if isinstance(state, torch.Tensor):
