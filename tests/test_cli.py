@@ -59,6 +59,27 @@ def test_compare_prints_both_tables_and_report_reproduces_them(cli, tiny_dataset
     assert (out / "predictions" / "sad-nonorm.csv").is_file()
 
 
+def test_report_merges_compare_runs_of_one_dataset(cli, tiny_dataset, tmp_path):
+    for spec in ("sad", "sad:nonorm"):
+        out = tmp_path / spec.replace(":", "-")
+        assert cli("compare", tiny_dataset, "--backends", spec, "--out", out).code == 0
+    both = cli("compare", tiny_dataset, "--backends", "sad,sad:nonorm", "--out", tmp_path / "b")
+    a, b = tmp_path / "sad" / "results.json", tmp_path / "sad-nonorm" / "results.json"
+    merged = cli("report", a, b, "--format", "md")
+    assert merged.code == 0, merged
+    alone = cli("report", tmp_path / "b" / "results.json", "--format", "md")
+    # the accuracy rows are identical; only latency may differ between runs
+    assert merged.out.split("**Recall")[0] == alone.out.split("**Recall")[0]
+    assert both.code == 0
+    twice = cli("report", a, a)
+    assert twice.code == 2 and "backend 'sad' is also in" in twice.err
+    doc = json.loads(a.read_text())
+    doc["sets"] = ["test"]
+    (tmp_path / "other.json").write_text(json.dumps(doc))
+    other = cli("report", b, tmp_path / "other.json")
+    assert other.code == 2 and "cannot merge" in other.err and "Traceback" not in other.err
+
+
 def test_localize_writes_predictions_and_prints_metrics(cli, tiny_dataset, tmp_path):
     pred = tmp_path / "p.csv"
     r = cli("localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", pred)

@@ -14,7 +14,7 @@ from topocli.data.native import load_dataset
 from topocli.errors import InputError
 from topocli.eval.compare import compare
 from topocli.eval.predictions import write_predictions
-from topocli.eval.report import FORMATS, load_results, plot_recall, render
+from topocli.eval.report import FORMATS, load_results, merge_results, plot_recall, render
 from topocli.storage import atomic_directory, write_json_atomic, write_text_atomic
 
 
@@ -116,7 +116,7 @@ def render_md_tables(results: dict) -> str:
 
 
 @click.command("report")
-@click.argument("results_file", type=click.Path(path_type=Path))
+@click.argument("results_files", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default="rich", show_default=True)
 @click.option(
     "--plot",
@@ -127,10 +127,13 @@ def render_md_tables(results: dict) -> str:
 )
 @click.option("--recall-set", default=None, help="Set for the recall table and plot.")
 def report_cmd(
-    results_file: Path, fmt: str, plot_path: Path | None, recall_set: str | None
+    results_files: tuple[Path, ...], fmt: str, plot_path: Path | None, recall_set: str | None
 ) -> None:
-    """Re-render the tables (and plot) of a results.json without recomputing."""
-    results = load_results(results_file)
+    """Re-render the tables (and plot) of a results.json without recomputing; several files
+    of one dataset (e.g. backends compared in separate runs) are shown as one table."""
+    paths = list(results_files)
+    results = merge_results([load_results(p) for p in paths], paths)
+    results_file = paths[0]
     if recall_set:
         if recall_set not in results["sets"]:
             raise InputError(

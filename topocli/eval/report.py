@@ -255,6 +255,31 @@ def load_results(path: str | Path) -> dict:
     return doc
 
 
+def merge_results(docs: list[dict], paths: list[Path]) -> dict:
+    """One results document from several ``compare`` runs on the same dataset (same fingerprint,
+    radius and sets): their backend rows in order. A backend spec in two files is refused."""
+    base = docs[0]
+    seen = {b["spec"]: paths[0] for b in base["backends"]}
+    merged = {**base, "backends": list(base["backends"]), "merged_from": [str(p) for p in paths]}
+    for doc, path in zip(docs[1:], paths[1:], strict=True):
+        for key in ("fingerprint", "recall_radius_m"):
+            if doc["dataset"].get(key) != base["dataset"].get(key):
+                raise InputError(
+                    f"{path}: another dataset ({key} differs from {paths[0]}): cannot merge"
+                )
+        if doc["sets"] != base["sets"]:
+            raise InputError(
+                f"{path}: sets {', '.join(doc['sets'])} differ from {paths[0]}'s "
+                f"({', '.join(base['sets'])}): cannot merge"
+            )
+        for b in doc["backends"]:
+            if b["spec"] in seen:
+                raise InputError(f"{path}: backend {b['spec']!r} is also in {seen[b['spec']]}")
+            seen[b["spec"]] = path
+            merged["backends"].append(b)
+    return merged
+
+
 def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Path:
     """R@N curves (N = 1..10) on one set, one line per backend, like Fig. 6 of the MAV paper."""
     import matplotlib
