@@ -30,12 +30,24 @@ def _register() -> None:
         compare,
         features,
         graph,
+        import_,
         localize,
         simulate,
         train,
     )
 
-    for mod in (backends, build_graph, graph, simulate, features, localize, train, compare, bench):
+    for mod in (
+        backends,
+        build_graph,
+        graph,
+        simulate,
+        import_,
+        features,
+        localize,
+        train,
+        compare,
+        bench,
+    ):
         for cmd in mod.COMMANDS:
             cli.add_command(cmd)
 

@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from topocli.data.images import write_frame_images
+from topocli.data.labels import label_pose, views_per_macro
 from topocli.data.native import DatasetWriter, frame_row
 from topocli.graph.io import save_graph
 from topocli.graph.model import MicroNode, TopoGraph
-from topocli.graph.voxels import VoxelGraphParams, _segment_blocked, build_voxel_graph
+from topocli.graph.voxels import VoxelGraphParams, build_voxel_graph
 from topocli.sim.flight import FlightPlanner
 from topocli.sim.render import FAR, NEAR, Camera, PybulletScene
 from topocli.sim.scene import CLASSES, STYLES, generate_scene, scene_occupancy
@@ -110,22 +111,6 @@ def plan_environments(preset: IndoorPreset, seed: int) -> list[dict]:
     return tasks
 
 
-def label_pose(graph: TopoGraph, occ, pose, views_per_macro: list[np.ndarray]) -> tuple[int, int]:
-    """(gt_micro, gt_macro): the nearest macro node with an obstacle-free line of sight (nearest
-    overall if none is visible), then its view with the heading closest to the camera yaw."""
-    p = np.array(pose[:3])
-    order = np.argsort(np.linalg.norm(graph.positions - p[None], axis=1), kind="stable")
-    macro = int(order[0])
-    for m in order[:12]:
-        if not _segment_blocked(occ.occupied, occ.origin, occ.voxel_size, p, graph.positions[m]):
-            macro = int(m)
-            break
-    ids = views_per_macro[macro]
-    yaws = graph.micro_yaw[ids]
-    diff = np.abs(np.angle(np.exp(1j * (yaws - pose[3]))))
-    return int(ids[int(np.argmin(diff))]), macro
-
-
 def simulate_environment(task: dict) -> dict:
     """Generate, render and write one environment under ``task['root']``; return its record."""
     rng = np.random.default_rng(task["seed"])
@@ -166,7 +151,7 @@ def simulate_environment(task: dict) -> dict:
         )
         save_graph(graph, gdir)
         occ.save(env_dir / "occupancy.npz")
-        views_per_macro = [np.array([v.id for v in m.views]) for m in graph.macro_nodes]
+        views = views_per_macro(graph)
         planner = FlightPlanner(occ)
         sequences = []
         for f, (split, n_frames) in enumerate(task["flights"]):
@@ -183,7 +168,7 @@ def simulate_environment(task: dict) -> dict:
             rows = []
             for k, pose in enumerate(poses):
                 files = write_frame_images(sdir / "images", f"{k:05d}", *scene.render(pose, cam))
-                gt_micro, gt_macro = label_pose(graph, occ, pose, views_per_macro)
+                gt_micro, gt_macro, _ = label_pose(graph, occ, pose, views)
                 rows.append(frame_row(k, pose, files, gt_micro, gt_macro))
             sequences.append((seq_id, split, rows))
     scene_doc = {

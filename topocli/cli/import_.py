@@ -1,0 +1,175 @@
+"""``topocli import``: convert users' recordings into the native dataset format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from topocli.cli.console import info
+from topocli.cli.console import out as stdout
+from topocli.data.importers import ImportParams, import_walks, read_posed_walk, read_tum_walk
+
+
+def _common(fn):
+    options = [
+        click.option("--out", type=click.Path(path_type=Path), required=True, help="Dataset dir."),
+        click.option("--name", default=None, help="Dataset name (default: the --out folder's)."),
+        click.option(
+            "--graph",
+            "graph_dir",
+            type=click.Path(path_type=Path),
+            default=None,
+            help="Use this graph directory instead of building one from --map.",
+        ),
+        click.option(
+            "--occupancy",
+            type=click.Path(path_type=Path),
+            default=None,
+            help="Voxel map (.npz): ground truth needs a line of sight, as the simulator's.",
+        ),
+        click.option(
+            "--spacing", type=float, default=1.0, show_default=True, help="m between places."
+        ),
+        click.option("--merge-radius", type=float, default=0.5, show_default=True),
+        click.option("--views", type=click.IntRange(1, 16), default=4, show_default=True),
+        click.option(
+            "--max-distance",
+            type=float,
+            default=None,
+            help="m; query frames farther from every place get no ground truth (default: none).",
+        ),
+        click.option(
+            "--radius", type=float, default=1.0, show_default=True, help="Recall@N@ρ (m)."
+        ),
+        click.option(
+            "--set", "query_set", default="test", show_default=True, help="Set of the queries."
+        ),
+        click.option("--overwrite", is_flag=True),
+    ]
+    for opt in reversed(options):
+        fn = opt(fn)
+    return fn
+
+
+def _run(layout, walks, map_walk, out_dir, name, graph_dir, occupancy, overwrite, **kw):
+    params = ImportParams(
+        spacing=kw["spacing"],
+        merge_radius=kw["merge_radius"],
+        views=kw["views"],
+        max_distance=kw["max_distance"],
+        recall_radius=kw["radius"],
+        query_set=kw["query_set"],
+        extra=kw.get("extra", {}),
+    )
+    rec = import_walks(
+        out_dir,
+        name or out_dir.name,
+        layout,
+        walks,
+        params,
+        map_walk=map_walk,
+        graph_dir=graph_dir,
+        occupancy=occupancy,
+        overwrite=overwrite,
+    )
+    frames = sum(len(w.poses) for w in walks)
+    far = sum(rec["unmatched_frames"].values())
+    dropped = sum(rec["dropped_frames"].values())
+    info(
+        f"import: {len(walks)} sequence(s), {frames} frames ({far} without ground truth"
+        + (f", {dropped} dropped without a pose" if dropped else "")
+        + ")"
+    )
+    stdout.print(f"wrote {out_dir}")
+
+
+@click.group("import")
+def import_group() -> None:
+    """Convert recordings (posed image folders, TUM RGB-D) into a topocli dataset."""
+
+
+@import_group.command("posed")
+@click.option(
+    "--map",
+    "map_csv",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Pose CSV of the reference walk the graph is built from.",
+)
+@click.option(
+    "--query",
+    "query_csvs",
+    type=click.Path(path_type=Path),
+    multiple=True,
+    required=True,
+    help="Pose CSV of a query walk (repeatable).",
+)
+@_common
+def posed_cmd(map_csv, query_csvs, out, name, graph_dir, occupancy, overwrite, **kw) -> None:
+    """Walks given as pose CSVs: t, x, y, z, yaw (or qx, qy, qz, qw), image[, depth, semantics]."""
+    map_walk = read_posed_walk(map_csv) if map_csv else None
+    walks = [read_posed_walk(q) for q in query_csvs]
+    _run("posed", walks, map_walk, out, name, graph_dir, occupancy, overwrite, **kw)
+
+
+@import_group.command("tum")
+@click.option(
+    "--map", "map_dir", type=click.Path(path_type=Path), default=None, help="Reference recording."
+)
+@click.option(
+    "--query",
+    "query_dirs",
+    type=click.Path(path_type=Path),
+    multiple=True,
+    required=True,
+    help="TUM RGB-D recording folder of a query walk (repeatable).",
+)
+@click.option(
+    "--max-dt",
+    type=float,
+    default=0.02,
+    show_default=True,
+    help="Seconds: image-to-pose and image-to-depth association tolerance.",
+)
+@_common
+def tum_cmd(map_dir, query_dirs, max_dt, out, name, graph_dir, occupancy, overwrite, **kw) -> None:
+    """TUM RGB-D folders (rgb.txt, depth.txt, groundtruth.txt; depth 5000 units per metre)."""
+    map_walk = read_tum_walk(map_dir, max_dt) if map_dir else None
+    walks = [read_tum_walk(q, max_dt) for q in query_dirs]
+    _run(
+        "tum",
+        walks,
+        map_walk,
+        out,
+        name,
+        graph_dir,
+        occupancy,
+        overwrite,
+        extra={"max_dt": max_dt},
+        **kw,
+    )
+
+
+@click.group("export")
+def export_group() -> None:
+    """Write a topocli dataset in a layout other tools (and `topocli import`) read."""
+
+
+@export_group.command("posed")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--env", "env_id", required=True, help="Environment to export.")
+@click.option("--out", type=click.Path(path_type=Path), required=True)
+@click.option("--overwrite", is_flag=True)
+def export_posed_cmd(dataset: Path, env_id: str, out: Path, overwrite: bool) -> None:
+    """One environment as a posed folder: graph/, occupancy.npz, <seq>/poses.csv with images
+    and ground-truth columns."""
+    from topocli.data.importers import export_posed
+    from topocli.data.native import load_dataset
+
+    export_posed(load_dataset(dataset), env_id, out, overwrite)
+    info(f"export: {env_id} of {dataset}")
+    stdout.print(f"wrote {out}")
+
+
+COMMANDS = [import_group, export_group]
