@@ -112,3 +112,18 @@ def assert_checkpoint_reproduces(loc, ds, path: Path) -> None:
     a = [p.scores for p in loc.localize(seq)]
     b = [p.scores for p in back.localize(seq)]
     assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
+
+
+def assert_history_matters(loc, ds, temporal: bool) -> None:
+    """On the first test sequence: stepping is reproducible after ``reset``, and frame 3's
+    scores depend on frames 0–2 exactly when the backend is ``temporal``."""
+    seq = ds.sequences(["test"])[0]
+    loc.prepare(ds.environments[seq.env_id].graph)
+    frames = list(seq.frames(loc.modalities))
+    first = [loc.step(f).scores for f in frames[:4]]
+    loc.reset()
+    again = [loc.step(f).scores for f in frames[:4]]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    loc.reset()
+    alone = loc.step(frames[3]).scores  # frame 3 without its history
+    assert np.allclose(alone, first[3]) != temporal

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import assert_checkpoint_reproduces, make_graph
+from conftest import assert_checkpoint_reproduces, assert_history_matters, make_graph
 from scipy import sparse
 from topocli_goln import GOLN, GOLNConfig, GOLNLocalizer
 from topocli_grnn import GRNNConfig, GRNNLocalizer
@@ -229,24 +229,12 @@ def test_prepared_step_equals_the_network_and_counts_flops(model):
 
 def test_stgln_state_matters_and_reset_clears_it_goln_has_none(tiny_dataset):
     ds = load_dataset(tiny_dataset)
-    seq = ds.sequences(["test"])[0]
-    graph = ds.environments[seq.env_id].graph
     st = STGLNLocalizer(STGLNConfig(**STGLN_SMALL, epochs=2))
     st.fit(ds, ["train"])
-    st.prepare(graph)
-    frames = list(seq.frames(st.modalities))
-    first = [st.step(f).scores for f in frames[:4]]
-    st.reset()
-    again = [st.step(f).scores for f in frames[:4]]
-    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
-    st.reset()
-    assert not np.allclose(st.step(frames[3]).scores, first[3])  # frame 3 without its history
+    assert_history_matters(st, ds, temporal=True)
     go = GOLNLocalizer(GOLNConfig(**GOLN_SMALL, epochs=1))
     go.fit(ds, ["train"])
-    go.prepare(graph)
-    hist = [go.step(f).scores for f in frames[:4]][3]
-    go.reset()
-    assert np.allclose(go.step(frames[3]).scores, hist)  # per-frame: history is irrelevant
+    assert_history_matters(go, ds, temporal=False)  # per frame: history is irrelevant
 
 
 @pytest.mark.parametrize(

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import assert_checkpoint_reproduces, make_graph
+from conftest import assert_checkpoint_reproduces, assert_history_matters, make_graph
 from scipy import sparse
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 from topocli_grnn.model import GRNN, PreparedGraph
@@ -95,22 +95,10 @@ def test_temporal_state_matters_and_reset_clears_it(tiny_dataset):
     ds = load_dataset(tiny_dataset)
     loc = GRNNLocalizer(GRNNConfig(**SMALL, epochs=2))
     loc.fit(ds, ["train"])
-    seq = ds.sequences(["test"])[0]
-    loc.prepare(ds.environments[seq.env_id].graph)
-    frames = list(seq.frames(loc.modalities))
-    first = [loc.step(f).scores for f in frames[:4]]
-    loc.reset()
-    again = [loc.step(f).scores for f in frames[:4]]
-    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
-    loc.reset()
-    alone = loc.step(frames[3]).scores  # frame 3 without its history
-    assert not np.allclose(alone, first[3])
+    assert_history_matters(loc, ds, temporal=True)
     notc = GRNNLocalizer(GRNNConfig(**{**SMALL, "temporal": False}, epochs=1))
     notc.fit(ds, ["train"])
-    notc.prepare(ds.environments[seq.env_id].graph)
-    hist = [notc.step(f).scores for f in frames[:4]][3]
-    notc.reset()
-    assert np.allclose(notc.step(frames[3]).scores, hist)  # without TC, history is irrelevant
+    assert_history_matters(notc, ds, temporal=False)  # without TC, history is irrelevant
 
 
 def test_checkpoint_round_trip_and_resumed_training(tiny_dataset, tmp_path):

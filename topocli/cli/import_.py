@@ -52,6 +52,13 @@ def _common(fn):
     return fn
 
 
+def _query_option(dest: str, help_text: str):
+    return click.option(
+        "--query", dest, type=click.Path(path_type=Path), multiple=True, required=True,
+        help=help_text,
+    )  # fmt: skip
+
+
 def _run(layout, walks, map_walk, out_dir, name, graph_dir, occupancy, overwrite, **kw):
     params = ImportParams(
         spacing=kw["spacing"],
@@ -97,14 +104,7 @@ def import_group() -> None:
     default=None,
     help="Pose CSV of the reference walk the graph is built from.",
 )
-@click.option(
-    "--query",
-    "query_csvs",
-    type=click.Path(path_type=Path),
-    multiple=True,
-    required=True,
-    help="Pose CSV of a query walk (repeatable).",
-)
+@_query_option("query_csvs", "Pose CSV of a query walk (repeatable).")
 @_common
 def posed_cmd(map_csv, query_csvs, out, name, graph_dir, occupancy, overwrite, **kw) -> None:
     """Walks given as pose CSVs: t, x, y, z, yaw (or qx, qy, qz, qw), image[, depth, semantics]."""
@@ -117,14 +117,7 @@ def posed_cmd(map_csv, query_csvs, out, name, graph_dir, occupancy, overwrite, *
 @click.option(
     "--map", "map_dir", type=click.Path(path_type=Path), default=None, help="Reference recording."
 )
-@click.option(
-    "--query",
-    "query_dirs",
-    type=click.Path(path_type=Path),
-    multiple=True,
-    required=True,
-    help="TUM RGB-D recording folder of a query walk (repeatable).",
-)
+@_query_option("query_dirs", "TUM RGB-D recording folder of a query walk (repeatable).")
 @click.option(
     "--max-dt",
     type=float,
