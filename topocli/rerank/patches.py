@@ -57,8 +57,9 @@ def patch_descriptors_batch(
 
     A window's residual sum Σ_l a_k(x_l)(x_l − c_k) = Σ_l a_k(x_l) x_l − c_k Σ_l a_k(x_l) is one
     matrix product per map, (S ⊙ a) x^T with the P × L window-membership matrix S, so the
-    K·D × H × W residual maps are never formed: 9× faster than box-filtering them on 2 cores
-    (8 × 8 maps, K = 64, D = 320)."""
+    K·D × H × W residual maps are never formed; with one-pass normalisation and the WPCA mean
+    folded into the product, 3× faster than box-filtering them on 2 cores (8 × 8 maps, K = 64,
+    D = 320: 26–30 against 73–90 ms a map, measured side by side)."""
     x = fmaps
     if layer.normalize_input:
         x = F.normalize(x, dim=1)
