@@ -42,6 +42,11 @@ class GOLNConfig(GraphTrainingConfig):
             raise ValueError("blocks must be >= 1")
 
 
+def _edges(batch: GraphBatch) -> tuple[EdgeSet, torch.Tensor]:
+    edges = EdgeSet.of(batch)
+    return edges, edge_geometry(batch, edges)
+
+
 class GOLN(nn.Module):
     """Encode → graph-network blocks → node decoder (Battaglia et al.'s encode-process-decode)."""
 
@@ -55,9 +60,9 @@ class GOLN(nn.Module):
 
     def precompute(self, x: torch.Tensor, batch: GraphBatch) -> dict:
         """Node and edge encodings and the first block's frame-independent pre-activations."""
-        edges = EdgeSet.of(batch)
+        edges, geometry = batch.memoized("goln-edges", lambda: _edges(batch))
         v = self.enc_v(x)
-        e = self.enc_e(edge_geometry(batch, edges))
+        e = self.enc_e(geometry)
         return {"edges": edges, "v": v, "e": e, "first": self.blocks[0].precompute(v, e, edges)}
 
     def forward(

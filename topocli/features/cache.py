@@ -145,8 +145,7 @@ class FeatureCache:
 
     def _gather(self, rels: list[str]) -> np.ndarray:
         rows = np.array([self.index[r][:2] for r in rels], dtype=np.int64).reshape(-1, 2)
-        dim = self._shard(int(rows[0, 0])).shape[1] if len(rows) else 0
-        out = np.empty((len(rels), dim), dtype=np.float32)
+        out = np.empty((len(rels), self.dim(rels)), dtype=np.float32)
         out_t = torch.from_numpy(out)
         for s in np.unique(rows[:, 0]):  # one gather per shard; torch converts fp16 4× faster
             at = np.flatnonzero(rows[:, 0] == s)

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+from scipy import sparse
 from torch import nn
 
-from topocli.nn.graph import MLP, GraphBatch, _to_torch
+from topocli.nn.graph import MLP, GraphBatch, _to_torch, segment_mean
 
 
 @dataclass
@@ -34,13 +36,10 @@ class EdgeSet:
     send: torch.Tensor  # E sender index
     to_node_mean: torch.Tensor  # sparse N × E: mean over each node's incoming edges
     segment: torch.Tensor  # E graph index of each edge
-    counts: torch.Tensor  # G edges per graph
+    counts: torch.Tensor  # G edges per graph (at least 1, so a graph without edges means 0)
 
     @classmethod
     def of(cls, batch: GraphBatch) -> EdgeSet:
-        import numpy as np
-        from scipy import sparse
-
         if batch.adj_op is None:
             raise ValueError("EdgeSet needs a GraphBatch built with the 'adj' operator")
         crow = batch.adj_op.crow_indices().numpy()
@@ -51,7 +50,7 @@ class EdgeSet:
         w = (1.0 / np.maximum(deg, 1))[recv].astype(np.float32)
         mean = sparse.csr_matrix((w, (recv, np.arange(e))), shape=(n, e))
         seg = batch.segment.numpy()[recv]
-        counts = np.bincount(seg, minlength=batch.n_graphs).astype(np.float32)
+        counts = np.maximum(np.bincount(seg, minlength=batch.n_graphs), 1).astype(np.float32)
         return cls(
             torch.from_numpy(recv.astype(np.int64)),
             torch.from_numpy(send.astype(np.int64)),
@@ -60,9 +59,9 @@ class EdgeSet:
             torch.from_numpy(counts),
         )
 
-    def segment_mean(self, e: torch.Tensor, n_graphs: int) -> torch.Tensor:
-        out = torch.zeros(n_graphs, e.shape[1], dtype=e.dtype).index_add_(0, self.segment, e)
-        return out / self.counts.clamp(min=1)[:, None]
+    def segment_mean(self, e: torch.Tensor) -> torch.Tensor:
+        """G × D mean of each graph's edge rows."""
+        return segment_mean(e, self.segment, self.counts)
 
 
 EDGE_FEATURES = 7
@@ -126,7 +125,7 @@ class GNBlock(nn.Module):
         h = pre["node"] + agg @ wa.T + batch.broadcast(u @ wu_v.T)
         v1 = self.phi_v[3](self.phi_v[2](self.phi_v[1](h)))
         g = torch.cat(
-            [edges.segment_mean(e1, batch.n_graphs), batch.segment_mean(v1), u],
+            [edges.segment_mean(e1), batch.segment_mean(v1), u],
             dim=1,
         )
         u1 = self.phi_u(g)

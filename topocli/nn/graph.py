@@ -19,7 +19,7 @@ Operators are ``torch.sparse_csr`` tensors; building them costs O(edges × views
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -97,10 +97,15 @@ def _lift(graph: TopoGraph, macro: sparse.csr_matrix, same_place: str) -> sparse
     )
 
 
+def _self_looped(graph: TopoGraph) -> sparse.spmatrix:
+    """Binary macro adjacency A + I."""
+    return (graph.adjacency > 0).astype(np.float32) + sparse.eye(graph.n_macro, dtype=np.float32)
+
+
 def gcn_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     """N × N lift of the macro GCN operator Â = D̃^{-1/2}(A + I)D̃^{-1/2}: entry ((i, a), (z, b))
     = Â[i, z] where b is the view of z whose yaw is closest to a's (a itself when z = i)."""
-    a = (graph.adjacency > 0).astype(np.float32) + sparse.eye(graph.n_macro, dtype=np.float32)
+    a = _self_looped(graph)
     d = 1.0 / np.sqrt(np.asarray(a.sum(axis=1)).ravel())
     a_hat = sparse.csr_matrix(sparse.diags(d) @ a @ sparse.diags(d))
     return _lift(graph, a_hat, "self")
@@ -110,8 +115,7 @@ def micro_adjacency_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     """Binary symmetric N × N micro-node graph: the views of one place are all connected, and a
     view connects to the nearest-heading view of every adjacent place (both directions). The
     graph of GOLN's message passing and ST-GLN's Chebyshev filters."""
-    a = (graph.adjacency > 0).astype(np.float32) + sparse.eye(graph.n_macro, dtype=np.float32)
-    m = _lift(graph, sparse.csr_matrix(a), "others")
+    m = _lift(graph, sparse.csr_matrix(_self_looped(graph)), "others")
     m = ((m + m.T) > 0).astype(np.float32)
     return sparse.csr_matrix(m)
 
@@ -150,6 +154,12 @@ def scaled_laplacian(graph: TopoGraph) -> torch.Tensor:
     return _to_torch(scaled_laplacian_scipy(graph))
 
 
+def segment_mean(x: torch.Tensor, segment: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """len(counts) × D mean of the rows of x that share a segment index (counts: rows each)."""
+    out = torch.zeros(len(counts), x.shape[1], dtype=x.dtype).index_add_(0, segment, x)
+    return out / counts[:, None]
+
+
 @dataclass
 class GraphBatch:
     """Graphs stacked block-diagonally: node features are concatenated along dim 0.
@@ -166,6 +176,7 @@ class GraphBatch:
     cheb_op: torch.Tensor | None = None  # sparse rescaled Laplacian L̃
     position: torch.Tensor | None = None  # N × 3 position of each micro node's place [m]
     yaw: torch.Tensor | None = None  # N heading of each micro node [rad]
+    memo: dict = field(default_factory=dict, repr=False, compare=False)  # see memoized()
 
     @property
     def n_graphs(self) -> int:
@@ -213,10 +224,15 @@ class GraphBatch:
 
     def segment_mean(self, x: torch.Tensor) -> torch.Tensor:
         """G × D mean of each graph's rows."""
-        out = torch.zeros(self.n_graphs, x.shape[1], dtype=x.dtype)
-        out.index_add_(0, self.segment, x)
         counts = torch.from_numpy(np.diff(self.offsets)).to(x.dtype)
-        return out / counts[:, None]
+        return segment_mean(x, self.segment, counts)
+
+    def memoized(self, key: str, build):
+        """``build()`` once per batch: derived structure that depends only on the graphs (not
+        on features or weights), reused by every training window over this batch."""
+        if key not in self.memo:
+            self.memo[key] = build()
+        return self.memo[key]
 
     def broadcast(self, g: torch.Tensor) -> torch.Tensor:
         """G × D per-graph rows → N × D (each node gets its graph's row)."""

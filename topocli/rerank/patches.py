@@ -9,6 +9,8 @@ matrix product per map (see :func:`patch_descriptors_batch`).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from torch.nn import functional as F
@@ -26,6 +28,17 @@ def patch_grid(
     idx = np.stack([gx.ravel(), gy.ravel()], axis=1)
     centres = (idx + size / 2.0) * cell_px
     return idx, centres
+
+
+@functools.lru_cache(maxsize=64)
+def window_members(h: int, w: int, size: int, stride: int) -> torch.Tensor:
+    """P × (H·W) 0/1 matrix: row j marks the cells of window j (``patch_grid`` order). Built once
+    per map shape and patch size, not per query."""
+    idx, _ = patch_grid(h, w, size, stride, 1.0)
+    member = np.zeros((len(idx), h, w), np.float32)
+    for j, (x0, y0) in enumerate(idx):
+        member[j, y0 : y0 + size, x0 : x0 + size] = 1.0
+    return torch.from_numpy(member.reshape(len(idx), h * w))
 
 
 @torch.no_grad()
@@ -70,12 +83,8 @@ def patch_descriptors_batch(
     out: list[list[np.ndarray]] = [[] for _ in range(b)]
     for p in sizes:
         p = min(p, h, w)
-        idx, _ = patch_grid(h, w, p, stride, 1.0)
-        member = np.zeros((len(idx), h, w), np.float32)
-        for j, (x0, y0) in enumerate(idx):
-            member[j, y0 : y0 + p, x0 : x0 + p] = 1.0
-        sm = torch.from_numpy(member.reshape(len(idx), h * w))  # P × L
-        n_patch = len(idx)
+        sm = window_members(h, w, p, stride)  # P × L
+        n_patch = sm.shape[0]
         chunk = max(1, int(64e6 // (n_patch * k * h * w * 4)))  # keep S ⊙ a under 64 MB
         parts = []
         for c0 in range(0, b, chunk):
