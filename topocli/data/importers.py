@@ -35,11 +35,19 @@ from topocli.data.native import DatasetWriter
 from topocli.data.occupancy import load_occupancy
 from topocli.errors import InputError
 from topocli.graph.io import load_graph, save_graph
-from topocli.graph.poses import PoseRecord, _tum_lines, quaternion_yaw, read_pose_csv
+from topocli.graph.poses import (
+    PoseRecord,
+    _associate,
+    _tum_lines,
+    nearest_within,
+    quaternion_yaw,
+    read_pose_csv,
+)
 from topocli.graph.trajectory import TrajectoryGraphParams, build_trajectory_graph
 from topocli.storage import atomic_directory
 
 TUM_DEPTH_PER_M = 5000.0
+GT_COLS = ("gt_micro", "gt_macro")  # optional given ground truth in a pose CSV
 
 
 @dataclass
@@ -83,26 +91,18 @@ def _labels(csv_path: Path) -> list[tuple[int | None, int | None]] | None:
     """Given ground truth (columns gt_micro, gt_macro; empty = none), or None without them."""
     with open(csv_path, newline="", encoding="utf-8") as fh:
         reader = csv.DictReader(fh)
-        if not {"gt_micro", "gt_macro"} <= set(reader.fieldnames or []):
+        if not set(GT_COLS) <= set(reader.fieldnames or []):
             return None
         out = []
         for k, row in enumerate(reader):
             try:
-                pair = tuple(
-                    int(row[c]) if row[c] != "" else None for c in ("gt_micro", "gt_macro")
-                )
+                pair = tuple(int(row[c]) if row[c] != "" else None for c in GT_COLS)
             except ValueError:
                 raise InputError(
                     f"{csv_path}:{k + 2}: gt_micro / gt_macro must be integers"
                 ) from None
             out.append(pair)
     return out
-
-
-def _nearest(stamps: np.ndarray, t: float) -> int:
-    i = int(np.searchsorted(stamps, t))
-    cands = [j for j in (i - 1, i) if 0 <= j < len(stamps)]
-    return min(cands, key=lambda j: abs(stamps[j] - t))
 
 
 def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
@@ -128,27 +128,20 @@ def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
         raise InputError(f"{folder}: not a TUM recording ({exc})") from None
     if len(gt) == 0:
         raise InputError(f"{gt_txt}: no poses")
-    order = np.argsort(gt[:, 0])
-    gt = gt[order]
-    depth_rows = _tum_lines(depth_txt, 2) if depth_txt.is_file() else []
-    depth_t = np.array([float(r[0]) for r in depth_rows]) if depth_rows else np.zeros(0)
-    d_order = np.argsort(depth_t)
+    gt = gt[np.argsort(gt[:, 0])]
+    depths = _associate(rgb_t, depth_txt, max_dt)  # all None without depth.txt
     poses, dropped = [], 0
-    for (t_s, rel), t in zip(rgb_rows, rgb_t, strict=True):
-        j = _nearest(gt[:, 0], t)
-        if abs(gt[j, 0] - t) > max_dt:
+    for (t_s, rel), t, depth in zip(rgb_rows, rgb_t, depths, strict=True):
+        j = nearest_within(gt[:, 0], t, max_dt)
+        if j is None:
             dropped += 1
             continue
         rgb = folder / rel
         if not rgb.is_file():
             raise InputError(f"{rgb_txt}: image {rel!r} (t = {t_s}) does not exist")
-        depth = None
-        if len(depth_t):
-            d = int(d_order[_nearest(depth_t[d_order], t)])
-            if abs(depth_t[d] - t) <= max_dt:
-                depth = folder / depth_rows[d][1]
-                if not depth.is_file():
-                    raise InputError(f"{depth_txt}: image {depth_rows[d][1]!r} does not exist")
+        if depth is not None and not depth.is_file():
+            rel_d = str(depth.relative_to(folder))
+            raise InputError(f"{depth_txt}: image {rel_d!r} does not exist")
         g = gt[j]
         poses.append(
             PoseRecord(
@@ -169,30 +162,33 @@ def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
     return Walk(folder.name, poses, str(folder), depth_per_m=TUM_DEPTH_PER_M, dropped=dropped)
 
 
+def _convert_depth(src: Path, dst: Path, depth_per_m: float) -> None:
+    """A 16-bit depth PNG in ``depth_per_m`` units per metre rewritten as native millimetres."""
+    write_depth(dst, read_depth(src) * (1000.0 / depth_per_m))  # read_depth reads units as mm
+
+
 def _copy_image(src: Path, dst_dir: Path, stem: str, depth_per_m: float | None = None) -> str:
     """Copy (or, for depth in other units, convert) one image; returns its name in dst_dir."""
     dst_dir.mkdir(parents=True, exist_ok=True)
     if depth_per_m is not None and depth_per_m != 1000.0:
         name = f"{stem}.png"
-        metres = read_depth(src) * (1000.0 / depth_per_m)  # read_depth reads units as mm
-        write_depth(dst_dir / name, metres)
+        _convert_depth(src, dst_dir / name, depth_per_m)
         return name
     name = f"{stem}{src.suffix.lower()}"
     shutil.copyfile(src, dst_dir / name)
     return name
 
 
-def _map_graph(walk: Walk, gdir: Path, params: ImportParams, depth_per_m: float):
+def _map_graph(walk: Walk, gdir: Path, params: ImportParams):
     """The graph of the map walk (views' depth converted to mm when needed)."""
     tp = TrajectoryGraphParams(
         spacing=params.spacing, merge_radius=params.merge_radius, views=params.views
     )
     graph = build_trajectory_graph(walk.poses, tp, graph_dir=gdir, source=walk.source)
-    if depth_per_m != 1000.0:
+    if walk.depth_per_m != 1000.0:
         for v in graph.micro_nodes:
             if v.depth:
-                p = gdir / v.depth
-                write_depth(p, read_depth(p) * (1000.0 / depth_per_m))
+                _convert_depth(gdir / v.depth, gdir / v.depth, walk.depth_per_m)
     save_graph(graph, gdir)
     return graph
 
@@ -224,32 +220,20 @@ def export_posed(dataset, env_id: str, out: Path, overwrite: bool = False) -> Pa
             shutil.copyfile(env.occupancy_path, tmp / "occupancy.npz")
         for seq in env.sequences:
             sdir = tmp / seq.id
-            cols = [
-                "t",
-                "x",
-                "y",
-                "z",
-                "yaw",
-                "image",
-                "depth",
-                "semantics",
-                "gt_micro",
-                "gt_macro",
-            ]
-            lines = [",".join(cols)]
-            for r in seq.records:
-                files = {
-                    m: f"{m}/" + _copy_image(getattr(r, m), sdir / m, f"{r.index:05d}")
-                    if getattr(r, m) is not None
-                    else ""
-                    for m in ("rgb", "depth", "semantics")
-                }
-                pose = r.pose if r.pose is not None else (float("nan"),) * 4
-                gt = ["" if g < 0 else str(g) for g in (r.gt_micro, r.gt_macro)]
-                vals = [repr(float(r.t)), *(repr(float(v)) for v in pose)]
-                vals += [files["rgb"], files["depth"], files["semantics"], *gt]
-                lines.append(",".join(vals))
-            (sdir / "poses.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+            sdir.mkdir(parents=True)
+            with open(sdir / "poses.csv", "w", newline="", encoding="utf-8") as fh:
+                w = csv.writer(fh, lineterminator="\n")
+                w.writerow(["t", "x", "y", "z", "yaw", "image", "depth", "semantics", *GT_COLS])
+                for r in seq.records:
+                    files = [
+                        f"{m}/" + _copy_image(getattr(r, m), sdir / m, f"{r.index:05d}")
+                        if getattr(r, m) is not None
+                        else ""
+                        for m in ("rgb", "depth", "semantics")
+                    ]
+                    pose = r.pose if r.pose is not None else (float("nan"),) * 4
+                    gt = ["" if g < 0 else str(g) for g in (r.gt_micro, r.gt_macro)]
+                    w.writerow([repr(float(v)) for v in (r.t, *pose)] + files + gt)
     return out
 
 
@@ -287,7 +271,7 @@ def import_walks(
             shutil.copytree(graph_dir, gdir)
             graph = load_graph(gdir)
         else:
-            graph = _map_graph(map_walk, gdir, params, map_walk.depth_per_m)
+            graph = _map_graph(map_walk, gdir, params)
         if occ is not None:
             occ.save(writer.env_dir(env) / "occupancy.npz")
         writer.add_environment(env, has_occupancy=occ is not None)

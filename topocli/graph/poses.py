@@ -116,6 +116,16 @@ def _tum_lines(path: Path, ncols: int) -> list[list[str]]:
     return rows
 
 
+def nearest_within(stamps: np.ndarray, t: float, max_dt: float) -> int | None:
+    """Index of the entry of ascending ``stamps`` nearest to ``t``, or None if farther than
+    ``max_dt``."""
+    if len(stamps) == 0:
+        return None
+    i = int(np.searchsorted(stamps, t))
+    best = min((j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - t))
+    return best if abs(stamps[best] - t) <= max_dt else None
+
+
 def _associate(times: np.ndarray, list_file: Path, max_dt: float) -> list[Path | None]:
     """Nearest-timestamp association of ``times`` with the entries of a TUM rgb.txt / depth.txt."""
     if not list_file.is_file():
@@ -126,13 +136,8 @@ def _associate(times: np.ndarray, list_file: Path, max_dt: float) -> list[Path |
     stamps = stamps[order]
     out: list[Path | None] = []
     for t in times:
-        i = int(np.clip(np.searchsorted(stamps, t), 1, len(stamps) - 1)) if len(stamps) > 1 else 0
-        best = min(
-            (j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - t)
-        )
-        out.append(
-            (list_file.parent / rows[order[best]][1]) if abs(stamps[best] - t) <= max_dt else None
-        )
+        best = nearest_within(stamps, t, max_dt)
+        out.append(None if best is None else list_file.parent / rows[order[best]][1])
     return out
 
 
