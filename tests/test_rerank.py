@@ -139,3 +139,45 @@ def test_every_patch_descriptor_is_netvlad_of_its_window():
         with torch.no_grad():
             want = np.stack([layer(fmap[None, :, y : y + p, x : x + p])[0].numpy() for x, y in idx])
         assert np.allclose(got, want, atol=1e-5)
+
+
+def test_patch_store_reuses_descriptors_of_the_same_model_and_maps_only():
+    from topocli.rerank.verifier import PatchStore
+
+    base, shifted, unrelated = _maps()
+    maps = np.stack([base, shifted, unrelated])
+    layer = NetVLAD(num_clusters=8, dim=16, alpha=10.0)
+    layer.init_from_centroids(
+        kmeans_centroids(maps.reshape(3, 16, -1).transpose(0, 2, 1).reshape(-1, 16), 8)
+    )
+    cfg = RerankConfig(patch_sizes=(2, 3), patch_weights=(0.5, 0.5))
+    store = PatchStore(budget_bytes=2**30)
+    first = GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg)
+    first.prepare(maps, store=store)
+    fresh = GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg)
+    fresh.prepare(maps, store=None)
+    again = GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg)
+    again.prepare(maps, store=store)
+    assert (store.hits, store.misses) == (1, 1)
+    assert again.db is first.db
+    for a, b in zip(again.db, fresh.db, strict=True):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    # Other weights, other maps or other patch sizes never hit the entry.
+    with torch.no_grad():
+        layer.conv.weight.add_(0.01)
+    GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg).prepare(maps, store=store)
+    GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg).prepare(maps[:2], store=store)
+    cfg3 = RerankConfig(patch_sizes=(3,), patch_weights=(1.0,))
+    GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg3).prepare(maps, store=store)
+    assert (store.hits, store.misses) == (1, 4)
+    # Over budget, the least recently used entries go; disabled, nothing hits.
+    one = store.entries[next(reversed(store.entries))][1]
+    small = PatchStore(budget_bytes=int(2.5 * one))
+    for m in (maps, maps[::-1], maps[[1, 0, 2]]):
+        GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg3).prepare(m, store=small)
+    assert len(small.entries) == 2 and small.bytes <= small.budget
+    with small.disabled():
+        GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg3).prepare(
+            maps[::-1], store=small
+        )
+    assert small.hits == 0

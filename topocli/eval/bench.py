@@ -19,6 +19,7 @@ import numpy as np
 
 from topocli.backend import create_backend
 from topocli.data.model import FrameRecord, Sequence
+from topocli.rerank.verifier import PATCH_STORE
 from topocli.sim.toy import Camera, make_world
 from topocli.sim.toy_dataset import write_flight, write_world_graph
 
@@ -81,10 +82,11 @@ def bench_backend(
                 backend.init_untrained()
             loaded = list(seq.frames(backend.modalities))
             prep = []
-            for _ in range(prepare_repeats):
-                t0 = time.perf_counter()
-                backend.prepare(graph)
-                prep.append(time.perf_counter() - t0)
+            with PATCH_STORE.disabled():  # the cold cost, not a hit of the previous repeat
+                for _ in range(prepare_repeats):
+                    t0 = time.perf_counter()
+                    backend.prepare(graph)
+                    prep.append(time.perf_counter() - t0)
             per_stage: dict[str, list[float]] = {}
             for _ in range(repeats):
                 backend.reset()

@@ -3,6 +3,10 @@ re-scores a query's candidates (GC = RANSAC, s-GC = rapid spatial scoring)."""
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import os
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +29,70 @@ class RerankConfig:
     stride: int = 1
     scorer: str = "ransac"  # "ransac" (GC) or "rapid" (s-GC)
     ransac_threshold_cells: float = 1.5  # reprojection threshold: 1.5 × stride, in feature cells
+
+
+class PatchStore:
+    """Patch descriptors of prepared maps, kept in memory across backends of one process.
+
+    Every variant that shares a NetVLAD layer (``patchnetvlad``, ``:5``, ``:s``; ``grnn`` and
+    ``grnn:sgc``) needs the same patch descriptors of the same map images; a ``compare`` of
+    them computed those once per variant (4 of a ``patchnetvlad:5`` run's 16 minutes on the
+    default benchmark). Entries are keyed by a digest of the layer's weights, the WPCA, the
+    patch configuration and the map values themselves, so a changed model or map never hits a
+    stale entry; least recently used entries go when the store exceeds its budget
+    (``TOPOCLI_PATCH_CACHE_MB``, default 3072; 0 turns the store off).
+    """
+
+    def __init__(self, budget_bytes: int):
+        self.budget = budget_bytes
+        self.entries: OrderedDict[str, tuple[list[list[np.ndarray]], int]] = OrderedDict()
+        self.bytes = 0
+        self.hits = self.misses = 0
+
+    @staticmethod
+    def key(layer: NetVLAD, pca, cfg: RerankConfig, maps: np.ndarray) -> str:
+        h = hashlib.blake2b(digest_size=20)
+        for name, t in sorted(layer.state_dict().items()):
+            h.update(name.encode())
+            h.update(np.ascontiguousarray(t.detach().numpy()).tobytes())
+        for a in pca:
+            h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+        h.update(repr((cfg.patch_sizes, cfg.stride, maps.shape, str(maps.dtype))).encode())
+        h.update(np.ascontiguousarray(maps).tobytes())
+        return h.hexdigest()
+
+    @contextlib.contextmanager
+    def disabled(self):
+        """No hits and no new entries inside (``topocli bench`` times the cold ``prepare``)."""
+        budget, self.budget = self.budget, 0
+        try:
+            yield self
+        finally:
+            self.budget = budget
+
+    def get(self, key: str) -> list[list[np.ndarray]] | None:
+        hit = self.entries.get(key) if self.budget > 0 else None
+        if hit is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self.entries.move_to_end(key)
+        return hit[0]
+
+    def put(self, key: str, db: list[list[np.ndarray]]) -> None:
+        size = sum(a.nbytes for per_map in db for a in per_map)
+        if size > self.budget:
+            return
+        if key in self.entries:
+            self.bytes -= self.entries.pop(key)[1]
+        self.entries[key] = (db, size)
+        self.bytes += size
+        while self.bytes > self.budget:
+            _, (_, old) = self.entries.popitem(last=False)
+            self.bytes -= old
+
+
+PATCH_STORE = PatchStore(int(float(os.environ.get("TOPOCLI_PATCH_CACHE_MB", "3072")) * 2**20))
 
 
 class GeometricVerifier:
@@ -52,8 +120,15 @@ class GeometricVerifier:
             self.layer, torch.as_tensor(fmap), self.cfg.patch_sizes, self.cfg.stride, *self.pca
         )
 
-    def prepare(self, maps: np.ndarray) -> None:
-        """Patch descriptors of every candidate (micro-node) map, computed once per graph."""
+    def prepare(self, maps: np.ndarray, store: PatchStore | None = PATCH_STORE) -> None:
+        """Patch descriptors of every candidate (micro-node) map, computed once per graph and
+        model (:class:`PatchStore`)."""
+        maps = np.ascontiguousarray(maps, dtype=np.float32)
+        key = PatchStore.key(self.layer, self.pca, self.cfg, maps) if store else None
+        cached = store.get(key) if store else None
+        if cached is not None:
+            self.db = cached
+            return
         self.db = []
         for s in range(0, len(maps), 32):
             self.db.extend(
@@ -65,6 +140,8 @@ class GeometricVerifier:
                     *self.pca,
                 )
             )
+        if store:
+            store.put(key, self.db)
 
     def score(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
         """Fused geometric-consistency scores (higher better) of ``candidates`` for a query:
