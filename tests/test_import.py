@@ -80,9 +80,10 @@ def test_posed_import_builds_the_graph_and_labels_queries(cli, tmp_path):
         assert abs(g.micro_yaw[rec.gt_micro]) < 0.1  # the view looking the same way (yaw 0)
     assert ds.ground_truth == {
         "policy": "nearest-node",
-        "unmatched": "excluded",
+        "unmatched": "both",
         "max_distance_m": 2.0,
     }
+    assert seq.matches[-1] == () and set(seq.matches[:-1]) == {None}
     meta = ds.meta["import"]
     assert meta["layout"] == "posed" and meta["unmatched_frames"] == {"seq-000": 1}
     assert meta["map"] == str(map_csv) and meta["params"]["spacing"] == 1.0
@@ -92,6 +93,12 @@ def test_posed_import_builds_the_graph_and_labels_queries(cli, tmp_path):
     )
     assert r.code == 0, r
     assert "| sad |" in cli("report", tmp_path / "r" / "results.json", "--format", "md").out
+    import json
+
+    res = json.loads((tmp_path / "r" / "results.json").read_text())["backends"][0]["sets"]["test"]
+    m = res["metrics"]
+    assert res["n_frames_no_match"] == 1 and res["n_frames_with_gt"] == 12
+    assert m["mna/all"]["mean"] == pytest.approx(m["mna"]["mean"] * 12 / 13)
 
 
 def test_occupancy_makes_labels_need_a_line_of_sight():

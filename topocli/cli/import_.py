@@ -93,7 +93,8 @@ def _run(layout, walks, map_walk, out_dir, name, graph_dir, occupancy, overwrite
 
 @click.group("import")
 def import_group() -> None:
-    """Convert recordings (posed image folders, TUM RGB-D) into a topocli dataset."""
+    """Convert recordings (posed folders, TUM RGB-D, two-traversal VPR, loop closures) into a
+    topocli dataset."""
 
 
 @import_group.command("posed")
@@ -142,6 +143,109 @@ def tum_cmd(map_dir, query_dirs, max_dt, out, name, graph_dir, occupancy, overwr
         extra={"max_dt": max_dt},
         **kw,
     )
+
+
+def _pr_common(fn):
+    options = [
+        click.option("--out", type=click.Path(path_type=Path), required=True, help="Dataset dir."),
+        click.option("--name", default=None, help="Dataset name (default: the --out folder's)."),
+        click.option(
+            "--group",
+            type=click.IntRange(1),
+            default=1,
+            show_default=True,
+            help="Consecutive map images per macro node (place).",
+        ),
+        click.option(
+            "--set", "query_set", default="test", show_default=True, help="Set of the queries."
+        ),
+        click.option("--overwrite", is_flag=True),
+    ]
+    for opt in reversed(options):
+        fn = opt(fn)
+    return fn
+
+
+def _report_pr(rec: dict, out: Path) -> None:
+    info(
+        f"import: {rec['queries']} queries ({rec['no_match_queries']} without a true match), "
+        f"map of {rec.get('references', len(rec.get('map_frames', [])))} images"
+    )
+    stdout.print(f"wrote {out}")
+
+
+_PATH = click.Path(path_type=Path)
+
+
+@import_group.command("vpr")
+@click.option("--ref", "ref_dir", type=_PATH, required=True, help="Reference image folder.")
+@click.option("--query", "query_dir", type=_PATH, required=True, help="Query image folder.")
+@click.option("--gt", type=_PATH, default=None, help="VPR-Bench ground_truth_new.npy or Q×R .npy.")
+@click.option("--pairs", type=_PATH, default=None, help="CSV with columns query,ref.")
+@click.option("--ref-positions", type=_PATH, default=None, help="CSV image,x,y[,z] of --ref.")
+@click.option("--query-positions", type=_PATH, default=None, help="CSV image,x,y[,z] of --query.")
+@click.option("--utm-from-names", is_flag=True, help="Positions from @easting@northing@ names.")
+@click.option("--radius-m", type=float, default=None, help="m: positions this close match.")
+@click.option(
+    "--tolerance-frames",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Also count references within ±N images of a true match.",
+)
+@click.option(
+    "--recall-radius", type=float, default=None, help="Recall@N@ρ (m; default --radius-m)."
+)
+@_pr_common
+def vpr_cmd(
+    ref_dir, query_dir, gt, pairs, ref_positions, query_positions, utm_from_names, radius_m,
+    tolerance_frames, recall_radius, out, name, group, query_set, overwrite,
+) -> None:  # fmt: skip
+    """Two traversals (reference + query folders) with per-query true matches."""
+    from topocli.data.place_recognition import import_vpr
+
+    if (ref_positions is None) != (query_positions is None):
+        raise click.UsageError("give both --ref-positions and --query-positions")
+    rec = import_vpr(
+        ref_dir,
+        query_dir,
+        out,
+        name or out.name,
+        gt=gt,
+        pairs=pairs,
+        positions=(ref_positions, query_positions) if ref_positions else None,
+        utm_from_names=utm_from_names,
+        radius_m=radius_m,
+        tolerance_frames=tolerance_frames,
+        group=group,
+        query_set=query_set,
+        recall_radius=recall_radius,
+        overwrite=overwrite,
+    )
+    _report_pr(rec, out)
+
+
+@import_group.command("loops")
+@click.option("--frames", "frames_dir", type=_PATH, required=True, help="Image folder (one walk).")
+@click.option(
+    "--matrix", type=_PATH, required=True, help="N×N same-place matrix (.npy or an image)."
+)
+@click.option(
+    "--min-gap",
+    type=int,
+    default=50,
+    show_default=True,
+    help="Frames: closer pairs are the same stretch, not a revisit.",
+)
+@_pr_common
+def loops_cmd(frames_dir, matrix, min_gap, out, name, group, query_set, overwrite) -> None:
+    """One traversal with loop closures: first visits become the map, revisits the queries."""
+    from topocli.data.place_recognition import import_loops
+
+    rec = import_loops(
+        frames_dir, matrix, out, name or out.name, min_gap, group, query_set, overwrite
+    )
+    _report_pr(rec, out)
 
 
 @click.group("export")

@@ -15,7 +15,8 @@ The graph comes from the map walk by :func:`topocli.graph.trajectory.build_traje
 given graph directory. Each query frame's ground truth is the nearest place — with an
 obstacle-free line of sight when an occupancy map is given, as the simulator labels — and that
 place's view closest in heading; a frame farther than ``max_distance`` from every place has no
-ground truth (predicted, not scored; their count is recorded). Images are copied (the source
+ground truth and is marked as having no true match: metrics are reported over the matched
+frames and, with those counting as failures, over all frames (their count is recorded). Images are copied (the source
 folder is never modified); everything is written to a temporary directory and renamed.
 """
 
@@ -302,7 +303,8 @@ def import_walks(
                     dist = 0.0
                 else:
                     micro, macro, dist = label_pose(graph, occ, (p.x, p.y, p.z, p.yaw), views)
-                if params.max_distance is not None and dist > params.max_distance:
+                no_match = params.max_distance is not None and dist > params.max_distance
+                if no_match:  # known to be off the map: scored as a failure in "all queries"
                     micro = macro = None
                     far += 1
                 rows.append(
@@ -318,6 +320,7 @@ def import_walks(
                         "semantics": sem,
                         "gt_micro": micro,
                         "gt_macro": macro,
+                        "gt_matches": () if no_match else None,
                     }
                 )
             writer.add_sequence(env, seq, params.query_set, rows)
@@ -330,7 +333,8 @@ def import_walks(
             "policy": "given"
             if given
             else ("nearest-visible-node" if occ is not None else "nearest-node"),
-            "unmatched": "excluded",
+            # Frames past max_distance: scored over matched frames and over all frames.
+            "unmatched": "both" if params.max_distance is not None else "excluded",
             "max_distance_m": params.max_distance,
         }
         writer.finish(macro_nodes=graph.n_macro, micro_nodes=graph.n_micro)

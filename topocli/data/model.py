@@ -51,6 +51,9 @@ class FrameRecord:
     semantics: Path | None = None
     gt_micro: int = NO_GT
     gt_macro: int = NO_GT
+    # Every true match (micro ids) where a dataset gives a set, as place-recognition benchmarks
+    # do: None = not given, () = known to have no true match (DESIGN §6 "report both").
+    matches: tuple[int, ...] | None = None
 
     def has(self, modality: str) -> bool:
         return getattr(self, modality) is not None
@@ -105,6 +108,10 @@ class Sequence:
     @property
     def gt_macro(self) -> np.ndarray:
         return np.array([r.gt_macro for r in self.records], dtype=np.int64)
+
+    @property
+    def matches(self) -> list[tuple[int, ...] | None]:
+        return [r.matches for r in self.records]
 
     @property
     def positions(self) -> np.ndarray:

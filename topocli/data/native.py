@@ -9,7 +9,9 @@
 
 frames.csv columns: ``frame,t,x,y,z,yaw,rgb,depth,semantics,gt_micro,gt_macro``; image paths
 are relative to the sequence directory and must stay inside the dataset root; empty cells mean
-"absent" (no pose, no depth, no ground truth).
+"absent" (no pose, no depth, no ground truth). An optional last column ``gt_matches`` lists every
+true match of a frame (space-separated micro ids, as place-recognition benchmarks give a set per
+query), ``none`` for a frame known to have no true match, empty where not given.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ FRAME_COLUMNS = [
     "gt_micro",
     "gt_macro",
 ]
+MATCHES_COLUMN = "gt_matches"
+NO_MATCH = "none"
 DEFAULT_SET_ORDER = ["train", "tr-t", "tr-a", "test", "test-shift"]
 
 
@@ -74,6 +78,31 @@ def _int(cell: str, where: str, column: str) -> int:
         return int(cell)
     except ValueError:
         raise DatasetError(f"{where}: column {column!r} is not an integer: {cell!r}") from None
+
+
+def _matches(cell: str, where: str) -> tuple[int, ...] | None:
+    cell = cell.strip()
+    if cell == "":
+        return None
+    if cell == NO_MATCH:
+        return ()
+    try:
+        ids = tuple(sorted({int(v) for v in cell.split()}))
+    except ValueError:
+        raise DatasetError(
+            f"{where}: column {MATCHES_COLUMN!r} must be micro ids separated by spaces or "
+            f"{NO_MATCH!r}: {cell!r}"
+        ) from None
+    if any(i < 0 for i in ids):
+        raise DatasetError(f"{where}: column {MATCHES_COLUMN!r} has a negative id: {cell!r}")
+    return ids
+
+
+def matches_cell(matches) -> str:
+    """The ``gt_matches`` cell of a frame (None: not given; empty: no true match)."""
+    if matches is None:
+        return ""
+    return " ".join(str(int(i)) for i in sorted(set(matches))) or NO_MATCH
 
 
 def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> list[FrameRecord]:
@@ -112,6 +141,7 @@ def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> list[Fr
                     semantics=paths["semantics"],
                     gt_micro=_int(row.get("gt_micro", ""), where, "gt_micro"),
                     gt_macro=_int(row.get("gt_macro", ""), where, "gt_macro"),
+                    matches=_matches(row.get(MATCHES_COLUMN) or "", where),
                 )
             )
     if not records:
@@ -189,8 +219,29 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
     )
     if check_files:
         for env in envs.values():
-            env.graph  # noqa: B018 - validate every graph at load time
+            _check_matches(env, env.graph.n_micro)  # also validates every graph at load time
     return ds
+
+
+def _check_matches(env: Environment, n_micro: int) -> None:
+    for seq in env.sequences:
+        where = seq.root / "frames.csv" if seq.root else seq.id
+        for k, r in enumerate(seq.records):
+            if r.matches is None:
+                continue
+            if r.matches and r.matches[-1] >= n_micro:
+                raise DatasetError(
+                    f"{where}:{k + 2}: {MATCHES_COLUMN} names micro node {r.matches[-1]}, past "
+                    f"the end of the graph ({n_micro} micro nodes)"
+                )
+            if not r.matches and r.gt_macro != NO_GT:
+                raise DatasetError(
+                    f"{where}:{k + 2}: {MATCHES_COLUMN} says no true match, but gt_macro is set"
+                )
+            if r.matches and r.gt_micro != NO_GT and r.gt_micro not in r.matches:
+                raise DatasetError(
+                    f"{where}:{k + 2}: gt_micro {r.gt_micro} is not among its {MATCHES_COLUMN}"
+                )
 
 
 def dataset_fingerprint(path: str | Path) -> str:
@@ -251,10 +302,16 @@ class DatasetWriter:
         sdir = self.sequence_dir(env_id, seq_id)
         sdir.mkdir(parents=True, exist_ok=True)
         buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=FRAME_COLUMNS, lineterminator="\n")
+        cols = FRAME_COLUMNS + (
+            [MATCHES_COLUMN] if any(r.get(MATCHES_COLUMN) is not None for r in rows) else []
+        )
+        w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
         w.writeheader()
         for row in rows:
-            w.writerow({k: _cell(row.get(k)) for k in FRAME_COLUMNS})
+            cells = {k: _cell(row.get(k)) for k in FRAME_COLUMNS}
+            if len(cols) > len(FRAME_COLUMNS):
+                cells[MATCHES_COLUMN] = matches_cell(row.get(MATCHES_COLUMN))
+            w.writerow(cells)
         write_text_atomic(sdir / "frames.csv", buf.getvalue())
         self._envs[env_id]["sequences"].append(
             {

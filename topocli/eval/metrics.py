@@ -8,6 +8,8 @@ For frame k with ground-truth micro node g (macro G) and a ranking r1, r2, … o
 - OHA, one-hop accuracy: hop(macro(r1), G) <= 1                (§IV-C)
 - R@N, hop recall: some n <= N has hop(macro(rn), G) <= 1; R@1 = OHA   (§IV-C)
 - Recall@N@ρ, metric recall: some n <= N has a macro position within ρ metres of the frame
+- place-recognition Recall@N (datasets that give every true match M_k, e.g. VPR benchmarks):
+  some n <= N has rn in M_k                                    (Arandjelović et al., NetVLAD §5)
 - micro accuracy: r1 = g
 - top-1 place accuracy (class-style datasets, 004_fbef92ff8774d780.txt): predicted place = true place
 
@@ -81,6 +83,27 @@ def metric_recall_at_n(
     d = np.linalg.norm(macro_positions[ranked_macro[ok]] - frame_positions[ok][:, None, :], axis=2)
     cum = np.logical_or.accumulate(d <= radius_m, axis=1)
     return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+
+
+def match_recall_at_n(
+    ranking: np.ndarray, matches: list[tuple[int, ...]], ns: Iterable[int]
+) -> dict[int, float]:
+    """Place-recognition Recall@N: some of the top-N ranked micro nodes is one of the frame's
+    true matches. ``ranking`` is K × L micro ids; every frame's match set must be non-empty."""
+    ranking = np.asarray(ranking)
+    _frames(ranking, np.empty(len(matches)))
+    assert all(len(m) > 0 for m in matches), "frames without a true match are not scored here"
+    hit = np.array([np.isin(row, m) for row, m in zip(ranking, matches, strict=True)])
+    cum = np.logical_or.accumulate(hit, axis=1)
+    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+
+
+def over_all_queries(value: float, scored: int, no_match: int) -> float:
+    """A fraction over the ``scored`` frames re-expressed over every frame whose truth is known,
+    frames without any true match counting as failures (a backend that always answers cannot
+    be right on them): the other denominator place-recognition papers use."""
+    total = scored + no_match
+    return float("nan") if total == 0 else value * scored / total
 
 
 def micro_accuracy(pred_micro: np.ndarray, gt_micro: np.ndarray) -> float:

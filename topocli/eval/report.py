@@ -219,8 +219,38 @@ def render_latex(tables: list[Table]) -> str:
     return "\n\n".join(parts) + "\n"
 
 
+def _has(results: dict, name: str) -> bool:
+    return any(
+        name in s.get("metrics", {}) for b in results["backends"] for s in b["sets"].values()
+    )
+
+
+def table_place_recognition(results: dict) -> Table:
+    """Recall@1/5/10 as place-recognition papers report it (a query is right when one of its
+    top N is a true match), next to MNA and OHA; where some queries have no true match, also
+    over all queries (those count as failures), since papers use both denominators."""
+    sets = results["sets"]
+    both = _has(results, "vpr@1/all")
+    groups, keys = [], []
+    for s in sets:
+        label = SET_LABELS.get(s, s)
+        groups.append((label, ["MNA", "OHA", "R@1", "R@5", "R@10"]))
+        keys += [(s, k) for k in ("mna", "oha", "vpr@1", "vpr@5", "vpr@10")]
+        if both:
+            groups.append((f"{label}, all queries", ["MNA", "R@1", "R@5", "R@10"]))
+            keys += [(s, f"{k}/all") for k in ("mna", "vpr@1", "vpr@5", "vpr@10")]
+    rows = [(b["spec"], [_metric(b, s, k) for s, k in keys], _note(b)) for b in results["backends"]]
+    title = "Place-recognition Recall@N (a true match in the top N), MNA and OHA"
+    if both:
+        title += "; queries with a true match, then all queries (no match = failure)"
+    return Table(title, "Backend", groups, rows)
+
+
 def tables_for(results: dict) -> list[Table]:
-    return [table_accuracy(results), table_recall(results)]
+    tables = [table_accuracy(results), table_recall(results)]
+    if _has(results, "vpr@1"):
+        tables.append(table_place_recognition(results))
+    return tables
 
 
 def render(results: dict, fmt: str) -> str | list:
@@ -288,7 +318,8 @@ def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Pat
     import matplotlib.pyplot as plt
 
     split = split or results["recall_set"]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    vpr = any(b.get("sets", {}).get(split, {}).get("vpr_recall_curve") for b in results["backends"])
+    fig, axes = plt.subplots(1, 3 if vpr else 2, figsize=(15 if vpr else 10, 4), dpi=110)
     rho = results["dataset"]["recall_radius_m"]
     for b in results["backends"]:
         s = b.get("sets", {}).get(split)
@@ -297,9 +328,13 @@ def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Pat
         n = list(range(1, len(s["hop_recall_curve"]) + 1))
         axes[0].plot(n, s["hop_recall_curve"], marker="o", label=b["spec"])
         axes[1].plot(n, s["metric_recall_curve"], marker="o", label=b["spec"])
+        if vpr and s.get("vpr_recall_curve"):
+            axes[2].plot(n, s["vpr_recall_curve"], marker="o", label=b["spec"])
     label = SET_LABELS.get(split, split)
     axes[0].set_title(f"R@N (≤ 1 hop) on {label}")
     axes[1].set_title(f"Recall@N@{rho:g} m on {label}")
+    if vpr:
+        axes[2].set_title(f"Recall@N (true matches) on {label}")
     for ax in axes:
         ax.set_xlabel("N")
         ax.set_ylabel("recall")

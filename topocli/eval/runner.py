@@ -36,6 +36,7 @@ class SequenceRun:
     gt_micro: np.ndarray  # (K,) -1 where unknown
     gt_macro: np.ndarray  # (K,)
     positions: np.ndarray  # (K, 3), NaN where unknown
+    matches: list[tuple[int, ...] | None] = field(default_factory=list)  # true match sets
     timings: dict[str, np.ndarray] = field(default_factory=dict)  # stage -> (K,) seconds
 
 
@@ -77,6 +78,7 @@ def run_sequence(
         gt_micro=seq.gt_micro,
         gt_macro=seq.gt_macro,
         positions=seq.positions,
+        matches=seq.matches,
         timings=timings,
     )
 
@@ -110,15 +112,22 @@ def run_backend(
 def env_metrics(
     graph: TopoGraph, runs: list[SequenceRun], radius_m: float
 ) -> dict[str, float] | None:
-    """All metrics for the frames (with ground truth) of one environment; None if it has none."""
+    """All metrics for the frames (with ground truth) of one environment; None if it has none.
+
+    Where frames carry match sets (place-recognition layouts), ``vpr@N`` is Recall@N over the
+    frames with a true match; where some frames are known to have none, every hit rate is also
+    given over all frames with known truth (``mna/all``, ``r@N/all``, ``vpr@N/all``)."""
     ranking = np.concatenate([r.ranking for r in runs])
     gt_micro = np.concatenate([r.gt_micro for r in runs])
     gt_macro = np.concatenate([r.gt_macro for r in runs])
     pos = np.concatenate([r.positions for r in runs])
+    matches = [m for r in runs for m in (r.matches or [None] * len(r.frame))]
     keep = gt_macro >= 0
+    no_match = sum(m == () for m in matches)
     if not keep.any():
         return None
     ranking, gt_micro, gt_macro, pos = ranking[keep], gt_micro[keep], gt_macro[keep], pos[keep]
+    matches = [m for m, k in zip(matches, keep, strict=True) if k]
     width = int((ranking[0] >= 0).sum())  # graphs with fewer than 10 micro nodes rank them all
     ranking = ranking[:, :width]
     ranked_macro = graph.macro_of[ranking]
@@ -136,7 +145,18 @@ def env_metrics(
         ranked_macro, pos, graph.positions, radius_m, RECALL_NS
     ).items():
         out[f"recall@{n}@rho"] = v
+    with_set = [k for k, m in enumerate(matches) if m]
+    if with_set:
+        sets = [matches[k] for k in with_set]
+        for n, v in M.match_recall_at_n(ranking[with_set], sets, RECALL_NS).items():
+            out[f"vpr@{n}"] = v
+    if no_match:
+        scored = {"vpr": len(with_set)}
+        for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "vpr")]:
+            n = scored.get(name.split("@")[0], int(keep.sum()))
+            out[f"{name}/all"] = M.over_all_queries(out[name], n, no_match)
     out["frames"] = float(keep.sum())
+    out["no_match_frames"] = float(no_match)
     return out
 
 
@@ -157,7 +177,10 @@ def evaluate(
             )
             if m is not None:
                 per_env[env_id] = m
-        names = sorted({k for m in per_env.values() for k in m if k != "frames"}, key=_metric_order)
+        counts = ("frames", "no_match_frames")
+        names = sorted(
+            {k for m in per_env.values() for k in m if k not in counts}, key=_metric_order
+        )
         metrics = {}
         for name in names:
             vals = {e: m[name] for e, m in per_env.items() if name in m}
@@ -167,11 +190,15 @@ def evaluate(
             "n_envs": len(per_env),
             "n_frames": int(sum(len(r.frame) for r in seq_runs)),
             "n_frames_with_gt": int(sum(m["frames"] for m in per_env.values())),
+            "n_frames_no_match": int(sum(m["no_match_frames"] for m in per_env.values())),
             "radius_m": radius,
             "metrics": metrics,
             "hop_recall_curve": [metrics[f"r@{n}"]["mean"] for n in RECALL_NS] if per_env else [],
             "metric_recall_curve": [metrics[f"recall@{n}@rho"]["mean"] for n in RECALL_NS]
             if per_env
+            else [],
+            "vpr_recall_curve": [metrics[f"vpr@{n}"]["mean"] for n in RECALL_NS]
+            if "vpr@1" in metrics
             else [],
         }
     return out
@@ -189,8 +216,10 @@ def latency(run: BackendRun) -> dict[str, dict[str, float]]:
 
 
 def _metric_order(name: str) -> tuple:
+    """mna, oha, micro, top1, r@N, recall@N@rho, vpr@N; each ``/all`` after its plain form."""
+    base, _, over = name.partition("/")
     head = {"mna": 0, "oha": 1, "micro": 2, "top1": 3}
-    if name in head:
-        return (head[name], 0)
-    kind, _, rest = name.partition("@")
-    return (4 if kind == "r" else 5, int(rest.split("@")[0]))
+    if base in head:
+        return (head[base], 0, over)
+    kind, _, rest = base.partition("@")
+    return ({"r": 4, "recall": 5, "vpr": 6}.get(kind, 7), int(rest.split("@")[0]), over)
