@@ -11,45 +11,69 @@ from topocli.cli.console import out as stdout
 from topocli.data.importers import ImportParams, import_walks, read_posed_walk, read_tum_walk
 
 
-def _common(fn):
-    options = [
-        click.option("--out", type=click.Path(path_type=Path), required=True, help="Dataset dir."),
-        click.option("--name", default=None, help="Dataset name (default: the --out folder's)."),
-        click.option(
-            "--graph",
-            "graph_dir",
-            type=click.Path(path_type=Path),
-            default=None,
-            help="Use this graph directory instead of building one from --map.",
-        ),
-        click.option(
-            "--occupancy",
-            type=click.Path(path_type=Path),
-            default=None,
-            help="Voxel map (.npz): ground truth needs a line of sight, as the simulator's.",
-        ),
-        click.option(
-            "--spacing", type=float, default=1.0, show_default=True, help="m between places."
-        ),
-        click.option("--merge-radius", type=float, default=0.5, show_default=True),
-        click.option("--views", type=click.IntRange(1, 16), default=4, show_default=True),
-        click.option(
-            "--max-distance",
-            type=float,
-            default=None,
-            help="m; query frames farther from every place get no ground truth (default: none).",
-        ),
-        click.option(
-            "--radius", type=float, default=1.0, show_default=True, help="Recall@N@ρ (m)."
-        ),
-        click.option(
-            "--set", "query_set", default="test", show_default=True, help="Set of the queries."
-        ),
-        click.option("--overwrite", is_flag=True),
-    ]
-    for opt in reversed(options):
-        fn = opt(fn)
-    return fn
+def _options(*options):
+    """Apply click options in the order given."""
+
+    def wrap(fn):
+        for opt in reversed(options):
+            fn = opt(fn)
+        return fn
+
+    return wrap
+
+
+_PATH = click.Path(path_type=Path)
+_OUT = click.option("--out", type=_PATH, required=True, help="Dataset dir.")
+_NAME = click.option("--name", default=None, help="Dataset name (default: the --out folder's).")
+_SET = click.option(
+    "--set", "query_set", default="test", show_default=True, help="Set of the queries."
+)
+_OVERWRITE = click.option("--overwrite", is_flag=True)
+
+_common = _options(
+    _OUT,
+    _NAME,
+    click.option(
+        "--graph",
+        "graph_dir",
+        type=_PATH,
+        default=None,
+        help="Use this graph directory instead of building one from --map.",
+    ),
+    click.option(
+        "--occupancy",
+        type=_PATH,
+        default=None,
+        help="Voxel map (.npz): ground truth needs a line of sight, as the simulator's.",
+    ),
+    click.option("--spacing", type=float, default=1.0, show_default=True, help="m between places."),
+    click.option("--merge-radius", type=float, default=0.5, show_default=True),
+    click.option("--views", type=click.IntRange(1, 16), default=4, show_default=True),
+    click.option(
+        "--max-distance",
+        type=float,
+        default=None,
+        help="m; farther query frames have no true match (scored both ways; default: none).",
+    ),
+    click.option("--radius", type=float, default=1.0, show_default=True, help="Recall@N@ρ (m)."),
+    _SET,
+    _OVERWRITE,
+)
+
+# Place-recognition layouts: a route graph from the map traversal.
+_pr_common = _options(
+    _OUT,
+    _NAME,
+    click.option(
+        "--group",
+        type=click.IntRange(1),
+        default=1,
+        show_default=True,
+        help="Consecutive map images per macro node (place).",
+    ),
+    _SET,
+    _OVERWRITE,
+)
 
 
 def _query_option(dest: str, help_text: str):
@@ -145,36 +169,12 @@ def tum_cmd(map_dir, query_dirs, max_dt, out, name, graph_dir, occupancy, overwr
     )
 
 
-def _pr_common(fn):
-    options = [
-        click.option("--out", type=click.Path(path_type=Path), required=True, help="Dataset dir."),
-        click.option("--name", default=None, help="Dataset name (default: the --out folder's)."),
-        click.option(
-            "--group",
-            type=click.IntRange(1),
-            default=1,
-            show_default=True,
-            help="Consecutive map images per macro node (place).",
-        ),
-        click.option(
-            "--set", "query_set", default="test", show_default=True, help="Set of the queries."
-        ),
-        click.option("--overwrite", is_flag=True),
-    ]
-    for opt in reversed(options):
-        fn = opt(fn)
-    return fn
-
-
 def _report_pr(rec: dict, out: Path) -> None:
     info(
         f"import: {rec['queries']} queries ({rec['no_match_queries']} without a true match), "
         f"map of {rec.get('references', len(rec.get('map_frames', [])))} images"
     )
     stdout.print(f"wrote {out}")
-
-
-_PATH = click.Path(path_type=Path)
 
 
 @import_group.command("vpr")
