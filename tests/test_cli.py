@@ -292,3 +292,24 @@ def test_truncated_frame_image_is_named_and_nothing_is_written(cli, tiny_dataset
     assert r.code == 2, r
     assert f"error: {img}: unreadable or truncated image" in r.err
     assert not (tmp_path / "p.csv").exists()
+
+
+def test_report_ablation_table_and_row_selection(cli, tiny_dataset, tmp_path):
+    r = cli("compare", tiny_dataset, "--backends", "sad,sad:nonorm", "--out", tmp_path / "r")
+    assert r.code == 0, r
+    res = tmp_path / "r" / "results.json"
+    r = cli("report", res, "--backends", "sad:nonorm,sad", "--format", "md")
+    assert r.code == 0, r
+    rows = [ln.split(" | ")[0] for ln in r.out.splitlines() if ln.startswith("| sad")]
+    assert rows[:2] == ["| sad:nonorm", "| sad"]  # the order asked for
+    r = cli("report", res, "--switches", "Norm=patch!=0", "--format", "md")
+    assert r.code == 0, r
+    lines = [ln for ln in r.out.splitlines() if ln.startswith("| sad")]
+    assert lines[0].startswith("| sad | ✓ |") and lines[1].startswith("| sad:nonorm | ✗ |")
+    assert "Ablation" in r.out and "Recall" not in r.out
+    r = cli("report", res, "--switches", "Norm=patch!=0", "--format", "latex")
+    assert r"$\checkmark$" in r.out and r"$\times$" in r.out
+    r = cli("report", res, "--backends", "grnn", "--format", "md")
+    assert r.code != 0 and "no backend 'grnn' (has: sad, sad:nonorm)" in r.err
+    r = cli("report", res, "--switches", "Norm", "--format", "md")
+    assert r.code != 0 and "expected LABEL=FIELD" in r.err

@@ -14,12 +14,20 @@ from topocli.data.native import load_dataset
 from topocli.errors import InputError
 from topocli.eval.compare import compare
 from topocli.eval.predictions import write_predictions
-from topocli.eval.report import FORMATS, load_results, merge_results, plot_recall, render
+from topocli.eval.report import (
+    FORMATS,
+    load_results,
+    merge_results,
+    parse_switches,
+    plot_recall,
+    render,
+    select_backends,
+)
 from topocli.storage import atomic_directory, write_json_atomic, write_text_atomic
 
 
-def print_tables(results: dict, fmt: str) -> None:
-    rendered = render(results, fmt)
+def print_tables(results: dict, fmt: str, switches=None) -> None:
+    rendered = render(results, fmt, switches)
     if fmt == "rich":
         for t in rendered:
             out.print(t)
@@ -126,14 +134,29 @@ def render_md_tables(results: dict) -> str:
     help="Write R@N curves PNG here.",
 )
 @click.option("--recall-set", default=None, help="Set for the recall table and plot.")
+@click.option("--backends", "only", default=None, help="Only these rows, in this order.")
+@click.option(
+    "--switches",
+    default=None,
+    metavar="LABEL=FIELD[!=OFF],…",
+    help="Ablation table instead (Table II layout): a check mark per config field of each row's "
+    "variant, e.g. MLF=mlf,TC=temporal,GC=rerank!=none.",
+)
 def report_cmd(
-    results_files: tuple[Path, ...], fmt: str, plot_path: Path | None, recall_set: str | None
+    results_files: tuple[Path, ...],
+    fmt: str,
+    plot_path: Path | None,
+    recall_set: str | None,
+    only: str | None,
+    switches: str | None,
 ) -> None:
     """Re-render the tables (and plot) of a results.json without recomputing; several files
     of one dataset (e.g. backends compared in separate runs) are shown as one table."""
     paths = list(results_files)
     results = merge_results([load_results(p) for p in paths], paths)
     results_file = paths[0]
+    if only:
+        results = select_backends(results, split_list(only), ", ".join(map(str, paths)))
     if recall_set:
         if recall_set not in results["sets"]:
             raise InputError(
@@ -141,7 +164,7 @@ def report_cmd(
             )
         results = json.loads(json.dumps(results))
         results["recall_set"] = recall_set
-    print_tables(results, fmt)
+    print_tables(results, fmt, parse_switches(switches) if switches else None)
     if plot_path:
         plot_recall(results, plot_path)
         info(f"wrote {plot_path}")

@@ -158,6 +158,8 @@ def render_csv(tables: list[Table]) -> str:
                     row += [f"{c[0]:.6f}", f"{c[1]:.6f}"]
                 elif isinstance(c, float):
                     row += [f"{c:.6f}", ""]
+                elif isinstance(c, str):  # a label such as an ablation check mark
+                    row += [c, ""]
                 else:
                     row += ["", ""]
             w.writerow([*row, note or ""])
@@ -172,6 +174,8 @@ def _latex_escape(s: str) -> str:
         ("_", r"\_"),
         ("#", r"\#"),
         ("@", "@"),
+        ("✓", r"$\checkmark$"),  # amssymb
+        ("✗", r"$\times$"),
     ):
         s = s.replace(a, b)
     return s
@@ -207,7 +211,9 @@ def render_latex(tables: list[Table]) -> str:
                     f"{_latex_escape(name)} & \\multicolumn{{{ncols}}}{{l}}{{{_latex_escape(note)}}} \\\\"
                 )
             else:
-                vals = [_fmt(c).replace("±", r"$\pm$").replace("—", "--") for c in cells]
+                vals = [
+                    _latex_escape(_fmt(c)).replace("±", r"$\pm$").replace("—", "--") for c in cells
+                ]
                 lines.append(" & ".join([_latex_escape(name), *vals]) + r" \\")
         lines += [
             r"\bottomrule",
@@ -246,16 +252,63 @@ def table_place_recognition(results: dict) -> Table:
     return Table(title, "Backend", groups, rows)
 
 
-def tables_for(results: dict) -> list[Table]:
+def parse_switches(text: str) -> list[tuple[str, str, str | None]]:
+    """``LABEL=FIELD`` or ``LABEL=FIELD!=VALUE`` items, comma-separated, for ablation tables
+    (e.g. ``MLF=mlf,TC=temporal,GC=rerank!=none``): (label, config field, value meaning off)."""
+    out = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        label, sep, rest = item.partition("=")
+        if not sep or not label or not rest:
+            raise InputError(f"--switches {item!r}: expected LABEL=FIELD or LABEL=FIELD!=VALUE")
+        field, _, off = rest.partition("!=")
+        out.append((label, field, off or None))
+    return out
+
+
+def _switch_cell(spec: str, field: str, off: str | None) -> str:
+    from topocli.backend import backend_class, parse_spec
+
+    name, variant = parse_spec(spec)
+    cfg = backend_class(name).config_for(variant)
+    if not hasattr(cfg, field):
+        return "—"  # another backend's row: the component does not exist there
+    value = getattr(cfg, field)
+    on = (str(value) != off) if off is not None else bool(value)
+    return "✓" if on else "✗"
+
+
+def table_ablation(results: dict, switches: list[tuple[str, str, str | None]]) -> Table:
+    """Table II layout: a check mark per component (from each row's variant config), then MNA
+    and OHA per set."""
+    sets = results["sets"]
+    groups = [("", [label for label, _, _ in switches])]
+    groups += [(SET_LABELS.get(s, s), ["MNA", "OHA"]) for s in sets]
+    rows = []
+    for b in results["backends"]:
+        marks: list[Any] = [_switch_cell(b["spec"], f, off) for _, f, off in switches]
+        cells = marks + [_metric(b, s, k) for s in sets for k in ("mna", "oha")]
+        rows.append((b["spec"], cells, _note(b)))
+    return Table(
+        "Ablation: components enabled (✓), MNA and OHA mean ± std over environments",
+        "Backend",
+        groups,
+        rows,
+    )
+
+
+def tables_for(results: dict, switches=None) -> list[Table]:
+    if switches:
+        return [table_ablation(results, switches)]
     tables = [table_accuracy(results), table_recall(results)]
     if _has(results, "vpr@1"):
         tables.append(table_place_recognition(results))
     return tables
 
 
-def render(results: dict, fmt: str) -> str | list:
-    """Render both tables; ``rich`` returns renderables, the others text."""
-    tables = tables_for(results)
+def render(results: dict, fmt: str, switches=None) -> str | list:
+    """Render the tables (with ``switches``: the ablation table); ``rich`` returns renderables,
+    the others text."""
+    tables = tables_for(results, switches)
     if fmt == "rich":
         return render_rich(tables)
     if fmt == "md":
@@ -308,6 +361,15 @@ def merge_results(docs: list[dict], paths: list[Path]) -> dict:
             seen[b["spec"]] = path
             merged["backends"].append(b)
     return merged
+
+
+def select_backends(results: dict, specs: list[str], where: str) -> dict:
+    """Only these backend rows, in this order."""
+    by_spec = {b["spec"]: b for b in results["backends"]}
+    missing = [s for s in specs if s not in by_spec]
+    if missing:
+        raise InputError(f"{where}: no backend {missing[0]!r} (has: {', '.join(by_spec)})")
+    return {**results, "backends": [by_spec[s] for s in specs]}
 
 
 def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Path:
