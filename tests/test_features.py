@@ -207,3 +207,20 @@ def test_features_cli(cli, tiny_dataset):
     assert r.code == 0 and "D_rel_norm" in r.out
     r = cli("features", "extract", tiny_dataset, "--layers", "block99")
     assert r.code == 2 and "unknown stage(s) ['block99']" in r.err
+
+
+def test_thread_budget_follows_omp_num_threads(monkeypatch):
+    from topocli.features.extract import set_threads, thread_budget
+
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        assert thread_budget() == 1
+        set_threads()
+        assert torch.get_num_threads() == 1
+        monkeypatch.setenv("OMP_NUM_THREADS", "not-a-number")
+        assert thread_budget() == (os.cpu_count() or 1)
+        monkeypatch.delenv("OMP_NUM_THREADS")
+        assert thread_budget() == (os.cpu_count() or 1)
+    finally:
+        torch.set_num_threads(before)

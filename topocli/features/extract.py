@@ -45,9 +45,20 @@ class FeatureSpec:
         return asdict(self)
 
 
+def thread_budget() -> int:
+    """Cores topocli may use: ``OMP_NUM_THREADS`` when the user set it (e.g. to run two jobs
+    side by side without oversubscribing), else every core."""
+    try:
+        n = int(os.environ.get("OMP_NUM_THREADS", ""))
+    except ValueError:
+        n = 0
+    return n if n > 0 else (os.cpu_count() or 1)
+
+
 def set_threads() -> None:
-    """Use every core for intra-op parallelism (torch defaults may leave some idle)."""
-    n = os.cpu_count() or 1
+    """Use the whole thread budget for intra-op parallelism (torch defaults may leave some
+    cores idle)."""
+    n = thread_budget()
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
 
@@ -112,7 +123,7 @@ class FeatureExtractor:
         fills the other's gaps instead of competing with a team of threads. On more cores one
         pipeline uses all of them and a thread pool decodes ahead.
         """
-        return 2 if (os.cpu_count() or 1) <= 2 else 1
+        return 2 if thread_budget() == 2 else 1
 
     def _load(self, p: Path) -> np.ndarray:
         return self.resize(read_rgb(p))
@@ -125,8 +136,7 @@ class FeatureExtractor:
             for s in starts:
                 yield s, work(s)
             return
-        n = os.cpu_count() or 1
-        torch.set_num_threads(max(1, n // self.pipelines))
+        torch.set_num_threads(max(1, thread_budget() // self.pipelines))
         try:
             with ThreadPoolExecutor(max_workers=self.pipelines) as pool:
                 yield from zip(starts, pool.map(work, starts), strict=True)
