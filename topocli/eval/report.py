@@ -383,15 +383,24 @@ def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Pat
     vpr = any(b.get("sets", {}).get(split, {}).get("vpr_recall_curve") for b in results["backends"])
     fig, axes = plt.subplots(1, 3 if vpr else 2, figsize=(15 if vpr else 10, 4), dpi=110)
     rho = results["dataset"]["recall_radius_m"]
+    drawn = 0
     for b in results["backends"]:
         s = b.get("sets", {}).get(split)
         if b["status"] != "ok" or not s or not s["hop_recall_curve"]:
             continue
         n = list(range(1, len(s["hop_recall_curve"]) + 1))
-        axes[0].plot(n, s["hop_recall_curve"], marker="o", label=b["spec"])
-        axes[1].plot(n, s["metric_recall_curve"], marker="o", label=b["spec"])
+        # Ten colours, then the same colours dashed with other markers: no two lines look alike.
+        style = {
+            "color": f"C{drawn % 10}",
+            "linestyle": ("-", "--", ":")[drawn // 10 % 3],
+            "marker": ("o", "s", "^")[drawn // 10 % 3],
+            "label": b["spec"],
+        }
+        drawn += 1
+        axes[0].plot(n, s["hop_recall_curve"], **style)
+        axes[1].plot(n, s["metric_recall_curve"], **style)
         if vpr and s.get("vpr_recall_curve"):
-            axes[2].plot(n, s["vpr_recall_curve"], marker="o", label=b["spec"])
+            axes[2].plot(n, s["vpr_recall_curve"], **style)
     label = SET_LABELS.get(split, split)
     axes[0].set_title(f"R@N (≤ 1 hop) on {label}")
     axes[1].set_title(f"Recall@N@{rho:g} m on {label}")
