@@ -280,18 +280,15 @@ def _switch_cell(spec: str, field: str, off: str | None) -> str:
 def table_ablation(results: dict, switches: list[tuple[str, str, str | None]]) -> Table:
     """Table II layout: a check mark per component (from each row's variant config), then MNA
     and OHA per set."""
-    sets = results["sets"]
-    groups = [("", [label for label, _, _ in switches])]
-    groups += [(SET_LABELS.get(s, s), ["MNA", "OHA"]) for s in sets]
-    rows = []
-    for b in results["backends"]:
-        marks: list[Any] = [_switch_cell(b["spec"], f, off) for _, f, off in switches]
-        cells = marks + [_metric(b, s, k) for s in sets for k in ("mna", "oha")]
-        rows.append((b["spec"], cells, _note(b)))
+    base = table_accuracy(results)
+    rows = [
+        (spec, [_switch_cell(spec, f, off) for _, f, off in switches] + cells, note)
+        for spec, cells, note in base.rows
+    ]
     return Table(
         "Ablation: components enabled (✓), MNA and OHA mean ± std over environments",
-        "Backend",
-        groups,
+        base.stub,
+        [("", [label for label, _, _ in switches]), *base.groups],
         rows,
     )
 
