@@ -16,8 +16,9 @@ given graph directory. Each query frame's ground truth is the nearest place — 
 obstacle-free line of sight when an occupancy map is given, as the simulator labels — and that
 place's view closest in heading; a frame farther than ``max_distance`` from every place has no
 ground truth and is marked as having no true match: metrics are reported over the matched
-frames and, with those counting as failures, over all frames (their count is recorded). Images are copied (the source
-folder is never modified); everything is written to a temporary directory and renamed.
+frames and, with those counting as failures, over all frames (their count is recorded). Images
+are copied (the source folder is never modified); everything is written to a temporary
+directory and renamed.
 """
 
 from __future__ import annotations

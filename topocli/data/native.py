@@ -302,14 +302,13 @@ class DatasetWriter:
         sdir = self.sequence_dir(env_id, seq_id)
         sdir.mkdir(parents=True, exist_ok=True)
         buf = io.StringIO()
-        cols = FRAME_COLUMNS + (
-            [MATCHES_COLUMN] if any(r.get(MATCHES_COLUMN) is not None for r in rows) else []
-        )
+        with_matches = any(r.get(MATCHES_COLUMN) is not None for r in rows)
+        cols = FRAME_COLUMNS + ([MATCHES_COLUMN] if with_matches else [])
         w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
         w.writeheader()
         for row in rows:
             cells = {k: _cell(row.get(k)) for k in FRAME_COLUMNS}
-            if len(cols) > len(FRAME_COLUMNS):
+            if with_matches:
                 cells[MATCHES_COLUMN] = matches_cell(row.get(MATCHES_COLUMN))
             w.writerow(cells)
         write_text_atomic(sdir / "frames.csv", buf.getvalue())

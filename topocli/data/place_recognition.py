@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from topocli.data.importers import _copy_image
 from topocli.data.native import DatasetWriter
 from topocli.errors import InputError
 from topocli.graph.io import save_graph
@@ -220,15 +221,6 @@ def widen(matches: list[set[int]], frames: int, n_ref: int) -> list[set[int]]:
 
 
 # -- the route graph -------------------------------------------------------------------------
-@dataclass
-class RouteGraphParams:
-    group: int = 1  # consecutive map images per macro node
-
-    def __post_init__(self) -> None:
-        if self.group < 1:
-            raise InputError("--group must be >= 1")
-
-
 def _headings(pos: np.ndarray) -> np.ndarray:
     """Direction of travel at each image (central differences), 0 where not moving."""
     if len(pos) < 2:
@@ -250,8 +242,6 @@ def route_graph(
     image index where a new stretch of the route starts), odometry edges between consecutive
     macro nodes of a stretch, plus ``extra_edges`` given as image-index pairs. Images are copied
     into ``gdir/images``; micro node k is image k."""
-    from topocli.data.importers import _copy_image
-
     n = len(images)
     starts = sorted({0, *(segments or [])})
     macro_of = np.zeros(n, dtype=np.int64)
@@ -312,7 +302,7 @@ class QueryTraversal:
     positions: np.ndarray | None = None
 
 
-def representative(matches: set[int], q_pos, r_pos) -> int:
+def representative(matches: set[int], q_pos=None, r_pos=None) -> int:
     """The match a single-label metric uses: the nearest one where positions are known, else
     the middle of the sorted set."""
     ids = sorted(matches)
@@ -336,7 +326,8 @@ def write_place_recognition(
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """Write the dataset: one environment (the map traversal's graph) and one query sequence."""
-    RouteGraphParams(group)
+    if group < 1:
+        raise InputError("--group must be >= 1")
     env, seq = "env-000", "seq-000"
     no_match = sum(1 for m in query.matches if not m)
     record = {**record, "group": group, "queries": len(query.images), "no_match_queries": no_match}
@@ -348,8 +339,6 @@ def write_place_recognition(
         )
         writer.add_environment(env)
         sdir = writer.sequence_dir(env, seq)
-        from topocli.data.importers import _copy_image
-
         rows = []
         for k, img in enumerate(query.images):
             qp = query.positions[k] if query.positions is not None else None
@@ -390,9 +379,8 @@ def split_loop_closures(same: np.ndarray, min_gap: int) -> tuple[np.ndarray, lis
     is_map = np.ones(n, dtype=bool)
     matches: list[set[int]] = [set() for _ in range(n)]
     for i in range(n):
-        earlier = np.flatnonzero(
-            same[i, : max(0, i - min_gap + 1)] & is_map[: max(0, i - min_gap + 1)]
-        )
+        end = max(0, i - min_gap + 1)  # frames at least min_gap back
+        earlier = np.flatnonzero(same[i, :end] & is_map[:end])
         if len(earlier):
             is_map[i] = False
             matches[i] = set(map(int, earlier))
@@ -483,7 +471,7 @@ def import_vpr(
         "tolerance": tolerance,
         "references": len(refs),
     }
-    rho = recall_radius or (radius_m if radius_m else 1.0)
+    rho = recall_radius or radius_m or 1.0
     return write_place_recognition(
         out,
         name,
@@ -522,7 +510,9 @@ def import_loops(
         )
     to_map = {int(f): k for k, f in enumerate(map_idx)}
     q_idx = np.flatnonzero(~is_map)
-    q_matches = [{to_map[j] for j in matches[i]} for i in q_idx]
+    # Each revisit's true matches as map (micro) ids, and the place it revisits.
+    on_map = {int(i): {to_map[j] for j in matches[i]} for i in q_idx}
+    place = {i: representative(m) for i, m in on_map.items()}
     # Stretches of the map walk: a new one starts after each run of revisits; the run's ends
     # join the map frames before and after it to the places revisited (the robot went there).
     segments, extra = [], []
@@ -530,14 +520,9 @@ def import_loops(
         a, b = int(map_idx[k - 1]), int(map_idx[k])
         if b - a > 1:
             segments.append(k)
-            first, last = a + 1, b - 1
-            extra.append((k - 1, representative({to_map[j] for j in matches[first]}, None, None)))
-            extra.append((k, representative({to_map[j] for j in matches[last]}, None, None)))
+            extra += [(k - 1, place[a + 1]), (k, place[b - 1])]
     if not is_map[-1]:  # ends on a run of revisits: join its first to the last map frame
-        first = int(map_idx[-1]) + 1
-        extra.append(
-            (len(map_idx) - 1, representative({to_map[j] for j in matches[first]}, None, None))
-        )
+        extra.append((len(map_idx) - 1, place[int(map_idx[-1]) + 1]))
     record = {
         "layout": "loops",
         "frames": str(frames_dir),
@@ -552,7 +537,7 @@ def import_loops(
         name,
         record,
         [frames[i] for i in map_idx],
-        QueryTraversal([frames[i] for i in q_idx], q_matches),
+        QueryTraversal([frames[i] for i in q_idx], [on_map[int(i)] for i in q_idx]),
         group=group,
         segments=segments,
         extra_edges=extra,

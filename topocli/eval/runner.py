@@ -151,10 +151,9 @@ def env_metrics(
         for n, v in M.match_recall_at_n(ranking[with_set], sets, RECALL_NS).items():
             out[f"vpr@{n}"] = v
     if no_match:
-        scored = {"vpr": len(with_set)}
         for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "vpr")]:
-            n = scored.get(name.split("@")[0], int(keep.sum()))
-            out[f"{name}/all"] = M.over_all_queries(out[name], n, no_match)
+            scored = len(with_set) if name.startswith("vpr@") else int(keep.sum())
+            out[f"{name}/all"] = M.over_all_queries(out[name], scored, no_match)
     out["frames"] = float(keep.sum())
     out["no_match_frames"] = float(no_match)
     return out

@@ -58,8 +58,12 @@ class PatchStore:
         for a in pca:
             h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
         h.update(repr((cfg.patch_sizes, cfg.stride, maps.shape, str(maps.dtype))).encode())
-        h.update(np.ascontiguousarray(maps).tobytes())
+        h.update(maps.tobytes())  # C-contiguous: prepare made it so
         return h.hexdigest()
+
+    @property
+    def enabled(self) -> bool:
+        return self.budget > 0
 
     @contextlib.contextmanager
     def disabled(self):
@@ -71,7 +75,7 @@ class PatchStore:
             self.budget = budget
 
     def get(self, key: str) -> list[list[np.ndarray]] | None:
-        hit = self.entries.get(key) if self.budget > 0 else None
+        hit = self.entries.get(key) if self.enabled else None
         if hit is None:
             self.misses += 1
             return None
@@ -124,8 +128,10 @@ class GeometricVerifier:
         """Patch descriptors of every candidate (micro-node) map, computed once per graph and
         model (:class:`PatchStore`)."""
         maps = np.ascontiguousarray(maps, dtype=np.float32)
-        key = PatchStore.key(self.layer, self.pca, self.cfg, maps) if store else None
-        cached = store.get(key) if store else None
+        # No digest of the maps when the store is off (``topocli bench`` times the cold cost).
+        use = store is not None and store.enabled
+        key = PatchStore.key(self.layer, self.pca, self.cfg, maps) if use else None
+        cached = store.get(key) if use else None
         if cached is not None:
             self.db = cached
             return
@@ -140,7 +146,7 @@ class GeometricVerifier:
                     *self.pca,
                 )
             )
-        if store:
+        if use:
             store.put(key, self.db)
 
     def score(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
