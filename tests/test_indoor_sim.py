@@ -25,6 +25,8 @@ TINY = IndoorPreset(
     trt_frames=6,
     eval_frames=8,
     shift_frames=8,
+    ph_frames=6,
+    condition_frames=4,
 )
 
 
@@ -47,7 +49,7 @@ def _march(occ, eye, direction, max_d=30.0):
     return d[k] if hit[k] else np.inf
 
 
-@pytest.mark.parametrize("style", ["A", "B", "C"])
+@pytest.mark.parametrize("style", ["A", "B", "C", "P"])
 def test_occupancy_matches_rendered_depth(style):
     """Per sampled pixel ray away from depth edges (silhouettes, where a ray grazes a thin part
     and voxelisation decides): no occupied voxel before the rendered surface, and an occupied
@@ -90,7 +92,8 @@ def test_occupancy_matches_rendered_depth(style):
                     nothing_before = _march(strict, eye, direction) >= rendered - tol
                     total += 1
                     agree += bool(surface_in_map and nothing_before)
-    assert edges < (total + edges) / 3
+    # enough rays away from depth edges to test (furnished rooms seen from 0.5 m have many edges)
+    assert total >= 150 and edges < 0.6 * (total + edges), (total, edges)
     assert agree / total >= 0.97, (style, agree, total, edges)
 
 
@@ -126,8 +129,21 @@ def test_dataset_counts_sets_and_markers(indoor_dataset):
     per_set = doc["counts"]["per_set"]
     assert per_set["train"]["frames"] == 12 and per_set["tr-t"]["frames"] == 6
     assert per_set["test"]["frames"] == 8 and per_set["test-shift"]["environments"] == 1
+    assert per_set["test-ph"] == {"environments": 1, "sequences": 1, "frames": 6}
+    # the condition sets fly in the test scenes: same environment, same map
+    assert per_set["test-night"] == {"environments": 1, "sequences": 1, "frames": 4}
+    assert per_set["test-season"] == {"environments": 1, "sequences": 1, "frames": 4}
     styles = {e["id"]: e["style"] for e in doc["environments"]}
-    assert styles == {"train-000": "A", "tra-000": "A", "test-000": "B", "shift-000": "C"}
+    assert styles == {
+        "train-000": "A",
+        "tra-000": "A",
+        "test-000": "B",
+        "shift-000": "C",
+        "ph-000": "P",
+    }
+    sets = [s["set"] for e in doc["environments"] if e["id"] == "test-000" for s in e["sequences"]]
+    assert sets == ["test", "test-night", "test-season"]
+    assert doc["sets"].index("test-ph") < doc["sets"].index("test-shift")
     scene = json.loads((indoor_dataset / "envs" / "test-000" / "scene.json").read_text())
     assert scene["markers"] and all(0 <= m["id"] < 512 for m in scene["markers"])
     g = load_dataset(indoor_dataset).environments["test-000"].graph
@@ -158,3 +174,76 @@ def test_marker_encodes_nine_bits():
         and (row[int(3.5 * u)] == 0)
         and (row[int(5.5 * u)] == 0)
     )
+
+
+def test_night_frames_are_darker_than_the_map_views(indoor_dataset):
+    """test-night flies in the test scene under dim light: its frames are far darker than the
+    map views of the same scene; test flights under the map's light are not."""
+    from topocli.data.images import read_rgb
+
+    ds = load_dataset(indoor_dataset)
+    env = ds.environments["test-000"]
+    views = np.mean([read_rgb(env.graph.view_path(i)).mean() for i in range(env.graph.n_micro)])
+    by_set = {s.split: np.mean([read_rgb(r.rgb).mean() for r in s.records]) for s in env.sequences}
+    assert by_set["test-night"] < 0.6 * views, (by_set, views)
+    assert by_set["test"] > 0.75 * views, (by_set, views)
+
+
+def test_condition_variants_keep_the_layout_and_change_what_they_say():
+    from topocli.sim.scene import FURNITURE_CLASSES, condition_variant
+
+    rng = np.random.default_rng(3)
+    spec = generate_scene(rng, STYLES["B"])
+    night = condition_variant(spec, STYLES["B"], np.random.default_rng(1), "night")
+    assert night.ambient < spec.ambient and night.diffuse < spec.diffuse
+    assert night.parts is spec.parts and night.textures is spec.textures
+    season = condition_variant(spec, STYLES["B"], np.random.default_rng(1), "season")
+    assert season.rooms == spec.rooms and season.doors == spec.doors
+    assert len(season.quads) == len(spec.quads) and len(season.textures) == len(spec.textures)
+    changed = [
+        float(np.abs(a.astype(int) - b).mean())
+        for a, b in zip(season.textures, spec.textures, strict=True)
+    ]
+    assert min(changed) > 2.0  # every texture repainted
+    furn = lambda s: sorted(p.centre for p in s.parts if p.cls in FURNITURE_CLASSES)  # noqa: E731
+    assert furn(season) != furn(spec)  # furniture moved
+    doors = lambda s: [p.centre for p in s.parts if p.cls == "door"]  # noqa: E731
+    assert doors(season) == doors(spec)
+    with pytest.raises(ValueError, match="unknown condition"):
+        condition_variant(spec, STYLES["B"], rng, "fog")
+
+
+def test_photographic_textures_are_real_crops_and_tile_seamlessly():
+    from topocli.sim.textures import PHOTO_TILE_PX, _seamless, tile
+
+    for fam in ("photo-brick", "photo-grass", "photo-gravel"):
+        t = tile(fam, np.random.default_rng(0)).astype(float)
+        assert t.shape == (PHOTO_TILE_PX, PHOTO_TILE_PX, 3)
+        assert t.std() > 8  # real texture, not a flat colour
+    pic = tile("photo-picture", np.random.default_rng(0))
+    assert pic.shape[:2] == (PHOTO_TILE_PX, PHOTO_TILE_PX)
+    # Offset-and-blend on a ramp (the worst case: its two ends differ by the whole range):
+    # where the tile repeats, neighbours differ by about one ramp step, not by the range.
+    ramp = np.tile(np.linspace(0.0, 1.0, 64)[None, :, None], (64, 1, 3))
+    ramp = ramp + ramp.transpose(1, 0, 2)
+    tiled = _seamless(ramp)
+    step_x = np.abs(np.diff(tiled, axis=1)).max()
+    step_y = np.abs(np.diff(tiled, axis=0)).max()
+    assert max(step_x, step_y) < 0.15  # no jump inside the tile either
+    assert np.abs(tiled[:, 0] - tiled[:, -1]).max() <= step_x
+    assert np.abs(tiled[0] - tiled[-1]).max() <= step_y
+    assert np.abs(ramp[:, 0] - ramp[:, -1]).max() > 0.99  # what a plain crop would show
+
+
+def test_graph_density_lands_in_the_band():
+    """Layouts are redrawn until the graph has the band's micro-node count (the paper's 70 ± 10
+    a scene); with no band the first layout is kept."""
+    from topocli.sim.indoor import _draw_layout
+
+    rng = np.random.default_rng(11)
+    _, _, g, tries = _draw_layout({"env": "t", "band": (56, 84)}, rng, STYLES["A"])
+    assert 56 <= g.n_micro <= 84 and tries >= 1
+    _, _, g, tries = _draw_layout({"env": "t", "band": (40, 56)}, rng, STYLES["P"])
+    assert 40 <= g.n_micro <= 56
+    _, _, _, tries = _draw_layout({"env": "t", "band": None}, rng, STYLES["A"])
+    assert tries == 1

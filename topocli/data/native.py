@@ -44,7 +44,16 @@ FRAME_COLUMNS = [
 ]
 MATCHES_COLUMN = "gt_matches"
 NO_MATCH = "none"
-DEFAULT_SET_ORDER = ["train", "tr-t", "tr-a", "test", "test-shift"]
+DEFAULT_SET_ORDER = [
+    "train",
+    "tr-t",
+    "tr-a",
+    "test",
+    "test-ph",
+    "test-night",
+    "test-season",
+    "test-shift",
+]
 
 
 def _inside(root: Path, base: Path, rel: str, where: str) -> Path:

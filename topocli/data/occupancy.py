@@ -26,6 +26,16 @@ class Occupancy:
         x0, y0 = float(self.origin[0]), float(self.origin[1])
         return x0, x0 + nx * self.voxel_size, y0, y0 + ny * self.voxel_size
 
+    def union(self, other: Occupancy) -> Occupancy:
+        """Voxels occupied in either grid (same grid geometry required)."""
+        if (
+            other.occupied.shape != self.occupied.shape
+            or other.voxel_size != self.voxel_size
+            or not np.allclose(other.origin, self.origin)
+        ):
+            raise ValueError("occupancy grids differ in shape, voxel size or origin")
+        return Occupancy(self.occupied | other.occupied, self.voxel_size, self.origin)
+
     def save(self, path: str | Path) -> Path:
         import io
 

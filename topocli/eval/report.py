@@ -25,6 +25,9 @@ SET_LABELS = {
     "tr-t": "Tr-T",
     "tr-a": "Tr-A",
     "test": "Test",
+    "test-ph": "Test-Ph",
+    "test-night": "Test-Night",
+    "test-season": "Test-Season",
     "test-shift": "Test-Shift",
 }
 

@@ -8,6 +8,7 @@ the number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -24,13 +25,24 @@ from topocli.graph.model import MicroNode, TopoGraph
 from topocli.graph.voxels import VoxelGraphParams, build_voxel_graph
 from topocli.sim.flight import FlightPlanner
 from topocli.sim.render import FAR, NEAR, Camera, PybulletScene
-from topocli.sim.scene import CLASSES, STYLES, generate_scene, scene_occupancy
+from topocli.sim.scene import (
+    CLASSES,
+    CONDITIONS,
+    STYLES,
+    SceneSpec,
+    condition_variant,
+    generate_scene,
+    scene_occupancy,
+)
 from topocli.storage import write_json_atomic
 
+# Merge radius and edge length give the paper's graph density (70 ± 10 micro nodes a scene,
+# 000_e5fb82e85a2544a6.txt §IV-A) on the footprints of topocli.sim.scene.STYLES.
 GRAPH_PARAMS = VoxelGraphParams(
-    clearance=0.35, merge_radius=1.2, max_edge_length=4.0, coverage_radius=2.0
+    clearance=0.35, merge_radius=1.8, max_edge_length=5.0, coverage_radius=2.0
 )
 MAX_FLIGHT_FRAMES = 150
+MAX_LAYOUT_TRIES = 25  # layouts drawn per scene to land its graph in the preset's density band
 
 
 @dataclass(frozen=True)
@@ -44,6 +56,10 @@ class IndoorPreset:
     eval_frames: int = 60  # frames per tr-a / test scene
     shift_frames: int = 120
     trt_scenes: int | None = None  # training scenes that get tr-t flights (default: all)
+    ph_frames: int = 60  # test-ph: one small scene of style P (0: no test-ph set)
+    condition_frames: int = 30  # per test scene and condition (test-night, test-season; 0: none)
+    micro_band: tuple[int, int] | None = (56, 84)  # micro nodes a scene (styles A and B)
+    ph_band: tuple[int, int] | None = (40, 56)  # micro nodes of the test-ph scene
 
 
 INDOOR_PRESETS = {
@@ -57,6 +73,8 @@ INDOOR_PRESETS = {
         eval_frames=200,
         shift_frames=400,
         trt_scenes=10,
+        ph_frames=356,
+        condition_frames=100,
     ),
     "paper": IndoorPreset(
         image_size=512,
@@ -68,20 +86,32 @@ INDOOR_PRESETS = {
         eval_frames=300,
         shift_frames=356,
         trt_scenes=20,
+        ph_frames=356,
+        condition_frames=150,
     ),
 }
 
 
 def plan_environments(preset: IndoorPreset, seed: int) -> list[dict]:
-    """One task per environment: id, style, seed, flights [(split, frames)]."""
+    """One task per environment: id, style, seed, density band, flights [(split, frames,
+    condition)] — condition None, or one of scene.CONDITIONS for the condition-change sets."""
+    ph = 1 if preset.ph_frames > 0 else 0
     seeds = np.random.SeedSequence(seed).spawn(
-        preset.train_scenes + preset.tra_scenes + preset.test_scenes + 1
+        preset.train_scenes + preset.tra_scenes + preset.test_scenes + 1 + ph
     )
     tasks = []
 
-    def flights(split: str, total: int) -> list[tuple[str, int]]:
+    def flights(split: str, total: int, condition: str | None = None) -> list[tuple]:
+        if total <= 0:
+            return []
         n = max(1, math.ceil(total / MAX_FLIGHT_FRAMES))
-        return [(split, total // n + (1 if k < total % n else 0)) for k in range(n)]
+        return [(split, total // n + (1 if k < total % n else 0), condition) for k in range(n)]
+
+    def test_flights(i: int) -> list[tuple]:
+        out = flights("test", preset.eval_frames)
+        for c in CONDITIONS:
+            out += flights(f"test-{c}", preset.condition_frames, c)
+        return out
 
     trt = preset.train_scenes if preset.trt_scenes is None else preset.trt_scenes
     groups = [  # (environment prefix, style, scenes, flights of scene i) in seed order
@@ -95,34 +125,75 @@ def plan_environments(preset: IndoorPreset, seed: int) -> list[dict]:
             ),
         ),
         ("tra", "A", preset.tra_scenes, lambda i: flights("tr-a", preset.eval_frames)),
-        ("test", "B", preset.test_scenes, lambda i: flights("test", preset.eval_frames)),
+        ("test", "B", preset.test_scenes, test_flights),
         ("shift", "C", 1, lambda i: flights("test-shift", preset.shift_frames)),
+        ("ph", "P", ph, lambda i: flights("test-ph", preset.ph_frames)),
     ]
     for prefix, style, n, make in groups:
+        band = {"A": preset.micro_band, "B": preset.micro_band, "P": preset.ph_band}.get(style)
         for i in range(n):
             tasks.append(
                 {
                     "env": f"{prefix}-{i:03d}",
                     "style": style,
                     "seed": seeds[len(tasks)],
+                    "band": band,
                     "flights": make(i),
                 }
             )
     return tasks
 
 
+class _Relit:
+    """A pybullet scene rendered under another spec's light (the night condition): the same
+    bodies and textures, so no second scene is loaded."""
+
+    def __init__(self, scene: PybulletScene, lit: SceneSpec):
+        self.scene, self.lit = scene, lit
+
+    def render(self, pose, cam):
+        base = self.scene.spec
+        self.scene.spec = self.lit
+        try:
+            return self.scene.render(pose, cam)
+        finally:
+            self.scene.spec = base
+
+
+def _draw_layout(task: dict, rng: np.random.Generator, style):
+    """(spec, occupancy, graph, tries) of a scene whose graph has a micro-node count inside
+    ``task['band']``: layouts are redrawn up to MAX_LAYOUT_TRIES times, and the closest one is
+    kept if none lands inside (recorded in scene.json as ``layout_tries``)."""
+    band = task.get("band")
+    best = None
+    for tries in range(1, MAX_LAYOUT_TRIES + 1):
+        spec = generate_scene(
+            rng, style, markers=task.get("markers", False), marker_base=task.get("marker_base", 0)
+        )
+        with PybulletScene(spec):  # small objects get their boxes for the occupancy
+            occ = scene_occupancy(spec)
+        graph = build_voxel_graph(occ, GRAPH_PARAMS, source=f"{task['env']}/occupancy")
+        if band is None:
+            return spec, occ, graph, tries
+        miss = max(band[0] - graph.n_micro, graph.n_micro - band[1], 0)
+        if best is None or miss < best[0]:
+            best = (miss, spec, occ, graph, tries)
+        if miss == 0:
+            break
+    _, spec, occ, graph, _ = best
+    return spec, occ, graph, tries
+
+
 def simulate_environment(task: dict) -> dict:
     """Generate, render and write one environment under ``task['root']``; return its record."""
     rng = np.random.default_rng(task["seed"])
     style = STYLES[task["style"]]
-    spec = generate_scene(
-        rng, style, markers=task.get("markers", False), marker_base=task.get("marker_base", 0)
-    )
+    spec, occ, graph, tries = _draw_layout(task, rng, style)
     cam = Camera(task["image_size"])
     env_dir = Path(task["root"]) / "envs" / task["env"]
-    with PybulletScene(spec) as scene:
-        occ = scene_occupancy(spec)
-        graph = build_voxel_graph(occ, GRAPH_PARAMS, source=f"{task['env']}/occupancy")
+    variants: dict[str, SceneSpec] = {}
+    with contextlib.ExitStack() as stack:
+        scene = stack.enter_context(PybulletScene(spec))
         gdir = env_dir / "graph"
         (gdir / "images").mkdir(parents=True, exist_ok=True)
         for m in graph.macro_nodes:
@@ -154,10 +225,22 @@ def simulate_environment(task: dict) -> dict:
         views = views_per_macro(graph)
         planner = FlightPlanner(occ)
         sequences = []
-        for f, (split, n_frames) in enumerate(task["flights"]):
+        flights = [tuple(f) + (None,) * (3 - len(f)) for f in task["flights"]]
+        for f, (split, n_frames, condition) in enumerate(flights):
+            world, world_occ, world_planner = scene, occ, planner
+            if condition is not None:
+                if condition not in variants:
+                    variants[condition] = condition_variant(spec, style, rng, condition)
+                if variants[condition].parts is spec.parts:  # only the light changed
+                    world = _Relit(scene, variants[condition])
+                else:
+                    world = stack.enter_context(PybulletScene(variants[condition]))
+                    world_occ = scene_occupancy(variants[condition])
+                    # Fly where both the map's and the changed furniture leave room.
+                    world_planner = FlightPlanner(occ.union(world_occ))
             poses = None
             for _ in range(5):
-                poses = planner.fly(rng, n_frames)
+                poses = world_planner.fly(rng, n_frames)
                 if poses is not None:
                     break
             if poses is None:
@@ -167,8 +250,8 @@ def simulate_environment(task: dict) -> dict:
             (sdir / "images").mkdir(parents=True, exist_ok=True)
             rows = []
             for k, pose in enumerate(poses):
-                files = write_frame_images(sdir / "images", f"{k:05d}", *scene.render(pose, cam))
-                gt_micro, gt_macro, _ = label_pose(graph, occ, pose, views)
+                files = write_frame_images(sdir / "images", f"{k:05d}", *world.render(pose, cam))
+                gt_micro, gt_macro, _ = label_pose(graph, world_occ, pose, views)
                 rows.append(frame_row(k, pose, files, gt_micro, gt_macro))
             sequences.append((seq_id, split, rows))
     scene_doc = {
@@ -186,6 +269,8 @@ def simulate_environment(task: dict) -> dict:
         "classes": CLASSES,
         "markers": spec.markers,
         "objects": len(spec.parts) + len(spec.small_objects),
+        "layout_tries": tries,
+        "conditions": sorted(variants),
     }
     write_json_atomic(env_dir / "scene.json", scene_doc)
     return {

@@ -59,13 +59,27 @@ class SceneStyle:
     corridor_width_m: tuple[float, float] = (1.8, 2.4)
     ceiling_m: tuple[float, float] = (2.5, 3.1)
     loop_fraction: float = 0.3
-    wall_families: tuple[str, ...] = ("plain", "stripes", "brick", "wallpaper")
-    floor_families: tuple[str, ...] = ("wood", "tiles")
+    wall_families: tuple[str, ...] = ("plain", "stripes", "brick", "wallpaper", "photo-brick")
+    floor_families: tuple[str, ...] = ("wood", "tiles", "photo-gravel")
     ceiling_families: tuple[str, ...] = ("plain",)
+    picture_families: tuple[str, ...] = ("marble", "stripes", "checker", "dots", "photo-picture")
+    accent_wall_prob: float = (
+        0.35  # each wall side of a room: its own texture instead of the room's
+    )
+    texture_m: tuple[float, float] = (0.7, 1.6)  # metres of surface one texture repeat covers
     hue: tuple[float, float] = (0.0, 1.0)
     saturation: tuple[float, float] = (0.15, 0.55)
     value: tuple[float, float] = (0.55, 0.95)
-    furniture: tuple[str, ...] = ("table", "chair", "shelf", "cabinet", "plant", "lamp")
+    furniture: tuple[str, ...] = (
+        "table",
+        "chair",
+        "shelf",
+        "cabinet",
+        "plant",
+        "lamp",
+        "sofa",
+        "crates",
+    )
     furniture_per_room: tuple[int, int] = (2, 5)
     picture_prob: float = 0.5
     light_colour: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -74,20 +88,25 @@ class SceneStyle:
     scale: float = 1.0  # footprint multiplier (the test-shift scene is larger)
 
 
+# Footprints are sized so that the skeleton graphs (GRAPH_PARAMS of topocli.sim.indoor) have
+# about the 70 ± 10 micro nodes per scene of 000_e5fb82e85a2544a6.txt §IV-A (measured in
+# docs/benchmark.md); the test-ph style P is one small scene (the paper's Test-Ph: 48).
 STYLES = {
-    "A": SceneStyle(name="A"),
+    "A": SceneStyle(name="A", footprint_m=(10.0, 12.5)),
     "B": SceneStyle(
         name="B",
-        footprint_m=(9.0, 15.0),
+        footprint_m=(8.5, 10.5),
         room_min_m=3.2,
         corridor_prob=0.7,
+        corridor_width_m=(1.8, 2.2),
         ceiling_m=(2.7, 3.4),
-        wall_families=("checker", "tiles", "marble"),
-        floor_families=("marble", "checker"),
+        wall_families=("checker", "tiles", "marble", "photo-gravel"),
+        floor_families=("marble", "checker", "photo-brick"),
         ceiling_families=("plain", "tiles"),
+        picture_families=("marble", "checker", "photo-picture"),
         hue=(0.4, 0.9),
         saturation=(0.1, 0.45),
-        furniture=("table", "shelf", "cabinet", "plant"),
+        furniture=("table", "shelf", "cabinet", "plant", "sofa", "crates"),
         furniture_per_room=(1, 4),
         picture_prob=0.7,
     ),
@@ -109,7 +128,35 @@ STYLES = {
         diffuse=0.35,
         scale=1.0,
     ),
+    # Test-Ph-like: one small office with the most different appearance — every surface a real
+    # photograph (grass as carpet), cold light from a low angle, more pictures.
+    "P": SceneStyle(
+        name="P",
+        footprint_m=(7.5, 9.0),
+        room_min_m=3.0,
+        corridor_prob=0.5,
+        corridor_width_m=(1.6, 1.9),
+        ceiling_m=(2.6, 2.9),
+        wall_families=("photo-brick", "photo-gravel"),
+        floor_families=("photo-grass", "photo-gravel"),
+        ceiling_families=("photo-gravel",),
+        picture_families=("photo-picture",),
+        accent_wall_prob=0.6,
+        hue=(0.5, 0.7),
+        saturation=(0.05, 0.35),
+        value=(0.45, 0.9),
+        furniture=("table", "chair", "cabinet", "sofa", "crates", "lamp"),
+        furniture_per_room=(2, 4),
+        picture_prob=0.9,
+        light_colour=(0.75, 0.85, 1.0),
+        ambient=0.45,
+        diffuse=0.55,
+    ),
 }
+
+# Condition changes (issue 15): the map's views are rendered in the scene as generated, flights
+# of a condition set in the scene changed as below (condition_variant).
+CONDITIONS = ("night", "season")
 
 
 @dataclass
@@ -150,6 +197,18 @@ class SceneSpec:
     light_colour: tuple[float, float, float] = (1.0, 1.0, 1.0)
     ambient: float = 0.6
     diffuse: float = 0.5
+    texture_m: list[float] = field(default_factory=list)  # metres per repeat, per texture
+
+    def uv(self, tex: int) -> tuple[float, float]:
+        """Metres of surface one repeat of texture ``tex`` covers (u, v)."""
+        m = self.texture_m[tex] if tex < len(self.texture_m) else 1.0
+        return (m, m)
+
+
+def _facing(wall: np.ndarray) -> tuple[int, int]:
+    """The horizontal direction a wall quad faces, rounded to an axis: which side of a room."""
+    n = np.cross(wall[1] - wall[0], wall[3] - wall[0])
+    return (int(np.sign(round(n[0], 6))), int(np.sign(round(n[1], 6))))
 
 
 def _splits(
@@ -166,7 +225,7 @@ def generate_scene(
     rng: np.random.Generator, style: SceneStyle, markers: bool = False, marker_base: int = 0
 ) -> SceneSpec:
     """Draw a complete scene description from ``style``."""
-    from topocli.sim.textures import TILE_M, tile
+    from topocli.sim.textures import tile
 
     W = float(rng.uniform(*style.footprint_m)) * style.scale
     D = float(rng.uniform(*style.footprint_m)) * style.scale
@@ -174,7 +233,11 @@ def generate_scene(
     rows: list[tuple[float, float]] = []
     corridor_row = -1
     if rng.random() < style.corridor_prob and 2 * style.room_min_m + style.corridor_width_m[0] < D:
-        cw = float(rng.uniform(*style.corridor_width_m))
+        cw = float(
+            rng.uniform(
+                style.corridor_width_m[0], min(style.corridor_width_m[1], D - 2 * style.room_min_m)
+            )
+        )
         y_c = float(rng.uniform(style.room_min_m, D - style.room_min_m - cw))
         below = _splits(rng, y_c, style.room_min_m, 2)
         above = [y_c + cw + v for v in _splits(rng, D - y_c - cw, style.room_min_m, 2)]
@@ -235,6 +298,7 @@ def generate_scene(
     ]
 
     def texture(families, sat=None, val=None) -> int:
+        spec.texture_m.append(float(rng.uniform(*style.texture_m)))
         spec.textures.append(
             tile(
                 str(rng.choice(families)),
@@ -257,7 +321,7 @@ def generate_scene(
                 np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float),
                 floor_tex,
                 "floor",
-                (TILE_M, TILE_M),
+                spec.uv(floor_tex),
             )
         )
         spec.quads.append(
@@ -265,20 +329,22 @@ def generate_scene(
                 np.array([[x0, y0, h], [x0, y1, h], [x1, y1, h], [x1, y0, h]], float),
                 ceil_tex,
                 "ceiling",
-                (TILE_M, TILE_M),
+                spec.uv(ceil_tex),
             )
         )
+        side_tex: dict[tuple[int, int], int] = {}
         for wall in _room_walls(k, spec.rooms[k], spec.doors, h):
-            spec.quads.append(Quad(wall, wall_tex, "wall", (TILE_M, TILE_M)))
+            side = _facing(wall)
+            if side not in side_tex:
+                side_tex[side] = (
+                    texture(style.wall_families)
+                    if rng.random() < style.accent_wall_prob
+                    else wall_tex
+                )
+            spec.quads.append(Quad(wall, side_tex[side], "wall", spec.uv(side_tex[side])))
         _furnish(rng, spec, style, k)
         if rng.random() < style.picture_prob:
-            _hang(
-                rng,
-                spec,
-                k,
-                "picture",
-                texture(("marble", "stripes", "checker", "dots"), (0.4, 0.9), (0.3, 0.9)),
-            )
+            _hang(rng, spec, k, "picture", texture(style.picture_families, (0.4, 0.9), (0.3, 0.9)))
     for d in spec.doors:
         spec.parts.append(_door_leaf(d))
         a = d["rooms"][0]
@@ -289,20 +355,70 @@ def generate_scene(
             q.texture for q in spec.quads if q.cls == "wall" and _in_room(q, spec.rooms[a])
         )
         for quad, cls in _doorway_quads(d):
-            spec.quads.append(
-                Quad(quad, floor_tex if cls == "floor" else wall_tex, cls, (TILE_M, TILE_M))
-            )
+            tex = floor_tex if cls == "floor" else wall_tex
+            spec.quads.append(Quad(quad, tex, cls, spec.uv(tex)))
     if markers:
         from topocli.sim.textures import marker_image
 
         for k in range(len(spec.rooms)):
             mid = (marker_base + k) % 512
             spec.textures.append(marker_image(mid))
+            spec.texture_m.append(1.0)
             pose = _hang(
                 rng, spec, k, "picture", len(spec.textures) - 1, size=(0.4, 0.4), marker=True
             )
             spec.markers.append({"id": mid, "room": k, **pose})
     return spec
+
+
+FURNITURE_CLASSES = ("table", "chair", "shelf", "cabinet", "plant", "lamp", "other")
+
+
+def condition_variant(
+    spec: SceneSpec, style: SceneStyle, rng: np.random.Generator, condition: str
+) -> SceneSpec:
+    """The same scene under another condition (the flights of a condition set; the map keeps
+    ``spec``): ``night`` — dim, blue-grey light from a low angle, everything else equal;
+    ``season`` — every texture repainted (hue turned, saturation and brightness changed) and the
+    furniture of every room moved (furnished anew), layout, doors and pictures kept."""
+    from dataclasses import replace as _replace
+
+    if condition == "night":
+        az = rng.uniform(0, 2 * math.pi)
+        el = rng.uniform(0.25, 0.45)
+        return _replace(
+            spec,
+            light_colour=(0.55, 0.62, 0.8),
+            ambient=0.2,
+            diffuse=0.3,
+            light_direction=(
+                math.cos(az) * math.cos(el),
+                math.sin(az) * math.cos(el),
+                math.sin(el),
+            ),
+        )
+    if condition == "season":
+        import cv2
+
+        shift = float(rng.uniform(0.08, 0.18)) * float(rng.choice([-1.0, 1.0]))
+        sat, val = float(rng.uniform(0.6, 1.4)), float(rng.uniform(0.8, 1.1))
+        textures = []
+        for t in spec.textures:
+            hsv = cv2.cvtColor(t, cv2.COLOR_RGB2HSV_FULL).astype(np.float64)
+            hsv[..., 0] = (hsv[..., 0] + 256.0 * shift) % 256.0
+            hsv[..., 1] = np.clip(hsv[..., 1] * sat, 0, 255)
+            hsv[..., 2] = np.clip(hsv[..., 2] * val, 0, 255)
+            textures.append(cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB_FULL))
+        out = _replace(
+            spec,
+            textures=textures,
+            parts=[p for p in spec.parts if p.cls not in FURNITURE_CLASSES],
+            small_objects=[],
+        )
+        for k in range(len(spec.rooms)):
+            _furnish(rng, out, style, k)
+        return out
+    raise ValueError(f"unknown condition {condition!r} (known: {', '.join(CONDITIONS)})")
 
 
 def _shared_wall(a, b):
@@ -511,6 +627,45 @@ def _make_item(rng, kind, room, ceiling):
             Part("cylinder", (cx, cy, hgt + 0.1), (0.18, 0.12), (0.95, 0.92, 0.8), "lamp"),
         ]
         return (cx - 0.2, cy - 0.2, cx + 0.2, cy + 0.2), parts, []
+    if kind == "sofa":  # seat, back and two arms, free-standing, facing +y or -y
+        w, d = rng.uniform(1.4, 2.1), rng.uniform(0.75, 0.95)
+        if x1 - x0 < w + 1 or y1 - y0 < d + 1:
+            return None
+        cx, cy = (
+            rng.uniform(x0 + w / 2 + 0.4, x1 - w / 2 - 0.4),
+            rng.uniform(y0 + d / 2 + 0.4, y1 - d / 2 - 0.4),
+        )
+        back = float(rng.choice([-1.0, 1.0]))
+        parts = [
+            Part("box", (cx, cy, 0.22), (w / 2, d / 2, 0.2), colour, "chair"),
+            Part("box", (cx, cy + back * (d / 2 - 0.1), 0.6), (w / 2, 0.1, 0.22), colour, "chair"),
+        ]
+        for sx in (-1, 1):
+            parts.append(
+                Part(
+                    "box", (cx + sx * (w / 2 - 0.09), cy, 0.5), (0.09, d / 2, 0.12), colour, "chair"
+                )
+            )
+        return (cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2), parts, []
+    if kind == "crates":  # a stack of one to three boxes in a corner
+        cx = rng.choice([x0 + 0.45, x1 - 0.45])
+        cy = rng.choice([y0 + 0.45, y1 - 0.45])
+        parts, z = [], 0.0
+        for _ in range(int(rng.integers(1, 4))):
+            hx, hy, hz = rng.uniform(0.2, 0.35), rng.uniform(0.2, 0.35), rng.uniform(0.15, 0.3)
+            tint = tuple(float(c) for c in np.clip(np.array(wood) * rng.uniform(0.8, 1.3), 0, 1))
+            parts.append(
+                Part(
+                    "box",
+                    (cx, cy, z + hz),
+                    (hx, hy, hz),
+                    tint,
+                    "other",
+                    float(rng.uniform(-0.3, 0.3)),
+                )
+            )
+            z += 2 * hz
+        return (cx - 0.45, cy - 0.45, cx + 0.45, cy + 0.45), parts, []
     if against_wall:
         w, d = rng.uniform(0.8, 1.6), rng.uniform(0.35, 0.55)
         hgt = min(
