@@ -242,15 +242,21 @@ def test_stgln_state_matters_and_reset_clears_it_goln_has_none(tiny_dataset):
     [
         (
             GRNNLocalizer,
-            GRNNConfig(**GRNN_SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0),
+            GRNNConfig(
+                **GRNN_SMALL, epochs=40, lr=3e-3, lr_step=20, batch_sequences=4, validation=0.0
+            ),
         ),
         (
             GOLNLocalizer,
-            GOLNConfig(**GOLN_SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0),
+            GOLNConfig(
+                **GOLN_SMALL, epochs=40, lr=3e-3, lr_step=20, batch_sequences=4, validation=0.0
+            ),
         ),
         (
             STGLNLocalizer,
-            STGLNConfig(**STGLN_SMALL, epochs=40, lr=3e-3, batch_sequences=4, validation=0.0),
+            STGLNConfig(
+                **STGLN_SMALL, epochs=40, lr=3e-3, lr_step=20, batch_sequences=4, validation=0.0
+            ),
         ),
     ],
     ids=["grnn", "goln", "stgln"],

@@ -60,18 +60,69 @@ class GraphTrainingConfig:
     weights: str | None = None
     image_size: int | None = None  # None: the images' own size
     feature_dim: int = 512  # PCA output
+    # The paper's optimiser (§III-C2: Adam, lr 1e-4, ×0.7 every 20 of 80 epochs) with the
+    # epoch count scaled to the budget and the decay steps in proportion (every epochs / 4).
     epochs: int = 20
     lr: float = 1e-4
     lr_decay: float = 0.7
-    lr_step: int = 20  # epochs between decays
+    lr_step: int | None = None  # epochs between decays; None: epochs / 4, the paper's shape
     weight_decay: float = 1e-3
     batch_sequences: int = 32
     window: int = 8  # frames between truncated back-propagation steps (state carried over)
-    validation: float = 0.1  # share of training sequences held out for the per-epoch MNA
+    validation: float = 0.1  # share of training *scenes* held out for the per-epoch MNA
+    patience: int | None = None  # stop after this many epochs without a better validation MNA
+    keep_best: bool = True  # end with the weights of the best validation epoch
 
     def __post_init__(self) -> None:
         if self.window < 1 or self.batch_sequences < 1:
             raise ValueError("window and batch_sequences must be >= 1")
+        if self.epochs < 1 or (self.lr_step is not None and self.lr_step < 1):
+            raise ValueError("epochs and lr_step must be >= 1")
+        if not 0.0 <= self.validation < 1.0:
+            raise ValueError("validation must be a share in [0, 1)")
+        if self.patience is not None and self.patience < 1:
+            raise ValueError("patience must be >= 1")
+
+    @property
+    def decay_step(self) -> int:
+        """Epochs between learning-rate decays (the paper: a quarter of the epochs)."""
+        return self.lr_step if self.lr_step is not None else max(1, round(self.epochs / 4))
+
+    def schedule(self) -> dict[str, Any]:
+        """The optimiser schedule as recorded in checkpoints, beside the paper's."""
+        return {
+            "optimizer": "adam",
+            "lr": self.lr,
+            "weight_decay": self.weight_decay,
+            "lr_decay": self.lr_decay,
+            "decay_every_epochs": self.decay_step,
+            "epochs": self.epochs,
+            "batch_sequences": self.batch_sequences,
+            "window": self.window,
+            "validation": "held-out scenes",
+            "validation_share": self.validation,
+            "patience": self.patience,
+            "keep_best": self.keep_best,
+            "paper": {"lr": 1e-4, "lr_decay": 0.7, "decay_every_epochs": 20, "epochs": 80},
+        }
+
+
+def validation_split(
+    seqs: list, other_set_envs: set[str], share: float, rng: np.random.Generator
+) -> tuple[list[int], list[int], list[str]]:
+    """(validation, training) sequence indices and the held-out environments: a ``share`` of
+    the training *scenes* (at least one when there are two or more), all their sequences, so the
+    per-epoch MNA measures generalisation to unseen scenes rather than recall of seen ones.
+    Scenes that no evaluation set uses are held out first (Tr-T keeps its training scenes)."""
+    envs = list(dict.fromkeys(s.env_id for s in seqs))
+    n_val = int(round(share * len(envs)))
+    n_val = min(max(1, n_val), len(envs) - 1) if share > 0 and len(envs) >= 2 else 0
+    perm = [envs[k] for k in rng.permutation(len(envs))]
+    ranked = [e for e in perm if e not in other_set_envs] + [e for e in perm if e in other_set_envs]
+    held = set(ranked[:n_val])
+    val = [k for k, s in enumerate(seqs) if s.env_id in held]
+    train = [k for k, s in enumerate(seqs) if s.env_id not in held]
+    return val, train, [e for e in envs if e in held]
 
 
 class GraphLocalizer(Localizer):
@@ -153,17 +204,24 @@ class GraphLocalizer(Localizer):
             for s in seqs
         ]
         targets = [torch.tensor([r.gt_micro for r in s.records]) for s in seqs]
-        # Hold out whole sequences for validation.
-        order = rng.permutation(len(seqs))
-        n_val = int(round(c.validation * len(seqs))) if len(seqs) > 1 else 0
-        val, train = order[:n_val], order[n_val:]
+        # Hold out whole training scenes for validation.
+        evaluated = {s.env_id for name, ss in data.sets.items() if name not in sets for s in ss}
+        val, train, held = validation_split(seqs, evaluated, c.validation, rng)
+        val, train = np.array(val, dtype=int), np.array(train, dtype=int)
+        if held:
+            say(
+                f"{self.name}: validation on {len(held)} held-out training scenes ({len(val)} seq.)"
+            )
         opt = torch.optim.Adam(self.model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
-        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c.lr_step, gamma=c.lr_decay)
+        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c.decay_step, gamma=c.lr_decay)
         history: list[dict] = []
         self._data_key = {"dataset": str(Path(data.root).resolve()), "sequences": len(seqs)}
+        self._best: dict | None = None
         start_epoch = self._resume(opt, sched, history)
         op_cache: dict = {}
         for epoch in range(start_epoch, c.epochs):
+            if self._stopped(history):
+                break
             te = time.perf_counter()
             self.model.train()
             perm = np.random.default_rng(self.seed + epoch).permutation(train)
@@ -181,35 +239,57 @@ class GraphLocalizer(Localizer):
                 )
                 total += total_b
                 count += count_b
-            sched.step()
             rec = {
                 "epoch": epoch + 1,
                 "loss": total / max(count, 1),
                 "seconds": time.perf_counter() - te,
+                "lr": opt.param_groups[0]["lr"],  # the rate this epoch trained with
             }
+            sched.step()
             if len(val):
                 rec["val_mna"] = self._validate(
                     [seqs[k] for k in val], [frames[k] for k in val], graphs, nodes, op_cache
                 )
             history.append(rec)
+            if "val_mna" in rec and (self._best is None or rec["val_mna"] > self._best["val_mna"]):
+                self._best = {
+                    "epoch": rec["epoch"],
+                    "val_mna": rec["val_mna"],
+                    "state": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
+                }
             extra = f", validation MNA {rec['val_mna']:.3f}" if "val_mna" in rec else ""
             say(
                 f"{self.name} epoch {epoch + 1}/{c.epochs}: loss {rec['loss']:.4f}{extra} "
                 f"({rec['seconds']:.0f} s)"
             )
             self._save_state(opt, sched, history)
+        best_epoch = len(history)
+        if c.keep_best and self._best is not None:
+            self.model.load_state_dict(self._best["state"])
+            best_epoch = self._best["epoch"]
+            if best_epoch != len(history):
+                say(f"{self.name}: keeping epoch {best_epoch} (best validation MNA)")
         self.train_info = {
             "sequences": len(train),
             "validation_sequences": len(val),
+            "validation_environments": held,
             "environments": len(envs),
+            "epochs_run": len(history),
+            "best_epoch": best_epoch,
+            "schedule": c.schedule(),
             **self.fit_extra(data, sets, progress),
         }
-        metrics = (
-            {"val_mna": history[-1]["val_mna"]} if history and "val_mna" in history[-1] else {}
-        )
+        metrics = {"val_mna": self._best["val_mna"]} if self._best is not None else {}
         return FitReport(
             epochs=len(history), seconds=time.perf_counter() - t0, history=history, metrics=metrics
         )
+
+    def _stopped(self, history: list[dict]) -> bool:
+        """Early stopping: ``patience`` epochs in a row without a better validation MNA."""
+        p = self.config.patience
+        if p is None or self._best is None:
+            return False
+        return len(history) - self._best["epoch"] >= p
 
     def _train_batch(self, chunk, seqs, graphs, nodes, frames, targets, opt, op_cache):
         """One batch of whole sequences, stepped frame by frame with the state carried along;
@@ -288,8 +368,13 @@ class GraphLocalizer(Localizer):
         for pid, st in osd["state"].items():
             for name, v in st.items():
                 tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).contiguous()
+        if self._best is not None:
+            tensors.update({f"best.{k}": v.contiguous() for k, v in self._best["state"].items()})
         write_with_atomic(paths[0], lambda tmp: save_file(tensors, str(tmp)))
         doc = {
+            "best": None
+            if self._best is None
+            else {"epoch": self._best["epoch"], "val_mna": self._best["val_mna"]},
             "config": asdict(self.config),
             "seed": self.seed,
             "data": self._data_key,
@@ -322,7 +407,17 @@ class GraphLocalizer(Localizer):
                 osd["state"][pid] = st
         opt.load_state_dict(osd)
         sched.load_state_dict(doc["scheduler"])
+        # The scheduler's state does not set the optimiser's rate: do it (the decayed rate).
+        for group, lr in zip(opt.param_groups, sched.get_last_lr(), strict=True):
+            group["lr"] = lr
         history.extend(doc["history"])
+        if doc.get("best"):
+            self._best = {
+                **doc["best"],
+                "state": {
+                    k.removeprefix("best."): v for k, v in tensors.items() if k.startswith("best.")
+                },
+            }
         return int(doc["epoch"])
 
     # -- checkpoints ------------------------------------------------------------------------

@@ -1,0 +1,84 @@
+"""The graph localizers' training schedule (issue 15): the paper's optimiser with decay steps
+in proportion, validation on held-out *scenes*, early stopping, the best epoch kept, the
+schedule recorded, and the decayed rate restored on resume."""
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from test_grnn import SMALL
+from topocli_grnn import GRNNConfig, GRNNLocalizer
+
+from topocli.data.native import load_dataset
+from topocli.nn.graph_localizer import validation_split
+
+
+def test_decay_steps_follow_the_papers_shape():
+    assert GRNNConfig().lr == 1e-4 and GRNNConfig().lr_decay == 0.7
+    assert GRNNConfig(epochs=80).decay_step == 20  # the paper: x0.7 every 20 of 80 epochs
+    assert GRNNConfig(epochs=20).decay_step == 5
+    assert GRNNConfig(epochs=2).decay_step == 1
+    assert GRNNConfig(epochs=20, lr_step=7).decay_step == 7
+    sch = GRNNConfig(epochs=12).schedule()
+    assert sch["decay_every_epochs"] == 3 and sch["paper"]["decay_every_epochs"] == 20
+    for bad in ({"epochs": 0}, {"lr_step": 0}, {"validation": 1.0}, {"patience": 0}):
+        with pytest.raises(ValueError):
+            GRNNConfig(**bad)
+
+
+def _seqs(envs_and_counts):
+    return [SimpleNamespace(env_id=e) for e, n in envs_and_counts for _ in range(n)]
+
+
+def test_validation_holds_out_whole_scenes_not_in_other_sets_first():
+    seqs = _seqs([("a", 3), ("b", 2), ("c", 3), ("d", 1)])
+    val, train, held = validation_split(seqs, {"a", "b", "c"}, 0.25, np.random.default_rng(0))
+    assert held == ["d"]  # the one scene no evaluation set uses goes first
+    assert sorted(val + train) == list(range(len(seqs)))
+    assert {seqs[k].env_id for k in val} == {"d"}
+    assert not {seqs[k].env_id for k in train} & set(held)
+    val, train, held = validation_split(seqs, set(), 0.5, np.random.default_rng(1))
+    assert len(held) == 2 and not {seqs[k].env_id for k in train} & set(held)
+    # one scene: nothing can be held out; share 0: nothing is
+    assert validation_split(_seqs([("a", 4)]), set(), 0.3, np.random.default_rng(0))[2] == []
+    assert validation_split(seqs, set(), 0.0, np.random.default_rng(0))[2] == []
+
+
+def test_best_epoch_kept_schedule_recorded_and_decayed_rate_resumed(tiny_dataset, tmp_path):
+    ds = load_dataset(tiny_dataset)
+    sets = ["train", "tr-a"]  # two scenes: one trains, one validates
+    cfg = dict(SMALL, epochs=4, lr=3e-3, lr_step=1, validation=0.5)
+    loc = GRNNLocalizer(GRNNConfig(**cfg))
+    report = loc.fit(ds, sets)
+    info = loc.train_info
+    assert len(info["validation_environments"]) == 1 and info["validation_sequences"] >= 1
+    assert info["schedule"]["decay_every_epochs"] == 1 and info["schedule"]["lr"] == 3e-3
+    lrs = [h["lr"] for h in report.history]
+    assert lrs == pytest.approx([3e-3 * 0.7**k for k in range(4)])
+    vals = [h["val_mna"] for h in report.history]
+    assert info["best_epoch"] == 1 + int(np.argmax(vals))
+    assert report.metrics["val_mna"] == max(vals)
+    loc.save(tmp_path / "ckpt")  # the checkpoint records the schedule it was trained with
+    doc = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert doc["train"]["schedule"] == info["schedule"] and doc["train"]["best_epoch"] >= 1
+    # resumed from 2 epochs to 4: same rates, same weights as the straight run
+    part = GRNNLocalizer(GRNNConfig(**{**cfg, "epochs": 2}))
+    part.work_dir = tmp_path / "w"
+    part.fit(ds, sets)
+    again = GRNNLocalizer(GRNNConfig(**cfg))
+    again.work_dir = tmp_path / "w"
+    rep2 = again.fit(ds, sets)
+    assert [h["lr"] for h in rep2.history] == pytest.approx(lrs)
+    assert again.train_info["best_epoch"] == info["best_epoch"]
+    for k, v in loc.model.state_dict().items():
+        assert torch.allclose(v, again.model.state_dict()[k], atol=1e-6), k
+
+
+def test_patience_stops_early(tiny_dataset):
+    ds = load_dataset(tiny_dataset)
+    cfg = GRNNConfig(**dict(SMALL, epochs=30, lr=0.0, validation=0.5, patience=2))
+    report = GRNNLocalizer(cfg).fit(ds, ["train", "tr-a"])
+    # lr 0: the validation MNA never improves after epoch 1, so training stops at epoch 3
+    assert len(report.history) == 3
