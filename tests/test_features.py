@@ -183,6 +183,33 @@ def test_feature_cache_reuses_resumes_and_recomputes_changed_images(tiny_dataset
     assert fourth.computed == len(paths) - 1  # the changed image lives in the newer, intact shard
 
 
+def test_two_caches_of_one_dataset_never_overwrite_each_others_shards(tiny_dataset, lite0):
+    """Two writers (two backends sharing a feature spec in one run, or two processes) used to
+    number shards from their own first look at the directory: the second overwrote the first's
+    newer shard, and a fresh reader then got another image's features."""
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset)
+    g = ds.environments["test-000"].graph
+    paths = [g.view_path(i) for i in range(g.n_micro)]
+    ex = FeatureExtractor(FeatureSpec(layers=("block15",)), backbone=lite0)
+    a, b = FeatureCache(ds.root, ex), FeatureCache(ds.root, ex)
+    a.get(paths[:2])  # a: shard 0
+    b.get(paths[2:4])  # b: shard 1
+    a.get(paths[4:6])  # a again: must not take shard 1
+    fresh = FeatureCache(ds.root, ex)
+    got = fresh.get(paths[:6])
+    assert fresh.computed == 0
+    want = ex.extract(paths[:6]).astype(np.float16).astype(np.float32)
+    assert np.allclose(got, want, rtol=2e-3, atol=2e-3)
+    assert sorted(p.name for p in fresh.dir.glob("part-*.json")) == [
+        "part-00000.json",
+        "part-00001.json",
+        "part-00002.json",
+    ]
+    assert not list(fresh.dir.glob("*.reserved"))
+
+
 def test_flip_difference_is_zero_for_a_mirror_symmetric_image(lite0):
     rng = np.random.default_rng(0)
     half = rng.integers(0, 256, (96, 48, 3), dtype=np.uint8)

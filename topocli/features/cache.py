@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -50,7 +52,6 @@ class FeatureCache:
         self.key_doc = key_doc
         self._index: dict[str, tuple[int, int, str]] | None = None
         self._arrays: dict[int, np.ndarray] = {}
-        self._next_shard: int | None = None
         self.computed = 0
         self.reused = 0
 
@@ -82,16 +83,38 @@ class FeatureCache:
                 self._arrays[s] = None
         return self._arrays[s]
 
+    def _reserve_shard(self) -> int:
+        """A shard number no other writer uses: one past every shard and reservation on disk,
+        claimed by creating ``part-NNNNN.reserved`` exclusively. Two caches of one dataset (two
+        backends sharing a feature spec in one run, or two topocli processes) used to number
+        their shards each from its own first look at the directory and overwrote each other's
+        shards, so a later reader got another image's features."""
+        taken = [
+            int(m.group(1))
+            for p in self.dir.glob("part-*")
+            if (m := re.match(r"part-(\d+)\.", p.name))
+        ]
+        s = max(taken, default=-1) + 1
+        while True:
+            try:
+                fd = os.open(self.dir / f"part-{s:05d}.reserved", os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                s += 1
+                continue
+            os.close(fd)
+            if (self.dir / f"part-{s:05d}.json").exists():  # written between glob and claim
+                (self.dir / f"part-{s:05d}.reserved").unlink(missing_ok=True)
+                s += 1
+                continue
+            return s
+
     def _write_shard(self, rels: list[str], fps: list[str], feats: np.ndarray) -> None:
         from safetensors.numpy import save_file
 
         self.dir.mkdir(parents=True, exist_ok=True)
         if not (self.dir / "spec.json").is_file():
             write_json_atomic(self.dir / "spec.json", self.key_doc)
-        if self._next_shard is None:
-            self._next_shard = max(self._shards(), default=-1) + 1
-        s = self._next_shard
-        self._next_shard += 1
+        s = self._reserve_shard()
         stored = np.ascontiguousarray(feats, dtype=self.dtype)
         write_with_atomic(
             self.dir / f"part-{s:05d}.safetensors",
@@ -101,6 +124,7 @@ class FeatureCache:
         write_json_atomic(
             self.dir / f"part-{s:05d}.json", [[r, f] for r, f in zip(rels, fps, strict=True)]
         )
+        (self.dir / f"part-{s:05d}.reserved").unlink(missing_ok=True)
         self._arrays[s] = stored
         for row, (r, f) in enumerate(zip(rels, fps, strict=True)):
             self.index[r] = (s, row, f)
