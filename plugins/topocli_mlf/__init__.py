@@ -1,0 +1,146 @@
+"""``mlf``: the graph localizers' own input features, compared by cosine — no network.
+
+The MAV paper's features (000_e5fb82e85a2544a6.txt §III-B1): the blocks of a CNN, each average
+pooled to 4 × 4, flattened, concatenated, and projected by a PCA to 512 dimensions fitted on the
+training graphs' node images (§III-C2). GRNN, GOLN and ST-GLN consume exactly these vectors
+(``x`` for micro nodes, ``u`` for the frame); this backend ranks the micro nodes by the cosine
+of ``u`` and ``x``. It is the cheapest test of what the networks add (issue 15): if a learned
+graph localizer does not beat this row on unseen scenes, its network adds nothing there.
+
+Variants: ``mlf:map`` fits the PCA on each map's own node images instead (training-free, as
+``netvlad:kmeans`` fits its clusters), ``mlf:last`` uses the last block only (Table II's "no
+MLF" input), ``mlf:l2`` L2-normalises the concatenated vector before the PCA (the paper
+normalises neither before nor after), ``mlf:raw`` skips the PCA. The cosine itself normalises
+after the PCA.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from topocli.backend import FitReport, Localizer, Prediction, StageTimer
+from topocli.errors import BackendError
+from topocli.features.extract import FeatureSpec
+from topocli.features.pca import PCAProjection
+from topocli.features.provider import FeatureProvider
+from topocli.graph.model import TopoGraph
+
+
+@dataclass
+class MLFConfig:
+    backbone: str = "efficientnet-lite0"
+    weights: str | None = None
+    image_size: int | None = None  # None: the images' own size (as the graph localizers)
+    mlf: bool = True  # every block (MLF); False: the last block only
+    feature_dim: int = 512  # PCA output; 0: no PCA
+    pca_on: str = "train"  # "train": the training graphs' node images (as GRNN); "map": each map
+    normalize: str = "none"  # "none" (the paper's features) or "l2" (the vector before the PCA)
+
+    def __post_init__(self) -> None:
+        if self.pca_on not in ("train", "map"):
+            raise ValueError("pca_on must be 'train' or 'map'")
+        if self.normalize not in ("none", "l2"):
+            raise ValueError("normalize must be 'none' or 'l2'")
+        if self.feature_dim < 0:
+            raise ValueError("feature_dim must be >= 0")
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+class MLFLocalizer(Localizer):
+    name = "mlf"
+    modalities = frozenset({"rgb"})
+    temporal = False
+    trainable = True
+    Config = MLFConfig
+    variants = {
+        "map": {"pca_on": "map"},
+        "last": {"mlf": False},
+        "l2": {"normalize": "l2"},
+        "raw": {"feature_dim": 0},
+    }
+
+    def __init__(self, config=None, *, device="cpu", seed=0):
+        super().__init__(config, device=device, seed=seed)
+        c = self.config
+        self.provider = FeatureProvider(
+            FeatureSpec(
+                backbone=c.backbone,
+                weights=c.weights,
+                layers=("mlf",) if c.mlf else ("last",),
+                image_size=c.image_size,
+            )
+        )
+        self.pca: PCAProjection | None = None
+        self._warm: dict = {}
+
+    @property
+    def needs_training(self) -> bool:
+        return self.config.pca_on == "train" and self.config.feature_dim > 0
+
+    def _raw(self, feats: np.ndarray) -> np.ndarray:
+        return _unit(feats) if self.config.normalize == "l2" else feats
+
+    def _node_raw(self, graph: TopoGraph) -> np.ndarray:
+        return self._raw(
+            self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
+        )
+
+    def _fit_pca(self, feats: np.ndarray) -> PCAProjection:
+        dim = min(self.config.feature_dim, len(feats))
+        return PCAProjection.fit(feats, dim, seed=self.seed)
+
+    def fit(self, data, sets=("train",), progress=None) -> FitReport:
+        import time
+
+        if not self.needs_training:
+            return super().fit(data, sets, progress)
+        t0 = time.perf_counter()
+        envs = dict.fromkeys(s.env_id for s in data.sequences(list(sets)))
+        if not envs:
+            raise BackendError(f"{self.name}: the training sets have no sequences")
+        feats = np.concatenate([self._node_raw(data.environments[e].graph) for e in envs])
+        if progress:
+            progress(f"{self.name}: PCA on {len(feats)} node images of {len(envs)} maps")
+        self.pca = self._fit_pca(feats)
+        self.train_info = {"environments": len(envs), "node_images": len(feats)}
+        return FitReport(epochs=1, seconds=time.perf_counter() - t0)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        if self.pca is None:
+            raise BackendError(f"{self.name}: nothing to save before training")
+        return self.pca.state_dict()
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.pca = PCAProjection.from_state_dict(state)
+
+    def _project(self, feats: np.ndarray) -> np.ndarray:
+        out = feats if self.config.feature_dim == 0 else self.pca.transform(feats)
+        return _unit(np.asarray(out, dtype=np.float32))
+
+    def prepare(self, graph: TopoGraph) -> None:
+        raw = self._node_raw(graph)
+        if self.config.feature_dim and self.config.pca_on == "map":
+            self.pca = self._fit_pca(raw)
+        elif self.config.feature_dim and self.pca is None:
+            raise BackendError(f"{self.name}: not trained: run topocli train or give a checkpoint")
+        self._db = self._project(raw)
+
+    def warm(self, seq) -> None:
+        feats = self._project(self._raw(self.provider.for_paths([r.rgb for r in seq.records])))
+        self._warm = {r.rgb.resolve(): feats[k] for k, r in enumerate(seq.records)}
+
+    def step(self, frame) -> Prediction:
+        timer = StageTimer()
+        with timer("extract"):
+            key = frame.path.resolve() if frame.path is not None else None
+            q = self._warm.get(key)
+            if q is None:
+                q = self._project(self._raw(self.provider.for_frame(frame.rgb, frame.path)))[0]
+        with timer("localize"):
+            s = self._db @ q
+        return Prediction.from_scores(s.astype(np.float64), timer.timings)
