@@ -24,7 +24,7 @@ from topocli.nn.graph import (
 )
 from topocli.nn.recurrent import ChebConv, GConvLSTM
 
-GOLN_SMALL = dict(feature_dim=16, latent=16, hidden=32, dropout=0.0)
+GOLN_SMALL = dict(network="gn", feature_dim=16, latent=16, hidden=32, dropout=0.0)
 GRNN_SMALL = dict(
     feature_dim=16, hidden=32, phi_v_out=8, rerank="none", gc_train=False, dropout=0.0
 )
@@ -285,3 +285,28 @@ def test_checkpoint_round_trip(tiny_dataset, tmp_path, loc):
     ds = load_dataset(tiny_dataset)
     loc.fit(ds, ["train"])
     assert_checkpoint_reproduces(loc, ds, tmp_path / "ckpt")
+
+
+def test_goln_default_is_the_papers_goln_row_grnn_without_mlf_tc_gc(tiny_dataset):
+    """The MAV paper's GOLN row equals its Table II row without MLF, TC and GC; `goln` is that
+    network, so trained alike it predicts exactly what `grnn:base` predicts."""
+    from topocli.backend import create_backend
+
+    ds = load_dataset(tiny_dataset)
+    goln = create_backend("goln", params={"goln": {"feature_dim": 16, "epochs": 2}})
+    base = create_backend("grnn:base", params={"grnn": {"feature_dim": 16, "epochs": 2}})
+    assert goln.feature_spec().layers == ("last",) == base.feature_spec().layers
+    assert not goln.model.temporal
+    assert {k: v.shape for k, v in goln.model.state_dict().items()} == {
+        k: v.shape for k, v in base.model.state_dict().items()
+    }
+    goln.fit(ds, ["train"])
+    base.fit(ds, ["train"])
+    seq = ds.sequences(["test"])[0]
+    g = ds.environments[seq.env_id].graph
+    goln.prepare(g)
+    base.prepare(g)
+    for a, b in zip(goln.localize(seq), base.localize(seq), strict=True):
+        assert np.allclose(a.scores, b.scores, atol=1e-6)
+    gn = create_backend("goln:gn")
+    assert gn.feature_spec().layers == ("mlf",) and isinstance(gn.model, GOLN)

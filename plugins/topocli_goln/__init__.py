@@ -15,6 +15,14 @@ data as GRNN. Here, per frame and with no state between frames:
 
 What the papers leave open and we chose (``GOLNConfig``): latent size 128, hidden size 256, two
 message-passing blocks, mean aggregators, dropout 0.2, and the training of §III-C2 (GRNN's).
+
+That graph network is the variant ``goln:gn``. The default ``goln`` is **the row as the MAV
+paper reports it**: its Table I GOLN row equals, digit for digit, its own Table II row without
+MLF, TC and GC (Tr-T 0.64 / 0.88, Tr-A 0.56 / 0.79, Test 0.46 / 0.67, Test-Ph 0.34 / 0.59), i.e.
+the paper's GOLN is its GRNN spatial network (Alg. 1–3) on last-block features, per frame, with
+no re-ranking — ``network = "paper"`` builds exactly that (the GRNN network of
+``topocli_grnn.model`` with ``temporal=False``), so that the comparison's GOLN row means what
+the paper's means.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from topocli.features.extract import FeatureSpec
 from topocli.nn.gn import EDGE_FEATURES, EdgeSet, GNBlock, edge_geometry
 from topocli.nn.graph import MLP, GraphBatch
 from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
@@ -31,13 +40,18 @@ from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, Prep
 
 @dataclass
 class GOLNConfig(GraphTrainingConfig):
-    latent: int = 128
-    hidden: int = 256
-    blocks: int = 2
+    # "paper": the MAV paper's GOLN row (its GRNN network without MLF, TC, GC; see above);
+    # "gn": a Battaglia-style graph network on MLF features (ours, from GOLN's description)
+    network: str = "paper"
+    latent: int = 128  # gn
+    hidden: int = 256  # gn; the paper network uses GRNN's sizes (512, Φ^v 256)
+    blocks: int = 2  # gn
     dropout: float = 0.2
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.network not in ("paper", "gn"):
+            raise ValueError("network must be 'paper' or 'gn'")
         if self.blocks < 1:
             raise ValueError("blocks must be >= 1")
 
@@ -89,8 +103,23 @@ class GOLNLocalizer(GraphLocalizer):
     modalities = frozenset({"rgb"})
     temporal = False
     Config = GOLNConfig
-    graph_ops = ("adj",)
+    variants = {"gn": {"network": "gn"}}
 
-    def build_model(self) -> GOLN:
+    @property
+    def graph_ops(self) -> tuple[str, ...]:
+        return ("mean", "gcn") if self.config.network == "paper" else ("adj",)
+
+    def feature_spec(self) -> FeatureSpec:
         c = self.config
+        layers = ("last",) if c.network == "paper" else ("mlf",)
+        return FeatureSpec(
+            backbone=c.backbone, weights=c.weights, layers=layers, image_size=c.image_size
+        )
+
+    def build_model(self) -> nn.Module:
+        c = self.config
+        if c.network == "paper":
+            from topocli_grnn.model import GRNN
+
+            return GRNN(c.feature_dim, 512, 256, c.dropout, temporal=False)
         return GOLN(c.feature_dim, c.latent, c.hidden, c.blocks, c.dropout)
