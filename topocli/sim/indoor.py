@@ -65,7 +65,7 @@ class IndoorPreset:
 INDOOR_PRESETS = {
     "demo": IndoorPreset(),
     "default": IndoorPreset(
-        train_scenes=40,
+        train_scenes=100,
         tra_scenes=10,
         test_scenes=10,
         frames_per_scene=400,
