@@ -226,3 +226,31 @@ def test_a_map_smaller_than_the_pca_shrinks_it_and_says_so(tiny_dataset, tmp_pat
     other = GRNNLocalizer(GRNNConfig(**{**SMALL, "feature_dim": 2_000}))
     other.load_state_dict(loc.state_dict())  # compare's shared training path
     assert other.config.feature_dim == n_nodes
+
+
+def test_gc_is_a_component_grnn_owns_and_reranks_only_the_top_five(tiny_dataset, tmp_path):
+    """§III-B5: the top-5 micro nodes re-ordered by probability × consistency; the module is a
+    GeometricConsistency (not a Localizer) whose weights travel in GRNN's checkpoint."""
+    from topocli.backend import Localizer
+    from topocli.rerank.consistency import GeometricConsistency
+
+    ds = load_dataset(tiny_dataset)
+    cfg = {**SMALL, "rerank": "gc", "gc_pca_dim": 0, "epochs": 1}
+    loc = GRNNLocalizer(GRNNConfig(**cfg))
+    assert isinstance(loc.gc, GeometricConsistency) and not isinstance(loc.gc, Localizer)
+    loc.fit(ds, ["train"])
+    plain = GRNNLocalizer(GRNNConfig(**{**cfg, "rerank": "none"}))
+    plain.load_state_dict(loc.state_dict())
+    seq = ds.sequences(["test"])[0]
+    g = ds.environments[seq.env_id].graph
+    loc.prepare(g)
+    plain.prepare(g)
+    for a, b in zip(loc.localize(seq), plain.localize(seq), strict=True):
+        top = np.argsort(-b.scores, kind="stable")[:5]
+        assert set(np.argsort(-a.scores, kind="stable")[:5]) == set(top)
+        rest_a = np.argsort(-a.scores, kind="stable")[5:]
+        rest_b = np.argsort(-b.scores, kind="stable")[5:]
+        assert np.array_equal(rest_a, rest_b)
+        assert "rerank" in a.timings
+    assert any(k.startswith("gc.netvlad.") for k in loc.state_dict())
+    assert_checkpoint_reproduces(loc, ds, tmp_path / "ckpt")

@@ -4,8 +4,9 @@ Per frame: multi-level features of the image (PCA to 512) enter a graph network 
 topological map (spatial correlation, Alg. 1–3), a GCN carries a graph state across frames
 (temporal correlation, Eq. 2), a linear layer and a softmax over all micro nodes give the node
 probabilities (Eq. 3), and the top-5 micro nodes are re-ranked by the probability times their
-geometric consistency with the frame (§III-B5; the shared module of ``topocli.rerank``, on its
-own NetVLAD trained as in Patch-NetVLAD).
+geometric consistency with the frame (§III-B5: :class:`topocli.rerank.consistency.
+GeometricConsistency`, a component GRNN owns — its own NetVLAD descriptor, trained as in
+Patch-NetVLAD, and the patch verifier shared with ``patchnetvlad``).
 
 Variants — the rows of Tables I and II:
 
@@ -32,8 +33,9 @@ import numpy as np
 from topocli.backend import Prediction, StageTimer
 from topocli.features.extract import FeatureSpec
 from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig
-from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
-from topocli.rerank.verifier import GeometricVerifier, RerankConfig
+from topocli.nn.netvlad_retrieval import NetVLADConfig
+from topocli.rerank.consistency import GeometricConsistency
+from topocli.rerank.verifier import RerankConfig
 from topocli_grnn.model import GRNN
 
 
@@ -82,7 +84,7 @@ class GRNNLocalizer(GraphLocalizer):
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
         c = self.config
-        self.gc = NetVLADBase(
+        self.gc = GeometricConsistency(
             NetVLADConfig(
                 stage=c.gc_stage,
                 image_size=c.gc_image_size,
@@ -91,6 +93,7 @@ class GRNNLocalizer(GraphLocalizer):
                 epochs=c.gc_epochs,
                 backbone=c.gc_backbone,
             ),
+            RerankConfig(scorer="ransac" if c.rerank == "gc" else "rapid"),
             seed=seed,
         )
 
@@ -113,7 +116,7 @@ class GRNNLocalizer(GraphLocalizer):
             return {"gc_seconds": 0.0}
         if progress:
             progress("grnn: training the geometric-consistency module's NetVLAD")
-        return {"gc_seconds": self.gc.fit(data, sets, progress).seconds}
+        return {"gc_seconds": self.gc.fit(data, sets, progress)}
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -132,15 +135,6 @@ class GRNNLocalizer(GraphLocalizer):
         super().prepare(graph)
         if self.config.rerank != "none":
             self.gc.prepare(graph)
-            self.verifier = GeometricVerifier(
-                self.gc.layer,
-                self.gc.map_shape,
-                self.gc.cell_px,
-                RerankConfig(scorer="ransac" if self.config.rerank == "gc" else "rapid"),
-                self.gc.pca_mean,
-                self.gc.pca_proj,
-            )
-            self.verifier.prepare(self.gc.db_maps.reshape(-1, *self.gc.map_shape))
 
     def warm(self, seq) -> None:
         super().warm(seq)
@@ -155,8 +149,7 @@ class GRNNLocalizer(GraphLocalizer):
         with timer("rerank"):
             n = min(self.config.rerank_top, len(p))
             cand = np.argsort(-p, kind="stable")[:n]
-            qmap = self.gc.query_map(frame)[0].reshape(self.gc.map_shape)
-            g = self.verifier.consistency(self.verifier.describe(qmap), cand)
+            g = self.gc.consistency(frame, cand)
             fused = p[cand] * g  # §III-B5: consistency times probability
             order = cand[np.lexsort((-p[cand], -fused))]
             out = p - 2.0

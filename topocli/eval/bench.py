@@ -107,9 +107,14 @@ def bench_backend(
                     s: {k: v * 1e3 for k, v in _summary(v).items()} for s, v in per_stage.items()
                 },
             }
-            verifier = getattr(backend, "verifier", None)
+            # the re-ranker: Patch-NetVLAD's own, or the GC component a backend owns (GRNN)
+            owner = getattr(backend, "gc", None)
+            if owner is not None and getattr(owner, "verifier", None) is not None:
+                desc, verifier = owner.descriptor, owner.verifier
+            else:
+                desc, verifier = backend, getattr(backend, "verifier", None)
             if verifier is not None:
-                entry["rerank_ms_per_candidate"] = rerank_cost(backend, verifier, loaded[0])
+                entry["rerank_ms_per_candidate"] = rerank_cost(desc, verifier, loaded[0])
             flops = backend.flops_per_step()
             if flops:
                 if peak is None:
@@ -138,7 +143,8 @@ def bench_backend(
 def rerank_cost(backend, verifier, frame, candidates: int = 20, repeats: int = 3) -> dict:
     """Milliseconds per candidate of geometric-consistency re-ranking (mutual nearest neighbours
     and scoring, every patch size; the query's patch descriptors excluded) for GC and s-GC on
-    the prepared map, and the map shape they ran at."""
+    the prepared map, and the map shape they ran at. ``backend``: what gives the query's stage
+    map (a NetVLAD backend, or the descriptor of a GC component)."""
     import dataclasses
 
     qmap = backend.query_map(frame)[0].reshape(backend.map_shape)

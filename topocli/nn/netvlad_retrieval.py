@@ -82,16 +82,22 @@ _MAP_FITS: dict[str, tuple[dict[str, np.ndarray], dict]] = {}
 MAP_FITS_KEPT = 64
 
 
-class NetVLADBase(Localizer):
-    """NetVLAD retrieval over micro-node images; subclasses set ``name`` and ``variants``."""
+class NetVLADDescriptor:
+    """NetVLAD descriptors of a map and its queries — local stage maps from the feature cache,
+    the NetVLAD layer (k-means initialised, optionally triplet-trained), WPCA — with no
+    Localizer interface: the component that :class:`NetVLADBase` retrieves with and that
+    GRNN's geometric-consistency module (:class:`topocli.rerank.consistency.
+    GeometricConsistency`) owns."""
 
-    modalities = frozenset({"rgb"})
-    temporal = False
-    trainable = True
-    Config = NetVLADConfig
+    name = "netvlad"
 
-    def __init__(self, config=None, *, device="cpu", seed=0):
-        super().__init__(config, device=device, seed=seed)
+    def __init__(self, config: NetVLADConfig | None = None, seed: int = 0):
+        self.config = config or NetVLADConfig()
+        self.seed = seed
+        self.train_info: dict = {}
+        self._setup()
+
+    def _setup(self) -> None:
         c = self.config
         self.input_size = InputSize.parse(c.image_size)
         self._spec = FeatureSpec(backbone=c.backbone, weights=c.weights, layers=(c.stage,))
@@ -413,6 +419,19 @@ class NetVLADBase(Localizer):
             scores = np.empty(self.index.ntotal, dtype=np.float32)
             scores[ids[0]] = sims[0]
         return qmap[0], scores
+
+
+class NetVLADBase(NetVLADDescriptor, Localizer):
+    """NetVLAD retrieval over micro-node images; subclasses set ``name`` and ``variants``."""
+
+    modalities = frozenset({"rgb"})
+    temporal = False
+    trainable = True
+    Config = NetVLADConfig
+
+    def __init__(self, config=None, *, device="cpu", seed=0):
+        Localizer.__init__(self, config, device=device, seed=seed)
+        self._setup()
 
     def step(self, frame) -> Prediction:
         timer = StageTimer()
