@@ -31,6 +31,15 @@ def test_graph_operators_follow_the_paper():
     assert gcn[0, 2] == pytest.approx(1 / np.sqrt(2 * 3))  # same heading of the neighbour
     assert gcn[0, 3] == 0  # the opposite heading does not exchange state
     assert np.allclose(gcn, gcn.T) and deg.sum() == 7
+    # tc_views="place": every view of a place and of its neighbours, averaged per place
+    from topocli.nn.graph import gcn_place_operator_scipy
+
+    place = gcn_place_operator_scipy(g).toarray()
+    assert place[0, 0] == place[0, 1] == pytest.approx(1 / 2 / 2)  # both views of macro 0
+    assert place[0, 2] == place[0, 3] == pytest.approx(1 / np.sqrt(2 * 3) / 2)
+    assert place[0, 4] == 0  # macro 2 is not adjacent to macro 0
+    # rows sum to those of the heading lift: the same Â, spread over the views
+    assert np.allclose(place.sum(axis=1), gcn.sum(axis=1))
 
 
 def test_batch_softmax_is_per_graph_and_shapes_hold():
@@ -254,3 +263,18 @@ def test_gc_is_a_component_grnn_owns_and_reranks_only_the_top_five(tiny_dataset,
         assert "rerank" in a.timings
     assert any(k.startswith("gc.netvlad.") for k in loc.state_dict())
     assert_checkpoint_reproduces(loc, ds, tmp_path / "ckpt")
+
+
+def test_place_variant_moves_state_between_the_views_of_a_place(tiny_dataset):
+    ds = load_dataset(tiny_dataset)
+    loc = GRNNLocalizer(GRNNConfig(**SMALL, tc_views="place", epochs=1))
+    assert loc.graph_ops == ("mean", "gcn_place")
+    loc.fit(ds, ["train"])
+    assert_history_matters(loc, ds, temporal=True)
+    g = ds.environments[ds.sequences(["test"])[0].env_id].graph
+    batch = loc._batch([g])
+    op = batch.gcn_op.to_dense().numpy()
+    same_place = g.macro_of[:, None] == g.macro_of[None, :]
+    assert (op[same_place] > 0).all()  # every view of a place exchanges state
+    with pytest.raises(ValueError, match="tc_views"):
+        GRNNConfig(tc_views="all")

@@ -48,6 +48,10 @@ class GRNNConfig(GraphTrainingConfig):
     phi_v_out: int = 256  # §III-B2 says 256, §III-C2 128; 256 makes Φ^{v,u}'s 1280 inputs add up
     dropout: float = 0.2
     temporal: bool = True  # TC: the temporal-correlation module
+    # which views the temporal GCN moves state between: "heading" (a view and the same-heading
+    # views of adjacent places: Â Z W with W shared over the view axis, the paper's equation
+    # read literally) or "place" (every view of itself and of each adjacent place, averaged)
+    tc_views: str = "heading"
     # re-ranking (§III-B5)
     rerank: str = "gc"  # "gc" (RANSAC), "sgc" (rapid spatial scoring) or "none"
     rerank_top: int = 5
@@ -62,6 +66,8 @@ class GRNNConfig(GraphTrainingConfig):
         super().__post_init__()
         if self.rerank not in ("gc", "sgc", "none"):
             raise ValueError("rerank must be 'gc', 'sgc' or 'none'")
+        if self.tc_views not in ("heading", "place"):
+            raise ValueError("tc_views must be 'heading' or 'place'")
 
 
 class GRNNLocalizer(GraphLocalizer):
@@ -69,8 +75,8 @@ class GRNNLocalizer(GraphLocalizer):
     modalities = frozenset({"rgb"})
     temporal = True
     Config = GRNNConfig
-    graph_ops = ("mean", "gcn")
     variants = {
+        "place": {"tc_views": "place"},
         "sgc": {"rerank": "sgc"},
         "nogc": {"rerank": "none"},
         "nomlf": {"mlf": False},
@@ -80,6 +86,10 @@ class GRNNLocalizer(GraphLocalizer):
         "base": {"mlf": False, "temporal": False, "rerank": "none", "gc_train": False},
     }
     inference_fields = frozenset({"rerank", "rerank_top"})
+
+    @property
+    def graph_ops(self) -> tuple[str, ...]:
+        return ("mean", "gcn" if self.config.tc_views == "heading" else "gcn_place")
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)

@@ -111,6 +111,30 @@ def gcn_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     return _lift(graph, a_hat, "self")
 
 
+def gcn_place_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
+    """N × N lift of Â in which the views of a place share their state: entry ((i, a), (z, b))
+    = Â[i, z] / |views of z| for *every* view b of z (z = i included), so each view receives
+    the mean state of every view of itself and of each adjacent place. The alternative reading
+    of the paper's Z ∈ R^{M×4×512} (issue 15) to :func:`gcn_operator_scipy`'s, where state
+    moves only between views of the same heading."""
+    a = _self_looped(graph)
+    d = 1.0 / np.sqrt(np.asarray(a.sum(axis=1)).ravel())
+    a_hat = sparse.csr_matrix(sparse.diags(d) @ a @ sparse.diags(d))
+    members = _macro_members(graph)
+    rows, cols, vals = [], [], []
+    for i in range(graph.n_macro):
+        for p in range(a_hat.indptr[i], a_hat.indptr[i + 1]):
+            z, w = a_hat.indices[p], a_hat.data[p]
+            src, dst = members[i], members[z]
+            rows.append(np.repeat(src, len(dst)))
+            cols.append(np.tile(dst, len(src)))
+            vals.append(np.full(len(src) * len(dst), w / max(len(dst), 1), np.float32))
+    return sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(graph.n_micro,) * 2,
+    )
+
+
 def micro_adjacency_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     """Binary symmetric N × N micro-node graph: the views of one place are all connected, and a
     view connects to the nearest-heading view of every adjacent place (both directions). The
@@ -133,6 +157,7 @@ def scaled_laplacian_scipy(graph: TopoGraph) -> sparse.csr_matrix:
 OPERATORS = {
     "mean": neighbourhood_mean_scipy,
     "gcn": gcn_operator_scipy,
+    "gcn_place": gcn_place_operator_scipy,
     "adj": micro_adjacency_scipy,
     "cheb": scaled_laplacian_scipy,
 }
@@ -212,7 +237,7 @@ class GraphBatch:
         yaw = torch.from_numpy(np.concatenate([g.micro_yaw for g in graphs]).astype(np.float32))
         return cls(
             stacked.get("mean"),
-            stacked.get("gcn"),
+            stacked.get("gcn", stacked.get("gcn_place")),  # the temporal GCN's, either lift
             segment,
             offsets,
             np.concatenate([g.macro_of for g in graphs]),
