@@ -82,3 +82,39 @@ def test_patience_stops_early(tiny_dataset):
     report = GRNNLocalizer(cfg).fit(ds, ["train", "tr-a"])
     # lr 0: the validation MNA never improves after epoch 1, so training stops at epoch 3
     assert len(report.history) == 3
+
+
+def test_l2_feature_norm_normalises_before_and_after_the_pca(tiny_dataset):
+    ds = load_dataset(tiny_dataset)
+    loc = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=1, feature_norm="l2")))
+    loc.fit(ds, ["train"])
+    g = ds.environments[ds.sequences(["test"])[0].env_id].graph
+    x = loc.node_features(g)
+    assert np.allclose(np.linalg.norm(x, axis=1), 1.0, atol=1e-5)
+    raw = loc.provider.for_paths([g.view_path(i) for i in range(g.n_micro)])
+    unit = raw / np.linalg.norm(raw, axis=1, keepdims=True)
+    want = loc.pca.transform(unit)
+    assert np.allclose(x, want / np.linalg.norm(want, axis=1, keepdims=True), atol=1e-5)
+    plain = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=1)))
+    plain.fit(ds, ["train"])
+    assert not np.allclose(np.linalg.norm(plain.node_features(g), axis=1), 1.0, atol=1e-3)
+    with pytest.raises(ValueError, match="feature_norm"):
+        GRNNConfig(feature_norm="l1")
+
+
+def test_a_state_saved_before_a_config_field_existed_still_resumes(tiny_dataset, tmp_path):
+    ds = load_dataset(tiny_dataset)
+    part = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=1)))
+    part.work_dir = tmp_path / "w"
+    part.fit(ds, ["train"])
+    state = tmp_path / "w" / "grnn-train.json"
+    doc = json.loads(state.read_text())
+    del doc["config"]["tc_views"]  # as written by a version without the field
+    state.write_text(json.dumps(doc))
+    again = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=2)))
+    again.work_dir = tmp_path / "w"
+    report = again.fit(ds, ["train"])
+    assert report.history[0]["seconds"] == doc["history"][0]["seconds"]  # epoch 1 was resumed
+    other = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=2, tc_views="place")))
+    other.work_dir = tmp_path / "w"
+    assert other.fit(ds, ["train"]).history[0]["seconds"] != doc["history"][0]["seconds"]

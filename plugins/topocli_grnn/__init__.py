@@ -77,6 +77,7 @@ class GRNNLocalizer(GraphLocalizer):
     Config = GRNNConfig
     variants = {
         "place": {"tc_views": "place"},
+        "l2": {"feature_norm": "l2"},
         "sgc": {"rerank": "sgc"},
         "nogc": {"rerank": "none"},
         "nomlf": {"mlf": False},

@@ -60,6 +60,9 @@ class GraphTrainingConfig:
     weights: str | None = None
     image_size: int | None = None  # None: the images' own size
     feature_dim: int = 512  # PCA output
+    # "none": the paper's features (neither normalised before nor after the PCA); "l2": each
+    # feature vector L2-normalised before the PCA and again after it (issue 15's hypothesis)
+    feature_norm: str = "none"
     # The paper's optimiser (§III-C2: Adam, lr 1e-4, ×0.7 every 20 of 80 epochs) with the
     # epoch count scaled to the budget and the decay steps in proportion (every epochs / 4).
     epochs: int = 20
@@ -82,6 +85,8 @@ class GraphTrainingConfig:
             raise ValueError("validation must be a share in [0, 1)")
         if self.patience is not None and self.patience < 1:
             raise ValueError("patience must be >= 1")
+        if self.feature_norm not in ("none", "l2"):
+            raise ValueError("feature_norm must be 'none' or 'l2'")
 
     @property
     def decay_step(self) -> int:
@@ -105,6 +110,11 @@ class GraphTrainingConfig:
             "keep_best": self.keep_best,
             "paper": {"lr": 1e-4, "lr_decay": 0.7, "decay_every_epochs": 20, "epochs": 80},
         }
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
 def validation_split(
@@ -155,7 +165,9 @@ class GraphLocalizer(Localizer):
 
     # -- features ---------------------------------------------------------------------------
     def _project(self, feats: np.ndarray) -> np.ndarray:
-        return self.pca.transform(feats)
+        if self.config.feature_norm == "none":
+            return self.pca.transform(feats)
+        return _unit_rows(self.pca.transform(_unit_rows(feats)))
 
     def node_features(self, graph: TopoGraph) -> np.ndarray:
         return self._project(
@@ -194,6 +206,8 @@ class GraphLocalizer(Localizer):
             self.config = c = replace(c, feature_dim=len(node_stack))
             torch.manual_seed(self.seed)
             self.model = self.build_model()
+        if c.feature_norm == "l2":
+            node_stack = _unit_rows(node_stack)
         self.pca = PCAProjection.fit(node_stack, c.feature_dim, seed=self.seed)
         del node_stack
         nodes = {e: torch.from_numpy(self._project(f)) for e, f in raw_nodes.items()}
@@ -393,7 +407,12 @@ class GraphLocalizer(Localizer):
         doc = json.loads(paths[1].read_text())
         # Any configuration but the epoch count must match (a longer run may extend a shorter).
         mine = {**asdict(self.config), "epochs": None}
-        same = ({**doc.get("config", {}), "epochs": None}, doc.get("seed"), doc.get("data"))
+        theirs = {**doc.get("config", {}), "epochs": None}
+        # a field added since that state was saved counts as its default value there
+        defaults = asdict(type(self.config)())
+        for k in mine.keys() - theirs.keys():
+            theirs[k] = defaults[k]
+        same = (theirs, doc.get("seed"), doc.get("data"))
         if same != (mine, self.seed, self._data_key):
             return 0  # another configuration's state: start afresh
         tensors = load_file(str(paths[0]))
