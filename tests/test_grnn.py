@@ -81,11 +81,12 @@ def test_grnn_is_permutation_equivariant_over_nodes():
     assert torch.allclose(a2[perm], b2, atol=1e-5)  # the temporal GCN too
 
 
-def test_precomputed_step_equals_the_network_and_counts_its_flops():
+@pytest.mark.parametrize("product", [False, True], ids=["paper", "xu"])
+def test_precomputed_step_equals_the_network_and_counts_its_flops(product):
     torch.manual_seed(2)
     g = make_graph(5, [(0, 1), (1, 2), (2, 3), (3, 4)], views=4)
     batch = GraphBatch.of([g])
-    model = GRNN(d=16, hidden=32, phi_v_out=8).eval()
+    model = GRNN(d=16, hidden=32, phi_v_out=8, product=product).eval()
     x = torch.randn(g.n_micro, 16)
     prep = PreparedGraph(model, x, batch)
     z_ref = z = None
@@ -96,8 +97,16 @@ def test_precomputed_step_equals_the_network_and_counts_its_flops():
         got, z = prep.step(u, z)
         assert torch.allclose(ref, got, atol=1e-5)
     d, h, hv, dv = 16, 32, 32, 8
-    per_node = h * d + d * (hv + h) + hv * dv + dv * h + h * d + d * d + d
+    per_node = (
+        h * d + d * (hv + h) + hv * dv + dv * h + h * d + d * d + d + (d * h if product else 0)
+    )
     assert prep.flops_per_step() == 2 * g.n_micro * per_node
+    if product:  # the X ⊙ u input is used: zeroing its weights changes the output
+        before = PreparedGraph(model, x, batch).step(u, None)[0]
+        with torch.no_grad():
+            model.node1.phi_vu[0].weight[:, 2 * d + dv :] = 0
+        after = PreparedGraph(model, x, batch).step(u, None)[0]
+        assert not torch.allclose(before, after, atol=1e-4)
 
 
 def test_temporal_state_matters_and_reset_clears_it(tiny_dataset):

@@ -52,6 +52,8 @@ class GRNNConfig(GraphTrainingConfig):
     # views of adjacent places: Â Z W with W shared over the view axis, the paper's equation
     # read literally) or "place" (every view of itself and of each adjacent place, averaged)
     tc_views: str = "heading"
+    # experiment, not in the paper: the first Node Model also gets X ⊙ u (grnn:xu)
+    product_input: bool = False
     # re-ranking (§III-B5)
     rerank: str = "gc"  # "gc" (RANSAC), "sgc" (rapid spatial scoring) or "none"
     rerank_top: int = 5
@@ -78,6 +80,7 @@ class GRNNLocalizer(GraphLocalizer):
     variants = {
         "place": {"tc_views": "place"},
         "l2": {"feature_norm": "l2"},
+        "xu": {"product_input": True},
         "sgc": {"rerank": "sgc"},
         "nogc": {"rerank": "none"},
         "nomlf": {"mlf": False},
@@ -119,7 +122,7 @@ class GRNNLocalizer(GraphLocalizer):
 
     def build_model(self) -> GRNN:
         c = self.config
-        return GRNN(c.feature_dim, c.hidden, c.phi_v_out, c.dropout, c.temporal)
+        return GRNN(c.feature_dim, c.hidden, c.phi_v_out, c.dropout, c.temporal, c.product_input)
 
     def fit_extra(self, data, sets, progress) -> dict:
         c = self.config

@@ -18,12 +18,17 @@ from topocli.nn.graph import MLP, GraphBatch
 
 
 class NodeModel(nn.Module):
-    """Alg. 2: X' = Φ^{v,u}([X; mean over self and neighbour macro nodes of Φ^v(X); ρ^{u→v}(u)])."""
+    """Alg. 2: X' = Φ^{v,u}([X; mean over self and neighbour macro nodes of Φ^v(X); ρ^{u→v}(u)]).
 
-    def __init__(self, d: int, hidden: int, phi_v_out: int, dropout: float):
+    ``product``: the input also carries X ⊙ u (issue 15's experiment ``grnn:xu``: the network is
+    handed the per-dimension agreement of node and frame instead of having to learn it from
+    the concatenation). Not in the paper."""
+
+    def __init__(self, d: int, hidden: int, phi_v_out: int, dropout: float, product=False):
         super().__init__()
         self.phi_v = MLP(d, hidden, phi_v_out, dropout)
-        self.phi_vu = MLP(d + phi_v_out + d, hidden, d, dropout)
+        self.product = product
+        self.phi_vu = MLP(d + phi_v_out + d + (d if product else 0), hidden, d, dropout)
         self.d, self.dv = d, phi_v_out
 
     def aggregate(self, x: torch.Tensor, batch: GraphBatch) -> torch.Tensor:
@@ -31,13 +36,20 @@ class NodeModel(nn.Module):
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, batch: GraphBatch) -> torch.Tensor:
         agg = self.aggregate(x, batch)
-        return self.phi_vu(torch.cat([x, agg, batch.broadcast(u)], dim=1))
+        ub = batch.broadcast(u)
+        parts = [x, agg, ub] + ([x * ub] if self.product else [])
+        return self.phi_vu(torch.cat(parts, dim=1))
 
     def split_first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Φ^{v,u}'s first weight split over its concatenated inputs: (W_x, W_agg, W_u, b)."""
         lin = self.phi_vu[0]
         w = lin.weight
-        return w[:, : self.d], w[:, self.d : self.d + self.dv], w[:, self.d + self.dv :], lin.bias
+        a, b = self.d, self.d + self.dv
+        return w[:, :a], w[:, a:b], w[:, b : b + self.d], lin.bias
+
+    def product_weight(self) -> torch.Tensor | None:
+        """The first layer's weight of the X ⊙ u input (None without ``product``)."""
+        return self.phi_vu[0].weight[:, 2 * self.d + self.dv :] if self.product else None
 
 
 class GlobalModel(nn.Module):
@@ -59,9 +71,10 @@ class GRNN(nn.Module):
         phi_v_out: int = 256,
         dropout: float = 0.2,
         temporal: bool = True,
+        product: bool = False,
     ):
         super().__init__()
-        self.node1 = NodeModel(d, hidden, phi_v_out, dropout)
+        self.node1 = NodeModel(d, hidden, phi_v_out, dropout, product)
         self.glob = GlobalModel(d, hidden, dropout)
         self.node2 = NodeModel(d, hidden, phi_v_out, dropout)
         self.temporal = temporal
@@ -87,7 +100,11 @@ class GRNN(nn.Module):
             pre = self.precompute(x, batch)
         mlp = self.node1.phi_vu
         wu = self.node1.split_first_layer()[2]
-        x1 = mlp[3](mlp[2](mlp[1](pre + batch.broadcast(u @ wu.T))))  # = NodeModel₁(X, u)
+        h = pre + batch.broadcast(u @ wu.T)
+        wxu = self.node1.product_weight()
+        if wxu is not None:
+            h = h + (x * batch.broadcast(u)) @ wxu.T
+        x1 = mlp[3](mlp[2](mlp[1](h)))  # = NodeModel₁(X, u)
         u1 = self.glob(x1, u, batch)
         return self.node2(x1, u1, batch)
 
@@ -135,6 +152,9 @@ class PreparedGraph:
             n1, n2 = model.node1, model.node2
             self.p1 = model.precompute(x, batch)  # N × hidden
             self.w1u = n1.split_first_layer()[2].T.contiguous()
+            wxu = n1.product_weight()
+            self.w1xu = None if wxu is None else wxu.T.contiguous()
+            self.x = x
             self.l12 = (n1.phi_vu[3].weight.T.contiguous(), n1.phi_vu[3].bias)
             self.glob = model.glob.phi_u
             wx2, wa2, wu2, b2 = n2.split_first_layer()
@@ -155,6 +175,8 @@ class PreparedGraph:
         d, h = self.l12[0].shape[1], self.p1.shape[1]
         hv, dv = self.hidden_v, self.v2b[0].shape[1]
         per_node = h * d + d * (hv + h) + hv * dv + dv * h + h * d + (d * d if self.temporal else 0)
+        if self.w1xu is not None:
+            per_node += d * h
         return 2 * self.n * (per_node + d)
 
     @torch.inference_mode()
@@ -162,7 +184,10 @@ class PreparedGraph:
         self, u: torch.Tensor, z_prev: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """u: 1 × d → (log-probabilities N, state Z N × d)."""
-        h1 = torch.relu_(self.p1 + u @ self.w1u)
+        h1 = self.p1 + u @ self.w1u
+        if self.w1xu is not None:
+            h1 = h1.addmm_(self.x * u, self.w1xu)
+        h1 = torch.relu_(h1)
         x1 = torch.addmm(self.l12[1], h1, self.l12[0])
         u1 = self.glob(torch.cat([u, x1.mean(dim=0, keepdim=True)], dim=1))
         y = x1 @ self.wcat
