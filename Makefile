@@ -13,10 +13,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
+# Every installed backend in one table. The graph localizers train on the demo's six training
+# scenes with a brief schedule (10 epochs at 1e-3 instead of the paper's 1e-4, the default);
+# GRNN's GC module and Patch-NetVLAD fit their clusters and WPCA per map instead of training.
+DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad,netvlad:kmeans-pca512,patchnetvlad:5,goln,stgln,grnn
+DEMO_BRIEF := $(foreach b,grnn goln stgln,--param $(b).epochs=10 --param $(b).lr=0.001)
+
 demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview
-	$(BIN)/topocli compare demo/data --backends sad,hog,netvlad:kmeans,netvlad,netvlad:kmeans-pca512,patchnetvlad:5 \
-		--param patchnetvlad.train=false --out demo/results --plot --grids 8
+	$(BIN)/topocli compare demo/data --backends $(DEMO_BACKENDS) \
+		--param patchnetvlad.train=false --param grnn.gc_train=false $(DEMO_BRIEF) \
+		--out demo/results --plot --grids 8
 
 test: $(STAMP)
 	$(BIN)/ruff check .

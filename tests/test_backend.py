@@ -105,3 +105,19 @@ def test_in_process_registration_and_modality_check():
 def test_training_free_backend_refuses_fit():
     with pytest.raises(BackendError, match="training-free"):
         create_backend("sad").fit(None)
+
+
+def test_the_demo_lists_every_installed_backend():
+    """README's main job (`make demo`) prints one table with every backend: none silently
+    missing when a plugin is added."""
+    import re
+    from importlib.metadata import entry_points
+    from pathlib import Path
+
+    from topocli.backend import ENTRY_POINT_GROUP
+
+    makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
+    listed = re.search(r"^DEMO_BACKENDS := (\S+)$", makefile, re.M).group(1).split(",")
+    names = {spec.split(":")[0].split("+")[0] for spec in listed}
+    plugins = {ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    assert names == plugins, plugins ^ names

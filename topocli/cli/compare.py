@@ -71,7 +71,9 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None) -> None:
     "--radius", type=float, default=None, help="Recall@N@ρ radius in metres (default: dataset's)."
 )
 @click.option(
-    "--recall-set", default=None, help="Set of the R@N table and plot (default: the last set)."
+    "--recall-set",
+    default=None,
+    help="Set of the R@N table and plot (default: test-ph when compared, as the MAV paper, else the last set).",
 )
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
 @click.option("--grids", type=click.IntRange(min=0), default=0, help=GRIDS_HELP)

@@ -128,7 +128,8 @@ def compare(
             "recall_radius_m": radius or dataset.recall_radius_m,
         },
         "sets": list(sets),
-        "recall_set": recall_set or sets[-1],
+        # the MAV paper reports R@N on Test-Ph; without one, the last set compared
+        "recall_set": recall_set or ("test-ph" if "test-ph" in sets else sets[-1]),
         "seed": seed,
         "backends": entries,
     }

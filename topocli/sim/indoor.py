@@ -63,7 +63,9 @@ class IndoorPreset:
 
 
 INDOOR_PRESETS = {
-    "demo": IndoorPreset(),
+    # six training scenes (tr-t in three): enough for the graph localizers' brief demo training
+    # to hold out one scene for validation and still learn from five
+    "demo": IndoorPreset(train_scenes=6, trt_scenes=3),
     "default": IndoorPreset(
         train_scenes=100,
         tra_scenes=10,
