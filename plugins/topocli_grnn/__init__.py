@@ -128,7 +128,7 @@ class GRNNLocalizer(GraphLocalizer):
         c = self.config
         if c.rerank == "none" and not c.gc_train:
             return {"gc_seconds": 0.0}
-        if progress:
+        if progress and self.gc.needs_training:
             progress("grnn: training the geometric-consistency module's NetVLAD")
         return {"gc_seconds": self.gc.fit(data, sets, progress)}
 
