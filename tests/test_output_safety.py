@@ -72,16 +72,22 @@ def test_outputs_follow_the_umask(tmp_path):
     import os
     import stat
 
-    from topocli.storage import atomic_directory, write_text_atomic
+    import numpy as np
+    from safetensors.numpy import save_file
+
+    from topocli.storage import atomic_directory, write_text_atomic, write_with_atomic
 
     old = os.umask(0o022)
     try:
         f = write_text_atomic(tmp_path / "a.txt", "x")
         with atomic_directory(tmp_path / "d") as d:
             (d / "b.txt").write_text("y")
+        w = tmp_path / "w.safetensors"  # safetensors recreates the file with mode 0600
+        write_with_atomic(w, lambda t: save_file({"a": np.zeros(2, np.float32)}, str(t)))
     finally:
         os.umask(old)
     assert stat.S_IMODE(f.stat().st_mode) == 0o644
+    assert stat.S_IMODE(w.stat().st_mode) == 0o644
     assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o755
 
 

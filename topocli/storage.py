@@ -52,6 +52,8 @@ def write_with_atomic(path: str | os.PathLike, writer, fsync: bool = True) -> Pa
     tmp = _tmp_sibling(path, is_dir=False)
     try:
         writer(tmp)
+        # writers that replace the file (safetensors does) leave their own mode: 0600
+        os.chmod(tmp, 0o666 & ~_umask())
         if fsync:
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
