@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
@@ -51,6 +52,31 @@ def failed_entry(spec: str, error: str) -> dict:
     }
 
 
+def checkpoint_warnings(backend, dataset: Dataset, sets: list[str], fingerprint) -> list[str]:
+    """What a reader of the table must know about a checkpoint's training data: trained on
+    this very dataset's evaluated sets (the rows of those sets measure recall, not
+    generalisation), or on another dataset (its Tr-T is then not the checkpoint's training
+    scenes)."""
+    info = getattr(backend, "train_info", {}) or {}
+    theirs = info.get("dataset_fingerprint")
+    if theirs is None:
+        return []
+    if theirs != fingerprint:
+        if "tr-t" in sets:
+            return [
+                f"checkpoint trained on another dataset ({info.get('dataset', '?')}, "
+                f"fingerprint {theirs}): tr-t is not its training scenes here"
+            ]
+        return []
+    overlap = [s for s in info.get("sets", []) if s in sets]
+    if overlap:
+        return [
+            f"checkpoint trained on this dataset's {', '.join(overlap)}, which this comparison "
+            "also evaluates: those rows measure training data"
+        ]
+    return []
+
+
 def compare(
     dataset: Dataset,
     specs: list[str],
@@ -75,6 +101,7 @@ def compare(
     checkpoints = checkpoints or {}
     for spec in specs:
         backend_class(parse_spec(spec)[0])
+    fingerprint = dataset_fingerprint(dataset.root) if checkpoints else None
     dataset.sequences(sets)  # unknown set names fail here
     n_frames = sum(len(s) for s in dataset.sequences(sets))
     entries = []
@@ -85,6 +112,9 @@ def compare(
         ckpt = checkpoints.get(spec) or checkpoints.get(parse_spec(spec)[0])
         try:
             backend = create_backend(spec, checkpoint=ckpt, seed=seed, params=params)
+            leaks = checkpoint_warnings(backend, dataset, sets, fingerprint) if ckpt else []
+            for w in leaks:
+                logging.getLogger("topocli").warning("compare: %s: %s", spec, w)
             trained = None
             if backend.needs_training and ckpt is None and "train" in dataset.sets:
                 # No checkpoint given: train briefly on this dataset's training set first.
@@ -117,6 +147,8 @@ def compare(
             keep_runs[spec] = run
         entry = results_entry(spec, dataset, run, sets, radius, str(ckpt) if ckpt else None, seed)
         entry["trained"] = trained
+        if ckpt and leaks:
+            entry["warnings"] = leaks
         entry["config"] = effective_config(backend)
         entries.append(entry)
     return {
