@@ -138,7 +138,7 @@ def pytest_terminal_summary(terminalreporter):
         fuzz = importlib.import_module("test_fuzz")
     except ImportError:
         return
-    n = len(corpus.CASES) + len(corpus.CHECKPOINT_CASES)
+    n = len(corpus.corpus())
     examples = [
         f._hypothesis_internal_use_settings.max_examples
         for f in (

@@ -290,7 +290,7 @@ def test_truncated_frame_image_is_named_and_nothing_is_written(cli, tiny_dataset
         "localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", tmp_path / "p.csv"
     )
     assert r.code == 2, r
-    assert f"error: {img}: unreadable or truncated image" in r.err
+    assert f"error: {img}: " in r.err and "truncated image" in r.err
     assert not (tmp_path / "p.csv").exists()
 
 

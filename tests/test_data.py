@@ -51,7 +51,7 @@ def test_truncated_image_names_the_file(tmp_path):
     write_rgb(tmp_path / "a.png", rgb)
     data = (tmp_path / "a.png").read_bytes()
     (tmp_path / "a.png").write_bytes(data[: len(data) // 2])
-    with pytest.raises(DatasetError, match=r"a\.png: unreadable or truncated image"):
+    with pytest.raises(DatasetError, match=r"a\.png: (unreadable or )?truncated image"):
         read_rgb(tmp_path / "a.png")
 
 

@@ -153,6 +153,109 @@ CASES = {
         "macro_nodes",
         lambda ds: _json(_graphs(ds)[0], lambda d: d.update(macro_nodes={})),
     ),
+    # issue 16 corpus, second part
+    "dataset-radius-string": (
+        "recall_radius_m",
+        lambda ds: _json(ds / "dataset.json", lambda d: d.update(recall_radius_m="far")),
+    ),
+    "dataset-env-not-object": (
+        "must be an object",
+        lambda ds: _json(ds / "dataset.json", lambda d: d["environments"].append("x")),
+    ),
+    "dataset-seq-set-int": (
+        "set must be a set name",
+        lambda ds: _json(
+            ds / "dataset.json", lambda d: d["environments"][-1]["sequences"][0].update(set=3)
+        ),
+    ),
+    "dataset-seq-not-object": (
+        "must be an object",
+        lambda ds: _json(
+            ds / "dataset.json", lambda d: d["environments"][-1]["sequences"].append(7)
+        ),
+    ),
+    "dataset-envs-dict": (
+        "non-empty list",
+        lambda ds: _json(ds / "dataset.json", lambda d: d.update(environments={})),
+    ),
+    "dataset-ground-truth-list": (
+        "ground_truth must be an object",
+        lambda ds: _json(ds / "dataset.json", lambda d: d.update(ground_truth=[1])),
+    ),
+    "dataset-meta-string": (
+        "meta must be an object",
+        lambda ds: _json(ds / "dataset.json", lambda d: d.update(meta="x")),
+    ),
+    "dataset-duplicate-env": (
+        "duplicate environment",
+        lambda ds: _json(
+            ds / "dataset.json", lambda d: d["environments"].append(dict(d["environments"][0]))
+        ),
+    ),
+    "dataset-duplicate-seq": (
+        "duplicate sequence",
+        lambda ds: _json(
+            ds / "dataset.json",
+            lambda d: d["environments"][-1]["sequences"].append(
+                dict(d["environments"][-1]["sequences"][0])
+            ),
+        ),
+    ),
+    "dataset-empty-file": ("not valid JSON", lambda ds: (ds / "dataset.json").write_text("")),
+    "dataset-not-object": ("unsupported schema", lambda ds: (ds / "dataset.json").write_text("[]")),
+    "frames-empty-file": ("lacks columns", lambda ds: _frames(ds).write_text("")),
+    "frames-header-only": (
+        "no frames",
+        lambda ds: _frames(ds).write_text(_frames(ds).read_text().splitlines()[0] + "\n"),
+    ),
+    "frames-gt-negative": (
+        "gt_micro -5",
+        lambda ds: _csv_edit(_frames(ds), _set_cell("gt_micro", "-5")),
+    ),
+    "frames-gt-macro-text": (
+        "not an integer",
+        lambda ds: _csv_edit(_frames(ds), _set_cell("gt_macro", "x")),
+    ),
+    "frames-x-inf": ("not finite", lambda ds: _csv_edit(_frames(ds), _set_cell("x", "inf"))),
+    "frames-yaw-nan": ("not finite", lambda ds: _csv_edit(_frames(ds), _set_cell("yaw", "nan"))),
+    "frames-duplicate-frame": (
+        "frame numbers must increase",
+        lambda ds: _csv_edit(_frames(ds), lambda rows: rows.insert(2, list(rows[1]))),
+    ),
+    "graph-schema": (
+        "unsupported schema",
+        lambda ds: _json(_graphs(ds)[0], lambda d: d.update(schema="x/9")),
+    ),
+    "graph-views-empty": (
+        "has no views",
+        lambda ds: _json(_graphs(ds)[0], lambda d: d["macro_nodes"][0].update(views=[])),
+    ),
+    "graph-duplicate-macro-id": (
+        "duplicate macro node id",
+        lambda ds: _json(
+            _graphs(ds)[0], lambda d: d["macro_nodes"][1].update(id=d["macro_nodes"][0]["id"])
+        ),
+    ),
+    "graph-edge-self": (
+        "self-loop",
+        lambda ds: _json(
+            _graphs(ds)[0],
+            lambda d: d["edges"].append({**d["edges"][0], "target": d["edges"][0]["source"]}),
+        ),
+    ),
+    "graph-view-yaw-nan": (
+        "yaw must be finite",
+        lambda ds: _json(
+            _graphs(ds)[0], lambda d: d["macro_nodes"][0]["views"][0].update(yaw=float("nan"))
+        ),
+    ),
+    "graph-position-inf": (
+        "finite numbers",
+        lambda ds: _json(
+            _graphs(ds)[0], lambda d: d["macro_nodes"][0].update(position=[1e999, 0, 0])
+        ),
+    ),
+    "graph-empty-file": ("not valid JSON", lambda ds: _graphs(ds)[0].write_text("")),
 }
 
 
@@ -258,4 +361,113 @@ def test_malformed_checkpoint_is_one_clear_line(
 
 def test_corpus_size():
     """The corpus counts distinct malformed inputs (issue 16 asks for 100 in the end)."""
-    assert len(CASES) + len(CHECKPOINT_CASES) >= 40
+    assert len(corpus()) >= 80
+
+
+def _frame_image(ds):
+    f = _frames(ds)
+    return f.parent / _csv_cell(f, "rgb")
+
+
+def _view_image(ds):
+    g = _graphs(ds)[0]
+    return g.parent / json.loads(g.read_text())["macro_nodes"][0]["views"][0]["image"]
+
+
+def _cut(path):
+    path.write_bytes(path.read_bytes()[:40])
+
+
+def _sixteen_bit(path):
+    import cv2
+    import numpy as np
+
+    cv2.imwrite(str(path), np.random.default_rng(0).integers(0, 65535, (32, 32, 3), np.uint16))
+
+
+def _jpeg_cut(path):
+    import cv2
+    import numpy as np
+
+    ok, buf = cv2.imencode(".jpg", np.full((32, 32, 3), 90, np.uint8))
+    path.write_bytes(buf.tobytes()[:-10])  # a JPEG named .png, its end marker cut off
+
+
+# Images are read by the backend while it runs: `localize` (one backend) exits 2 with the file.
+IMAGE_CASES = {
+    "img-frame-png-truncated": ("truncated image", lambda ds: _cut(_frame_image(ds))),
+    "img-frame-empty": ("unreadable", lambda ds: _frame_image(ds).write_bytes(b"")),
+    "img-frame-text": ("unreadable", lambda ds: _frame_image(ds).write_text("not an image")),
+    "img-frame-16bit": ("8-bit", lambda ds: _sixteen_bit(_frame_image(ds))),
+    "img-frame-jpeg-truncated": ("truncated image", lambda ds: _jpeg_cut(_frame_image(ds))),
+    "img-frame-missing": ("does not exist", lambda ds: _frame_image(ds).unlink()),
+    "img-view-png-truncated": ("truncated image", lambda ds: _cut(_view_image(ds))),
+    "img-view-empty": ("unreadable", lambda ds: _view_image(ds).write_bytes(b"")),
+    "img-view-16bit": ("8-bit", lambda ds: _sixteen_bit(_view_image(ds))),
+    "img-view-text": ("unreadable", lambda ds: _view_image(ds).write_text("x")),
+}
+
+
+@pytest.mark.parametrize("name", sorted(IMAGE_CASES))
+def test_malformed_image_is_one_clear_line(name, tiny_dataset, cli, tmp_path):
+    needle, mutate = IMAGE_CASES[name]
+    mutate(tiny_dataset)
+    out = tmp_path / "pred.csv"
+    r = cli("localize", "--backend", "sad", str(tiny_dataset), "--set", "test", "--out", str(out))
+    assert r.code == 2, (name, r.code, r.err)
+    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in r.err, r.err
+    assert str(tiny_dataset) in lines[0] and needle in lines[0], lines[0]
+    assert not out.exists()
+
+
+def _npz(**fields):
+    import numpy as np
+
+    good = {
+        "occupancy": np.zeros((10, 20, 20), bool),
+        "voxel_size": np.float64(0.1),
+        "origin": np.zeros(3),
+    }
+    good.update(fields)
+    return lambda p: np.savez(p, **{k: v for k, v in good.items() if v is not None})
+
+
+def _occ_cases():
+    import numpy as np
+
+    return {
+        "occ-not-npz": ("not a zip archive", lambda p: p.write_text("x")),
+        "occ-empty": ("the file is empty", lambda p: p.write_bytes(b"")),
+        "occ-no-grid": ("lacks ['occupancy']", _npz(occupancy=None)),
+        "occ-no-voxel-size": ("lacks ['voxel_size']", _npz(voxel_size=None)),
+        "occ-2d": ("3D (z, y, x)", _npz(occupancy=np.zeros((20, 20), bool))),
+        "occ-voxel-negative": ("voxel_size", _npz(voxel_size=np.float64(-1))),
+        "occ-voxel-nan": ("voxel_size", _npz(voxel_size=np.float64("nan"))),
+        "occ-origin-short": ("origin", _npz(origin=np.zeros(2))),
+        "occ-float-grid": ("booleans", _npz(occupancy=np.full((10, 20, 20), 0.5))),
+        "occ-all-occupied": ("no free space", _npz(occupancy=np.ones((10, 20, 20), bool))),
+        "occ-object-array": ("not a readable", _npz(occupancy=np.array([{"a": 1}], dtype=object))),
+    }
+
+
+OCC_CASES = _occ_cases()
+
+
+@pytest.mark.parametrize("name", sorted(OCC_CASES))
+def test_malformed_occupancy_is_one_clear_line(name, cli, tmp_path):
+    needle, write = OCC_CASES[name]
+    occ = tmp_path / "occ.npz"
+    write(occ)
+    out = tmp_path / "graph"
+    r = cli("build-graph", "--voxels", str(occ), "--out", str(out))
+    assert r.code == 2, (name, r.code, r.err)
+    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in r.err, r.err
+    assert str(occ) in lines[0] and needle in lines[0], lines[0]
+    assert not out.exists()
+
+
+def corpus() -> list[str]:
+    """Every distinct malformed input of this file (the terminal summary prints its size)."""
+    return [*CASES, *CHECKPOINT_CASES, *IMAGE_CASES, *OCC_CASES]

@@ -23,15 +23,35 @@ def _decode(path: Path, flags: int) -> np.ndarray:
         raise DatasetError(f"{path}: image file not found") from None
     except OSError as exc:
         raise DatasetError(f"{path}: cannot read image ({exc.strerror})") from None
+    if _truncated(data):  # OpenCV decodes a cut PNG or JPEG with a warning, as if whole
+        raise DatasetError(f"{path}: truncated image (its end marker is missing)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     if img is None:
         raise DatasetError(f"{path}: unreadable or truncated image")
     return img
 
 
+def _truncated(data: bytes) -> bool:
+    """A PNG without its IEND chunk or a JPEG without its end-of-image marker."""
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return b"IEND" not in data[-32:]
+    if data.startswith(b"\xff\xd8"):
+        return not data.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9")
+    return False
+
+
 def read_rgb(path: str | Path) -> np.ndarray:
-    """H × W × 3 uint8, RGB order."""
-    img = _decode(Path(path), cv2.IMREAD_COLOR)
+    """H × W × 3 uint8, RGB order (8-bit colour or grey; an alpha channel is dropped)."""
+    path = Path(path)
+    img = _decode(path, cv2.IMREAD_UNCHANGED)
+    if img.dtype != np.uint8:
+        raise DatasetError(f"{path}: expected an 8-bit colour image, got {img.dtype} samples")
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] == 4:
+        img = img[:, :, :3]
+    elif img.shape[2] != 3:
+        raise DatasetError(f"{path}: expected 1, 3 or 4 channels, got {img.shape[2]}")
     return np.ascontiguousarray(img[:, :, ::-1])
 
 

@@ -162,6 +162,11 @@ def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> list[Fr
             )
     if not records:
         raise DatasetError(f"{path}: sequence is empty (no frames)")
+    for a, b in zip(records, records[1:], strict=False):
+        if b.index <= a.index:
+            raise DatasetError(
+                f"{path}: frame numbers must increase (frame {b.index} follows {a.index})"
+            )
     return records
 
 
@@ -211,13 +216,16 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
             if s["id"] in seq_ids:
                 raise DatasetError(f"{swhere}: duplicate sequence id {s['id']!r} in {env_id}")
             seq_ids.add(s["id"])
+            split = s.get("set", "test")
+            if not isinstance(split, str) or not split:
+                raise DatasetError(f"{swhere}: set must be a set name (string), got {split!r}")
             sdir = _inside(root, root, s.get("path", f"envs/{env_id}/sequences/{s['id']}"), swhere)
             records = read_frames_csv(sdir / "frames.csv", root, check_files=check_files)
             env.sequences.append(
                 Sequence(
                     id=s["id"],
                     env_id=env_id,
-                    split=str(s.get("set", "test")),
+                    split=split,
                     records=records,
                     root=sdir,
                 )
@@ -229,6 +237,10 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
     order = doc.get("sets") or DEFAULT_SET_ORDER
     if not isinstance(order, list) or not all(isinstance(x, str) for x in order):
         raise DatasetError(f"{dfile}: sets must be a list of set names, got {order!r}")
+
+    for field_name in ("ground_truth", "meta"):
+        if not isinstance(doc.get(field_name, {}), dict):
+            raise DatasetError(f"{dfile}: {field_name} must be an object")
 
     ds = Dataset(
         root=root,

@@ -63,8 +63,19 @@ def load_occupancy(path: str | Path) -> Occupancy:
             occ = z["occupancy"]
             vs = float(z["voxel_size"])
             origin = np.asarray(z["origin"], dtype=np.float64)
-    except (zipfile.BadZipFile, ValueError, OSError) as exc:
-        raise InputError(f"{path}: not a readable .npz occupancy file ({exc})") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, TypeError) as exc:
+        why = str(exc) or type(exc).__name__
+        if path.stat().st_size == 0:
+            why = "the file is empty"
+        elif not zipfile.is_zipfile(path):
+            why = "not a zip archive"
+        raise InputError(f"{path}: not a readable .npz occupancy file ({why})") from None
+    if occ.dtype != bool and not (
+        np.issubdtype(occ.dtype, np.integer) and occ.size and np.isin(occ, (0, 1)).all()
+    ):
+        raise InputError(
+            f"{path}: occupancy must be booleans (or 0/1 integers), got {occ.dtype} values"
+        )
     if occ.ndim != 3:
         raise InputError(f"{path}: occupancy must be a 3D (z, y, x) array, got shape {occ.shape}")
     if not (np.isfinite(vs) and vs > 0):
