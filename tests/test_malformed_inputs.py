@@ -361,7 +361,7 @@ def test_malformed_checkpoint_is_one_clear_line(
 
 def test_corpus_size():
     """The corpus counts distinct malformed inputs (issue 16 asks for 100 in the end)."""
-    assert len(corpus()) >= 80
+    assert len(corpus()) >= 100
 
 
 def _frame_image(ds):
@@ -470,4 +470,108 @@ def test_malformed_occupancy_is_one_clear_line(name, cli, tmp_path):
 
 def corpus() -> list[str]:
     """Every distinct malformed input of this file (the terminal summary prints its size)."""
-    return [*CASES, *CHECKPOINT_CASES, *IMAGE_CASES, *OCC_CASES]
+    return [*CASES, *CHECKPOINT_CASES, *IMAGE_CASES, *OCC_CASES, *IMPORT_CASES]
+
+
+def _csv_lines(path, edit):
+    lines = path.read_text().splitlines()
+    edit(lines)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _set_field(line_no, col, value):
+    def edit(lines):
+        cells = lines[line_no].split(",")
+        cells[col] = value
+        lines[line_no] = ",".join(cells)
+
+    return edit
+
+
+def _zero_quaternion(src):
+    p = src / "map" / "poses.csv"
+    out = ["t,x,y,z,qx,qy,qz,qw,image"]
+    for line in p.read_text().splitlines()[1:]:
+        t, x, y, z, _yaw, img = line.split(",")
+        out.append(f"{t},{x},{y},{z},0,0,0,0,{img}")
+    p.write_text("\n".join(out) + "\n")
+
+
+def _map_image(src):
+    return src / "map" / "img" / "002.png"
+
+
+def _write(path, img):
+    import cv2
+
+    cv2.imwrite(str(path), img)
+
+
+def _import_cases():
+    import numpy as np
+
+    m = lambda src: src / "map" / "poses.csv"  # noqa: E731
+    return {
+        "import-posed-empty-csv": ("needs columns", lambda s: m(s).write_text("")),
+        "import-posed-header-only": ("no poses", lambda s: m(s).write_text("t,x,y,z,yaw,image\n")),
+        "import-posed-no-image-column": (
+            "frame has no image",
+            lambda s: _csv_lines(
+                m(s), lambda L: L.__setitem__(slice(None), [",".join(x.split(",")[:5]) for x in L])
+            ),
+        ),
+        "import-posed-t-text": (
+            "not a number",
+            lambda s: _csv_lines(m(s), _set_field(1, 0, "abc")),
+        ),
+        "import-posed-yaw-inf": (
+            "not finite",
+            lambda s: _csv_lines(s / "q1" / "poses.csv", _set_field(1, 4, "inf")),
+        ),
+        "import-posed-zero-quaternion": ("zero quaternion", _zero_quaternion),
+        "import-posed-short-row": (
+            "missing or not a number",
+            lambda s: _csv_lines(m(s), lambda L: L.__setitem__(2, "0.1,0.2")),
+        ),
+        "import-posed-image-escapes": (
+            "does not exist",
+            lambda s: _csv_lines(m(s), _set_field(1, 5, "../../../etc/passwd")),
+        ),
+        "import-posed-query-missing": (
+            "pose CSV not found",
+            lambda s: (s / "q1" / "poses.csv").unlink(),
+        ),
+        "import-posed-image-16bit": (
+            "8-bit",
+            lambda s: _write(_map_image(s), np.zeros((24, 24, 3), np.uint16)),
+        ),
+        "import-posed-image-truncated": (
+            "truncated image",
+            lambda s: _map_image(s).write_bytes(_map_image(s).read_bytes()[:30]),
+        ),
+        "import-posed-mixed-sizes": (
+            "the walk's others",
+            lambda s: _write(_map_image(s), np.zeros((48, 48, 3), np.uint8)),
+        ),
+    }
+
+
+IMPORT_CASES = _import_cases()
+
+
+@pytest.mark.parametrize("name", sorted(IMPORT_CASES))
+def test_malformed_import_is_one_clear_line(name, cli, tmp_path):
+    from test_import import _corridor, _posed_folder
+
+    needle, mutate = IMPORT_CASES[name]
+    src = tmp_path / "src"
+    map_csv = _posed_folder(src, "map", _corridor())
+    q_csv = _posed_folder(src, "q1", [(0.1, 0.2, 0.0), (0.6, 0.2, 0.0)])
+    mutate(src)
+    out = tmp_path / "ds"
+    r = cli("import", "posed", "--map", map_csv, "--query", q_csv, "--out", out)
+    assert r.code == 2, (name, r.code, r.err)
+    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in r.err, r.err
+    assert str(src) in lines[0] and needle in lines[0], lines[0]
+    assert not out.exists()

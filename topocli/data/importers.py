@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from topocli.data.images import read_depth, write_depth
+from topocli.data.images import read_depth, read_rgb, write_depth
 from topocli.data.labels import label_pose, views_per_macro
 from topocli.data.native import DatasetWriter
 from topocli.data.occupancy import load_occupancy
@@ -164,6 +164,24 @@ def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
     return Walk(folder.name, poses, str(folder), depth_per_m=TUM_DEPTH_PER_M, dropped=dropped)
 
 
+def check_walk_images(walk: Walk) -> None:
+    """Every colour image of a walk decodes whole as 8-bit and has the walk's one size: a
+    truncated, 16-bit or odd-sized image is an error naming it, before anything is written."""
+    size = None
+    for p in walk.poses:
+        if p.rgb is None:
+            continue
+        hw = read_rgb(p.rgb).shape[:2]
+        if size is None:
+            size, first = hw, p.rgb
+        elif hw != size:
+            raise InputError(
+                f"{p.rgb}: image is {hw[1]} × {hw[0]}, the walk's others (from {first.name}) "
+                f"{size[1]} × {size[0]}",
+                hint="resize the walk's images to one size before importing",
+            )
+
+
 def _convert_depth(src: Path, dst: Path, depth_per_m: float) -> None:
     """A 16-bit depth PNG in ``depth_per_m`` units per metre rewritten as native millimetres."""
     write_depth(dst, read_depth(src) * (1000.0 / depth_per_m))  # read_depth reads units as mm
@@ -258,6 +276,8 @@ def import_walks(
     if not queries:
         raise InputError("no query walks to import (--query)")
     occ = load_occupancy(occupancy) if occupancy is not None else None
+    for walk in ([map_walk] if map_walk else []) + queries:
+        check_walk_images(walk)
     env = "env-000"
     record: dict[str, Any] = {
         "layout": layout,

@@ -86,7 +86,10 @@ def read_pose_csv(path: Path) -> list[PoseRecord]:
             if "yaw" in cols and row.get("yaw", "") != "":
                 yaw = _num(row, "yaw", where)
             else:
-                yaw = quaternion_yaw(*(_num(row, q, where) for q in ("qx", "qy", "qz", "qw")))
+                q = [_num(row, c, where) for c in ("qx", "qy", "qz", "qw")]
+                if not any(q):
+                    raise InputError(f"{where}: zero quaternion (qx = qy = qz = qw = 0)")
+                yaw = quaternion_yaw(*q)
             t_key = "t" if "t" in cols else ("timestamp" if "timestamp" in cols else None)
             out.append(
                 PoseRecord(
@@ -147,6 +150,9 @@ def read_tum(path: Path, max_dt: float = 0.02) -> list[PoseRecord]:
         vals = np.array([[float(v) for v in r[:8]] for r in rows])
     except ValueError as exc:
         raise InputError(f"{path}: not a TUM trajectory ({exc})") from None
+    zero = np.flatnonzero(~np.any(vals[:, 4:8], axis=1)) if len(vals) else []
+    if len(zero):
+        raise InputError(f"{path}: zero quaternion on pose line {int(zero[0]) + 1}")
     rgb = _associate(vals[:, 0], path.parent / "rgb.txt", max_dt)
     depth = _associate(vals[:, 0], path.parent / "depth.txt", max_dt)
     return [
