@@ -145,6 +145,8 @@ def pytest_terminal_summary(terminalreporter):
             fuzz.test_graph_loader_returns_a_graph_or_a_clean_error,
             fuzz.test_metrics_are_rates_monotone_and_consistent,
             fuzz.test_mean_std_ignores_environment_order,
+            fuzz.test_dataset_loader_returns_a_dataset_or_a_clean_error,
+            fuzz.test_frames_loader_returns_a_dataset_or_a_clean_error,
         )
     ]
     terminalreporter.write_line(

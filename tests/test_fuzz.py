@@ -5,6 +5,7 @@ equals OHA, and mean ± std over environments ignores their order."""
 import json
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -138,3 +139,89 @@ def test_mean_std_ignores_environment_order(values, rnd):
     shuffled = {k: per_env[k] for k in keys}
     a, b = M.mean_std(per_env), M.mean_std(shuffled)
     assert np.isclose(a[0], b[0]) and np.isclose(a[1], b[1])
+
+
+# -- the dataset loader: dataset.json fields and frames.csv cells --------------------------
+DATASET_PATHS = [
+    ("schema",),
+    ("name",),
+    ("sets",),
+    ("recall_radius_m",),
+    ("ground_truth",),
+    ("meta",),
+    ("environments",),
+    ("environments", 0),
+    ("environments", 0, "id"),
+    ("environments", 0, "graph"),
+    ("environments", 0, "occupancy"),
+    ("environments", 0, "sequences"),
+    ("environments", -1, "sequences", 0),
+    ("environments", -1, "sequences", 0, "id"),
+    ("environments", -1, "sequences", 0, "set"),
+    ("environments", -1, "sequences", 0, "path"),
+]
+
+CELL = st.one_of(
+    st.text(max_size=6),
+    st.sampled_from(["nan", "inf", "-1", "1e9", "0.5", "", "3", "-0"]),
+    st.integers(-3, 100).map(str),
+)
+
+
+@pytest.fixture(scope="module")
+def fuzz_dataset(tmp_path_factory):
+    from topocli.sim.toy_dataset import generate_toy_dataset
+
+    out = tmp_path_factory.mktemp("fuzz") / "ds"
+    generate_toy_dataset(out, "tiny", seed=0)
+    return out
+
+
+def _load_or_clean_error(root, name: str):
+    from topocli.data.native import load_dataset
+
+    try:
+        ds = load_dataset(root)
+    except TopocliError as exc:
+        assert str(root) in exc.message and name in exc.message, exc.message
+        assert "\n" not in exc.message
+        return
+    assert ds.environments and all(len(s) > 0 for s in ds.sequences())
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@given(path=st.sampled_from(DATASET_PATHS), value=JSON)
+def test_dataset_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, path, value):
+    dfile = fuzz_dataset / "dataset.json"
+    original = dfile.read_text()
+    try:
+        doc = json.loads(original)
+        try:
+            _mutate(doc, path, value)
+        except (KeyError, IndexError, TypeError):
+            return
+        dfile.write_text(json.dumps(doc, allow_nan=True))
+        _load_or_clean_error(fuzz_dataset, "dataset.json")
+    finally:
+        dfile.write_text(original)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@given(row=st.integers(1, 3), col=st.integers(0, 12), value=CELL)
+def test_frames_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, row, col, value):
+    import csv
+    import io
+
+    fcsv = sorted(fuzz_dataset.glob("envs/test-*/sequences/*/frames.csv"))[0]
+    original = fcsv.read_text()
+    try:
+        rows = list(csv.reader(io.StringIO(original)))
+        if col >= len(rows[0]) or row >= len(rows):
+            return
+        rows[row][col] = value
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows(rows)
+        fcsv.write_text(buf.getvalue())
+        _load_or_clean_error(fuzz_dataset, "")
+    finally:
+        fcsv.write_text(original)
