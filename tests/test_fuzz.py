@@ -177,13 +177,15 @@ def fuzz_dataset(tmp_path_factory):
     return out
 
 
-def _load_or_clean_error(root, name: str):
+def _load_or_clean_error(root):
+    """A clean error names a file of the dataset (dataset.json, or the graph or frames.csv
+    a mutated field points at)."""
     from topocli.data.native import load_dataset
 
     try:
         ds = load_dataset(root)
     except TopocliError as exc:
-        assert str(root) in exc.message and name in exc.message, exc.message
+        assert exc.message.startswith(str(root)), exc.message
         assert "\n" not in exc.message
         return
     assert ds.environments and all(len(s) > 0 for s in ds.sequences())
@@ -201,7 +203,7 @@ def test_dataset_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, path, v
         except (KeyError, IndexError, TypeError):
             return
         dfile.write_text(json.dumps(doc, allow_nan=True))
-        _load_or_clean_error(fuzz_dataset, "dataset.json")
+        _load_or_clean_error(fuzz_dataset)
     finally:
         dfile.write_text(original)
 
@@ -222,6 +224,6 @@ def test_frames_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, row, col
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(rows)
         fcsv.write_text(buf.getvalue())
-        _load_or_clean_error(fuzz_dataset, "")
+        _load_or_clean_error(fuzz_dataset)
     finally:
         fcsv.write_text(original)

@@ -217,6 +217,10 @@ CASES = {
         lambda ds: _csv_edit(_frames(ds), _set_cell("gt_macro", "x")),
     ),
     "frames-x-inf": ("not finite", lambda ds: _csv_edit(_frames(ds), _set_cell("x", "inf"))),
+    "frames-path-nul": (
+        "NUL character",
+        lambda ds: _csv_edit(_frames(ds), _set_cell("rgb", "images/a\x00.png")),
+    ),
     "frames-yaw-nan": ("not finite", lambda ds: _csv_edit(_frames(ds), _set_cell("yaw", "nan"))),
     "frames-duplicate-frame": (
         "frame numbers must increase",

@@ -59,6 +59,8 @@ DEFAULT_SET_ORDER = [
 def _inside(root: Path, base: Path, rel: str, where: str) -> Path:
     if not isinstance(rel, str) or not rel:
         raise DatasetError(f"{where}: path must be a non-empty string, got {rel!r}")
+    if "\x00" in rel:  # the OS refuses it with a ValueError, not an OSError
+        raise DatasetError(f"{where}: path {rel!r} contains a NUL character")
     p = Path(rel)
     if p.is_absolute():
         raise DatasetError(f"{where}: path {rel!r} is absolute; paths must be relative")
