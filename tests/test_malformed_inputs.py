@@ -40,6 +40,16 @@ def _set_cell(column, value):
     return edit
 
 
+def _assert_one_clear_line(r, name, names, needle, out) -> None:
+    """Exit 2, exactly one ``error:`` line naming ``names`` and saying ``needle``, no
+    traceback, and no output written."""
+    assert r.code == 2, (name, r.code, r.err)
+    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in r.err, r.err
+    assert str(names) in lines[0] and needle in lines[0], lines[0]
+    assert not out.exists()
+
+
 CASES = {
     # dataset.json
     "dataset-not-json": ("dataset.json", lambda ds: (ds / "dataset.json").write_text("{")),
@@ -269,11 +279,7 @@ def test_malformed_input_is_one_clear_line(name, tiny_dataset, cli, tmp_path):
     mutate(tiny_dataset)
     out = tmp_path / "out"
     r = cli("compare", str(tiny_dataset), "--backends", "sad", "--sets", "test", "--out", str(out))
-    assert r.code == 2, (name, r.code, r.err)
-    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in r.err, r.err
-    assert str(tiny_dataset) in lines[0] and needle in lines[0], lines[0]
-    assert not out.exists()
+    _assert_one_clear_line(r, name, tiny_dataset, needle, out)
 
 
 def _cfg(edit):
@@ -356,11 +362,7 @@ def test_malformed_checkpoint_is_one_clear_line(
         "--out",
         str(out),
     )
-    assert r.code == 2, (name, r.code, r.err)
-    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in r.err, r.err
-    assert str(ck) in lines[0] and needle in lines[0], lines[0]
-    assert not out.exists()
+    _assert_one_clear_line(r, name, ck, needle, out)
 
 
 def test_corpus_size():
@@ -418,11 +420,7 @@ def test_malformed_image_is_one_clear_line(name, tiny_dataset, cli, tmp_path):
     mutate(tiny_dataset)
     out = tmp_path / "pred.csv"
     r = cli("localize", "--backend", "sad", str(tiny_dataset), "--set", "test", "--out", str(out))
-    assert r.code == 2, (name, r.code, r.err)
-    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in r.err, r.err
-    assert str(tiny_dataset) in lines[0] and needle in lines[0], lines[0]
-    assert not out.exists()
+    _assert_one_clear_line(r, name, tiny_dataset, needle, out)
 
 
 def _npz(**fields):
@@ -465,11 +463,7 @@ def test_malformed_occupancy_is_one_clear_line(name, cli, tmp_path):
     write(occ)
     out = tmp_path / "graph"
     r = cli("build-graph", "--voxels", str(occ), "--out", str(out))
-    assert r.code == 2, (name, r.code, r.err)
-    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in r.err, r.err
-    assert str(occ) in lines[0] and needle in lines[0], lines[0]
-    assert not out.exists()
+    _assert_one_clear_line(r, name, occ, needle, out)
 
 
 def corpus() -> list[str]:
@@ -574,8 +568,4 @@ def test_malformed_import_is_one_clear_line(name, cli, tmp_path):
     mutate(src)
     out = tmp_path / "ds"
     r = cli("import", "posed", "--map", map_csv, "--query", q_csv, "--out", out)
-    assert r.code == 2, (name, r.code, r.err)
-    lines = [line for line in r.err.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in r.err, r.err
-    assert str(src) in lines[0] and needle in lines[0], lines[0]
-    assert not out.exists()
+    _assert_one_clear_line(r, name, src, needle, out)
