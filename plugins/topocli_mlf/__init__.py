@@ -23,7 +23,7 @@ import numpy as np
 from topocli.backend import FitReport, Localizer, Prediction, StageTimer
 from topocli.errors import BackendError
 from topocli.features.extract import FeatureSpec
-from topocli.features.pca import PCAProjection
+from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
 from topocli.graph.model import TopoGraph
 
@@ -45,10 +45,6 @@ class MLFConfig:
             raise ValueError("normalize must be 'none' or 'l2'")
         if self.feature_dim < 0:
             raise ValueError("feature_dim must be >= 0")
-
-
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
 class MLFLocalizer(Localizer):
@@ -83,7 +79,7 @@ class MLFLocalizer(Localizer):
         return self.config.pca_on == "train" and self.config.feature_dim > 0
 
     def _raw(self, feats: np.ndarray) -> np.ndarray:
-        return _unit(feats) if self.config.normalize == "l2" else feats
+        return unit_rows(feats) if self.config.normalize == "l2" else feats
 
     def _node_raw(self, graph: TopoGraph) -> np.ndarray:
         return self._raw(
@@ -120,7 +116,7 @@ class MLFLocalizer(Localizer):
 
     def _project(self, feats: np.ndarray) -> np.ndarray:
         out = feats if self.config.feature_dim == 0 else self.pca.transform(feats)
-        return _unit(np.asarray(out, dtype=np.float32))
+        return unit_rows(np.asarray(out, dtype=np.float32))
 
     def prepare(self, graph: TopoGraph) -> None:
         raw = self._node_raw(graph)

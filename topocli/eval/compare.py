@@ -101,7 +101,7 @@ def compare(
     checkpoints = checkpoints or {}
     for spec in specs:
         backend_class(parse_spec(spec)[0])
-    fingerprint = dataset_fingerprint(dataset.root) if checkpoints else None
+    fingerprint = dataset_fingerprint(dataset.root)
     dataset.sequences(sets)  # unknown set names fail here
     n_frames = sum(len(s) for s in dataset.sequences(sets))
     entries = []
@@ -156,7 +156,7 @@ def compare(
         "dataset": {
             "name": dataset.name,
             "path": str(Path(dataset.root).resolve()),
-            "fingerprint": dataset_fingerprint(dataset.root),
+            "fingerprint": fingerprint,
             "recall_radius_m": radius or dataset.recall_radius_m,
         },
         "sets": list(sets),

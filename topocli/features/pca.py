@@ -11,6 +11,12 @@ import numpy as np
 from topocli.errors import InputError
 
 
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    """Each row scaled to unit L2 norm (float32; all-zero rows stay zero)."""
+    x = np.asarray(x, dtype=np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
 @dataclass
 class PCAProjection:
     mean: np.ndarray  # (D,)

@@ -102,13 +102,17 @@ def _self_looped(graph: TopoGraph) -> sparse.spmatrix:
     return (graph.adjacency > 0).astype(np.float32) + sparse.eye(graph.n_macro, dtype=np.float32)
 
 
+def _gcn_macro(graph: TopoGraph) -> sparse.csr_matrix:
+    """The macro GCN operator Â = D̃^{-1/2}(A + I)D̃^{-1/2} (Kipf & Welling), M × M."""
+    a = _self_looped(graph)
+    d = 1.0 / np.sqrt(np.asarray(a.sum(axis=1)).ravel())
+    return sparse.csr_matrix(sparse.diags(d) @ a @ sparse.diags(d))
+
+
 def gcn_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     """N × N lift of the macro GCN operator Â = D̃^{-1/2}(A + I)D̃^{-1/2}: entry ((i, a), (z, b))
     = Â[i, z] where b is the view of z whose yaw is closest to a's (a itself when z = i)."""
-    a = _self_looped(graph)
-    d = 1.0 / np.sqrt(np.asarray(a.sum(axis=1)).ravel())
-    a_hat = sparse.csr_matrix(sparse.diags(d) @ a @ sparse.diags(d))
-    return _lift(graph, a_hat, "self")
+    return _lift(graph, _gcn_macro(graph), "self")
 
 
 def gcn_place_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
@@ -117,9 +121,7 @@ def gcn_place_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     the mean state of every view of itself and of each adjacent place. The alternative reading
     of the paper's Z ∈ R^{M×4×512} (issue 15) to :func:`gcn_operator_scipy`'s, where state
     moves only between views of the same heading."""
-    a = _self_looped(graph)
-    d = 1.0 / np.sqrt(np.asarray(a.sum(axis=1)).ravel())
-    a_hat = sparse.csr_matrix(sparse.diags(d) @ a @ sparse.diags(d))
+    a_hat = _gcn_macro(graph)
     members = _macro_members(graph)
     rows, cols, vals = [], [], []
     for i in range(graph.n_macro):

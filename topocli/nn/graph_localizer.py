@@ -35,7 +35,7 @@ import torch
 from topocli.backend import FitReport, Localizer, Prediction, StageTimer
 from topocli.errors import BackendError
 from topocli.features.extract import FeatureSpec
-from topocli.features.pca import PCAProjection
+from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
 from topocli.graph.model import TopoGraph
 from topocli.nn.graph import GraphBatch
@@ -112,11 +112,6 @@ class GraphTrainingConfig:
         }
 
 
-def _unit_rows(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float32)
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-
-
 def validation_split(
     seqs: list, other_set_envs: set[str], share: float, rng: np.random.Generator
 ) -> tuple[list[int], list[int], list[str]]:
@@ -167,7 +162,7 @@ class GraphLocalizer(Localizer):
     def _project(self, feats: np.ndarray) -> np.ndarray:
         if self.config.feature_norm == "none":
             return self.pca.transform(feats)
-        return _unit_rows(self.pca.transform(_unit_rows(feats)))
+        return unit_rows(self.pca.transform(unit_rows(feats)))
 
     def node_features(self, graph: TopoGraph) -> np.ndarray:
         return self._project(
@@ -207,7 +202,7 @@ class GraphLocalizer(Localizer):
             torch.manual_seed(self.seed)
             self.model = self.build_model()
         if c.feature_norm == "l2":
-            node_stack = _unit_rows(node_stack)
+            node_stack = unit_rows(node_stack)
         self.pca = PCAProjection.fit(node_stack, c.feature_dim, seed=self.seed)
         del node_stack
         nodes = {e: torch.from_numpy(self._project(f)) for e, f in raw_nodes.items()}

@@ -193,7 +193,7 @@ def simulate_environment(task: dict) -> dict:
     spec, occ, graph, tries = _draw_layout(task, rng, style)
     cam = Camera(task["image_size"])
     env_dir = Path(task["root"]) / "envs" / task["env"]
-    variants: dict[str, SceneSpec] = {}
+    variants: dict[str, tuple] = {}  # condition → (renderer, occupancy, flight planner)
     with contextlib.ExitStack() as stack:
         scene = stack.enter_context(PybulletScene(spec))
         gdir = env_dir / "graph"
@@ -229,17 +229,23 @@ def simulate_environment(task: dict) -> dict:
         sequences = []
         flights = [tuple(f) + (None,) * (3 - len(f)) for f in task["flights"]]
         for f, (split, n_frames, condition) in enumerate(flights):
-            world, world_occ, world_planner = scene, occ, planner
-            if condition is not None:
-                if condition not in variants:
-                    variants[condition] = condition_variant(spec, style, rng, condition)
-                if variants[condition].parts is spec.parts:  # only the light changed
-                    world = _Relit(scene, variants[condition])
-                else:
-                    world = stack.enter_context(PybulletScene(variants[condition]))
-                    world_occ = scene_occupancy(variants[condition])
-                    # Fly where both the map's and the changed furniture leave room.
-                    world_planner = FlightPlanner(occ.union(world_occ))
+            if condition is None:
+                world, world_occ, world_planner = scene, occ, planner
+            else:
+                if condition not in variants:  # built once, flown by every flight of it
+                    changed = condition_variant(spec, style, rng, condition)
+                    if changed.parts is spec.parts:  # only the light changed
+                        variants[condition] = (_Relit(scene, changed), occ, planner)
+                    else:  # the scene first: it measures the small objects' boxes
+                        renderer = stack.enter_context(PybulletScene(changed))
+                        changed_occ = scene_occupancy(changed)
+                        # fly where both the map's and the moved furniture leave room
+                        variants[condition] = (
+                            renderer,
+                            changed_occ,
+                            FlightPlanner(occ.union(changed_occ)),
+                        )
+                world, world_occ, world_planner = variants[condition]
             poses = None
             for _ in range(5):
                 poses = world_planner.fly(rng, n_frames)
