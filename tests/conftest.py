@@ -139,15 +139,10 @@ def pytest_terminal_summary(terminalreporter):
     except ImportError:
         return
     n = len(corpus.corpus())
-    examples = [
+    examples = [  # every property test of test_fuzz, in file order
         f._hypothesis_internal_use_settings.max_examples
-        for f in (
-            fuzz.test_graph_loader_returns_a_graph_or_a_clean_error,
-            fuzz.test_metrics_are_rates_monotone_and_consistent,
-            fuzz.test_mean_std_ignores_environment_order,
-            fuzz.test_dataset_loader_returns_a_dataset_or_a_clean_error,
-            fuzz.test_frames_loader_returns_a_dataset_or_a_clean_error,
-        )
+        for name, f in vars(fuzz).items()
+        if name.startswith("test_") and hasattr(f, "_hypothesis_internal_use_settings")
     ]
     terminalreporter.write_line(
         f"robustness: malformed-input corpus {n} cases; hypothesis examples per property "

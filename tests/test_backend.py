@@ -121,3 +121,38 @@ def test_the_demo_lists_every_installed_backend():
     names = {spec.split(":")[0].split("+")[0] for spec in listed}
     plugins = {ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)}
     assert names == plugins, plugins ^ names
+
+
+def test_every_installed_backend_card_matches_its_class():
+    """``topocli backends`` reads the cards, everything else the classes: they must agree."""
+    from topocli.backend import BackendCard, backend_card, installed_backends
+
+    names = installed_backends()
+    assert {"grnn", "netvlad", "patchnetvlad", "sad"} <= set(names)
+    for name in names:
+        card = backend_card(name)
+        assert card.name == name
+        assert card == BackendCard.of(backend_class(name)), name
+
+
+def test_a_backend_without_a_card_is_described_from_its_class():
+    from topocli.backend import BackendCard, Localizer, backend_card, register, unregister
+
+    class Plain(Localizer):
+        name = "plain-test"
+        trainable = True
+        variants = {"x": {}}
+
+        def prepare(self, graph):
+            pass
+
+        def step(self, frame):
+            raise NotImplementedError
+
+    register(Plain)
+    try:
+        assert backend_card("plain-test") == BackendCard(
+            "plain-test", {"x": {}}, frozenset({"rgb"}), True, False
+        )
+    finally:
+        unregister("plain-test")

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 
 import numpy as np
 import pytest
@@ -315,7 +316,16 @@ def test_report_ablation_table_and_row_selection(cli, tiny_dataset, tmp_path):
     assert r.code != 0 and "expected LABEL=FIELD" in r.err
 
 
-def test_every_lazy_command_resolves_and_help_imports_no_torch():
+@pytest.mark.parametrize(
+    "argv, shows",
+    [
+        (["--help"], "Compare backends"),
+        (["--version"], "version"),
+        # every installed backend with its variants, from the plugins' cards (issue 16)
+        (["backends"], "kmeans-pca512"),
+    ],
+)
+def test_every_lazy_command_resolves_and_startup_imports_no_torch(argv, shows):
     import subprocess
     import sys
 
@@ -326,9 +336,18 @@ def test_every_lazy_command_resolves_and_help_imports_no_torch():
         assert cmd is not None and cmd.name == name, name
     code = (
         "import sys; from topocli.cli.main import main\n"
-        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
-        "assert 'torch' not in sys.modules and 'faiss' not in sys.modules, 'heavy import'\n"
+        f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+        "heavy = {'torch', 'faiss'} & set(sys.modules)\n"
+        "assert not heavy, f'heavy import: {heavy}'\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "COLUMNS": "200"},
+    )
     assert r.returncode == 0, r.stderr
-    assert "compare" in r.stdout and "Compare backends" in r.stdout
+    assert shows in r.stdout
+    if argv == ["backends"]:
+        for name in ("grnn", "goln", "stgln", "netvlad", "patchnetvlad", "mlf", "sad", "hog"):
+            assert name in r.stdout

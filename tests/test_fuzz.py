@@ -1,6 +1,7 @@
 """Property-based fuzzing (issue 16, item 4): the graph loader returns a valid graph or raises a
 clean TopocliError, never anything else; the metrics stay in [0, 1], R@N is monotone in N, R@1
-equals OHA, and mean ± std over environments ignores their order."""
+equals OHA, and mean ± std over environments ignores their order — end to end through
+``evaluate`` too, under shuffled runs and renamed environments."""
 
 import json
 
@@ -139,6 +140,75 @@ def test_mean_std_ignores_environment_order(values, rnd):
     shuffled = {k: per_env[k] for k in keys}
     a, b = M.mean_std(per_env), M.mean_std(shuffled)
     assert np.isclose(a[0], b[0]) and np.isclose(a[1], b[1])
+
+
+def _fake_runs(n_envs: int, seed: int, graph):
+    """Random top-10 rankings over ``graph`` for 1–3 sequences in each of ``n_envs``
+    environments (all sharing the graph), some frames without ground truth."""
+    from topocli.eval.runner import SequenceRun
+
+    rng = np.random.default_rng(seed)
+    runs = []
+    for e in range(n_envs):
+        for s in range(int(rng.integers(1, 4))):
+            k = int(rng.integers(1, 9))
+            ranking = np.stack([rng.permutation(graph.n_micro)[:10] for _ in range(k)])
+            gt_micro = rng.integers(0, graph.n_micro, k)
+            gt_micro[rng.random(k) < 0.2] = -1
+            gt_macro = np.where(gt_micro >= 0, graph.macro_of[np.maximum(gt_micro, 0)], -1)
+            pos = graph.positions[np.maximum(gt_macro, 0)] + rng.normal(0, 0.5, (k, 3))
+            runs.append(
+                SequenceRun(
+                    f"e{e}",
+                    f"s{s}",
+                    "test",
+                    np.arange(k),
+                    np.arange(k, dtype=float),
+                    ranking,
+                    -np.sort(-rng.random((k, 10)), axis=1),
+                    gt_micro,
+                    gt_macro,
+                    pos,
+                )  # fmt: skip
+            )
+    return runs
+
+
+@settings(max_examples=40, deadline=None)
+@given(n_envs=st.integers(1, 5), seed=st.integers(0, 2**16), rnd=st.randoms())
+def test_evaluation_ignores_the_order_and_names_of_environments(n_envs, seed, rnd):
+    """End to end (``evaluate``): shuffling the runs changes nothing; renaming the
+    environments by a permutation moves the per-environment values with their names and keeps
+    every mean and std."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from conftest import make_graph
+
+    from topocli.eval.runner import BackendRun, evaluate
+
+    graph = make_graph(6, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (1, 4)], views=2)
+    runs = _fake_runs(n_envs, seed, graph)
+    ids = [f"e{e}" for e in range(n_envs)]
+    data = SimpleNamespace(environments={e: SimpleNamespace(graph=graph) for e in ids},
+                           recall_radius_m=1.0)  # fmt: skip
+    base = evaluate(data, BackendRun("x", runs, {}), ["test"])["test"]
+    shuffled = list(runs)
+    rnd.shuffle(shuffled)
+    again = evaluate(data, BackendRun("x", shuffled, {}), ["test"])["test"]
+    assert json.dumps(again, sort_keys=True) == json.dumps(base, sort_keys=True)
+    perm = list(ids)
+    rnd.shuffle(perm)
+    rename = dict(zip(ids, perm, strict=True))
+    renamed = [dataclasses.replace(r, env_id=rename[r.env_id]) for r in runs]
+    other = evaluate(data, BackendRun("x", renamed, {}), ["test"])["test"]
+    assert other["n_envs"] == base["n_envs"] and other["n_frames"] == base["n_frames"]
+    assert set(other["metrics"]) == set(base["metrics"])
+    for name, m in base["metrics"].items():
+        o = other["metrics"][name]
+        assert np.isclose(o["mean"], m["mean"]) and np.isclose(o["std"], m["std"]), name
+        assert {rename[e]: v for e, v in m["per_env"].items()} == o["per_env"], name
+        assert 0 <= m["mean"] <= 1 or not name.startswith(("mna", "oha", "r@", "vpr@")), name
 
 
 # -- the dataset loader: dataset.json fields and frames.csv cells --------------------------

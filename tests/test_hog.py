@@ -76,7 +76,8 @@ def test_stripes_match_stripes_of_the_same_orientation():
 def test_through_the_registry(tmp_path):
     register(HogLocalizer)
     try:
-        assert installed_backends()["hog"] == "topocli_hog:HogLocalizer"
+        where = installed_backends()["hog"]  # registered in-process: the defining module
+        assert where == "topocli_hog.localizer:HogLocalizer", where
         b = create_backend("hog")
         assert b.config == HogConfig() and not b.trainable and not b.temporal
         small = type(b).config_for(None, {"width": 32, "height": 32, "pixels_per_cell": 8})

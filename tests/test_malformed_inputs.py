@@ -423,6 +423,96 @@ def test_malformed_image_is_one_clear_line(name, tiny_dataset, cli, tmp_path):
     _assert_one_clear_line(r, name, tiny_dataset, needle, out)
 
 
+def _modality_path(ds, kind, where):
+    if where == "frame":
+        f = _frames(ds)
+        return f.parent / _csv_cell(f, kind)
+    g = _graphs(ds)[0]
+    return g.parent / json.loads(g.read_text())["macro_nodes"][0]["views"][0][kind]
+
+
+def _gray(dtype, size=32, channels=1):
+    import cv2
+    import numpy as np
+
+    shape = (size, size) if channels == 1 else (size, size, channels)
+    return lambda path: cv2.imwrite(str(path), np.ones(shape, dtype))
+
+
+def _modality_cases():
+    import numpy as np
+
+    cases = {}
+    for kind in ("depth", "semantics"):
+        for where in ("frame", "view"):
+            at = lambda ds, k=kind, w=where: _modality_path(ds, k, w)  # noqa: E731
+            cases[f"{kind}-{where}-truncated"] = ("truncated image", lambda ds, at=at: _cut(at(ds)))
+            cases[f"{kind}-{where}-text"] = ("unreadable", lambda ds, at=at: at(ds).write_text("x"))
+            cases[f"{kind}-{where}-colour"] = (
+                "single-channel",
+                lambda ds, at=at: _gray(np.uint16, channels=3)(at(ds)),
+            )
+        cases[f"{kind}-frame-missing"] = (
+            "does not exist",
+            lambda ds, k=kind: _modality_path(ds, k, "frame").unlink(),
+        )
+        cases[f"{kind}-frame-size"] = (
+            "its RGB image",
+            lambda ds, k=kind: _gray(np.uint16, size=7)(_modality_path(ds, k, "frame")),
+        )
+    cases["depth-frame-8bit"] = (
+        "16-bit",
+        lambda ds: _gray(np.uint8)(_modality_path(ds, "depth", "frame")),
+    )
+    cases["depth-view-8bit"] = (
+        "16-bit",
+        lambda ds: _gray(np.uint8)(_modality_path(ds, "depth", "view")),
+    )
+    return cases
+
+
+# Depth and semantics are read only by a backend that asks for them: a probe that reads all.
+MODALITY_CASES = _modality_cases()
+
+
+@pytest.fixture
+def all_modalities_backend():
+    import numpy as np
+
+    from topocli.backend import Localizer, Prediction, register, unregister
+
+    class AllModalities(Localizer):
+        name = "probe-all-modalities"
+        modalities = frozenset({"rgb", "depth", "semantics"})
+
+        def prepare(self, graph):
+            self.n = graph.n_micro
+            for i in range(graph.n_micro):
+                for m in self.modalities:
+                    graph.load_view(i, m)
+
+        def step(self, frame):
+            assert frame.depth is not None and frame.semantics is not None
+            return Prediction.from_scores(np.zeros(self.n))
+
+    register(AllModalities)
+    yield AllModalities.name
+    unregister(AllModalities.name)
+
+
+@pytest.mark.parametrize("name", sorted(MODALITY_CASES))
+def test_malformed_depth_or_semantics_is_one_clear_line(
+    name, tiny_dataset, cli, tmp_path, all_modalities_backend
+):
+    needle, mutate = MODALITY_CASES[name]
+    out = tmp_path / "pred.csv"
+    args = ["localize", "--backend", all_modalities_backend, str(tiny_dataset), "--set", "test"]
+    assert cli(*args, "--out", str(tmp_path / "ok.csv")).code == 0  # the probe runs on good data
+    mutate(tiny_dataset)
+    r = cli(*args, "--out", str(out))
+    _assert_one_clear_line(r, name, tiny_dataset, needle, out)
+
+
 def _npz(**fields):
     import numpy as np
 
@@ -468,7 +558,17 @@ def test_malformed_occupancy_is_one_clear_line(name, cli, tmp_path):
 
 def corpus() -> list[str]:
     """Every distinct malformed input of this file (the terminal summary prints its size)."""
-    return [*CASES, *CHECKPOINT_CASES, *IMAGE_CASES, *OCC_CASES, *IMPORT_CASES]
+    return [
+        *CASES,
+        *CHECKPOINT_CASES,
+        *IMAGE_CASES,
+        *MODALITY_CASES,
+        *OCC_CASES,
+        *IMPORT_CASES,
+        *TUM_CASES,
+        *VPR_CASES,
+        *LOOP_CASES,
+    ]
 
 
 def _csv_lines(path, edit):
@@ -569,3 +669,270 @@ def test_malformed_import_is_one_clear_line(name, cli, tmp_path):
     out = tmp_path / "ds"
     r = cli("import", "posed", "--map", map_csv, "--query", q_csv, "--out", out)
     _assert_one_clear_line(r, name, src, needle, out)
+
+
+def _lines(path, edit):
+    lines = path.read_text().splitlines()
+    edit(lines)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _set_line(k, make):
+    return lambda L: L.__setitem__(k, make(L[k]))
+
+
+def _first(folder):
+    return sorted(folder.glob("*.png"))[0]
+
+
+def _tum_cases():
+    import numpy as np
+
+    gt = lambda q: q / "groundtruth.txt"  # noqa: E731
+    return {
+        "tum-gt-comments-only": ("no poses", lambda m, q: gt(q).write_text("# a\n# b\n")),
+        "tum-gt-short-line": (
+            "expected 8 columns",
+            lambda m, q: _lines(gt(q), _set_line(3, lambda _: "100.02 1 2")),
+        ),
+        "tum-gt-zero-quaternion": (
+            "zero quaternion",
+            lambda m, q: _lines(gt(q), _set_line(3, lambda s: s.split()[0] + " 1 0 1 0 0 0 0")),
+        ),
+        "tum-gt-timestamp-text": (
+            "timestamp 'abc' is not a number",
+            lambda m, q: _lines(gt(q), _set_line(3, lambda _: "abc 1 0 1 0 0 0 1")),
+        ),
+        "tum-gt-nan": (
+            "tx is not finite",
+            lambda m, q: _lines(gt(q), _set_line(3, lambda s: s.split()[0] + " nan 0 1 0 1 0 1")),
+        ),
+        "tum-rgb-one-column": (
+            "expected 2 columns",
+            lambda m, q: _lines(q / "rgb.txt", _set_line(2, lambda _: "100.1")),
+        ),
+        "tum-rgb-empty": ("lists no images", lambda m, q: (q / "rgb.txt").write_text("")),
+        "tum-rgb-missing": ("rgb.txt: not found", lambda m, q: (q / "rgb.txt").unlink()),
+        "tum-rgb-image-missing": ("does not exist", lambda m, q: _first(q / "rgb").unlink()),
+        "tum-rgb-truncated": ("truncated image", lambda m, q: _cut(_first(q / "rgb"))),
+        "tum-rgb-mixed-sizes": (
+            "the walk's others",
+            lambda m, q: _gray(np.uint8, size=48, channels=3)(_first(q / "rgb")),
+        ),
+        "tum-depth-8bit": ("16-bit", lambda m, q: _gray(np.uint8)(_first(q / "depth"))),
+        "tum-depth-size": (
+            "its colour image",
+            lambda m, q: _gray(np.uint16, size=12)(_first(q / "depth")),
+        ),
+        "tum-depth-image-missing": ("does not exist", lambda m, q: _first(q / "depth").unlink()),
+        "tum-depth-timestamp-text": (
+            "timestamp 'xyz' is not a number",
+            lambda m, q: _lines(q / "depth.txt", _set_line(2, lambda _: "xyz depth/a.png")),
+        ),
+        "tum-map-missing": (
+            "not found",
+            lambda m, q: [p.unlink() for p in m.iterdir() if p.is_file()],
+        ),
+    }
+
+
+TUM_CASES = _tum_cases()
+
+
+@pytest.mark.parametrize("name", sorted(TUM_CASES))
+def test_malformed_tum_is_one_clear_line(name, cli, tmp_path):
+    from test_import import _tum_folder
+
+    needle, mutate = TUM_CASES[name]
+    src = tmp_path / "src"
+    m, q = _tum_folder(src / "map", n=24), _tum_folder(src / "q", n=20, offset=0.1)
+    mutate(m, q)
+    out = tmp_path / "ds"
+    r = cli("import", "tum", "--map", m, "--query", q, "--out", out, "--views", "1")
+    _assert_one_clear_line(r, name, src, needle, out)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (print, ("pwned",))
+
+
+def _evil_npy(path, shape):
+    import numpy as np
+
+    arr = np.empty(shape, dtype=object)
+    arr[(0,) * len(shape)] = _Evil()
+    np.save(path, arr, allow_pickle=True)
+
+
+def _csv(path, text):
+    path.write_text(text)
+    return path
+
+
+def _vpr_cases():
+    import numpy as np
+
+    def positions(ref_rows, query_ok=True):
+        def make(s):
+            rp = _csv(s / "rp.csv", ref_rows)
+            qp = _csv(s / "qp.csv", "image,x,y\n" + "".join(f"q{k}.png,{k},0\n" for k in range(3)))
+            return ["--ref-positions", rp, "--query-positions", qp, "--radius-m", "1"]
+
+        return make
+
+    def gt(write):
+        def make(s):
+            write(s / "gt.npy")
+            return ["--gt", s / "gt.npy"]
+
+        return make
+
+    def pairs(text):
+        return lambda s: ["--pairs", _csv(s / "p.csv", text)]
+
+    def images(edit):
+        def make(s):
+            edit(s)
+            return ["--pairs", _csv(s / "p.csv", "query,ref\n0,0\n")]
+
+        return make
+
+    return {
+        "vpr-gt-pickle": ("refusing to load", gt(lambda p: _evil_npy(p, (1, 2)))),
+        "vpr-gt-junk": ("not a readable .npy", gt(lambda p: p.write_bytes(b"\x93NUMPY junk"))),
+        "vpr-gt-nan-matrix": (
+            "non-finite value",
+            gt(lambda p: np.save(p, np.full((3, 4), np.nan))),
+        ),
+        "vpr-gt-3d": ("got shape (3, 4, 2)", gt(lambda p: np.save(p, np.ones((3, 4, 2))))),
+        "vpr-gt-matrix-shape": ("a 2 × 3 matrix", gt(lambda p: np.save(p, np.ones((2, 3))))),
+        "vpr-pairs-text": ("is not an integer", pairs("query,ref\n0,x\n")),
+        "vpr-pairs-negative": ("past the end", pairs("query,ref\n0,-1\n")),
+        "vpr-pairs-header": ("needs a header", pairs("a,b\n0,1\n")),
+        "vpr-positions-text": (
+            "must be numbers",
+            positions("image,x,y\n" + "".join(f"img{k}.png,{k},abc\n" for k in range(4))),
+        ),
+        "vpr-positions-header": ("needs a header", positions("a,b\n1,2\n")),
+        "vpr-positions-missing-image": (
+            "no position for img3.png",
+            positions("image,x,y\n" + "".join(f"img{k}.png,{k},0\n" for k in range(3))),
+        ),
+        "vpr-ref-empty": (
+            "has no images",
+            images(lambda s: [p.unlink() for p in (s / "ref").iterdir()]),
+        ),
+        "vpr-query-16bit": (
+            "8-bit",
+            images(lambda s: _gray(np.uint16, channels=3)(s / "query" / "q0.png")),
+        ),
+        "vpr-ref-truncated": ("truncated image", images(lambda s: _cut(s / "ref" / "img1.png"))),
+        "vpr-ref-mixed-sizes": (
+            "the reference folder's others",
+            images(lambda s: _gray(np.uint8, size=48, channels=3)(s / "ref" / "img1.png")),
+        ),
+    }
+
+
+VPR_CASES = _vpr_cases()
+
+
+@pytest.mark.parametrize("name", sorted(VPR_CASES))
+def test_malformed_vpr_import_is_one_clear_line(name, cli, tmp_path):
+    from test_import import _image
+
+    needle, args_of = VPR_CASES[name]
+    src = tmp_path / "src"
+    for k in range(4):
+        _image(src / "ref" / f"img{k}.png")
+    for k in range(3):
+        _image(src / "query" / f"q{k}.png")
+    extra = args_of(src)
+    out = tmp_path / "ds"
+    r = cli("import", "vpr", "--ref", src / "ref", "--query", src / "query", "--out", out, *extra)
+    _assert_one_clear_line(r, name, src, needle, out)
+
+
+def _loop_cases():
+    import numpy as np
+
+    def matrix(write, name="m.npy"):
+        def make(d):
+            write(d / name)
+            return d / name
+
+        return make
+
+    def frames(edit):
+        def make(d):
+            edit(d / "f")
+            return d / "m.npy"
+
+        return make
+
+    return {
+        "loops-non-square": ("must be square", matrix(lambda p: np.save(p, np.ones((6, 5), bool)))),
+        "loops-3d": ("must be square", matrix(lambda p: np.save(p, np.ones((6, 6, 2), bool)))),
+        "loops-wrong-size": (
+            "a 5 × 5 matrix for 6 frames",
+            matrix(lambda p: np.save(p, np.eye(5))),
+        ),
+        "loops-nan": ("non-finite value", matrix(lambda p: np.save(p, np.full((6, 6), np.nan)))),
+        "loops-junk": ("not a readable .npy", matrix(lambda p: p.write_bytes(b"junk"))),
+        "loops-pickle": ("refusing to load", matrix(lambda p: _evil_npy(p, (6, 6)))),
+        "loops-no-revisit": ("no frame revisits", matrix(lambda p: np.save(p, np.eye(6)))),
+        "loops-image-not-square": (
+            "must be square",
+            matrix(lambda p: _write(p, np.zeros((6, 5), np.uint8)), "m.png"),
+        ),
+        "loops-matrix-missing": ("not found", lambda d: d / "nope.npy"),
+        "loops-frames-empty": (
+            "has no images",
+            frames(lambda f: [p.unlink() for p in f.iterdir()]),
+        ),
+        "loops-frame-truncated": ("truncated image", frames(lambda f: _cut(f / "f2.png"))),
+        "loops-frame-mixed-sizes": (
+            "the frame folder's others",
+            frames(lambda f: _gray(np.uint8, size=48, channels=3)(f / "f2.png")),
+        ),
+    }
+
+
+LOOP_CASES = _loop_cases()
+
+
+def _loop_folder(src, symmetric=True):
+    """Six frames ``src/f`` and ``src/m.npy`` where frame 5 revisits frame 1 (as one triangle
+    of the matrix or both): a good input, which the loop cases then break."""
+    import numpy as np
+    from test_import import _image
+
+    for k in range(6):
+        _image(src / "f" / f"f{k}.png")
+    same = np.eye(6, dtype=bool)
+    same[5, 1] = True
+    same[1, 5] = symmetric
+    np.save(src / "m.npy", same)
+
+
+@pytest.mark.parametrize("name", sorted(LOOP_CASES))
+def test_malformed_loop_import_is_one_clear_line(name, cli, tmp_path):
+    needle, matrix_of = LOOP_CASES[name]
+    src = tmp_path / "src"
+    _loop_folder(src)
+    matrix = matrix_of(src)
+    out = tmp_path / "ds"
+    r = cli(
+        "import", "loops", "--frames", src / "f", "--matrix", matrix, "--min-gap", "2", "--out", out
+    )
+    _assert_one_clear_line(r, name, src, needle, out)
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_the_loop_fixture_imports_when_intact(cli, tmp_path, symmetric):
+    _loop_folder(tmp_path, symmetric)  # one triangle is enough: the relation is symmetric
+    r = cli("import", "loops", "--frames", tmp_path / "f", "--matrix", tmp_path / "m.npy",
+            "--min-gap", "2", "--out", tmp_path / "ds")  # fmt: skip
+    assert r.code == 0, r.err
+    assert "1 queries" in r.err

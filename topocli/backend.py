@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import importlib
 import json
 import time
 from collections.abc import Callable, Iterable
@@ -27,6 +28,52 @@ if TYPE_CHECKING:
     from topocli.graph.model import TopoGraph
 
 ENTRY_POINT_GROUP = "topocli.backends"
+
+
+@dataclass(frozen=True)
+class BackendCard:
+    """What ``topocli backends`` lists about a backend, readable without importing its model.
+
+    A plugin package defines ``CARD = BackendCard(...)`` beside its entry point and keeps torch
+    (and anything else heavy) in a submodule loaded on first use (:func:`lazy_attributes`); its
+    Localizer class declares ``card = CARD`` and takes name, variants, modalities, trainable and
+    temporal from it, so the two cannot disagree. A backend without a card is still listed, by
+    importing its class.
+    """
+
+    name: str
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    modalities: frozenset[str] = frozenset({"rgb"})
+    trainable: bool = False
+    temporal: bool = False
+
+    @classmethod
+    def of(cls, backend: type[Localizer]) -> BackendCard:
+        return cls(
+            backend.name,
+            dict(backend.variants),
+            frozenset(backend.modalities),
+            bool(backend.trainable),
+            bool(backend.temporal),
+        )
+
+
+def lazy_attributes(package: str, module: str) -> Callable[[str], Any]:
+    """A module ``__getattr__`` (PEP 562) for a plugin package: any name the package does not
+    define is looked up in ``module`` (relative to ``package``), imported on first use."""
+
+    def __getattr__(attr: str) -> Any:
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        mod = importlib.import_module(module, package)
+        try:
+            return getattr(mod, attr)
+        except AttributeError:
+            raise AttributeError(f"module {package!r} has no attribute {attr!r}") from None
+
+    return __getattr__
+
+
 TOP_K = 10
 STAGES = ("extract", "localize", "rerank")
 
@@ -89,7 +136,19 @@ class Localizer(abc.ABC):
     # Config fields that only change inference: variants differing only in these share one
     # training (``compare`` trains once and loads the weights into the others).
     inference_fields: ClassVar[frozenset[str]] = frozenset()
+    # the plugin's BackendCard; when a class declares one, the attributes above come from it
+    card: ClassVar[BackendCard | None] = None
     version: ClassVar[str] = "1"
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        card = cls.__dict__.get("card")
+        if card is not None:
+            cls.name = card.name
+            cls.variants = dict(card.variants)
+            cls.modalities = frozenset(card.modalities)
+            cls.trainable = card.trainable
+            cls.temporal = card.temporal
 
     def __init__(self, config: Any = None, *, device: str = "cpu", seed: int = 0):
         self.config = config if config is not None else self.Config()
@@ -353,21 +412,36 @@ def installed_backends() -> dict[str, str]:
     return dict(sorted(out.items()))
 
 
-def backend_class(name: str) -> type[Localizer]:
-    if name in _extra:
-        return _extra[name]
+def _entry_point(name: str):
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         if ep.name == name:
-            cls = ep.load()
-            if not (isinstance(cls, type) and issubclass(cls, Localizer)):
-                raise BackendError(
-                    f"entry point {ep.value!r} for backend {name!r} is not a Localizer"
-                )
-            return cls
+            return ep
     names = ", ".join(installed_backends()) or "none"
     raise BackendError(
         f"unknown backend {name!r} (installed: {names})", hint="list them with `topocli backends`"
     )
+
+
+def backend_class(name: str) -> type[Localizer]:
+    if name in _extra:
+        return _extra[name]
+    ep = _entry_point(name)
+    cls = ep.load()
+    if not (isinstance(cls, type) and issubclass(cls, Localizer)):
+        raise BackendError(f"entry point {ep.value!r} for backend {name!r} is not a Localizer")
+    return cls
+
+
+def backend_card(name: str) -> BackendCard:
+    """The backend's card: from its package's ``CARD`` without importing the model when the
+    plugin has one, else from its class."""
+    if name in _extra:
+        return BackendCard.of(_extra[name])
+    ep = _entry_point(name)
+    card = getattr(importlib.import_module(ep.module), "CARD", None)
+    if isinstance(card, BackendCard) and card.name == name:
+        return card
+    return BackendCard.of(backend_class(name))
 
 
 # Wrappers that turn any backend's per-frame scores into something else, addressed as a suffix

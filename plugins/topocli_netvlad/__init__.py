@@ -20,18 +20,23 @@ an untrained ``netvlad`` does), ``netvlad:pca512`` / ``netvlad:pca128`` (PCA-whi
 
 from __future__ import annotations
 
-from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
+from topocli.backend import BackendCard, lazy_attributes
 
-__all__ = ["NetVLADConfig", "NetVLADLocalizer"]
+__all__ = ["CARD", "NetVLADConfig", "NetVLADLocalizer"]
 
-
-class NetVLADLocalizer(NetVLADBase):
-    name = "netvlad"
-    variants = {
+CARD = BackendCard(
+    name="netvlad",
+    variants={
         "kmeans": {"train": False},
         "pca512": {"pca_dim": 512},
         "pca128": {"pca_dim": 128},
         # the retrieval stage of training-free Patch-NetVLAD: the same per-map WPCA, so that
         # re-ranking's effect is one difference between two rows
         "kmeans-pca512": {"train": False, "pca_dim": 512},
-    }
+    },
+    modalities=frozenset({"rgb"}),
+    trainable=True,
+    temporal=False,
+)
+
+__getattr__ = lazy_attributes(__name__, ".localizer")

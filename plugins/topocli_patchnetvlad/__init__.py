@@ -13,85 +13,23 @@ unless the NetVLAD layer was trained (see :class:`~topocli.nn.netvlad_retrieval.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from topocli.backend import BackendCard, lazy_attributes
 
-import numpy as np
+__all__ = ["CARD", "PatchNetVLADConfig", "PatchNetVLADLocalizer"]
 
-from topocli.backend import Prediction, StageTimer
-from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
-from topocli.rerank.fusion import FUSIONS, fuse_orders
-from topocli.rerank.verifier import GeometricVerifier, RerankConfig
-
-
-@dataclass
-class PatchNetVLADConfig(NetVLADConfig):
-    pca_dim: int = 512  # WPCA of the global descriptor, reused for patches (the speed config's 512)
-    rerank_top: int = 0  # candidates to re-rank (0: every micro node)
-    patch_sizes: tuple[int, ...] = (2, 5, 8)  # in feature-map cells
-    patch_weights: tuple[float, ...] = (0.45, 0.15, 0.4)
-    patch_stride: int = 1
-    scorer: str = "ransac"  # "ransac" (GC) or "rapid" (s-GC)
-    # the re-ranked candidates' final order: "replace" (the paper: geometric consistency alone)
-    # or "rrf" (reciprocal rank fusion of the NetVLAD and geometric-consistency orders)
-    fusion: str = "replace"
-    rrf_k: float = 60.0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        self.patch_sizes = tuple(self.patch_sizes)
-        self.patch_weights = tuple(self.patch_weights)
-        if self.fusion not in FUSIONS:
-            raise ValueError(f"fusion must be one of {FUSIONS}")
-        if len(self.patch_sizes) != len(self.patch_weights):
-            raise ValueError("one patch weight per patch size")
-
-
-class PatchNetVLADLocalizer(NetVLADBase):
-    name = "patchnetvlad"
-    Config = PatchNetVLADConfig
-    variants = {
+CARD = BackendCard(
+    name="patchnetvlad",
+    variants={
         "5": {"rerank_top": 5},
         "s": {"scorer": "rapid"},
         "5-rrf": {"rerank_top": 5, "fusion": "rrf"},
         "s-rrf": {"scorer": "rapid", "fusion": "rrf"},
         # the reference's speed configuration: one patch size, rapid spatial scoring
         "speed": {"patch_sizes": (5,), "patch_weights": (1.0,), "scorer": "rapid"},
-    }
-    inference_fields = frozenset(
-        {"rerank_top", "scorer", "fusion", "rrf_k", "patch_sizes", "patch_weights", "patch_stride"}
-    )
+    },
+    modalities=frozenset({"rgb"}),
+    trainable=True,
+    temporal=False,
+)
 
-    def prepare(self, graph) -> None:
-        super().prepare(graph)
-        c = self.config
-        cell_px = self.cell_px
-        rc = RerankConfig(c.patch_sizes, c.patch_weights, c.patch_stride, c.scorer)
-        self.verifier = GeometricVerifier(
-            self.layer, self.map_shape, cell_px, rc, self.pca_mean, self.pca_proj
-        )
-        self.verifier.prepare(self.db_maps.reshape(-1, *self.map_shape))
-
-    def step(self, frame) -> Prediction:
-        timer = StageTimer()
-        qmap, scores = self.retrieve(frame, timer)
-        with timer("rerank"):
-            n = (
-                len(scores)
-                if self.config.rerank_top <= 0
-                else min(self.config.rerank_top, len(scores))
-            )
-            cand = np.argsort(-scores, kind="stable")[:n]
-            gc = self.verifier.score(self.verifier.describe(qmap.reshape(self.map_shape)), cand)
-            order = fuse_orders(
-                cand, cand[np.argsort(-gc, kind="stable")], self.config.fusion, self.config.rrf_k
-            )
-            # Re-ranking permutes the candidates' NetVLAD similarities into the final order, so
-            # the scores stay similarities (what +seq and any score fusion read) and the rest
-            # keeps NetVLAD's order below them.
-            out = scores.astype(np.float32).copy()
-            top = np.sort(out[cand])[::-1]
-            rest = np.ones(len(out), bool)
-            rest[cand] = False
-            out[rest] = np.minimum(out[rest], np.nextafter(top[-1], np.float32(-np.inf)))
-            out[order] = top
-        return Prediction.from_scores(out, timer.timings)
+__getattr__ = lazy_attributes(__name__, ".localizer")

@@ -73,6 +73,23 @@ def read_semantics(path: str | Path) -> np.ndarray:
     return img.astype(np.int32)
 
 
+def check_image_sizes(paths: list[Path], whose: str) -> tuple[int, int] | None:
+    """Every image decodes whole as 8-bit colour and all have one size (H, W), returned; an
+    error names the first that does not (``whose``: e.g. "the walk's" → "the walk's others")."""
+    size = first = None
+    for path in paths:
+        hw = read_rgb(path).shape[:2]
+        if size is None:
+            size, first = hw, Path(path)
+        elif hw != size:
+            raise DatasetError(
+                f"{path}: image is {hw[1]} × {hw[0]}, {whose} others (from {first.name}) "
+                f"{size[1]} × {size[0]}",
+                hint="resize them to one size before importing",
+            )
+    return size
+
+
 _READERS = {"rgb": read_rgb, "depth": read_depth, "semantics": read_semantics}
 
 

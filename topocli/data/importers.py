@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from topocli.data.images import read_depth, read_rgb, write_depth
+from topocli.data.images import check_image_sizes, read_depth, read_modality, read_rgb, write_depth
 from topocli.data.labels import label_pose, views_per_macro
 from topocli.data.native import DatasetWriter
 from topocli.data.occupancy import load_occupancy
@@ -44,6 +44,8 @@ from topocli.graph.poses import (
     nearest_within,
     quaternion_yaw,
     read_pose_csv,
+    read_tum_poses,
+    tum_stamps,
 )
 from topocli.graph.trajectory import TrajectoryGraphParams, build_trajectory_graph
 from topocli.storage import atomic_directory
@@ -120,20 +122,16 @@ def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
         if not f.is_file():
             raise InputError(f"{f}: not found (a TUM RGB-D folder has rgb.txt and groundtruth.txt)")
     rgb_rows = _tum_lines(rgb_txt, 2)
-    gt_rows = _tum_lines(gt_txt, 8)
     if not rgb_rows:
         raise InputError(f"{rgb_txt}: lists no images")
-    try:
-        gt = np.array([[float(v) for v in r[:8]] for r in gt_rows])
-        rgb_t = np.array([float(r[0]) for r in rgb_rows])
-    except ValueError as exc:
-        raise InputError(f"{folder}: not a TUM recording ({exc})") from None
+    gt = read_tum_poses(gt_txt)
+    rgb_t = tum_stamps(rgb_txt, rgb_rows)
     if len(gt) == 0:
         raise InputError(f"{gt_txt}: no poses")
     gt = gt[np.argsort(gt[:, 0])]
     depths = _associate(rgb_t, depth_txt, max_dt)  # all None without depth.txt
     poses, dropped = [], 0
-    for (t_s, rel), t, depth in zip(rgb_rows, rgb_t, depths, strict=True):
+    for (_, (t_s, rel, *_)), t, depth in zip(rgb_rows, rgb_t, depths, strict=True):
         j = nearest_within(gt[:, 0], t, max_dt)
         if j is None:
             dropped += 1
@@ -165,21 +163,24 @@ def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
 
 
 def check_walk_images(walk: Walk) -> None:
-    """Every colour image of a walk decodes whole as 8-bit and has the walk's one size: a
+    """Every colour image of a walk decodes whole as 8-bit and has the walk's one size, and
+    every depth / semantics image decodes as its kind and has its colour image's size: a
     truncated, 16-bit or odd-sized image is an error naming it, before anything is written."""
-    size = None
+    check_image_sizes([p.rgb for p in walk.poses if p.rgb is not None], "the walk's")
     for p in walk.poses:
         if p.rgb is None:
             continue
-        hw = read_rgb(p.rgb).shape[:2]
-        if size is None:
-            size, first = hw, p.rgb
-        elif hw != size:
-            raise InputError(
-                f"{p.rgb}: image is {hw[1]} × {hw[0]}, the walk's others (from {first.name}) "
-                f"{size[1]} × {size[0]}",
-                hint="resize the walk's images to one size before importing",
-            )
+        hw = None
+        for kind, path in (("depth", p.depth), ("semantics", p.semantics)):
+            if path is None:
+                continue
+            hw = hw or read_rgb(p.rgb).shape[:2]
+            got = read_modality(path, kind).shape[:2]
+            if got != hw:
+                raise InputError(
+                    f"{path}: {kind} image is {got[1]} × {got[0]}, its colour image "
+                    f"{p.rgb.name} {hw[1]} × {hw[0]}"
+                )
 
 
 def _convert_depth(src: Path, dst: Path, depth_per_m: float) -> None:

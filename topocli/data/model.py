@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from topocli.data.images import read_depth, read_rgb, read_semantics
+from topocli.errors import DatasetError
 
 if TYPE_CHECKING:
     from topocli.data.occupancy import Occupancy
@@ -80,13 +81,20 @@ class Sequence:
         """Load frame ``k``; only the requested modalities are read (RGB always)."""
         r = self.records[k]
         want = set(modalities or self.modalities)
+        rgb = read_rgb(r.rgb)
+        depth = read_depth(r.depth) if ("depth" in want and r.depth) else None
+        semantics = read_semantics(r.semantics) if ("semantics" in want and r.semantics) else None
+        for name, img, path in (("depth", depth, r.depth), ("semantics", semantics, r.semantics)):
+            if img is not None and img.shape != rgb.shape[:2]:
+                raise DatasetError(
+                    f"{path}: {name} image is {img.shape[1]} × {img.shape[0]} pixels, its RGB "
+                    f"image {r.rgb.name} {rgb.shape[1]} × {rgb.shape[0]}"
+                )
         return Frame(
-            rgb=read_rgb(r.rgb),
+            rgb=rgb,
             t=r.t,
-            depth=read_depth(r.depth) if ("depth" in want and r.depth) else None,
-            semantics=read_semantics(r.semantics)
-            if ("semantics" in want and r.semantics)
-            else None,
+            depth=depth,
+            semantics=semantics,
             pose=r.pose,
             gt_micro=r.gt_micro if r.gt_micro != NO_GT else None,
             gt_macro=r.gt_macro if r.gt_macro != NO_GT else None,
@@ -169,8 +177,6 @@ class Dataset:
         return {k: v for k, v in out.items() if v}
 
     def sequences(self, sets: list[str] | tuple[str, ...] | None = None) -> list[Sequence]:
-        from topocli.errors import DatasetError
-
         available = self.sets
         if sets is None:
             return [s for seqs in available.values() for s in seqs]

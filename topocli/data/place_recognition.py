@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from topocli.data.images import check_image_sizes
 from topocli.data.importers import _copy_image
 from topocli.data.native import DatasetWriter
 from topocli.errors import InputError
@@ -123,7 +124,7 @@ def matches_from_npy(path: Path, n_query: int, n_ref: int) -> list[set[int]]:
                 f"{path}: a {arr.shape[0]} × {arr.shape[1]} matrix, but there are {n_query} "
                 f"queries and {n_ref} references"
             )
-        for q, r in zip(*np.nonzero(arr), strict=True):
+        for q, r in zip(*np.nonzero(_nonzero(arr, path, "the match matrix")), strict=True):
             out[int(q)].add(int(r))
         return out
     if arr.ndim != 2 or arr.shape[1] != 2:
@@ -405,10 +406,21 @@ def read_same_place_matrix(path: Path, n: int) -> np.ndarray:
         raise InputError(f"{path}: the same-place matrix must be square, got shape {arr.shape}")
     if arr.shape[0] != n:
         raise InputError(f"{path}: a {arr.shape[0]} × {arr.shape[0]} matrix for {n} frames")
+    return _nonzero(arr, path, "the same-place matrix")
+
+
+def _nonzero(arr: np.ndarray, path: Path, what: str) -> np.ndarray:
+    """A numeric 0 / non-0 matrix as booleans; NaN, infinities and non-numbers are errors."""
     try:
-        return np.asarray(arr, dtype=np.float64) != 0
+        vals = np.asarray(arr, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"{path}: the same-place matrix must be numeric") from None
+        raise InputError(f"{path}: {what} must be numeric") from None
+    bad = np.argwhere(~np.isfinite(vals))
+    if len(bad):
+        raise InputError(
+            f"{path}: {what} has a non-finite value at {tuple(int(i) for i in bad[0])}"
+        )
+    return vals != 0
 
 
 def import_vpr(
@@ -445,6 +457,8 @@ def import_vpr(
         raise InputError("positions as ground truth need --radius-m (metres, > 0)")
     refs = list_images(ref_dir, "reference")
     queries = list_images(query_dir, "query")
+    check_image_sizes(refs, "the reference folder's")
+    check_image_sizes(queries, "the query folder's")
     r_pos = q_pos = None
     if positions is not None:
         r_pos = positions_from_csv(positions[0], refs)
@@ -500,6 +514,7 @@ def import_loops(
     if min_gap < 1:
         raise InputError("--min-gap must be >= 1")
     frames = list_images(frames_dir, "frame")
+    check_image_sizes(frames, "the frame folder's")
     same = read_same_place_matrix(matrix, len(frames))
     is_map, matches = split_loop_closures(same, min_gap)
     map_idx = np.flatnonzero(is_map)

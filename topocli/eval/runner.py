@@ -195,9 +195,11 @@ def evaluate(
         seq_runs = [r for r in run.sequences if r.split == split]
         for env_id in sorted({r.env_id for r in seq_runs}):
             hits: dict[str, np.ndarray] = {}
+            # frames in (sequence id, frame) order whatever the run's order: the per-frame hits
+            # of two backends line up for paired tests, and the bootstrap sees one order
             m = env_metrics(
                 dataset.environments[env_id].graph,
-                [r for r in seq_runs if r.env_id == env_id],
+                sorted((r for r in seq_runs if r.env_id == env_id), key=lambda r: r.seq_id),
                 radius,
                 hits,
             )

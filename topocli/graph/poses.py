@@ -106,7 +106,8 @@ def read_pose_csv(path: Path) -> list[PoseRecord]:
     return out
 
 
-def _tum_lines(path: Path, ncols: int) -> list[list[str]]:
+def _tum_lines(path: Path, ncols: int) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of each non-comment line with at least ``ncols`` fields."""
     rows = []
     for k, line in enumerate(path.read_text(encoding="utf-8").splitlines()):
         line = line.strip()
@@ -115,8 +116,42 @@ def _tum_lines(path: Path, ncols: int) -> list[list[str]]:
         parts = line.split()
         if len(parts) < ncols:
             raise InputError(f"{path}:{k + 1}: expected {ncols} columns, got {len(parts)}")
-        rows.append(parts)
+        rows.append((k + 1, parts))
     return rows
+
+
+def _tum_number(path: Path, line: int, text: str, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise InputError(f"{path}:{line}: {what} {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise InputError(f"{path}:{line}: {what} is not finite")
+    return v
+
+
+def tum_stamps(path: Path, rows: list[tuple[int, list[str]]]) -> np.ndarray:
+    """The first field of each row as seconds."""
+    return np.array([_tum_number(path, k, parts[0], "timestamp") for k, parts in rows])
+
+
+_TUM_POSE_FIELDS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+
+
+def read_tum_poses(path: Path) -> np.ndarray:
+    """N × 8 ``timestamp tx ty tz qx qy qz qw`` of a TUM trajectory: every field a finite
+    number, no zero quaternion (errors name the line)."""
+    rows = _tum_lines(path, 8)
+    vals = np.array(
+        [
+            [_tum_number(path, k, v, f) for v, f in zip(parts[:8], _TUM_POSE_FIELDS, strict=True)]
+            for k, parts in rows
+        ]
+    ).reshape(-1, 8)
+    for (k, _), v in zip(rows, vals, strict=True):
+        if not np.any(v[4:8]):
+            raise InputError(f"{path}:{k}: zero quaternion (qx = qy = qz = qw = 0)")
+    return vals
 
 
 def nearest_within(stamps: np.ndarray, t: float, max_dt: float) -> int | None:
@@ -134,25 +169,18 @@ def _associate(times: np.ndarray, list_file: Path, max_dt: float) -> list[Path |
     if not list_file.is_file():
         return [None] * len(times)
     rows = _tum_lines(list_file, 2)
-    stamps = np.array([float(r[0]) for r in rows])
+    stamps = tum_stamps(list_file, rows)
     order = np.argsort(stamps)
     stamps = stamps[order]
     out: list[Path | None] = []
     for t in times:
         best = nearest_within(stamps, t, max_dt)
-        out.append(None if best is None else list_file.parent / rows[order[best]][1])
+        out.append(None if best is None else list_file.parent / rows[order[best]][1][1])
     return out
 
 
 def read_tum(path: Path, max_dt: float = 0.02) -> list[PoseRecord]:
-    rows = _tum_lines(path, 8)
-    try:
-        vals = np.array([[float(v) for v in r[:8]] for r in rows])
-    except ValueError as exc:
-        raise InputError(f"{path}: not a TUM trajectory ({exc})") from None
-    zero = np.flatnonzero(~np.any(vals[:, 4:8], axis=1)) if len(vals) else []
-    if len(zero):
-        raise InputError(f"{path}: zero quaternion on pose line {int(zero[0]) + 1}")
+    vals = read_tum_poses(path)
     rgb = _associate(vals[:, 0], path.parent / "rgb.txt", max_dt)
     depth = _associate(vals[:, 0], path.parent / "depth.txt", max_dt)
     return [

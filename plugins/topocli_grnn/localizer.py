@@ -1,0 +1,135 @@
+"""The Localizer of ``grnn`` (and the modules it needs), loaded on first use: the package
+(topocli_grnn/__init__.py) holds the description and the card that ``topocli backends`` reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from topocli.backend import Prediction, StageTimer
+from topocli.features.extract import FeatureSpec
+from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig
+from topocli.nn.netvlad_retrieval import NetVLADConfig
+from topocli.rerank.consistency import GeometricConsistency
+from topocli.rerank.verifier import RerankConfig
+from topocli_grnn import CARD
+from topocli_grnn.model import GRNN
+
+
+@dataclass
+class GRNNConfig(GraphTrainingConfig):
+    # features (§III-B1); backbone, PCA and training fields: GraphTrainingConfig
+    mlf: bool = True  # multi-level features; False: the last block only (Table II ablation)
+    # network (§III-B2 – B4, sizes of §III-C2)
+    hidden: int = 512
+    phi_v_out: int = 256  # §III-B2 says 256, §III-C2 128; 256 makes Φ^{v,u}'s 1280 inputs add up
+    dropout: float = 0.2
+    temporal: bool = True  # TC: the temporal-correlation module
+    # which views the temporal GCN moves state between: "heading" (a view and the same-heading
+    # views of adjacent places: Â Z W with W shared over the view axis, the paper's equation
+    # read literally) or "place" (every view of itself and of each adjacent place, averaged)
+    tc_views: str = "heading"
+    # experiment, not in the paper: the first Node Model also gets X ⊙ u (grnn:xu)
+    product_input: bool = False
+    # re-ranking (§III-B5)
+    rerank: str = "gc"  # "gc" (RANSAC), "sgc" (rapid spatial scoring) or "none"
+    rerank_top: int = 5
+    gc_backbone: str = "efficientnet-lite0"
+    gc_stage: str = "block10"  # stride 16, as the NetVLAD / Patch-NetVLAD backends
+    gc_image_size: int | str = "long:640"
+    gc_pca_dim: int = 512
+    gc_train: bool = True  # train the GC module's NetVLAD (as Patch-NetVLAD does) or k-means only
+    gc_epochs: int = 8
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.rerank not in ("gc", "sgc", "none"):
+            raise ValueError("rerank must be 'gc', 'sgc' or 'none'")
+        if self.tc_views not in ("heading", "place"):
+            raise ValueError("tc_views must be 'heading' or 'place'")
+
+
+class GRNNLocalizer(GraphLocalizer):
+    card = CARD
+    Config = GRNNConfig
+    inference_fields = frozenset({"rerank", "rerank_top"})
+
+    @property
+    def graph_ops(self) -> tuple[str, ...]:
+        return ("mean", "gcn" if self.config.tc_views == "heading" else "gcn_place")
+
+    def __init__(self, config=None, *, device="cpu", seed=0):
+        super().__init__(config, device=device, seed=seed)
+        c = self.config
+        self.gc = GeometricConsistency(
+            NetVLADConfig(
+                stage=c.gc_stage,
+                image_size=c.gc_image_size,
+                pca_dim=c.gc_pca_dim,
+                train=c.gc_train,
+                epochs=c.gc_epochs,
+                backbone=c.gc_backbone,
+            ),
+            RerankConfig(scorer="ransac" if c.rerank == "gc" else "rapid"),
+            seed=seed,
+        )
+
+    def feature_spec(self) -> FeatureSpec:
+        c = self.config
+        return FeatureSpec(
+            backbone=c.backbone,
+            weights=c.weights,
+            layers=("mlf",) if c.mlf else ("last",),
+            image_size=c.image_size,
+        )
+
+    def build_model(self) -> GRNN:
+        c = self.config
+        return GRNN(c.feature_dim, c.hidden, c.phi_v_out, c.dropout, c.temporal, c.product_input)
+
+    def fit_extra(self, data, sets, progress) -> dict:
+        c = self.config
+        if c.rerank == "none" and not c.gc_train:
+            return {"gc_seconds": 0.0}
+        if progress and self.gc.needs_training:
+            progress("grnn: training the geometric-consistency module's NetVLAD")
+        return {"gc_seconds": self.gc.fit(data, sets, progress)}
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        state = super().state_dict()
+        state.update({f"gc.{k}": v for k, v in self.gc.state_dict().items()})
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        super().load_state_dict(state)
+        gc = {k.removeprefix("gc."): v for k, v in state.items() if k.startswith("gc.")}
+        if gc:
+            self.gc.load_state_dict(gc)
+
+    # -- inference --------------------------------------------------------------------------
+    def prepare(self, graph) -> None:
+        super().prepare(graph)
+        if self.config.rerank != "none":
+            self.gc.prepare(graph)
+
+    def warm(self, seq) -> None:
+        super().warm(seq)
+        if self.config.rerank != "none":
+            self.gc.warm(seq)
+
+    def step(self, frame) -> Prediction:
+        timer = StageTimer()
+        p = self.network_step(frame, timer)
+        if self.config.rerank == "none":
+            return Prediction.from_scores(p, timer.timings)
+        with timer("rerank"):
+            n = min(self.config.rerank_top, len(p))
+            cand = np.argsort(-p, kind="stable")[:n]
+            g = self.gc.consistency(frame, cand)
+            fused = p[cand] * g  # §III-B5: consistency times probability
+            order = cand[np.lexsort((-p[cand], -fused))]
+            out = p - 2.0
+            out[order] = 2.0 - np.arange(n) / max(n, 1)
+        return Prediction.from_scores(out, timer.timings)
