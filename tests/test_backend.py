@@ -156,3 +156,27 @@ def test_a_backend_without_a_card_is_described_from_its_class():
         )
     finally:
         unregister("plain-test")
+
+
+def test_no_plugin_imports_another_plugin():
+    """DESIGN §3: a plugin imports topocli's public API only; blocks two backends share live
+    in topocli/ (the GRNN network that goln's paper row reuses is topocli.nn.grnn)."""
+    import ast
+    from pathlib import Path
+
+    plugins = Path(__file__).resolve().parents[1] / "plugins"
+    names = {p.name for p in plugins.iterdir() if (p / "__init__.py").is_file()}
+    assert {"topocli_grnn", "topocli_goln"} <= names
+    for pkg in sorted(names):
+        for f in sorted((plugins / pkg).rglob("*.py")):
+            for node in ast.walk(ast.parse(f.read_text())):
+                mods = (
+                    [a.name for a in node.names]
+                    if isinstance(node, ast.Import)
+                    else [node.module or ""]
+                    if isinstance(node, ast.ImportFrom)
+                    else []
+                )
+                for m in mods:
+                    top = m.split(".")[0]
+                    assert top not in names - {pkg}, f"{f}: imports {m}"

@@ -6,12 +6,12 @@ import torch
 from conftest import assert_checkpoint_reproduces, assert_history_matters, make_graph
 from scipy import sparse
 from topocli_grnn import GRNNConfig, GRNNLocalizer
-from topocli_grnn.model import GRNN, PreparedGraph
 
 from topocli.backend import Localizer, register, unregister
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare
 from topocli.nn.graph import GraphBatch, _to_torch, gcn_operator_scipy, neighbourhood_mean_scipy
+from topocli.nn.grnn import GRNN, PreparedGraph
 
 SMALL = dict(feature_dim=16, hidden=32, phi_v_out=8, rerank="none", gc_train=False, dropout=0.0)
 

@@ -21,7 +21,7 @@ paper reports it**: its Table I GOLN row equals, digit for digit, its own Table 
 MLF, TC and GC (Tr-T 0.64 / 0.88, Tr-A 0.56 / 0.79, Test 0.46 / 0.67, Test-Ph 0.34 / 0.59), i.e.
 the paper's GOLN is its GRNN spatial network (Alg. 1–3) on last-block features, per frame, with
 no re-ranking — ``network = "paper"`` builds exactly that (the GRNN network of
-``topocli_grnn.model`` with ``temporal=False``), so that the comparison's GOLN row means what
+``topocli.nn.grnn`` with ``temporal=False``), so that the comparison's GOLN row means what
 the paper's means.
 """
 

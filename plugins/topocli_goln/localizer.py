@@ -12,6 +12,7 @@ from topocli.features.extract import FeatureSpec
 from topocli.nn.gn import EDGE_FEATURES, EdgeSet, GNBlock, edge_geometry
 from topocli.nn.graph import MLP, GraphBatch
 from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
+from topocli.nn.grnn import GRNN
 from topocli_goln import CARD
 
 
@@ -93,7 +94,5 @@ class GOLNLocalizer(GraphLocalizer):
     def build_model(self) -> nn.Module:
         c = self.config
         if c.network == "paper":
-            from topocli_grnn.model import GRNN
-
             return GRNN(c.feature_dim, 512, 256, c.dropout, temporal=False)
         return GOLN(c.feature_dim, c.latent, c.hidden, c.blocks, c.dropout)

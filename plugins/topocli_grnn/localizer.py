@@ -10,11 +10,11 @@ import numpy as np
 from topocli.backend import Prediction, StageTimer
 from topocli.features.extract import FeatureSpec
 from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig
+from topocli.nn.grnn import GRNN
 from topocli.nn.netvlad_retrieval import NetVLADConfig
 from topocli.rerank.consistency import GeometricConsistency
 from topocli.rerank.verifier import RerankConfig
 from topocli_grnn import CARD
-from topocli_grnn.model import GRNN
 
 
 @dataclass
