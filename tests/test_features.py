@@ -136,6 +136,28 @@ def test_extractor_runs_batches_in_order_and_restores_threads(tmp_path, lite0):
         assert np.allclose(feats[k], ex.forward(imgs[k : k + 1])[0], rtol=1e-4, atol=1e-4)
 
 
+def test_images_of_several_sizes_pool_alike_and_stage_maps_refuse(tmp_path, lite0):
+    """MLF vectors of a batch mixing sizes equal each image's own; stage maps of two sizes are
+    a clear error naming the odd image (issue 16: it was an internal error)."""
+    from topocli.data.images import write_rgb
+    from topocli.errors import DatasetError
+
+    rng = np.random.default_rng(2)
+    shapes = [(32, 32), (48, 64), (32, 32), (40, 40), (48, 64)]
+    imgs = [rng.integers(0, 256, (h, w, 3), np.uint8) for h, w in shapes]
+    paths = []
+    for k, im in enumerate(imgs):
+        paths.append(tmp_path / f"{k}.png")
+        write_rgb(paths[-1], im)
+    ex = FeatureExtractor(FeatureSpec(layers=("mlf",)), batch_size=8, backbone=lite0)
+    feats = ex.extract(paths)
+    for k, im in enumerate(imgs):
+        assert np.allclose(feats[k], ex.forward(im[None])[0], rtol=1e-4, atol=1e-4), k
+    maps = FeatureExtractor(FeatureSpec(layers=("block4",)), batch_size=8, backbone=lite0)
+    with pytest.raises(DatasetError, match=r"1\.png: image is 64 × 48, 0\.png 32 × 32"):
+        maps.extract(paths)
+
+
 def test_pca_projection_round_trip():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(600, 20)) @ rng.normal(size=(20, 700))  # rank 20

@@ -4,6 +4,7 @@ and the problem, no traceback, and no output."""
 import csv
 import json
 
+import numpy as np
 import pytest
 
 
@@ -407,6 +408,11 @@ IMAGE_CASES = {
     "img-frame-16bit": ("8-bit", lambda ds: _sixteen_bit(_frame_image(ds))),
     "img-frame-jpeg-truncated": ("truncated image", lambda ds: _jpeg_cut(_frame_image(ds))),
     "img-frame-missing": ("does not exist", lambda ds: _frame_image(ds).unlink()),
+    "img-frame-1x1": (
+        "too small",
+        lambda ds: _gray(np.uint8, size=1, channels=3)(_frame_image(ds)),
+    ),
+    "img-view-1x1": ("too small", lambda ds: _gray(np.uint8, size=1, channels=3)(_view_image(ds))),
     "img-view-png-truncated": ("truncated image", lambda ds: _cut(_view_image(ds))),
     "img-view-empty": ("unreadable", lambda ds: _view_image(ds).write_bytes(b"")),
     "img-view-16bit": ("8-bit", lambda ds: _sixteen_bit(_view_image(ds))),

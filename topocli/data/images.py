@@ -55,6 +55,22 @@ def read_rgb(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
+MIN_IMAGE_SIDE = 8  # pixels: a dataset's colour images are at least this wide and high
+
+
+def read_dataset_rgb(path: str | Path) -> np.ndarray:
+    """:func:`read_rgb` for a dataset's frame or view: also refuses images too small to
+    describe (under ``MIN_IMAGE_SIDE`` pixels a side)."""
+    img = read_rgb(path)
+    h, w = img.shape[:2]
+    if min(h, w) < MIN_IMAGE_SIDE:
+        raise DatasetError(
+            f"{path}: image is {w} × {h} pixels, too small to localize "
+            f"(at least {MIN_IMAGE_SIDE} × {MIN_IMAGE_SIDE})"
+        )
+    return img
+
+
 def read_depth(path: str | Path) -> np.ndarray:
     """H × W float32 metres from a 16-bit PNG of millimetres (0 = no measurement)."""
     path = Path(path)
@@ -78,7 +94,7 @@ def check_image_sizes(paths: list[Path], whose: str) -> tuple[int, int] | None:
     error names the first that does not (``whose``: e.g. "the walk's" → "the walk's others")."""
     size = first = None
     for path in paths:
-        hw = read_rgb(path).shape[:2]
+        hw = read_dataset_rgb(path).shape[:2]
         if size is None:
             size, first = hw, Path(path)
         elif hw != size:
@@ -90,7 +106,7 @@ def check_image_sizes(paths: list[Path], whose: str) -> tuple[int, int] | None:
     return size
 
 
-_READERS = {"rgb": read_rgb, "depth": read_depth, "semantics": read_semantics}
+_READERS = {"rgb": read_dataset_rgb, "depth": read_depth, "semantics": read_semantics}
 
 
 def read_modality(path: str | Path, modality: str) -> np.ndarray:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from topocli.data.images import read_depth, read_rgb, read_semantics
+from topocli.data.images import read_dataset_rgb, read_depth, read_semantics
 from topocli.errors import DatasetError
 
 if TYPE_CHECKING:
@@ -81,7 +81,7 @@ class Sequence:
         """Load frame ``k``; only the requested modalities are read (RGB always)."""
         r = self.records[k]
         want = set(modalities or self.modalities)
-        rgb = read_rgb(r.rgb)
+        rgb = read_dataset_rgb(r.rgb)
         depth = read_depth(r.depth) if ("depth" in want and r.depth) else None
         semantics = read_semantics(r.semantics) if ("semantics" in want and r.semantics) else None
         for name, img, path in (("depth", depth, r.depth), ("semantics", semantics, r.semantics)):

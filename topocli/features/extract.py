@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 import torch
 
-from topocli.data.images import read_rgb
+from topocli.data.images import read_dataset_rgb
+from topocli.errors import DatasetError
 from topocli.features.backbones import Backbone, create_backbone, fold_batchnorm
 
 
@@ -138,7 +139,7 @@ class FeatureExtractor:
         return 2 if thread_budget() == 2 else 1
 
     def _load(self, p: Path) -> np.ndarray:
-        return self.resize(read_rgb(p))
+        return self.resize(read_dataset_rgb(p))
 
     def map_batches(
         self, starts: Sequence[int], work: Callable[[int], np.ndarray]
@@ -167,7 +168,32 @@ class FeatureExtractor:
                 if k >= prefetch or k == len(starts) - 1:
                     while pending and (len(pending) > prefetch or k == len(starts) - 1):
                         s0, futs = pending.pop(0)
-                        yield s0, np.stack([f.result() for f in futs])
+                        yield s0, [f.result() for f in futs]
+
+    def forward_images(
+        self, paths: Sequence[Path], imgs: list[np.ndarray], dtype: str = "float32"
+    ) -> np.ndarray:
+        """Features of decoded images (``paths`` name them in errors). Images of different
+        sizes go through the network in groups of one size: pooled features (MLF, last) have
+        one length whatever the size; stage maps of two sizes do not, which is an error."""
+        shapes = list(dict.fromkeys(im.shape for im in imgs))  # in order of first appearance
+        if len(shapes) == 1:
+            return self.forward(np.stack(imgs), dtype)
+        out, first = None, 0
+        for shape in shapes:
+            idx = [k for k, im in enumerate(imgs) if im.shape == shape]
+            feats = self.forward(np.stack([imgs[k] for k in idx]), dtype)
+            if out is None:
+                out, first = np.empty((len(imgs), feats.shape[1]), dtype=feats.dtype), idx[0]
+            elif feats.shape[1] != out.shape[1]:
+                a, b = imgs[idx[0]].shape, imgs[first].shape
+                raise DatasetError(
+                    f"{paths[idx[0]]}: image is {a[1]} × {a[0]}, {Path(paths[first]).name} "
+                    f"{b[1]} × {b[0]}: feature maps of {', '.join(self.stages)} differ in size",
+                    hint="give the dataset one image size, or the backend a fixed image_size",
+                )
+            out[idx] = feats
+        return out
 
     def extract(
         self,
@@ -178,12 +204,16 @@ class FeatureExtractor:
         """Features of image files (N × D, ``dtype``: casting per batch saves a pass)."""
         bs = self.batch_size
         if self.pipelines == 1:
-            results = ((s, self.forward(b, dtype)) for s, b in self.batches(paths))
+            results = (
+                (s, self.forward_images(paths[s : s + bs], imgs, dtype))
+                for s, imgs in self.batches(paths)
+            )
         else:
             starts = range(0, len(paths), bs)
 
             def work(s: int) -> np.ndarray:
-                return self.forward(np.stack([self._load(p) for p in paths[s : s + bs]]), dtype)
+                chunk = paths[s : s + bs]
+                return self.forward_images(chunk, [self._load(p) for p in chunk], dtype)
 
             results = self.map_batches(starts, work)
         out = None
