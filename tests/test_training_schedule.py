@@ -115,6 +115,10 @@ def test_a_state_saved_before_a_config_field_existed_still_resumes(tiny_dataset,
     again.work_dir = tmp_path / "w"
     report = again.fit(ds, ["train"])
     assert report.history[0]["seconds"] == doc["history"][0]["seconds"]  # epoch 1 was resumed
+    # the checkpoint keeps the whole history, resumed epochs included, and their total time
+    info = again.train_info
+    assert [h["epoch"] for h in info["history"]] == [1, 2] and info["epochs_run"] == 2
+    assert info["epoch_seconds_total"] == pytest.approx(sum(h["seconds"] for h in report.history))
     other = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=2, tc_views="place")))
     other.work_dir = tmp_path / "w"
     assert other.fit(ds, ["train"]).history[0]["seconds"] != doc["history"][0]["seconds"]

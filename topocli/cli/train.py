@@ -66,11 +66,13 @@ def train_cmd(
         "dataset_fingerprint": dataset_fingerprint(ds.root),
         "sets": train_sets,
         "epochs": report.epochs,
-        "seconds": report.seconds,
+        "seconds": report.seconds,  # this run's wall time (a resumed run: since the resume)
     }
     backend.save(out_dir, metrics=report.metrics)
     shutil.rmtree(backend.work_dir, ignore_errors=True)
-    out.print(f"wrote checkpoint {out_dir} ({report.epochs} epochs, {report.seconds:.1f} s)")
+    out.print(
+        f"wrote checkpoint {out_dir} ({report.epochs} epochs, {report.seconds:.1f} s in this run)"
+    )
 
 
 def is_checkpoint(path: Path) -> bool:

@@ -286,6 +286,10 @@ class GraphLocalizer(Localizer):
             "epochs_run": len(history),
             "best_epoch": best_epoch,
             "schedule": c.schedule(),
+            # every epoch's loss, validation MNA, rate and seconds, across resumed runs (the
+            # resumable state beside --out is deleted once the checkpoint is written)
+            "history": history,
+            "epoch_seconds_total": float(sum(h["seconds"] for h in history)),
             **self.fit_extra(data, sets, progress),
         }
         metrics = {"val_mna": self._best["val_mna"]} if self._best is not None else {}
