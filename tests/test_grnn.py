@@ -287,3 +287,28 @@ def test_place_variant_moves_state_between_the_views_of_a_place(tiny_dataset):
     assert (op[same_place] > 0).all()  # every view of a place exchanges state
     with pytest.raises(ValueError, match="tc_views"):
         GRNNConfig(tc_views="all")
+
+
+def test_a_variant_applied_to_a_checkpoint_changes_the_gc_scorer(tiny_dataset, tmp_path):
+    """grnn:sgc loaded from a grnn (GC) checkpoint re-ranks with rapid spatial scoring: the
+    scorer was fixed at construction, so every grnn:sgc row from a checkpoint ran RANSAC."""
+    from topocli.backend import create_backend
+
+    ds = load_dataset(tiny_dataset)
+    cfg = {**SMALL, "rerank": "gc", "gc_pca_dim": 0, "epochs": 1}
+    loc = GRNNLocalizer(GRNNConfig(**cfg))
+    loc.fit(ds, ["train"])
+    loc.save(tmp_path / "ckpt")
+    seq = ds.sequences(["test"])[0]
+    g = ds.environments[seq.env_id].graph
+    runs = {}
+    for spec in ("grnn", "grnn:sgc"):
+        b = create_backend(spec, checkpoint=tmp_path / "ckpt")
+        b.prepare(g)
+        assert b.gc.verifier.cfg.scorer == ("rapid" if spec == "grnn:sgc" else "ransac")
+        runs[spec] = [p.scores for p in b.localize(seq)]
+    fresh = GRNNLocalizer(GRNNConfig(**{**cfg, "rerank": "sgc"}))
+    fresh.load_state_dict(loc.state_dict())
+    fresh.prepare(g)
+    for a, b in zip(runs["grnn:sgc"], fresh.localize(seq), strict=True):
+        assert np.array_equal(a, b.scores)

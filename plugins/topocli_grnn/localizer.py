@@ -71,9 +71,12 @@ class GRNNLocalizer(GraphLocalizer):
                 epochs=c.gc_epochs,
                 backbone=c.gc_backbone,
             ),
-            RerankConfig(scorer="ransac" if c.rerank == "gc" else "rapid"),
+            self._rerank_config(),
             seed=seed,
         )
+
+    def _rerank_config(self) -> RerankConfig:
+        return RerankConfig(scorer="ransac" if self.config.rerank == "gc" else "rapid")
 
     def feature_spec(self) -> FeatureSpec:
         c = self.config
@@ -112,6 +115,9 @@ class GRNNLocalizer(GraphLocalizer):
     def prepare(self, graph) -> None:
         super().prepare(graph)
         if self.config.rerank != "none":
+            # the scorer follows the config now, not as constructed: a variant or --param
+            # applied to a loaded checkpoint (grnn:sgc from a grnn checkpoint) changes it
+            self.gc.rerank = self._rerank_config()
             self.gc.prepare(graph)
 
     def warm(self, seq) -> None:
