@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from topocli.data.images import check_image_sizes, read_depth, read_modality, read_rgb, write_depth
+from topocli.data.images import check_image_sizes, read_depth, read_modality, write_depth
 from topocli.data.labels import label_pose, views_per_macro
 from topocli.data.native import DatasetWriter
 from topocli.data.occupancy import load_occupancy
@@ -166,15 +166,13 @@ def check_walk_images(walk: Walk) -> None:
     """Every colour image of a walk decodes whole as 8-bit and has the walk's one size, and
     every depth / semantics image decodes as its kind and has its colour image's size: a
     truncated, 16-bit or odd-sized image is an error naming it, before anything is written."""
-    check_image_sizes([p.rgb for p in walk.poses if p.rgb is not None], "the walk's")
-    for p in walk.poses:
+    hw = check_image_sizes([p.rgb for p in walk.poses if p.rgb is not None], "the walk's")
+    for p in walk.poses:  # every colour image has the walk's one size hw: no second decode
         if p.rgb is None:
             continue
-        hw = None
         for kind, path in (("depth", p.depth), ("semantics", p.semantics)):
             if path is None:
                 continue
-            hw = hw or read_rgb(p.rgb).shape[:2]
             got = read_modality(path, kind).shape[:2]
             if got != hw:
                 raise InputError(
