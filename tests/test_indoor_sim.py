@@ -49,7 +49,7 @@ def _march(occ, eye, direction, max_d=30.0):
     return d[k] if hit[k] else np.inf
 
 
-@pytest.mark.parametrize("style", ["A", "B", "C", "P"])
+@pytest.mark.parametrize("style", ["A", "B", "C", "P", "R"])
 def test_occupancy_matches_rendered_depth(style):
     """Per sampled pixel ray away from depth edges (silhouettes, where a ray grazes a thin part
     and voxelisation decides): no occupied voxel before the rendered surface, and an occupied
@@ -247,3 +247,67 @@ def test_graph_density_lands_in_the_band():
     assert 40 <= g.n_micro <= 56
     _, _, _, tries = _draw_layout({"env": "t", "band": None}, rng, STYLES["A"])
     assert tries == 1
+
+
+def test_randomised_style_draws_its_own_appearance_per_scene_from_pools_test_styles_lack():
+    """Style R (the ``diverse`` preset's training scenes): each scene's style is a draw from R's
+    pools — seeded, different between scenes — and never uses a texture family that only the
+    test styles (B, C, P) use; a fixed style is returned as it is."""
+    from topocli.sim.scene import draw_style
+
+    R = STYLES["R"]
+    draws = [draw_style(R, np.random.default_rng(s)) for s in range(30)]
+    assert draws[0] == draw_style(R, np.random.default_rng(0))  # seeded
+    assert len({(d.wall_families, d.light_colour, d.hue) for d in draws}) == 30
+    test_only = (
+        set().union(*(set(STYLES[k].wall_families) | set(STYLES[k].floor_families) for k in "BCP"))
+        - set(STYLES["A"].wall_families)
+        - set(STYLES["A"].floor_families)
+    )
+    assert test_only  # checker, marble, diagonal, dots, noise, photo-grass, ...
+    for d in draws:
+        assert not d.randomised and d.name == "R"
+        assert set(d.wall_families) <= set(R.wall_families) and len(d.wall_families) >= 2
+        assert set(d.floor_families) <= set(R.floor_families) and d.floor_families
+        assert not (set(d.wall_families) | set(d.floor_families)) & test_only
+        assert set(d.furniture) <= set(R.furniture) and len(d.furniture) >= 3
+        assert 0 <= d.hue[0] < d.hue[1] <= 1 and 0.35 <= d.ambient <= 0.7
+        assert max(d.light_colour) == 1.0 and min(d.light_colour) >= 0.7
+    spread = np.array([d.ambient for d in draws])
+    assert spread.std() > 0.05  # the light varies between scenes
+    assert draw_style(STYLES["A"], np.random.default_rng(0)) is STYLES["A"]
+    spec = generate_scene(np.random.default_rng(5), R)
+    assert spec.style == "R" and spec.light_colour != STYLES["A"].light_colour
+
+
+def test_diverse_preset_changes_the_training_scenes_and_keeps_every_test_scene():
+    """``diverse`` = ``default`` with style-R training scenes: the same plan, seed for seed, and
+    the tasks of test, test-ph, test-night/season and test-shift are identical, so the two
+    datasets' test sets are the same frames (a paired comparison of two trainings)."""
+    from topocli.sim.indoor import INDOOR_PRESETS, plan_environments
+
+    a = plan_environments(INDOOR_PRESETS["default"], seed=0)
+    b = plan_environments(INDOOR_PRESETS["diverse"], seed=0)
+    assert [t["env"] for t in a] == [t["env"] for t in b]
+    for ta, tb in zip(a, b, strict=True):
+        assert ta["flights"] == tb["flights"] and ta["band"] == tb["band"]
+        assert ta["seed"].entropy == tb["seed"].entropy
+        assert ta["seed"].spawn_key == tb["seed"].spawn_key
+        trains = ta["env"].startswith(("train-", "tra-"))
+        assert (ta["style"], tb["style"]) == (("A", "R") if trains else (ta["style"],) * 2)
+    assert sum(t["style"] == "R" for t in b) == 110
+
+
+def test_randomised_training_scenes_leave_the_test_scenes_byte_identical(tmp_path):
+    """Simulated, not only planned: a style-R preset's test, test-shift and test-ph environments
+    are byte for byte those of the same preset with style-A training scenes."""
+    from dataclasses import replace
+
+    generate_indoor_dataset(tmp_path / "a", TINY, seed=0, workers=1)
+    generate_indoor_dataset(tmp_path / "r", replace(TINY, train_style="R"), seed=0, workers=1)
+    for env in ("test-000", "shift-000", "ph-000"):
+        assert tree_digest(tmp_path / "a/envs" / env) == tree_digest(tmp_path / "r/envs" / env)
+    for env in ("train-000", "tra-000"):
+        assert tree_digest(tmp_path / "a/envs" / env) != tree_digest(tmp_path / "r/envs" / env)
+    scene = json.loads((tmp_path / "r/envs/train-000/scene.json").read_text())
+    assert scene["style"] == "R"

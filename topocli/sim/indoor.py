@@ -60,6 +60,7 @@ class IndoorPreset:
     condition_frames: int = 30  # per test scene and condition (test-night, test-season; 0: none)
     micro_band: tuple[int, int] | None = (56, 84)  # micro nodes a scene (styles A and B)
     ph_band: tuple[int, int] | None = (40, 56)  # micro nodes of the test-ph scene
+    train_style: str = "A"  # style of the train and tr-a scenes ("R": randomised per scene)
 
 
 INDOOR_PRESETS = {
@@ -77,6 +78,23 @@ INDOOR_PRESETS = {
         trt_scenes=10,
         ph_frames=356,
         condition_frames=100,
+    ),
+    # default with domain-randomised training scenes (style R) for train, tr-t and tr-a; the
+    # seeds are drawn in the same order, so every test set (test, test-ph, test-night,
+    # test-season, test-shift) is the very same as default's: issue 15's experiment on
+    # training diversity
+    "diverse": IndoorPreset(
+        train_scenes=100,
+        tra_scenes=10,
+        test_scenes=10,
+        frames_per_scene=400,
+        trt_frames=100,
+        eval_frames=200,
+        shift_frames=400,
+        trt_scenes=10,
+        ph_frames=356,
+        condition_frames=100,
+        train_style="R",
     ),
     "paper": IndoorPreset(
         image_size=512,
@@ -119,20 +137,25 @@ def plan_environments(preset: IndoorPreset, seed: int) -> list[dict]:
     groups = [  # (environment prefix, style, scenes, flights of scene i) in seed order
         (
             "train",
-            "A",
+            preset.train_style,
             preset.train_scenes,
             lambda i: (
                 flights("train", preset.frames_per_scene)
                 + (flights("tr-t", preset.trt_frames) if i < trt else [])
             ),
         ),
-        ("tra", "A", preset.tra_scenes, lambda i: flights("tr-a", preset.eval_frames)),
+        (
+            "tra",
+            preset.train_style,
+            preset.tra_scenes,
+            lambda i: flights("tr-a", preset.eval_frames),
+        ),
         ("test", "B", preset.test_scenes, test_flights),
         ("shift", "C", 1, lambda i: flights("test-shift", preset.shift_frames)),
         ("ph", "P", ph, lambda i: flights("test-ph", preset.ph_frames)),
     ]
     for prefix, style, n, make in groups:
-        band = {"A": preset.micro_band, "B": preset.micro_band, "P": preset.ph_band}.get(style)
+        band = {"C": None, "P": preset.ph_band}.get(style, preset.micro_band)
         for i in range(n):
             tasks.append(
                 {

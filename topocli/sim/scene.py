@@ -86,6 +86,7 @@ class SceneStyle:
     ambient: float = 0.6
     diffuse: float = 0.5
     scale: float = 1.0  # footprint multiplier (the test-shift scene is larger)
+    randomised: bool = False  # every scene draws its own style from these pools (draw_style)
 
 
 # Footprints are sized so that the skeleton graphs (GRAPH_PARAMS of topocli.sim.indoor) have
@@ -153,6 +154,62 @@ STYLES = {
         diffuse=0.55,
     ),
 }
+
+STYLES["R"] = SceneStyle(
+    # Domain-randomised training style (the MAV paper's "scenes with randomized
+    # characteristics", §IV-A): every scene draws its own appearance and light (draw_style) from
+    # pools that keep out the families that only style B (Test), C (Test-Shift) and P
+    # (Test-Ph) use, so the test sets stay unseen in texture.
+    name="R",
+    footprint_m=(10.0, 12.5),
+    wall_families=("plain", "stripes", "brick", "wallpaper", "photo-brick", "wood"),
+    floor_families=("wood", "tiles", "photo-gravel", "plain", "stripes"),
+    randomised=True,
+)
+
+
+def draw_style(style: SceneStyle, rng: np.random.Generator) -> SceneStyle:
+    """``style`` itself, or for a randomised style one scene's draw from its pools: a subset of
+    the wall, floor and furniture families, colour ranges, texture scale, furniture density,
+    room size, corridor and picture odds, and the light's colour and strength."""
+    if not style.randomised:
+        return style
+    from dataclasses import replace as _replace
+
+    def subset(pool: tuple[str, ...], least: int) -> tuple[str, ...]:
+        k = int(rng.integers(min(least, len(pool)), len(pool) + 1))
+        return tuple(str(f) for f in rng.choice(pool, size=k, replace=False))
+
+    def span(lo: float, hi: float, least: float, most: float) -> tuple[float, float]:
+        w = float(rng.uniform(least, most))
+        a = float(rng.uniform(lo, max(lo, hi - w)))
+        return (a, min(hi, a + w))
+
+    tint = rng.uniform(0.7, 1.0, 3)
+    lo_furn = int(rng.integers(1, 4))
+    lo_tex = float(rng.uniform(0.5, 1.0))
+    lo_ceil = float(rng.uniform(2.4, 2.9))
+    return _replace(
+        style,
+        randomised=False,
+        room_min_m=float(rng.uniform(2.6, 3.2)),
+        corridor_prob=float(rng.uniform(0.2, 0.8)),
+        ceiling_m=(lo_ceil, lo_ceil + float(rng.uniform(0.3, 0.6))),
+        wall_families=subset(style.wall_families, 2),
+        floor_families=subset(style.floor_families, 1),
+        furniture=subset(style.furniture, 3),
+        furniture_per_room=(lo_furn, lo_furn + int(rng.integers(2, 5))),
+        accent_wall_prob=float(rng.uniform(0.1, 0.6)),
+        picture_prob=float(rng.uniform(0.2, 0.9)),
+        texture_m=(lo_tex, lo_tex + float(rng.uniform(0.4, 1.0))),
+        hue=span(0.0, 1.0, 0.2, 1.0),
+        saturation=span(0.05, 0.8, 0.2, 0.5),
+        value=span(0.4, 1.0, 0.25, 0.45),
+        light_colour=tuple(float(c) for c in tint / tint.max()),
+        ambient=float(rng.uniform(0.35, 0.7)),
+        diffuse=float(rng.uniform(0.3, 0.6)),
+    )
+
 
 # Condition changes (issue 15): the map's views are rendered in the scene as generated, flights
 # of a condition set in the scene changed as below (condition_variant).
@@ -224,7 +281,9 @@ def _splits(
 def generate_scene(
     rng: np.random.Generator, style: SceneStyle, markers: bool = False, marker_base: int = 0
 ) -> SceneSpec:
-    """Draw a complete scene description from ``style``."""
+    """Draw a complete scene description from ``style`` (a randomised style first draws this
+    scene's own style, :func:`draw_style`)."""
+    style = draw_style(style, rng)
     from topocli.sim.textures import tile
 
     W = float(rng.uniform(*style.footprint_m)) * style.scale
