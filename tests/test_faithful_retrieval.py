@@ -188,3 +188,45 @@ def test_config_values_are_type_checked(cli, tiny_dataset):
     assert isinstance(b.config.lr, float)
     r = cli("train", "--backend", "netvlad", str(tiny_dataset), "--out", "x", "--set", "epochs=abc")
     assert r.code == 2 and "epochs: expected int" in r.err and "Traceback" not in r.err
+
+
+def test_a_labelled_row_compares_one_backend_twice(tiny_dataset, cli, tmp_path):
+    """``SPEC@LABEL`` is a second row of the same backend with its own ``--param`` (and
+    ``--checkpoint``) keys; the label is not part of the backend; a spec given twice without
+    a label is refused before any work."""
+    import json
+
+    from topocli.eval.compare import checkpoint_for
+
+    r = cli(
+        "compare",
+        str(tiny_dataset),
+        "--backends",
+        "sad,sad@small",
+        "--sets",
+        "test",
+        "--param",
+        "sad.width=16",
+        "--param",
+        "sad@small.width=8",
+        "--out",
+        str(tmp_path / "out"),
+    )
+    assert r.code == 0, r.err
+    res = json.loads((tmp_path / "out" / "results.json").read_text())
+    rows = {e["spec"]: e for e in res["backends"]}
+    assert rows["sad"]["config"]["width"] == 16 and rows["sad@small"]["config"]["width"] == 8
+    assert rows["sad@small"]["name"] == "sad" and rows["sad@small"]["variant"] is None
+    assert (tmp_path / "out/predictions/sad@small.csv").is_file()
+    twice = cli("compare", str(tiny_dataset), "--backends", "sad,hog,sad", "--out", "x")
+    assert twice.code == 2 and "sad given twice" in twice.err and "sad@b" in twice.err
+    assert not (tmp_path / "x").exists()
+    bad = cli("compare", str(tiny_dataset), "--backends", "sad@a b", "--out", "y")
+    assert bad.code != 0 and "row label" in bad.err and "Traceback" not in bad.err
+    ckpts = {"grnn": "A", "grnn@d": "B", "grnn:nogc@e": "C"}
+    assert [checkpoint_for(s, ckpts) for s in ("grnn:nogc", "grnn:nogc@d", "grnn:nogc@e")] == [
+        "A",
+        "B",
+        "C",
+    ]
+    assert checkpoint_for("sad@x", ckpts) is None

@@ -449,9 +449,27 @@ def backend_card(name: str) -> BackendCard:
 WRAPPERS = ("seq",)
 
 
+LABEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+
+
+def split_label(spec: str) -> tuple[str, str | None]:
+    """``"grnn:nogc@diverse"`` → (``"grnn:nogc"``, ``"diverse"``): a row label, so that one
+    comparison can hold a backend twice (two checkpoints, two ``--param`` settings); the label
+    names the row and its ``--checkpoint``/``--param`` keys and is not part of the backend."""
+    body, sep, label = spec.strip().partition("@")
+    if not sep:
+        return body, None
+    if not label or not set(label) <= LABEL_CHARS:
+        raise BackendError(
+            f"backend spec {spec!r}: a row label after '@' is letters, digits, '_', '.' or '-'"
+        )
+    return body.strip(), label
+
+
 def split_wrappers(spec: str) -> tuple[str, tuple[str, ...]]:
-    """``"netvlad:kmeans+seq"`` → (``"netvlad:kmeans"``, (``"seq"``,))."""
-    base, *wrappers = spec.strip().split("+")
+    """``"netvlad:kmeans+seq"`` → (``"netvlad:kmeans"``, (``"seq"``,)); a row label
+    (``@label``, :func:`split_label`) is not part of either."""
+    base, *wrappers = split_label(spec)[0].split("+")
     for w in wrappers:
         if w not in WRAPPERS:
             raise BackendError(
@@ -478,7 +496,10 @@ def overrides_for(spec: str, params: dict[str, dict[str, Any]] | None) -> dict[s
     params = params or {}
     base, wrappers = split_wrappers(spec)
     name, _ = parse_spec(spec)
+    label = split_label(spec)[1]
     out = {"backend": {**params.get(name, {}), **params.get(base, {})}}
+    if label:  # keys given for this labelled row (``base@label``) win over its backend's
+        out["backend"].update(params.get(f"{base}@{label}", {}))
     for w in wrappers:
         out[w] = dict(params.get(w, {}))
     return out

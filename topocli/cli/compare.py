@@ -103,6 +103,12 @@ def compare_cmd(
         raise InputError("--radius must be positive")
     ds = load_dataset(dataset)
     specs = split_list(backends) or list(installed_backends())
+    twice = sorted({s for s in specs if specs.count(s) > 1})
+    if twice:
+        raise InputError(
+            f"--backends: {', '.join(twice)} given twice; label the second row to compare a "
+            f"backend twice, e.g. {twice[0]}@b with --checkpoint {twice[0]}@b=DIR"
+        )
     chosen = split_list(sets) or default_eval_sets(ds)
     if recall_set and recall_set not in chosen:
         raise InputError(

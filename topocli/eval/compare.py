@@ -6,7 +6,13 @@ import logging
 from collections.abc import Callable
 from pathlib import Path
 
-from topocli.backend import backend_class, create_backend, effective_config, parse_spec
+from topocli.backend import (
+    backend_class,
+    create_backend,
+    effective_config,
+    parse_spec,
+    split_label,
+)
 from topocli.data.model import Dataset
 from topocli.data.native import dataset_fingerprint
 from topocli.errors import TopocliError
@@ -77,6 +83,15 @@ def checkpoint_warnings(backend, dataset: Dataset, sets: list[str], fingerprint)
     return []
 
 
+def checkpoint_for(spec: str, checkpoints: dict[str, str]) -> str | None:
+    """The ``--checkpoint`` of a row: given for exactly its spec, else for its backend's name
+    with the row's label (``grnn@diverse`` for ``grnn:nogc@diverse``), else for the name."""
+    name = parse_spec(spec)[0]
+    label = split_label(spec)[1]
+    keys = [spec.strip()] + ([f"{name}@{label}"] if label else []) + [name]
+    return next((checkpoints[k] for k in keys if k in checkpoints), None)
+
+
 def compare(
     dataset: Dataset,
     specs: list[str],
@@ -109,7 +124,7 @@ def compare(
     for spec in specs:
         if on_start:
             on_start(spec, n_frames)
-        ckpt = checkpoints.get(spec) or checkpoints.get(parse_spec(spec)[0])
+        ckpt = checkpoint_for(spec, checkpoints)
         try:
             backend = create_backend(spec, checkpoint=ckpt, seed=seed, params=params)
             leaks = checkpoint_warnings(backend, dataset, sets, fingerprint) if ckpt else []
