@@ -1,0 +1,132 @@
+"""CSMG's blocks (001_ede4e435f9d75307.txt): the non-local block, the cluster-similarity-masking
+encoder and its node sorting, the cosine triplet loss, and the model size of Table III."""
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from topocli.nn.csmg import CSMGEncoder, CSMGNet, cosine_triplet_loss, count_flops, csmg_loss
+from topocli.nn.nonlocal_block import NonLocalBlock
+
+
+def test_nonlocal_block_keeps_the_shape_and_starts_as_the_identity():
+    torch.manual_seed(0)
+    block = NonLocalBlock(16).eval()
+    x = torch.randn(2, 16, 7, 9)
+    assert block(x).shape == x.shape
+    assert torch.equal(block(x), x)  # W_z's batch norm starts at zero: z = x
+    a = block.attention(x)
+    assert a.shape == (2, 63, 4 * 5)  # keys on the 2 × 2 max-pooled grid (odd sides kept)
+    assert torch.allclose(a.sum(-1), torch.ones(2, 63))
+    with torch.no_grad():
+        block.w_z[1].weight.fill_(1.0)
+    z = block(x)
+    assert z.shape == x.shape and not torch.allclose(z, x)
+    # by hand: z = BN(W_z y) + x with y = softmax(θ(x)ᵀ φ(x̂)) g(x̂)
+    xh = F.max_pool2d(x, 2, ceil_mode=True)
+    q = block.theta(x).flatten(2).transpose(1, 2)
+    k = block.phi(xh).flatten(2)
+    v = block.g(xh).flatten(2).transpose(1, 2)
+    y = (torch.softmax(q @ k, -1) @ v).transpose(1, 2).reshape(2, 8, 7, 9)
+    assert torch.allclose(z, block.w_z(y) + x, atol=1e-5)
+
+
+def _explicit_nodes(enc: CSMGEncoder, x: torch.Tensor) -> torch.Tensor:
+    """Eq. (4)-(5) with the B × D × K × N tensor the paper builds: X*(k, i) = S(k, i) ⊙ x_i."""
+    feats = F.normalize(x.flatten(2), dim=1)  # B × D × N
+    s = F.relu(torch.einsum("kd,bdn->bkn", enc.centroids, feats))
+    xstar = s[:, None, :, :] * feats[:, :, None, :]  # B × D × K × N
+    return xstar.sum(dim=3).transpose(1, 2)  # B × K × D
+
+
+def test_csmg_nodes_are_eq_4_and_5_and_dissimilar_features_are_masked_out():
+    torch.manual_seed(1)
+    enc = CSMGEncoder(clusters=3, dim=8)
+    x = torch.randn(2, 8, 5, 6)
+    g = enc(x)
+    explicit = _explicit_nodes(enc, x)
+    for b in range(2):
+        assert torch.allclose(g.phi[b], explicit[b, g.order[b]], atol=1e-5)
+    # a feature anti-aligned with every centroid adds nothing to any node
+    c = F.normalize(torch.randn(1, 8), dim=1)
+    enc1 = CSMGEncoder(clusters=1, dim=8)
+    enc1.init_from_centroids(c.numpy())
+    x1 = torch.randn(1, 8, 4, 4)
+    base = enc1(x1).phi
+    x2 = x1.clone()
+    x2[0, :, 0, 0] = -3.0 * c[0]  # cᵀx < 0 → ReLU → masked: it adds nothing
+    x0 = F.normalize(x1[0, :, 0, 0], dim=0)
+    assert float(c[0] @ x0) != 0.0
+    assert torch.allclose(enc1(x2).phi[0, 0], base[0, 0] - F.relu(c[0] @ x0) * x0, atol=1e-5)
+    assert torch.allclose(g.f.norm(dim=1), torch.ones(2))
+    assert g.f.shape == (2, 3 * 8) and g.positions.shape == (2, 3, 2)
+
+
+def _regions(h=8, w=8, d=6, seed=0) -> tuple[torch.Tensor, np.ndarray]:
+    """A feature map of three regions of different sizes, each a noisy copy of one centroid."""
+    rng = np.random.default_rng(seed)
+    cents = np.eye(d, dtype=np.float32)[:3]
+    lab = np.zeros((h, w), int)
+    lab[:, 5:] = 1  # 24 positions
+    lab[:2, :5] = 2  # 10 positions; label 0 keeps 30
+    x = cents[lab] + 0.05 * rng.standard_normal((h, w, d)).astype(np.float32)
+    return torch.from_numpy(x).permute(2, 0, 1)[None].contiguous(), cents
+
+
+def test_nodes_are_sorted_by_their_share_and_the_sorting_survives_90_degree_rotations():
+    x, cents = _regions()
+    enc = CSMGEncoder(clusters=3, dim=6)
+    enc.init_from_centroids(cents[[2, 0, 1]])  # centroid k ↔ region (2, 0, 1)
+    g = enc(x)
+    assert g.order[0].tolist() == [1, 2, 0]  # regions of 30, 24, 10 positions
+    assert torch.allclose(g.share[0], torch.tensor([30, 24, 10]) / 64.0)
+    for k in (1, 2, 3):
+        r = enc(torch.rot90(x, k, dims=(2, 3)))
+        assert torch.equal(r.order, g.order)
+        assert torch.allclose(r.f, g.f, atol=1e-6)  # FS(Φ) is rotation invariant
+        assert torch.allclose(r.phi, g.phi, atol=1e-5)
+    # the node positions rotate with the image: 90° counter-clockwise maps (r, c) → (1 − c, r)
+    r1 = enc(torch.rot90(x, 1, dims=(2, 3)))
+    rotated = torch.stack([1.0 - g.positions[..., 1], g.positions[..., 0]], dim=-1)
+    assert torch.allclose(r1.positions, rotated, atol=1e-6)
+    # region 2 (rows 0-1, columns 0-4) sits at the top left
+    assert g.positions[0, 2, 0] < 0.3 and g.positions[0, 2, 1] < 0.7
+
+
+def test_cosine_triplet_loss_matches_a_hand_computation():
+    a = torch.tensor([[1.0, 0.0]])
+    pos = torch.tensor([[[1.0, 1.0], [0.0, 1.0]]])  # cosines 0.7071, 0 → best 0.7071
+    negs = torch.tensor([[[1.0, -1.0], [-1.0, 0.0], [-1.0, 0.2]]])  # 0.7071, −1, −0.9806
+    alpha = 0.1
+    cp = 1 / np.sqrt(2)
+    by_hand = sum(
+        max(1 - cp + alpha + cn, 0.0) for cn in (1 / np.sqrt(2), -1.0, -1 / np.sqrt(1.04))
+    )
+    assert by_hand == pytest.approx(1.1)  # only the first negative is inside the margin
+    got = cosine_triplet_loss(a, pos, negs, alpha).item()
+    assert got == pytest.approx(by_hand, abs=1e-6)
+    # Eq. (10): β L_Ω + (1 − β) L_f
+    half = csmg_loss((a, pos, negs), (a, pos[:, :1], negs[:, 1:]), beta=0.5, margin=alpha)
+    other = cosine_triplet_loss(a, pos[:, :1], negs[:, 1:], alpha).item()
+    assert half.item() == pytest.approx(0.5 * got + 0.5 * other, abs=1e-6)
+
+
+def test_model_size_and_flops_match_table_iii():
+    """Table III (K = 4, VGG16): 8.9 M parameters and 15.0 G multiply-adds in all, 1.3 M and
+    1.03 G without the backbone (conv1-conv4 of VGG16 at 224²)."""
+    from topocli.features.backbones import VGG16
+
+    head = CSMGNet(512, dim=256, clusters=4, pool=2)
+    head_params = sum(p.numel() for p in head.parameters())
+    head_macs = count_flops(head, torch.zeros(1, 512, 28, 28)) / 2
+    assert head_params == pytest.approx(1.3e6, rel=0.02)
+    assert head_macs == pytest.approx(1.03e9, rel=0.02)
+    with torch.device("meta"):
+        body = VGG16().features[:23]  # conv1 … conv4_3 + ReLU, no pool4
+    body_params = sum(p.numel() for p in body.parameters())
+    body_macs = count_flops(body, torch.zeros(1, 3, 224, 224, device="meta")) / 2
+    assert body_params + head_params == pytest.approx(8.9e6, rel=0.01)
+    assert body_macs + head_macs == pytest.approx(15.0e9, rel=0.01)
+    omega, g = head(torch.randn(1, 512, 28, 28))
+    assert omega.shape == (1, 256 * 14 * 14) and g.f.shape == (1, 4 * 256)  # Table IV
