@@ -15,9 +15,10 @@ $(STAMP): pyproject.toml
 
 # Every installed backend in one table. The graph localizers train on the demo's six training
 # scenes with a brief schedule (10 epochs at 1e-3 instead of the paper's 1e-4, the default);
-# GRNN's GC module and Patch-NetVLAD fit their clusters and WPCA per map instead of training.
-DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad,netvlad:kmeans-pca512,patchnetvlad:5,goln,stgln,grnn
-DEMO_BRIEF := $(foreach b,grnn goln stgln,--param $(b).epochs=10 --param $(b).lr=0.001)
+# GRNN's GC module and Patch-NetVLAD fit their clusters and WPCA per map instead of training;
+# CSMG trains 10 epochs (its paper's rate, 1e-3, is the default).
+DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad,netvlad:kmeans-pca512,patchnetvlad:5,csmg,goln,stgln,grnn
+DEMO_BRIEF := $(foreach b,grnn goln stgln,--param $(b).epochs=10 --param $(b).lr=0.001) --param csmg.epochs=10
 
 demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview

@@ -130,3 +130,76 @@ def test_model_size_and_flops_match_table_iii():
     assert body_macs + head_macs == pytest.approx(15.0e9, rel=0.01)
     omega, g = head(torch.randn(1, 512, 28, 28))
     assert omega.shape == (1, 256 * 14 * 14) and g.f.shape == (1, 4 * 256)  # Table IV
+
+
+FAST = {"epochs": 2, "anchors_per_epoch": 24, "batch_size": 8, "image_size": 64}
+
+
+@pytest.fixture(scope="module")
+def trained_csmg(tiny_dataset_master, tmp_path_factory):
+    from topocli.backend import create_backend
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset_master)
+    b = create_backend("csmg", params={"csmg": FAST}, seed=0)
+    report = b.fit(ds)
+    out = tmp_path_factory.mktemp("csmg") / "ck"
+    b.save(out)
+    return ds, b, report, out
+
+
+def test_csmg_trains_deterministically_and_its_checkpoint_predicts_the_same(trained_csmg):
+    from topocli.backend import create_backend
+    from topocli.eval.runner import run_backend
+
+    ds, b, report, out = trained_csmg
+    losses = [h["loss"] for h in report.history]
+    assert len(losses) == 2 and all(np.isfinite(losses)) and losses[0] > 0
+    again = create_backend("csmg", params={"csmg": FAST}, seed=0)
+    assert [h["loss"] for h in again.fit(ds).history] == losses  # seeded
+    assert b.train_info["schedule"]["paper"].startswith("Adam 1e-3")
+    back = create_backend("csmg", checkpoint=out)
+    seqs = ds.sequences(["test"])
+    r1 = run_backend(b, ds, seqs)
+    r2 = run_backend(back, ds, seqs)
+    for s1, s2 in zip(r1.sequences, r2.sequences, strict=True):
+        assert np.array_equal(s1.ranking, s2.ranking) and np.array_equal(s1.scores, s2.scores)
+
+
+def test_csmg_retrieval_is_algorithm_1(trained_csmg):
+    """``csmg`` re-orders only the global top-N (by the semi-global cosine) and keeps the global
+    order below it; ``csmg:global`` is Ω alone; ``csmg:semi`` the semi-global cosine alone."""
+    from topocli.backend import create_backend
+
+    ds, _, _, out = trained_csmg
+    env = ds.environments[ds.sequences(["test"])[0].env_id]
+    frame = next(iter(ds.sequences(["test"])[0].frames({"rgb"})))
+    rows = {}
+    for spec in ("csmg", "csmg:global", "csmg:semi"):
+        b = create_backend(spec, checkpoint=out, params={"csmg": {"top_n": 3}})
+        b.prepare(env.graph)
+        rows[spec] = (b, b.step(frame))
+    b, full = rows["csmg"]
+    q_omega, q_f = b.describe(b.query_map(frame))
+    omega_order = np.argsort(-(b.db_omega @ q_omega[0]), kind="stable")
+    top = omega_order[:3]
+    assert np.array_equal(np.argsort(-rows["csmg:global"][1].scores, kind="stable"), omega_order)
+    got = np.argsort(-full.scores, kind="stable")
+    assert set(got[:3]) == set(top)
+    assert np.array_equal(got[:3], top[np.argsort(-(b.db_f[top] @ q_f[0]), kind="stable")])
+    assert np.array_equal(got[3:], omega_order[3:])
+    semi = np.argsort(-rows["csmg:semi"][1].scores, kind="stable")
+    assert np.array_equal(semi, np.argsort(-(b.db_f @ q_f[0]), kind="stable"))
+
+
+def test_csmg_untrained_or_misconfigured_fails_with_one_line(tiny_dataset):
+    from topocli.backend import create_backend
+    from topocli.data.native import load_dataset
+    from topocli.errors import BackendError
+
+    g = next(iter(load_dataset(tiny_dataset).environments.values())).graph
+    with pytest.raises(BackendError, match="csmg: not trained"):
+        create_backend("csmg").prepare(g)
+    for bad, msg in (({"retrieval": "x"}, "retrieval must be"), ({"beta": 2.0}, "beta")):
+        with pytest.raises(BackendError, match=msg):
+            create_backend("csmg", params={"csmg": bad})

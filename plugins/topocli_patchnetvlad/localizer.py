@@ -9,7 +9,7 @@ import numpy as np
 
 from topocli.backend import Prediction, StageTimer
 from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
-from topocli.rerank.fusion import FUSIONS, fuse_orders
+from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_scores
 from topocli.rerank.verifier import GeometricVerifier, RerankConfig
 from topocli_patchnetvlad import CARD
 
@@ -68,13 +68,5 @@ class PatchNetVLADLocalizer(NetVLADBase):
             order = fuse_orders(
                 cand, cand[np.argsort(-gc, kind="stable")], self.config.fusion, self.config.rrf_k
             )
-            # Re-ranking permutes the candidates' NetVLAD similarities into the final order, so
-            # the scores stay similarities (what +seq and any score fusion read) and the rest
-            # keeps NetVLAD's order below them.
-            out = scores.astype(np.float32).copy()
-            top = np.sort(out[cand])[::-1]
-            rest = np.ones(len(out), bool)
-            rest[cand] = False
-            out[rest] = np.minimum(out[rest], np.nextafter(top[-1], np.float32(-np.inf)))
-            out[order] = top
+            out = reordered_scores(scores, cand, order)
         return Prediction.from_scores(out, timer.timings)

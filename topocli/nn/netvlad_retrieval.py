@@ -13,20 +13,17 @@ with faiss, optionally after PCA-whitening.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from topocli.backend import FitReport, Localizer, Prediction, StageTimer
 from topocli.errors import BackendError
-from topocli.features.extract import FeatureSpec
 from topocli.features.input_size import InputSize
-from topocli.features.provider import FeatureProvider
+from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.nn.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
 
@@ -82,7 +79,7 @@ _MAP_FITS: dict[str, tuple[dict[str, np.ndarray], dict]] = {}
 MAP_FITS_KEPT = 64
 
 
-class NetVLADDescriptor:
+class NetVLADDescriptor(StageMaps):
     """NetVLAD descriptors of a map and its queries — local stage maps from the feature cache,
     the NetVLAD layer (k-means initialised, optionally triplet-trained), WPCA — with no
     Localizer interface: the component that :class:`NetVLADBase` retrieves with and that
@@ -99,11 +96,7 @@ class NetVLADDescriptor:
 
     def _setup(self) -> None:
         c = self.config
-        self.input_size = InputSize.parse(c.image_size)
-        self._spec = FeatureSpec(backbone=c.backbone, weights=c.weights, layers=(c.stage,))
-        self._providers: dict[tuple[int, int], FeatureProvider] = {}
-        self.input_hw: tuple[int, int] | None = None
-        self.use_input_size((64, 64))  # the stage's channels; every map resolves its own size
+        self.setup_stage_maps(c.backbone, c.weights, c.stage, c.image_size)
         self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha)
         self.initialised = False  # clusters (and WPCA) learnt in fit() or loaded
         self.pca_mean: np.ndarray | None = None
@@ -115,38 +108,7 @@ class NetVLADDescriptor:
         # training-free and fitted per map in prepare: fit() has nothing to learn
         return self.config.train or self.config.fit_on == "train"
 
-    # -- input size -------------------------------------------------------------------------
-    def use_input_size(self, hw: tuple[int, int]) -> None:
-        """Switch the provider and map shape to network input ``hw`` (providers kept per size)."""
-        hw = (int(hw[0]), int(hw[1]))
-        if hw == self.input_hw:
-            return
-        if hw not in self._providers:
-            self._providers[hw] = FeatureProvider(dataclasses.replace(self._spec, image_size=hw))
-        self.provider = self._providers[hw]
-        self.input_hw = hw
-        self.map_shape = self.provider.stage_shape(hw)
-
-    def use_images_of(self, image: Path) -> None:
-        """Resolve the input size against ``image`` (a map's first view) and switch to it."""
-        from PIL import Image
-
-        try:
-            with Image.open(image) as im:
-                w, h = im.size
-        except OSError as exc:
-            raise BackendError(f"{image}: cannot read the image size ({exc})") from None
-        self.use_input_size(self.input_size.resolve((h, w)))
-
-    @property
-    def cell_px(self) -> float:
-        """Feature-map cell size in input pixels (the stage's output stride)."""
-        return self.input_hw[1] / self.map_shape[2]
-
     # -- descriptors ------------------------------------------------------------------------
-    def _maps(self, feats: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(feats).reshape(-1, *self.map_shape)
-
     @torch.no_grad()
     def describe(self, feats: np.ndarray, batch: int = 256) -> np.ndarray:
         """NetVLAD (then PCA-whitened, L2-normalised) descriptors of flattened stage maps."""
@@ -397,17 +359,6 @@ class NetVLADDescriptor:
         h.update(repr((fields, pca, self.seed, self.input_hw, feats.shape)).encode())
         h.update(np.ascontiguousarray(feats).tobytes())
         return h.hexdigest()
-
-    def warm(self, seq) -> None:
-        """Extract (or read from the cache) the stage maps of a recorded sequence in batches."""
-        feats = self.provider.for_paths([r.rgb for r in seq.records])
-        self._warm = {r.rgb.resolve(): feats[k : k + 1] for k, r in enumerate(seq.records)}
-
-    def query_map(self, frame) -> np.ndarray:
-        """The frame's flattened stage map (1 × D): from :meth:`warm`, the cache, or live."""
-        key = frame.path.resolve() if frame.path is not None else None
-        warm = getattr(self, "_warm", {})
-        return warm[key] if key in warm else self.provider.for_frame(frame.rgb, frame.path)
 
     def retrieve(self, frame, timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
         """(the frame's stage map, NetVLAD similarity of every micro node)."""

@@ -31,3 +31,19 @@ def fuse_orders(retrieval: np.ndarray, reranked: np.ndarray, fusion: str, k: flo
     if fusion == "rrf":
         return reciprocal_rank_fusion([retrieval, reranked], k)
     raise ValueError(f"fusion must be one of {FUSIONS}")
+
+
+def reordered_scores(scores: np.ndarray, cand: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """Retrieval ``scores`` of every candidate with the re-ranked candidates ``cand`` put in
+    ``order`` (best first): their similarities are permuted into that order, so the scores stay
+    similarities (what ``+seq`` and any score fusion read), and every other id keeps its
+    retrieval order below them."""
+    out = np.asarray(scores, dtype=np.float32).copy()
+    if len(cand) == 0:
+        return out
+    top = np.sort(out[cand])[::-1]
+    rest = np.ones(len(out), bool)
+    rest[cand] = False
+    out[rest] = np.minimum(out[rest], np.nextafter(top[-1], np.float32(-np.inf)))
+    out[np.asarray(order)] = top
+    return out

@@ -1,0 +1,292 @@
+"""The Localizer of ``csmg``: features, training (§III-E) and retrieval (§III-F, Alg. 1)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from topocli.backend import FitReport, Localizer, Prediction, StageTimer
+from topocli.errors import BackendError
+from topocli.features.input_size import InputSize
+from topocli.features.stage_maps import StageMaps
+from topocli.graph.model import TopoGraph
+from topocli.nn.csmg import CSMGNet, SceneGraph, count_flops, csmg_loss
+from topocli.rerank.fusion import reordered_scores
+from topocli_csmg import CARD
+
+__all__ = ["CSMGConfig", "CSMGLocalizer"]
+
+RETRIEVALS = ("graph", "global", "semi")
+# the backbone cut of the paper (VGG16 conv4 without its pooling) and its counterpart
+DEFAULT_STAGES = {"vgg16": "conv4"}
+DEFAULT_STAGE = "block10"  # EfficientNet-Lite0's last stride-16 stage (112-d)
+
+
+@dataclass
+class CSMGConfig:
+    backbone: str = "efficientnet-lite0"
+    weights: str | None = None  # a local VGG16 (or other) checkpoint: backbone vgg16, stage conv4
+    stage: str = ""  # "": conv4 for vgg16, block10 (stride 16) for the default backbone
+    image_size: int | str = 224  # Table II: 3 × 224 × 224 (resized, aspect not kept)
+    dim: int = 256  # D of the node descriptors and of x_g (the paper: NetVLAD's 256)
+    clusters: int = 4  # K (the paper's choice; Fig. 6-7 sweep 1-16)
+    kernel: int = 3  # the channel-adapting convolution (3 × 3: Table III's 1.3 M parameters)
+    intra_norm: bool = True  # L2-normalise each node descriptor before flattening
+    # "graph": Alg. 1 (top-N by Ω, re-scored by the semi-global descriptor); "global": Ω only;
+    # "semi": the semi-global descriptor only (the ablation of Fig. 11)
+    retrieval: str = "graph"
+    top_n: int = 10  # N of Alg. 1 (not stated in the paper)
+    beta: float = 0.5  # Eq. (10)
+    margin: float = 0.1  # α of Eq. (9) (not stated in the paper)
+    # Table II: Adam 1e-3, batch 128, 100 epochs; on cached features of a frozen backbone and two
+    # cores the default is 20 epochs of anchors_per_epoch anchors (said in the train info)
+    lr: float = 1e-3
+    epochs: int = 20
+    batch_size: int = 32  # anchors per step (each with its positives and negatives)
+    positives: int = 4  # flight frames of the anchor's micro node per anchor
+    negatives: int = 5  # hardest of negative_pool frames more than neg_min_hops - 1 hops away
+    negative_pool: int = 20
+    neg_min_hops: int = 3
+    anchors_per_epoch: int = 2000
+    kmeans_descriptors: int = 20_000  # x_g vectors of the map views for the centroids' k-means
+
+    def __post_init__(self) -> None:
+        if self.retrieval not in RETRIEVALS:
+            raise ValueError(f"retrieval must be one of {', '.join(RETRIEVALS)}")
+        if self.clusters < 1 or self.dim < 1 or self.top_n < 1 or self.kernel < 1:
+            raise ValueError("clusters, dim, top_n and kernel must be >= 1")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError("beta must lie in [0, 1]")
+        if min(self.batch_size, self.positives, self.negatives, self.negative_pool) < 1:
+            raise ValueError("batch_size, positives, negatives and negative_pool must be >= 1")
+        InputSize.parse(self.image_size)
+
+
+class CSMGLocalizer(StageMaps, Localizer):
+    card = CARD
+    Config = CSMGConfig
+    inference_fields = frozenset({"retrieval", "top_n"})
+
+    def __init__(self, config=None, *, device="cpu", seed=0):
+        Localizer.__init__(self, config, device=device, seed=seed)
+        c = self.config
+        stage = c.stage or DEFAULT_STAGES.get(c.backbone, DEFAULT_STAGE)
+        self.setup_stage_maps(c.backbone, c.weights, stage, c.image_size)
+        nominal = self.input_size.resolve((224, 224))
+        stride = nominal[1] / self.provider.stage_shape(nominal)[2]
+        # x_g at output stride 16 whatever the cut (conv4: stride 8, pooled by 2; Table IV)
+        self.pool = max(1, round(16 / stride))
+        torch.manual_seed(seed)
+        self.net = CSMGNet(self.map_shape[0], c.dim, c.clusters, c.kernel, self.pool, c.intra_norm)
+        self.initialised = False
+
+    # -- descriptors ------------------------------------------------------------------------
+    @torch.no_grad()
+    def describe(self, feats: np.ndarray, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
+        """(Ω, FS(Φ)) of flattened stage maps, both L2-normalised, float32."""
+        self.net.eval()
+        om, fs = [], []
+        for s in range(0, len(feats), batch):
+            o, g = self.net(self._maps(feats[s : s + batch]))
+            om.append(o.numpy())
+            fs.append(g.f.numpy())
+        return np.concatenate(om), np.concatenate(fs)
+
+    @torch.no_grad()
+    def scene_graphs(self, feats: np.ndarray) -> SceneGraph:
+        """The scene graphs (nodes, positions, shares) of flattened stage maps."""
+        self.net.eval()
+        return self.net(self._maps(feats))[1]
+
+    # -- training ---------------------------------------------------------------------------
+    def fit(self, data, sets=("train",), progress=None) -> FitReport:
+        c = self.config
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        t0 = time.perf_counter()
+        seqs = data.sequences(list(sets))
+        envs = list(dict.fromkeys(s.env_id for s in seqs))
+        if not envs:
+            raise BackendError("csmg: the training sets have no sequences")
+        self.use_images_of(data.environments[envs[0]].graph.view_path(0))
+        maps, frames = {}, {}
+        for env_id in envs:
+            g = data.environments[env_id].graph
+            maps[env_id] = (g, self.provider.for_paths([g.view_path(i) for i in range(g.n_micro)]))
+        for s in seqs:
+            keep = [r for r in s.records if r.gt_micro is not None and r.gt_micro >= 0]
+            if keep:
+                e = frames.setdefault(s.env_id, [[], [], []])
+                e[0].append(np.array([r.gt_micro for r in keep]))
+                e[1].append(np.array([r.gt_macro for r in keep]))
+                e[2].append(self.provider.for_paths([r.rgb for r in keep]))
+        frames = {k: tuple(np.concatenate(v) for v in vals) for k, vals in frames.items()}
+        anchors = [
+            (env, m)
+            for env, (micro, _, _) in frames.items()
+            for m in np.unique(micro)
+            if m < maps[env][0].n_micro
+        ]
+        if not anchors:
+            raise BackendError("csmg: the training sets have no frames with ground truth")
+        self._init_centroids(np.concatenate([f for _, f in maps.values()]), rng)
+        opt = torch.optim.Adam(self.net.parameters(), lr=c.lr)
+        history = []
+        for epoch in range(c.epochs):
+            order = rng.permutation(len(anchors))[: c.anchors_per_epoch]
+            total, n = 0.0, 0
+            for s in range(0, len(order), c.batch_size):
+                batch = [anchors[k] for k in order[s : s + c.batch_size]]
+                loss = self._step(batch, maps, frames, rng, opt)
+                total += loss * len(batch)
+                n += len(batch)
+            history.append({"epoch": epoch + 1, "loss": total / max(n, 1)})
+            if progress:
+                progress(f"csmg epoch {epoch + 1}/{c.epochs}: loss {total / max(n, 1):.4f}")
+        self.initialised = True
+        self.train_info = {
+            "environments": len(envs),
+            "anchors": len(anchors),
+            "frames": int(sum(len(v[0]) for v in frames.values())),
+            "input_hw": list(self.input_hw),
+            "schedule": {
+                "optimizer": "adam",
+                "lr": c.lr,
+                "epochs": c.epochs,
+                "anchors_per_epoch": min(c.anchors_per_epoch, len(anchors)),
+                "batch_anchors": c.batch_size,
+                "paper": "Adam 1e-3, batch 128, 100 epochs (Table II)",
+            },
+            "history": history,
+        }
+        return FitReport(epochs=len(history), seconds=time.perf_counter() - t0, history=history)
+
+    def _init_centroids(self, map_feats: np.ndarray, rng: np.random.Generator) -> None:
+        """The K centroids start at k-means of the x_g vectors of the map views (NetVLAD's
+        initialisation of its clusters); K = 1 is their normalised mean."""
+        from topocli.nn.netvlad import kmeans_centroids
+
+        with torch.no_grad():
+            self.net.eval()
+            xs = [
+                self.net.encoder(self._maps(map_feats[s : s + 64])).flatten(2).transpose(1, 2)
+                for s in range(0, len(map_feats), 64)
+            ]
+        x = torch.cat(xs).reshape(-1, self.config.dim).numpy()
+        x = x[rng.choice(len(x), size=min(len(x), self.config.kmeans_descriptors), replace=False)]
+        if self.config.clusters == 1:
+            cents = x.mean(axis=0, keepdims=True)
+        else:
+            cents = kmeans_centroids(x, self.config.clusters, seed=self.seed)
+        self.net.csmg.init_from_centroids(cents)
+
+    def _step(self, batch, maps, frames, rng, opt) -> float:
+        """One optimiser step on a batch of anchors (env, micro node): positives are flight
+        frames labelled with the anchor's micro node, negatives the hardest of a random pool of
+        frames of macro nodes at least ``neg_min_hops`` hops away under the current network."""
+        c = self.config
+        a_feats, p_feats, pools = [], [], []
+        for env, m in batch:
+            g, mfeats = maps[env]
+            micro, macro, ffeats = frames[env]
+            pos = np.flatnonzero(micro == m)
+            far = g.hop_distances[g.macro_of[m]][np.clip(macro, 0, None)] >= c.neg_min_hops
+            far &= macro >= 0
+            neg = np.flatnonzero(far)
+            if len(neg) == 0:  # a map too small for far frames: any frame of another place
+                neg = np.flatnonzero(g.macro_of[np.clip(micro, 0, None)] != g.macro_of[m])
+            if len(neg) == 0:
+                continue
+            a_feats.append(mfeats[m])
+            p_feats.append(
+                ffeats[rng.choice(pos, size=c.positives, replace=len(pos) < c.positives)]
+            )
+            pools.append(
+                ffeats[rng.choice(neg, size=c.negative_pool, replace=len(neg) < c.negative_pool)]
+            )
+        if not a_feats:
+            return 0.0
+        b = len(a_feats)
+        # hard negatives under the current network: Eq. (10)'s mix of the two cosines
+        with torch.no_grad():
+            self.net.eval()
+            ao, ag = self.net(self._maps(np.stack(a_feats)))
+            po, pg = self.net(self._maps(np.concatenate(pools)))
+            sim = c.beta * torch.einsum("bd,bpd->bp", ao, po.reshape(b, c.negative_pool, -1))
+            sim += (1 - c.beta) * torch.einsum(
+                "bd,bpd->bp", ag.f, pg.f.reshape(b, c.negative_pool, -1)
+            )
+            hard = torch.argsort(-sim, dim=1, stable=True)[:, : c.negatives].numpy()
+        n_feats = np.concatenate([pools[k][hard[k]] for k in range(b)])
+        self.net.train()
+        x = self._maps(np.concatenate([np.stack(a_feats), np.concatenate(p_feats), n_feats]))
+        omega, graph = self.net(x)
+        P, M = c.positives, c.negatives
+
+        def split(t: torch.Tensor):
+            return t[:b], t[b : b + b * P].reshape(b, P, -1), t[b + b * P :].reshape(b, M, -1)
+
+        loss = csmg_loss(split(omega), split(graph.f), c.beta, c.margin)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return float(loss.item())
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {f"csmg.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.net.load_state_dict(
+            {k.removeprefix("csmg."): torch.as_tensor(v) for k, v in state.items()}
+        )
+        self.initialised = True
+
+    def init_untrained(self) -> None:
+        self.initialised = True  # random weights: for latency benchmarks only
+
+    def flops_per_step(self) -> int | None:
+        if not hasattr(self, "db_omega"):
+            return None
+        head = count_flops(self.net, torch.zeros(1, *self.map_shape))
+        return (
+            head
+            + 2 * self.db_omega.size
+            + 2 * min(self.config.top_n, len(self.db_f)) * self.db_f.shape[1]
+        )
+
+    # -- inference --------------------------------------------------------------------------
+    def prepare(self, graph: TopoGraph) -> None:
+        if not self.initialised:
+            raise BackendError(
+                "csmg: not trained: run topocli train --backend csmg or give a checkpoint"
+            )
+        self.use_images_of(graph.view_path(0))
+        feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
+        self.db_maps = feats
+        self.db_omega, self.db_f = self.describe(feats)
+
+    def step(self, frame) -> Prediction:
+        timer = StageTimer()
+        with timer("extract"):
+            q_omega, q_f = self.describe(self.query_map(frame))
+        if q_omega.shape[1] != self.db_omega.shape[1]:
+            raise BackendError(
+                f"csmg: {frame.path or 'frame'}: its image size gives a global descriptor of "
+                f"{q_omega.shape[1]} dimensions, the map's {self.db_omega.shape[1]}; use a fixed "
+                "image_size"
+            )
+        with timer("localize"):
+            mode = self.config.retrieval
+            # Alg. 1: simscore = [Ω^q]ᵀ [Ω^r_1 … Ω^r_N] (the semi-global descriptor alone: semi)
+            scores = self.db_f @ q_f[0] if mode == "semi" else self.db_omega @ q_omega[0]
+        if mode == "graph":
+            with timer("rerank"):
+                n = min(self.config.top_n, len(scores))
+                cand = np.argsort(-scores, kind="stable")[:n]
+                rescore = self.db_f[cand] @ q_f[0]  # cosine of FS(Φ^r) and FS(Φ^q)
+                scores = reordered_scores(scores, cand, cand[np.argsort(-rescore, kind="stable")])
+        return Prediction.from_scores(scores, timer.timings)

@@ -1,0 +1,71 @@
+"""One backbone stage's feature maps for a backend that learns on top of a frozen backbone
+(NetVLAD, Patch-NetVLAD, CSMG): the input size resolved per map, the cached provider of that
+size, the map shape and output stride, and the warm-up of a recorded sequence."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from topocli.errors import BackendError
+from topocli.features.extract import FeatureSpec
+from topocli.features.input_size import InputSize
+from topocli.features.provider import FeatureProvider
+
+
+class StageMaps:
+    """Mixin: call :meth:`setup_stage_maps` once; then ``provider``, ``map_shape`` (C, H, W),
+    ``input_hw`` and ``cell_px`` describe the current input size."""
+
+    def setup_stage_maps(
+        self, backbone: str, weights: str | None, stage: str, image_size: int | str
+    ) -> None:
+        self.input_size = InputSize.parse(image_size)
+        self._spec = FeatureSpec(backbone=backbone, weights=weights, layers=(stage,))
+        self._providers: dict[tuple[int, int], FeatureProvider] = {}
+        self.input_hw: tuple[int, int] | None = None
+        self.use_input_size((64, 64))  # the stage's channels; every map resolves its own size
+
+    def use_input_size(self, hw: tuple[int, int]) -> None:
+        """Switch the provider and map shape to network input ``hw`` (providers kept per size)."""
+        hw = (int(hw[0]), int(hw[1]))
+        if hw == self.input_hw:
+            return
+        if hw not in self._providers:
+            self._providers[hw] = FeatureProvider(dataclasses.replace(self._spec, image_size=hw))
+        self.provider = self._providers[hw]
+        self.input_hw = hw
+        self.map_shape = self.provider.stage_shape(hw)
+
+    def use_images_of(self, image: Path) -> None:
+        """Resolve the input size against ``image`` (a map's first view) and switch to it."""
+        from PIL import Image
+
+        try:
+            with Image.open(image) as im:
+                w, h = im.size
+        except OSError as exc:
+            raise BackendError(f"{image}: cannot read the image size ({exc})") from None
+        self.use_input_size(self.input_size.resolve((h, w)))
+
+    @property
+    def cell_px(self) -> float:
+        """Feature-map cell size in input pixels (the stage's output stride)."""
+        return self.input_hw[1] / self.map_shape[2]
+
+    def _maps(self, feats: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(feats).reshape(-1, *self.map_shape)
+
+    def warm(self, seq) -> None:
+        """Extract (or read from the cache) the stage maps of a recorded sequence in batches."""
+        feats = self.provider.for_paths([r.rgb for r in seq.records])
+        self._warm = {r.rgb.resolve(): feats[k : k + 1] for k, r in enumerate(seq.records)}
+
+    def query_map(self, frame) -> np.ndarray:
+        """The frame's flattened stage map (1 × D): from :meth:`warm`, the cache, or live."""
+        key = frame.path.resolve() if frame.path is not None else None
+        warm = getattr(self, "_warm", {})
+        return warm[key] if key in warm else self.provider.for_frame(frame.rgb, frame.path)
