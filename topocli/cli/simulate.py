@@ -18,6 +18,15 @@ PRESETS = sorted(INDOOR_PRESETS) + sorted(TOY_PRESETS)
 
 @click.command("simulate")
 @click.option(
+    "--world",
+    type=click.Choice(["indoor", "aerial"]),
+    default="indoor",
+    show_default=True,
+    help="indoor: rooms and corridors flown by a MAV (the MAV paper); aerial: a town and its "
+    "country seen from above — top-down reference tiles as the map, oblique drone views as "
+    "queries (the CSMG paper); presets demo and default.",
+)
+@click.option(
     "--preset",
     type=click.Choice(PRESETS),
     default="demo",
@@ -61,6 +70,7 @@ PRESETS = sorted(INDOOR_PRESETS) + sorted(TOY_PRESETS)
 )
 @click.option("--overwrite", is_flag=True, help="Replace an existing dataset directory.")
 def simulate_cmd(
+    world: str,
     preset: str,
     out_dir: Path | None,
     seed: int,
@@ -73,9 +83,31 @@ def simulate_cmd(
     overwrite: bool,
 ) -> None:
     """Generate worlds, graphs and flights in the native dataset format."""
-    out_dir = out_dir or Path("data") / preset
+    out_dir = out_dir or Path("data") / (preset if world == "indoor" else f"aerial-{preset}")
     t0 = time.perf_counter()
-    if preset in TOY_PRESETS:
+    styles: list[str] = []
+    if world == "aerial":
+        from topocli.sim.aerial import AERIAL_PRESETS, generate_aerial_dataset, plan_worlds
+
+        if preset not in AERIAL_PRESETS:
+            raise InputError(
+                f"--world aerial has presets {', '.join(sorted(AERIAL_PRESETS))}, not {preset!r}"
+            )
+        if markers or frames_per_scene is not None:
+            raise InputError("--markers and --frames-per-scene are options of the indoor world")
+        p = AERIAL_PRESETS[preset]
+        if scenes is not None:
+            from dataclasses import replace
+
+            p = replace(p, train_worlds=scenes, test_worlds=max(1, scenes // 4))
+        with (
+            atomic_directory(out_dir, overwrite=overwrite) as tmp,
+            progress_bar(f"simulate aerial {preset}", len(plan_worlds(p, seed))) as advance,
+        ):
+            generate_aerial_dataset(
+                tmp, p, seed, image_size, workers, lambda done, total: advance(), name=preset
+            )
+    elif preset in TOY_PRESETS:
         if scenes is not None or markers:
             raise InputError(
                 f"--scenes and --markers need a pybullet preset ({', '.join(sorted(INDOOR_PRESETS))})"
@@ -111,7 +143,6 @@ def simulate_cmd(
                 )
             if preview:
                 _previews(tmp)
-        styles = []
     if styles:
         _previews(out_dir)
     from topocli.data.native import load_dataset

@@ -167,17 +167,32 @@ class PybulletScene:
             self.body_class[body] = CLASSES["other"]
 
     def render(self, pose: tuple[float, float, float, float], cam: Camera):
-        """(rgb H×W×3 uint8, depth H×W float32 metres along the optical axis, semantics int32)."""
-        p = self.p
+        """(rgb H×W×3 uint8, depth H×W float32 metres along the optical axis, semantics int32)
+        from a level camera at ``pose`` = (x, y, z, yaw)."""
         x, y, z, yaw = pose
-        eye = [x, y, z]
-        target = [x + math.cos(yaw), y + math.sin(yaw), z]
-        view = p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=self.cid)
-        proj = p.computeProjectionMatrixFOV(cam.fov_deg, 1.0, NEAR, FAR, physicsClientId=self.cid)
+        return self.render_look(
+            (x, y, z), (x + math.cos(yaw), y + math.sin(yaw), z), (0, 0, 1), cam.size, cam.fov_deg
+        )
+
+    def render_look(
+        self,
+        eye,
+        target,
+        up,
+        size: int,
+        fov_deg: float,
+        near: float = NEAR,
+        far: float = FAR,
+    ):
+        """(rgb, depth, semantics) of a square ``size`` image from ``eye`` looking at ``target``
+        with ``up`` pointing up in the image, ``fov_deg`` field of view, clipped to near..far."""
+        p = self.p
+        view = p.computeViewMatrix(list(eye), list(target), list(up), physicsClientId=self.cid)
+        proj = p.computeProjectionMatrixFOV(fov_deg, 1.0, near, far, physicsClientId=self.cid)
         s = self.spec
         _, _, rgba, zbuf, seg = p.getCameraImage(
-            cam.size,
-            cam.size,
+            size,
+            size,
             view,
             proj,
             shadow=0,
@@ -189,9 +204,9 @@ class PybulletScene:
             renderer=p.ER_TINY_RENDERER,
             physicsClientId=self.cid,
         )
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.size, cam.size, 4)[:, :, :3].copy()
-        zb = np.asarray(zbuf, dtype=np.float64).reshape(cam.size, cam.size)
-        depth = (FAR * NEAR / (FAR - (FAR - NEAR) * zb)).astype(np.float32)
-        seg = np.asarray(seg, dtype=np.int64).reshape(cam.size, cam.size)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[:, :, :3].copy()
+        zb = np.asarray(zbuf, dtype=np.float64).reshape(size, size)
+        depth = (far * near / (far - (far - near) * zb)).astype(np.float32)
+        seg = np.asarray(seg, dtype=np.int64).reshape(size, size)
         sem = np.where(seg >= 0, self.lut[np.clip(seg, 0, len(self.lut) - 1)], 0).astype(np.int32)
         return rgb, depth, sem
