@@ -137,10 +137,14 @@ FAST = {"epochs": 2, "anchors_per_epoch": 24, "batch_size": 8, "image_size": 64}
 
 @pytest.fixture(scope="module")
 def trained_csmg(tiny_dataset_master, tmp_path_factory):
+    import shutil
+
     from topocli.backend import create_backend
     from topocli.data.native import load_dataset
 
-    ds = load_dataset(tiny_dataset_master)
+    root = tmp_path_factory.mktemp("csmg-data") / "ds"
+    shutil.copytree(tiny_dataset_master, root)  # training writes a feature cache into it
+    ds = load_dataset(root)
     b = create_backend("csmg", params={"csmg": FAST}, seed=0)
     report = b.fit(ds)
     out = tmp_path_factory.mktemp("csmg") / "ck"
@@ -203,3 +207,50 @@ def test_csmg_untrained_or_misconfigured_fails_with_one_line(tiny_dataset):
     for bad, msg in (({"retrieval": "x"}, "retrieval must be"), ({"beta": 2.0}, "beta")):
         with pytest.raises(BackendError, match=msg):
             create_backend("csmg", params={"csmg": bad})
+
+
+def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_dataset, cli, tmp_path):
+    from topocli.data.images import read_rgb
+
+    _, _, _, ck = trained_csmg
+    out = tmp_path / "run" / "p.csv"
+    r = cli(
+        "localize", "--backend", "csmg", "--checkpoint", str(ck), str(tiny_dataset),
+        "--set", "test", "--explain", "2", "--out", str(out),
+    )  # fmt: skip
+    assert r.code == 0, r.err
+    pics = sorted((out.parent / "explain").glob("*.png"))
+    assert len(pics) == 2
+    img = read_rgb(pics[0])
+    assert img.shape == (296, 532, 3)
+    assert (img[40:, :256] != 255).any() and (img[40:, 276:] != 255).any()  # both images drawn
+    bad = cli(
+        "localize",
+        "--backend",
+        "sad",
+        str(tiny_dataset),
+        "--explain",
+        "1",
+        "--out",
+        str(tmp_path / "s.csv"),
+    )
+    assert (
+        bad.code == 2 and "draws no explanation pictures" in bad.err and "Traceback" not in bad.err
+    )
+    assert not (tmp_path / "s.csv").exists()
+
+
+def test_bench_reports_csmg_descriptor_throughput_at_its_input_size():
+    """``topocli bench`` gives the images a second through backbone and head (issue 17's
+    throughput figure) at CSMG's own 224² input, and the head's FLOPs per step."""
+    from topocli.eval.bench import bench_backend
+
+    doc = bench_backend("csmg", [4], repeats=1, frames=4, image_size=32)
+    (size,) = doc["sizes"]
+    assert size["descriptors"]["input_hw"] == [224, 224]
+    assert size["descriptors"]["images_per_s"] > 0
+    assert size["gflop_per_step"] > 0.05  # the 3 × 3 adapter alone: 2·196·112·256·9 FLOPs
+    assert (
+        "descriptors"
+        not in bench_backend("sad", [4], repeats=1, frames=2, image_size=32)["sizes"][0]
+    )

@@ -202,6 +202,12 @@ class Localizer(abc.ABC):
         """Make an untrained instance runnable with random weights, for latency benchmarks only
         (``topocli bench`` without ``--checkpoint``); its predictions mean nothing."""
 
+    def explain(self, graph: TopoGraph, record: Any, micro: int) -> np.ndarray:
+        """An RGB picture of why frame ``record`` (a recorded frame) matched micro node
+        ``micro`` of ``graph`` (``topocli localize --explain``); backends that can show it
+        override this."""
+        raise BackendError(f"backend {self.name!r} draws no --explain pictures")
+
     def flops_per_step(self) -> int | None:
         """Floating-point operations of one ``step``'s network work on the prepared graph, where
         the backend can count them (``topocli bench`` reports them against a matmul peak)."""

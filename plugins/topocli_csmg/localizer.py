@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -257,6 +258,85 @@ class CSMGLocalizer(StageMaps, Localizer):
             + 2 * self.db_omega.size
             + 2 * min(self.config.top_n, len(self.db_f)) * self.db_f.shape[1]
         )
+
+    # -- explanation (Fig. 8) ---------------------------------------------------------------
+    def explain(self, graph: TopoGraph, record, micro: int) -> np.ndarray:
+        """The query beside map view ``micro``, each with its K scene-graph nodes at their
+        positions p(k) (disc area ∝ the node's share, colour = its sorted rank) and a line
+        between the nodes of equal rank — the pairs whose cosines the semi-global descriptor
+        sums — labelled with that cosine; the title gives the Ω and semi-global cosines."""
+        import cv2
+
+        from topocli.data.images import read_rgb
+
+        self.use_images_of(graph.view_path(0))
+        feats = self.provider.for_paths([record.rgb, graph.view_path(int(micro))])
+        g = self.scene_graphs(feats)
+        omega, f = self.describe(feats)
+        side = 256
+        imgs = [
+            cv2.resize(read_rgb(p), (side, side), interpolation=cv2.INTER_AREA)
+            for p in (record.rgb, graph.view_path(int(micro)))
+        ]
+        canvas = np.full((side + 40, 2 * side + 20, 3), 255, np.uint8)
+        canvas[40:, :side] = imgs[0]
+        canvas[40:, side + 20 :] = imgs[1]
+        colours = [
+            tuple(
+                int(c)
+                for c in np.array(
+                    cv2.applyColorMap(
+                        np.uint8([[k * 255 // max(self.config.clusters - 1, 1)]]),
+                        cv2.COLORMAP_TURBO,
+                    )
+                )[0, 0][::-1]
+            )
+            for k in range(self.config.clusters)
+        ]
+        phi = torch.nn.functional.normalize(g.phi, dim=2)
+        centres = []
+        for b, x0 in ((0, 0), (1, side + 20)):
+            pts = []
+            for k in range(self.config.clusters):
+                r, c = g.positions[b, k].tolist()
+                pt = (int(x0 + c * side), int(40 + r * side))
+                rad = int(4 + 18 * math.sqrt(float(g.share[b, k])))
+                cv2.circle(canvas, pt, rad, colours[k], 2, cv2.LINE_AA)
+                cv2.putText(
+                    canvas,
+                    str(k + 1),
+                    (pt[0] - 4, pt[1] + 4),
+                    cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4,
+                    colours[k],
+                    1,
+                    cv2.LINE_AA,
+                )
+                pts.append(pt)
+            centres.append(pts)
+        for k in range(self.config.clusters):
+            a, b = centres[0][k], centres[1][k]
+            cos = float(phi[0, k] @ phi[1, k])
+            cv2.line(canvas, a, b, colours[k], 1, cv2.LINE_AA)
+            mid = ((a[0] + b[0]) // 2, (a[1] + b[1]) // 2 - 4)
+            cv2.putText(
+                canvas,
+                f"{cos:.2f}",
+                mid,
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.35,
+                colours[k],
+                1,
+                cv2.LINE_AA,
+            )
+        title = (
+            f"query vs map view {int(micro)}: cos Omega {float(omega[0] @ omega[1]):.3f}, "
+            f"semi-global {float(f[0] @ f[1]):.3f}"
+        )
+        cv2.putText(
+            canvas, title, (6, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
+        )
+        return canvas
 
     # -- inference --------------------------------------------------------------------------
     def prepare(self, graph: TopoGraph) -> None:

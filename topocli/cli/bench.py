@@ -103,6 +103,9 @@ def bench_cmd(
         for s in stages:
             t.add_column(f"{s} [ms]\nmedian (min–max)", justify="right")
         roof = "matmul_peak_gflops" in res
+        desc = any("descriptors" in size for size in res["sizes"])
+        if desc:
+            t.add_column("descriptors\n[images/s]", justify="right")
         rerank = any("rerank_ms_per_candidate" in size for size in res["sizes"])
         if rerank:
             t.add_column("map", justify="right")
@@ -123,6 +126,13 @@ def bench_cmd(
                     ["×".join(map(str, r["map"])), f"{r['gc']:.2f}", f"{r['sgc']:.2f}"]
                     if r
                     else ["—"] * 3
+                )
+            if desc:
+                d = size.get("descriptors")
+                cells.append(
+                    f"{d['images_per_s']:.0f} at {d['input_hw'][0]}×{d['input_hw'][1]}"
+                    if d
+                    else "—"
                 )
             if roof:
                 cells += [

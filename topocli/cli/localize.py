@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from topocli.backend import create_backend, effective_config
+from topocli.backend import Localizer, create_backend, effective_config
 from topocli.cli.common import (
     GRIDS_HELP,
     PARAM_HELP,
@@ -51,6 +51,14 @@ from topocli.storage import check_replaceable
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
 @click.option("--grids", type=click.IntRange(min=0), default=0, help=GRIDS_HELP)
 @click.option(
+    "--explain",
+    type=click.IntRange(min=0),
+    default=0,
+    help="Also write, for N frames with ground truth, a picture of why the backend matched the "
+    "frame to its top-1 map view (backends that draw one, e.g. csmg: scene-graph nodes and "
+    "their matches) into explain/ beside the CSV.",
+)
+@click.option(
     "--overwrite", is_flag=True, help="Replace an existing --out that is not a predictions CSV."
 )
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -64,6 +72,7 @@ def localize_cmd(
     radius: float | None,
     params: tuple[str, ...],
     grids: int,
+    explain: int,
     overwrite: bool,
     seed: int,
 ) -> None:
@@ -83,6 +92,8 @@ def localize_cmd(
     out_path = out_path or Path("runs") / safe_name(ds.name) / safe_name(spec) / "predictions.csv"
     check_replaceable(out_path, overwrite, reading=(Path(ds.root),), own=is_predictions_csv)
     backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=parse_params(params))
+    if explain and type(backend).explain is Localizer.explain:
+        raise InputError(f"--explain: backend {spec!r} draws no explanation pictures")
     total = sum(len(s) for s in seqs)
     info(f"localize: {spec} on {len(seqs)} sequences, {total} frames")
     with progress_bar(f"localize {spec}", total) as advance:
@@ -94,6 +105,9 @@ def localize_cmd(
 
         links = write_pictures(ds, {spec: run}, out_path.parent, grids, safe_name)[spec]
         info("wrote " + ", ".join(str(out_path.parent / p) for p in links.values()))
+    if explain:
+        written = write_explanations(ds, run, backend, out_path.parent / "explain", explain)
+        info(f"wrote {len(written)} pictures into {out_path.parent / 'explain'}")
     entry = results_entry(
         spec, ds, run, sets, radius, str(checkpoint) if checkpoint else None, seed
     )
@@ -111,3 +125,27 @@ def localize_cmd(
 
 
 COMMANDS = [localize_cmd]
+
+
+def write_explanations(ds, run, backend, out_dir: Path, n: int) -> list[Path]:
+    """``backend.explain`` for ``n`` frames with ground truth, spread evenly over the run."""
+    import numpy as np
+
+    from topocli.data.images import write_rgb
+
+    picks = [(s, i) for s in run.sequences for i in range(len(s.frame)) if s.gt_macro[i] >= 0]
+    if not picks:
+        return []
+    sel = [picks[j] for j in np.linspace(0, len(picks) - 1, min(n, len(picks))).astype(int)]
+    records = {}
+    written = []
+    for s, i in sel:
+        key = (s.env_id, s.seq_id)
+        if key not in records:
+            (seq,) = [q for q in ds.sequences() if (q.env_id, q.id) == key]
+            records[key] = {r.index: r for r in seq.records}
+        graph = ds.environments[s.env_id].graph
+        img = backend.explain(graph, records[key][int(s.frame[i])], int(s.ranking[i][0]))
+        path = out_dir / f"{safe_name(s.env_id)}-{safe_name(s.seq_id)}-{int(s.frame[i]):05d}.png"
+        written.append(write_rgb(path, img))  # atomic
+    return written

@@ -115,6 +115,9 @@ def bench_backend(
                 desc, verifier = backend, getattr(backend, "verifier", None)
             if verifier is not None:
                 entry["rerank_ms_per_candidate"] = rerank_cost(desc, verifier, loaded[0])
+            thr = descriptor_throughput(backend, [f.rgb for f in loaded])
+            if thr:
+                entry["descriptors"] = thr
             flops = backend.flops_per_step()
             if flops:
                 if peak is None:
@@ -138,6 +141,23 @@ def bench_backend(
         "sizes": sizes,
         **({"matmul_peak_gflops": peak} if peak else {}),
     }
+
+
+def descriptor_throughput(backend, images: list[np.ndarray], repeats: int = 3) -> dict | None:
+    """Images a second through the backbone and the backend's descriptor head, in one batch
+    of ``images`` at the backend's input size (best of ``repeats``), for backends that describe
+    stage maps (NetVLAD, Patch-NetVLAD, CSMG); None for others."""
+    provider, describe = getattr(backend, "provider", None), getattr(backend, "describe", None)
+    if provider is None or describe is None or not images:
+        return None
+    ex = provider.extractor
+    batch = np.stack([ex.resize(im) for im in images])
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        describe(ex.forward(batch))
+        best = min(best, time.perf_counter() - t0)
+    return {"images_per_s": len(images) / best, "input_hw": list(batch.shape[1:3])}
 
 
 def rerank_cost(backend, verifier, frame, candidates: int = 20, repeats: int = 3) -> dict:
