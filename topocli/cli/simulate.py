@@ -32,7 +32,8 @@ PRESETS = sorted(INDOOR_PRESETS) + sorted(TOY_PRESETS)
     default="demo",
     show_default=True,
     help="demo/default/paper: pybullet indoor scenes (about a minute / tens of minutes / the paper's "
-    "scale); toy/tiny: ray-cast corridor mazes for tests (seconds).",
+    "scale); diverse: default with domain-randomised training scenes and the same test scenes; "
+    "toy/tiny: ray-cast corridor mazes for tests (seconds).",
 )
 @click.option(
     "--out",

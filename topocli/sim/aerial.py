@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -32,6 +31,7 @@ from topocli.data.images import write_rgb
 from topocli.data.native import DatasetWriter, frame_row
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
+from topocli.sim.pool import map_tasks
 from topocli.sim.scene import Part, Quad, SceneSpec
 from topocli.storage import write_json_atomic
 
@@ -686,21 +686,7 @@ def generate_aerial_dataset(
     tasks = plan_worlds(p, seed)
     for t in tasks:
         t.update(root=str(out), preset=p)
-    workers = workers or min(len(tasks), os.cpu_count() or 1)
-    results = []
-    if workers <= 1:
-        for t in tasks:
-            results.append(simulate_world(t))
-            if progress:
-                progress(len(results), len(tasks))
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for r in pool.imap(simulate_world, tasks):
-                results.append(r)
-                if progress:
-                    progress(len(results), len(tasks))
+    results = map_tasks(simulate_world, tasks, workers, progress)
     name = name or (preset if isinstance(preset, str) else "custom")
     writer = DatasetWriter(
         out,

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from topocli.graph.io import save_graph
 from topocli.graph.model import MicroNode, TopoGraph
 from topocli.graph.voxels import VoxelGraphParams, build_voxel_graph
 from topocli.sim.flight import FlightPlanner
+from topocli.sim.pool import map_tasks
 from topocli.sim.render import FAR, NEAR, Camera, PybulletScene
 from topocli.sim.scene import (
     CLASSES,
@@ -63,7 +63,7 @@ class IndoorPreset:
     train_style: str = "A"  # style of the train and tr-a scenes ("R": randomised per scene)
 
 
-INDOOR_PRESETS = {
+INDOOR_PRESETS: dict[str, IndoorPreset] = {
     # six training scenes (tr-t in three): enough for the graph localizers' brief demo training
     # to hold out one scene for validation and still learn from five
     "demo": IndoorPreset(train_scenes=6, trt_scenes=3),
@@ -83,19 +83,6 @@ INDOOR_PRESETS = {
     # seeds are drawn in the same order, so every test set (test, test-ph, test-night,
     # test-season, test-shift) is the very same as default's: issue 15's experiment on
     # training diversity
-    "diverse": IndoorPreset(
-        train_scenes=100,
-        tra_scenes=10,
-        test_scenes=10,
-        frames_per_scene=400,
-        trt_frames=100,
-        eval_frames=200,
-        shift_frames=400,
-        trt_scenes=10,
-        ph_frames=356,
-        condition_frames=100,
-        train_style="R",
-    ),
     "paper": IndoorPreset(
         image_size=512,
         train_scenes=400,
@@ -110,6 +97,12 @@ INDOOR_PRESETS = {
         condition_frames=150,
     ),
 }
+
+
+# default with domain-randomised training scenes (style R) for train, tr-t and tr-a; the seeds
+# are drawn in the same order, so every test set (test, test-ph, test-night, test-season,
+# test-shift) is the very same as default's: issue 15's experiment on training diversity
+INDOOR_PRESETS["diverse"] = replace(INDOOR_PRESETS["default"], train_style="R")
 
 
 def plan_environments(preset: IndoorPreset, seed: int) -> list[dict]:
@@ -348,21 +341,7 @@ def generate_indoor_dataset(
     tasks = plan_environments(p, seed)
     for k, t in enumerate(tasks):
         t.update(root=str(out), image_size=size, markers=markers, marker_base=9 * k)
-    workers = workers or min(len(tasks), os.cpu_count() or 1)
-    results = []
-    if workers <= 1:
-        for t in tasks:
-            results.append(simulate_environment(t))
-            if progress:
-                progress(len(results), len(tasks))
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for r in pool.imap(simulate_environment, tasks):
-                results.append(r)
-                if progress:
-                    progress(len(results), len(tasks))
+    results = map_tasks(simulate_environment, tasks, workers, progress)
     name = preset if isinstance(preset, str) else "custom"
     writer = DatasetWriter(
         out,
