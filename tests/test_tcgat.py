@@ -59,10 +59,16 @@ def test_deformable_sampling_at_zero_offsets_is_plain_grid_sampling():
 def test_shared_fusion_block_keeps_each_levels_shape_and_reads_the_depth():
     torch.manual_seed(2)
     block = SharedFusionBlock(
-        level_channels=(16, 32), level_tokens=(64, 16), patch=(2, 2), dim=32, heads=4, ratio=2
+        level_channels=(16, 32),
+        level_tokens=(64, 16),
+        patch=(2, 2),
+        dim=32,
+        heads=4,
+        ratio=2,
+        depth_channels=(8, 24),  # the depth branch (ResNet-18) has its own widths
     )
-    fr1, fd1 = torch.randn(1, 16, 16, 16), torch.randn(1, 16, 16, 16, requires_grad=True)
-    fr2, fd2 = torch.randn(1, 32, 8, 8), torch.randn(1, 32, 8, 8)
+    fr1, fd1 = torch.randn(1, 16, 16, 16), torch.randn(1, 8, 16, 16, requires_grad=True)
+    fr2, fd2 = torch.randn(1, 32, 8, 8), torch.randn(1, 24, 8, 8)
     out1 = block(0, fr1, fd1)
     assert out1.shape == fr1.shape and block(1, fr2, fd2).shape == fr2.shape
     out1.sum().backward()

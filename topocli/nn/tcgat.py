@@ -124,14 +124,16 @@ class SharedFusionBlock(nn.Module):
         heads: int = 4,
         ratio: int = 4,
         mlp_ratio: float = 2.0,
+        depth_channels: tuple[int, ...] | None = None,
     ):
         super().__init__()
         self.patch = patch
+        depth_channels = depth_channels or level_channels  # the two branches may differ
         self.embed_r = nn.ModuleList(
             nn.Conv2d(c, dim, p, stride=p) for c, p in zip(level_channels, patch, strict=True)
         )
         self.embed_d = nn.ModuleList(
-            nn.Conv2d(c, dim, p, stride=p) for c, p in zip(level_channels, patch, strict=True)
+            nn.Conv2d(c, dim, p, stride=p) for c, p in zip(depth_channels, patch, strict=True)
         )
         self.unembed = nn.ModuleList(
             nn.ConvTranspose2d(dim, c, p, stride=p)
