@@ -42,8 +42,8 @@ def test_compare_prints_both_tables_and_report_reproduces_them(cli, tiny_dataset
     assert r.code == 0, r
     assert "| Backend | Tr-T MNA | Tr-T OHA |" in r.out
     assert (
-        "| Backend | Test-Shift R@1 | Test-Shift R@5 | Test-Shift R@10 | Test-Shift Recall@1@1m |"
-        in r.out
+        "| Backend | Test-Shift R@1 | Test-Shift R@5 | Test-Shift R@10 | Test-Shift P@5 "
+        "| Test-Shift P@10 | Test-Shift Recall@1@1m |" in r.out
     )
     assert (out / "recall.png").read_bytes()[:4] == b"\x89PNG"
     results = json.loads((out / "results.json").read_text())

@@ -127,3 +127,15 @@ def test_env_metrics_maps_micro_to_macro_and_skips_frames_without_gt():
     assert m["recall@1@rho"] == pytest.approx(0.5)  # frame 1 predicted 1 m away
     assert m["recall@3@rho"] == pytest.approx(1.0)  # micro 3 (macro 1) at rank 3
     assert "top1" not in m  # only for class-style (cell) graphs
+
+
+def test_place_recall_is_the_true_place_among_the_top_n():
+    from topocli.eval.metrics import macro_node_accuracy, place_recall_at_n
+
+    ranked = np.array([[3, 1, 2], [0, 2, 2], [1, 1, 1]])
+    gt = np.array([1, 2, 0])
+    r = place_recall_at_n(ranked, gt, (1, 2, 3, 10))
+    assert r == {1: 0.0, 2: pytest.approx(2 / 3), 3: pytest.approx(2 / 3), 10: pytest.approx(2 / 3)}
+    assert place_recall_at_n(ranked, ranked[:, 0], (1,))[1] == macro_node_accuracy(
+        ranked[:, 0], ranked[:, 0]
+    )

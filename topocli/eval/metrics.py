@@ -61,6 +61,18 @@ def hop_recall_at_n(
     return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
 
 
+def place_recall_at_n(
+    ranked_macro: np.ndarray, gt_macro: np.ndarray, ns: Iterable[int]
+) -> dict[int, float]:
+    """Place R@N for each N in ``ns``: the true macro node itself is among the top-N predictions
+    (the retrieval literature's R@N over places, e.g. the cross-view tile of the CSMG paper;
+    P@1 is the MNA). ``ranked_macro`` is K × L; N > L uses all L."""
+    ranked_macro, gt_macro = np.asarray(ranked_macro), np.asarray(gt_macro)
+    _frames(ranked_macro, gt_macro)
+    cum = np.logical_or.accumulate(ranked_macro == gt_macro[:, None], axis=1)
+    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+
+
 def metric_recall_at_n(
     ranked_macro: np.ndarray,
     frame_positions: np.ndarray,

@@ -92,12 +92,13 @@ def table_recall(results: dict) -> Table:
     rho = results["dataset"]["recall_radius_m"]
     label = SET_LABELS.get(split, split)
     groups = [
-        (label, ["R@1", "R@5", "R@10", f"Recall@1@{rho:g}m"]),
+        (label, ["R@1", "R@5", "R@10", "P@5", "P@10", f"Recall@1@{rho:g}m"]),
         ("Latency per step [ms]", ["median", "p95"]),
     ]
     rows = []
+    keys = ("r@1", "r@5", "r@10", "p@5", "p@10", "recall@1@rho")
     for b in results["backends"]:
-        cells: list[Any] = [_metric(b, split, k) for k in ("r@1", "r@5", "r@10", "recall@1@rho")]
+        cells: list[Any] = [_metric(b, split, k) for k in keys]
         total = b.get("latency", {}).get("total")
         cells += [total["median"] * 1e3, total["p95"] * 1e3] if total else [None, None]
         rows.append((b["spec"], cells, _note(b)))

@@ -146,6 +146,8 @@ def env_metrics(
         out["top1"] = M.top1_place_accuracy(ranked_macro[:, 0], gt_macro)
     for n, v in M.hop_recall_at_n(ranked_macro, gt_macro, hops, RECALL_NS).items():
         out[f"r@{n}"] = v
+    for n, v in M.place_recall_at_n(ranked_macro, gt_macro, RECALL_NS).items():
+        out[f"p@{n}"] = v
     for n, v in M.metric_recall_at_n(
         ranked_macro, pos, graph.positions, radius_m, RECALL_NS
     ).items():
@@ -160,7 +162,7 @@ def env_metrics(
                 [int(ranking[k, 0]) in matches[k] for k in with_set], dtype=bool
             )
     if no_match:
-        for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "vpr")]:
+        for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "p", "vpr")]:
             scored = len(with_set) if name.startswith("vpr@") else int(keep.sum())
             out[f"{name}/all"] = M.over_all_queries(out[name], scored, no_match)
     out["frames"] = float(keep.sum())
