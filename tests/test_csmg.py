@@ -254,3 +254,18 @@ def test_bench_reports_csmg_descriptor_throughput_at_its_input_size():
         "descriptors"
         not in bench_backend("sad", [4], repeats=1, frames=2, image_size=32)["sizes"][0]
     )
+
+
+def test_with_vgg16_the_cut_is_conv4_pooled_to_stride_16():
+    """Table IV: VGG16 conv4 without its pooling (stride 8, 512-d), x_g max-pooled to stride 16;
+    after the default backbone's stride-16 stage no pooling."""
+    import warnings
+
+    from topocli.backend import create_backend
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # random VGG16 weights: shapes only
+        vgg = create_backend("csmg", params={"csmg": {"backbone": "vgg16"}})
+    assert vgg.pool == 2 and vgg.map_shape[0] == 512 and vgg._spec.layers == ("conv4",)
+    lite = create_backend("csmg")
+    assert lite.pool == 1 and lite.map_shape[0] == 112 and lite._spec.layers == ("block10",)
