@@ -22,10 +22,11 @@ for b in $TRAINED; do
   [ -f "$d/config.json" ] || $T train --backend "$b" "$DATA" --out "$d" 2>&1 | tee "$d.log"
 done
 $T compare "$DATA" --sets test,test-shift --format md --out "$RUNS/tables" --recall-set test \
-  --backends hog,netvlad:kmeans,netvlad,patchnetvlad:5,csmg:global,csmg:semi,csmg \
-  --checkpoint csmg="$RUNS/csmg" --checkpoint netvlad="$RUNS/netvlad" \
+  --backends hog,netvlad:kmeans,netvlad@trained,patchnetvlad:5,csmg:global,csmg:semi,csmg \
+  --checkpoint csmg="$RUNS/csmg" --checkpoint netvlad@trained="$RUNS/netvlad" \
   $([ "$PNV" = train ] && echo --checkpoint patchnetvlad="$RUNS/patchnetvlad" \
     || echo --param patchnetvlad.train=false)
 $T report "$RUNS/tables/results.json" --recall-set test-shift --format md > "$RUNS/tables/shift.md"
-$T report "$RUNS/tables/results.json" --paired csmg,netvlad > "$RUNS/tables/paired-csmg-netvlad.md"
+$T report "$RUNS/tables/results.json" --paired csmg,netvlad@trained > "$RUNS/tables/paired-csmg-netvlad.md"
 $T report "$RUNS/tables/results.json" --paired csmg,csmg:semi > "$RUNS/tables/paired-csmg-semi.md"
+$T report "$RUNS/tables/results.json" --paired csmg,csmg:global > "$RUNS/tables/paired-csmg-global.md"

@@ -194,6 +194,13 @@ def test_csmg_retrieval_is_algorithm_1(trained_csmg):
     assert np.array_equal(got[3:], omega_order[3:])
     semi = np.argsort(-rows["csmg:semi"][1].scores, kind="stable")
     assert np.array_equal(semi, np.argsort(-(b.db_f @ q_f[0]), kind="stable"))
+    from topocli.rerank.fusion import reciprocal_rank_fusion
+
+    rrf = create_backend("csmg:rrf", checkpoint=out, params={"csmg": {"top_n": 3}})
+    rrf.prepare(env.graph)
+    fused = np.argsort(-rrf.step(frame).scores, kind="stable")
+    resorted = top[np.argsort(-(b.db_f[top] @ q_f[0]), kind="stable")]
+    assert np.array_equal(fused[:3], reciprocal_rank_fusion([top, resorted]))
 
 
 def test_csmg_untrained_or_misconfigured_fails_with_one_line(tiny_dataset):

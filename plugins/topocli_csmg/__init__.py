@@ -22,7 +22,11 @@ __all__ = ["CARD", "CSMGConfig", "CSMGLocalizer"]
 
 CARD = BackendCard(
     name="csmg",
-    variants={"global": {"retrieval": "global"}, "semi": {"retrieval": "semi"}},
+    variants={
+        "global": {"retrieval": "global"},
+        "semi": {"retrieval": "semi"},
+        "rrf": {"fusion": "rrf"},
+    },
     modalities=frozenset({"rgb"}),
     trainable=True,
     temporal=False,

@@ -15,7 +15,7 @@ from topocli.features.input_size import InputSize
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.nn.csmg import CSMGNet, SceneGraph, count_flops, csmg_loss
-from topocli.rerank.fusion import reordered_scores
+from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_scores
 from topocli_csmg import CARD
 
 __all__ = ["CSMGConfig", "CSMGLocalizer"]
@@ -40,6 +40,9 @@ class CSMGConfig:
     # "semi": the semi-global descriptor only (the ablation of Fig. 11)
     retrieval: str = "graph"
     top_n: int = 10  # N of Alg. 1 (not stated in the paper)
+    # Alg. 1 replaces the global order of the top N by the semi-global one ("replace"); "rrf"
+    # fuses the two orders by reciprocal rank (topocli.rerank.fusion), as patchnetvlad can
+    fusion: str = "replace"
     beta: float = 0.5  # Eq. (10)
     margin: float = 0.1  # α of Eq. (9) (not stated in the paper)
     # Table II: Adam 1e-3, batch 128, 100 epochs; on cached features of a frozen backbone and two
@@ -55,6 +58,8 @@ class CSMGConfig:
     kmeans_descriptors: int = 20_000  # x_g vectors of the map views for the centroids' k-means
 
     def __post_init__(self) -> None:
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {', '.join(FUSIONS)}")
         if self.retrieval not in RETRIEVALS:
             raise ValueError(f"retrieval must be one of {', '.join(RETRIEVALS)}")
         if self.clusters < 1 or self.dim < 1 or self.top_n < 1 or self.kernel < 1:
@@ -69,7 +74,7 @@ class CSMGConfig:
 class CSMGLocalizer(StageMaps, Localizer):
     card = CARD
     Config = CSMGConfig
-    inference_fields = frozenset({"retrieval", "top_n"})
+    inference_fields = frozenset({"retrieval", "top_n", "fusion"})
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)
@@ -368,5 +373,8 @@ class CSMGLocalizer(StageMaps, Localizer):
                 n = min(self.config.top_n, len(scores))
                 cand = np.argsort(-scores, kind="stable")[:n]
                 rescore = self.db_f[cand] @ q_f[0]  # cosine of FS(Φ^r) and FS(Φ^q)
-                scores = reordered_scores(scores, cand, cand[np.argsort(-rescore, kind="stable")])
+                order = fuse_orders(
+                    cand, cand[np.argsort(-rescore, kind="stable")], self.config.fusion
+                )
+                scores = reordered_scores(scores, cand, order)
         return Prediction.from_scores(scores, timer.timings)
