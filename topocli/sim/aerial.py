@@ -31,7 +31,7 @@ from topocli.data.images import write_rgb
 from topocli.data.native import DatasetWriter, frame_row
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.sim.pool import map_tasks
+from topocli.sim.pool import map_tasks, register_results
 from topocli.sim.scene import Part, Quad, SceneSpec
 from topocli.storage import write_json_atomic
 
@@ -708,13 +708,5 @@ def generate_aerial_dataset(
         },
     )
     writer.doc["ground_truth"] = {"policy": "tile-under-view-centre", "unmatched": "excluded"}
-    for r in results:
-        writer.add_environment(r["env"], macro_nodes=r["macro_nodes"], micro_nodes=r["micro_nodes"])
-        for seq_id, split, rows in r["sequences"]:
-            writer.add_sequence(r["env"], seq_id, split, rows)
-    writer.finish(
-        environments=len(results),
-        macro_nodes=sum(r["macro_nodes"] for r in results),
-        micro_nodes=sum(r["micro_nodes"] for r in results),
-    )
+    register_results(writer, results)
     return out

@@ -23,7 +23,7 @@ from topocli.graph.io import save_graph
 from topocli.graph.model import MicroNode, TopoGraph
 from topocli.graph.voxels import VoxelGraphParams, build_voxel_graph
 from topocli.sim.flight import FlightPlanner
-from topocli.sim.pool import map_tasks
+from topocli.sim.pool import map_tasks, register_results
 from topocli.sim.render import FAR, NEAR, Camera, PybulletScene
 from topocli.sim.scene import (
     CLASSES,
@@ -356,21 +356,7 @@ def generate_indoor_dataset(
         styles={k: v.name for k, v in STYLES.items()},
     )
     writer.doc["ground_truth"] = {"policy": "nearest-visible-node", "unmatched": "excluded"}
-    for r in results:
-        writer.add_environment(
-            r["env"],
-            has_occupancy=True,
-            style=r["style"],
-            macro_nodes=r["macro_nodes"],
-            micro_nodes=r["micro_nodes"],
-        )
-        for seq_id, split, rows in r["sequences"]:
-            writer.add_sequence(r["env"], seq_id, split, rows)
-    writer.finish(
-        environments=len(results),
-        macro_nodes=sum(r["macro_nodes"] for r in results),
-        micro_nodes=sum(r["micro_nodes"] for r in results),
-    )
+    register_results(writer, results, lambda r: {"has_occupancy": True, "style": r["style"]})
     return out
 
 

@@ -31,3 +31,23 @@ def map_tasks(
             if progress:
                 progress(len(results), len(tasks))
     return results
+
+
+def register_results(writer, results: list[dict], extra: Callable[[dict], dict] | None = None):
+    """Add every simulated environment (``env``, ``sequences``, ``macro_nodes``,
+    ``micro_nodes``; ``extra(result)`` more fields of its entry) and its sequences to a
+    :class:`topocli.data.native.DatasetWriter`, then finish the dataset with the totals."""
+    for r in results:
+        writer.add_environment(  # extra first: dataset.json keeps its key order
+            r["env"],
+            **(extra(r) if extra else {}),
+            macro_nodes=r["macro_nodes"],
+            micro_nodes=r["micro_nodes"],
+        )
+        for seq_id, split, rows in r["sequences"]:
+            writer.add_sequence(r["env"], seq_id, split, rows)
+    writer.finish(
+        environments=len(results),
+        macro_nodes=sum(r["macro_nodes"] for r in results),
+        micro_nodes=sum(r["micro_nodes"] for r in results),
+    )
