@@ -14,7 +14,7 @@ from topocli.errors import BackendError
 from topocli.features.input_size import InputSize
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
-from topocli.nn.csmg import CSMGNet, SceneGraph, count_flops, csmg_loss
+from topocli.nn.csmg import CSMGNet, count_flops, csmg_loss
 from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_scores
 from topocli_csmg import CARD
 
@@ -100,12 +100,6 @@ class CSMGLocalizer(StageMaps, Localizer):
             om.append(o.numpy())
             fs.append(g.f.numpy())
         return np.concatenate(om), np.concatenate(fs)
-
-    @torch.no_grad()
-    def scene_graphs(self, feats: np.ndarray) -> SceneGraph:
-        """The scene graphs (nodes, positions, shares) of flattened stage maps."""
-        self.net.eval()
-        return self.net(self._maps(feats))[1]
 
     # -- training ---------------------------------------------------------------------------
     def fit(self, data, sets=("train",), progress=None) -> FitReport:
@@ -276,8 +270,10 @@ class CSMGLocalizer(StageMaps, Localizer):
 
         self.use_images_of(graph.view_path(0))
         feats = self.provider.for_paths([record.rgb, graph.view_path(int(micro))])
-        g = self.scene_graphs(feats)
-        omega, f = self.describe(feats)
+        with torch.no_grad():
+            self.net.eval()
+            omega, g = self.net(self._maps(feats))
+        f = g.f
         side = 256
         imgs = [
             cv2.resize(read_rgb(p), (side, side), interpolation=cv2.INTER_AREA)
@@ -286,17 +282,11 @@ class CSMGLocalizer(StageMaps, Localizer):
         canvas = np.full((side + 40, 2 * side + 20, 3), 255, np.uint8)
         canvas[40:, :side] = imgs[0]
         canvas[40:, side + 20 :] = imgs[1]
-        colours = [
-            tuple(
-                int(c)
-                for c in np.array(
-                    cv2.applyColorMap(
-                        np.uint8([[k * 255 // max(self.config.clusters - 1, 1)]]),
-                        cv2.COLORMAP_TURBO,
-                    )
-                )[0, 0][::-1]
-            )
-            for k in range(self.config.clusters)
+        k_max = max(self.config.clusters - 1, 1)
+        levels = np.uint8([[k * 255 // k_max] for k in range(self.config.clusters)])
+        colours = [  # turbo colour map, one colour per node rank (cv2 maps to BGR)
+            tuple(int(v) for v in bgr[::-1])
+            for bgr in cv2.applyColorMap(levels, cv2.COLORMAP_TURBO)[:, 0]
         ]
         phi = torch.nn.functional.normalize(g.phi, dim=2)
         centres = []
@@ -351,7 +341,6 @@ class CSMGLocalizer(StageMaps, Localizer):
             )
         self.use_images_of(graph.view_path(0))
         feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
-        self.db_maps = feats
         self.db_omega, self.db_f = self.describe(feats)
 
     def step(self, frame) -> Prediction:

@@ -106,7 +106,11 @@ def localize_cmd(
         links = write_pictures(ds, {spec: run}, out_path.parent, grids, safe_name)[spec]
         info("wrote " + ", ".join(str(out_path.parent / p) for p in links.values()))
     if explain:
-        written = write_explanations(ds, run, backend, out_path.parent / "explain", explain)
+        from topocli.eval.pictures import write_explanations
+
+        written = write_explanations(
+            ds, run, backend, out_path.parent / "explain", explain, safe_name
+        )
         info(f"wrote {len(written)} pictures into {out_path.parent / 'explain'}")
     entry = results_entry(
         spec, ds, run, sets, radius, str(checkpoint) if checkpoint else None, seed
@@ -125,27 +129,3 @@ def localize_cmd(
 
 
 COMMANDS = [localize_cmd]
-
-
-def write_explanations(ds, run, backend, out_dir: Path, n: int) -> list[Path]:
-    """``backend.explain`` for ``n`` frames with ground truth, spread evenly over the run."""
-    import numpy as np
-
-    from topocli.data.images import write_rgb
-
-    picks = [(s, i) for s in run.sequences for i in range(len(s.frame)) if s.gt_macro[i] >= 0]
-    if not picks:
-        return []
-    sel = [picks[j] for j in np.linspace(0, len(picks) - 1, min(n, len(picks))).astype(int)]
-    records = {}
-    written = []
-    for s, i in sel:
-        key = (s.env_id, s.seq_id)
-        if key not in records:
-            (seq,) = [q for q in ds.sequences() if (q.env_id, q.id) == key]
-            records[key] = {r.index: r for r in seq.records}
-        graph = ds.environments[s.env_id].graph
-        img = backend.explain(graph, records[key][int(s.frame[i])], int(s.ranking[i][0]))
-        path = out_dir / f"{safe_name(s.env_id)}-{safe_name(s.seq_id)}-{int(s.frame[i]):05d}.png"
-        written.append(write_rgb(path, img))  # atomic
-    return written

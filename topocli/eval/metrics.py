@@ -46,6 +46,13 @@ def one_hop_accuracy(pred_macro: np.ndarray, gt_macro: np.ndarray, hops: np.ndar
     return float(np.mean(hops[pred_macro, gt_macro] <= 1))
 
 
+def _recall_curve(hit: np.ndarray, ns: Iterable[int]) -> dict[int, float]:
+    """{N: fraction of frames (rows) with a hit among their first N ranks} of a K × L hit
+    matrix; N > L uses all L."""
+    cum = np.logical_or.accumulate(hit, axis=1)
+    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+
+
 def hop_recall_at_n(
     ranked_macro: np.ndarray, gt_macro: np.ndarray, hops: np.ndarray, ns: Iterable[int]
 ) -> dict[int, float]:
@@ -56,9 +63,7 @@ def hop_recall_at_n(
     ranked_macro, gt_macro = np.asarray(ranked_macro), np.asarray(gt_macro)
     _frames(ranked_macro, gt_macro)
     assert ranked_macro.ndim == 2 and ranked_macro.shape[1] >= 1
-    hit = hops[ranked_macro, gt_macro[:, None]] <= 1
-    cum = np.logical_or.accumulate(hit, axis=1)
-    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+    return _recall_curve(hops[ranked_macro, gt_macro[:, None]] <= 1, ns)
 
 
 def place_recall_at_n(
@@ -69,8 +74,7 @@ def place_recall_at_n(
     P@1 is the MNA). ``ranked_macro`` is K × L; N > L uses all L."""
     ranked_macro, gt_macro = np.asarray(ranked_macro), np.asarray(gt_macro)
     _frames(ranked_macro, gt_macro)
-    cum = np.logical_or.accumulate(ranked_macro == gt_macro[:, None], axis=1)
-    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+    return _recall_curve(ranked_macro == gt_macro[:, None], ns)
 
 
 def metric_recall_at_n(
@@ -105,9 +109,9 @@ def match_recall_at_n(
     ranking = np.asarray(ranking)
     _frames(ranking, np.empty(len(matches)))
     assert all(len(m) > 0 for m in matches), "frames without a true match are not scored here"
-    hit = np.array([np.isin(row, m) for row, m in zip(ranking, matches, strict=True)])
-    cum = np.logical_or.accumulate(hit, axis=1)
-    return {n: float(np.mean(cum[:, min(n, cum.shape[1]) - 1])) for n in ns}
+    return _recall_curve(
+        np.array([np.isin(row, m) for row, m in zip(ranking, matches, strict=True)]), ns
+    )
 
 
 def over_all_queries(value: float, scored: int, no_match: int) -> float:

@@ -50,15 +50,22 @@ def _records(dataset: Dataset, run: SequenceRun):
     return {r.index: r for r in seq.records}
 
 
+def spread_queries(run: BackendRun, n: int) -> list[tuple[SequenceRun, int]]:
+    """``n`` frames (sequence run, index) spread evenly over the run's frames with ground truth."""
+    picks = [(s, i) for s in run.sequences for i in range(len(s.frame)) if s.gt_macro[i] >= 0]
+    if not picks:
+        return []
+    return [picks[j] for j in np.linspace(0, len(picks) - 1, min(n, len(picks))).astype(int)]
+
+
 def prediction_grid(
     dataset: Dataset, run: BackendRun, out: Path, n_queries: int = 8, k: int = 5, height: int = 120
 ) -> Path | None:
     """A PNG of ``n_queries`` queries (evenly spread over the frames with ground truth) and their
     top-``k`` map images; None when no frame has ground truth."""
-    picks = [(s, i) for s in run.sequences for i in range(len(s.frame)) if s.gt_macro[i] >= 0]
-    if not picks:
+    sel = spread_queries(run, n_queries)
+    if not sel:
         return None
-    sel = [picks[j] for j in np.linspace(0, len(picks) - 1, min(n_queries, len(picks))).astype(int)]
     rows, records = [], {}
     for s, i in sel:
         key = (s.env_id, s.seq_id)
@@ -128,3 +135,22 @@ def write_pictures(
         entry["timeline"] = f"timelines/{name}.png"
         links[spec] = entry
     return links
+
+
+def write_explanations(
+    dataset: Dataset, run: BackendRun, backend, out_dir: Path, n: int, safe_name
+) -> list[Path]:
+    """``backend.explain`` (the frame beside its top-1 map view) for ``n`` frames spread over
+    the run, as ``out_dir/ENV-SEQ-FRAME.png``."""
+    from topocli.data.images import write_rgb
+
+    written, records = [], {}
+    for s, i in spread_queries(run, n):
+        key = (s.env_id, s.seq_id)
+        if key not in records:
+            records[key] = _records(dataset, s)
+        graph = dataset.environments[s.env_id].graph
+        img = backend.explain(graph, records[key][int(s.frame[i])], int(s.ranking[i][0]))
+        name = f"{safe_name(s.env_id)}-{safe_name(s.seq_id)}-{int(s.frame[i]):05d}.png"
+        written.append(write_rgb(out_dir / name, img))  # atomic
+    return written

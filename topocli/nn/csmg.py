@@ -86,14 +86,10 @@ class CSMGEncoder(nn.Module):
         x = x.flatten(2)
         return F.normalize(x, dim=1) if self.normalize_input else x
 
-    def similarity(self, x: torch.Tensor) -> torch.Tensor:
-        """S = ReLU(Cᵀ X), B × K × N (``torch.bmm`` along D in the paper)."""
-        return F.relu(torch.einsum("kd,bdn->bkn", self.centroids, self.features(x)))
-
     def forward(self, x: torch.Tensor) -> SceneGraph:
         b, _, h, w = x.shape
         feats = self.features(x)
-        s = F.relu(torch.einsum("kd,bdn->bkn", self.centroids, feats))
+        s = F.relu(torch.einsum("kd,bdn->bkn", self.centroids, feats))  # S = ReLU(CᵀX): bmm
         # Eq. (4)-(5) summed without the B × D × K × N tensor: d_k = Σ_i S(k, i) x_i
         phi = torch.einsum("bkn,bdn->bkd", s, feats)
         # Eq. (7): positions above the adaptive threshold (the strongest one always counts)

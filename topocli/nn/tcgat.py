@@ -71,9 +71,13 @@ class DeformableCrossAttention(nn.Module):
             nn.Conv1d(dim, 1, 1),
         )
 
+    def n_points(self, n: int) -> int:
+        """N_G = ⌈N / r⌉ reference points for a sequence of N tokens."""
+        return max(1, math.ceil(n / self.ratio))
+
     def reference_points(self, n: int, device=None) -> torch.Tensor:
         """N_G points, the centres of N_G equal segments of (−1, 1)."""
-        ng = max(1, math.ceil(n / self.ratio))
+        ng = self.n_points(n)
         return (torch.arange(ng, device=device, dtype=torch.float32) + 0.5) / ng * 2 - 1
 
     def sample(self, z: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
@@ -86,7 +90,7 @@ class DeformableCrossAttention(nn.Module):
     def offsets(self, q: torch.Tensor) -> torch.Tensor:
         """Δp, B × N_G, in units of the reference grid's (−1, 1) coordinates."""
         n = q.shape[1]
-        ng = max(1, math.ceil(n / self.ratio))
+        ng = self.n_points(n)
         x = q.transpose(1, 2)
         if n < ng * self.ratio:  # pad the tail so that every reference point has a window
             x = F.pad(x, (0, ng * self.ratio - n), mode="replicate")

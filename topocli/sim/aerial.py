@@ -31,6 +31,7 @@ from topocli.data.images import write_rgb
 from topocli.data.native import DatasetWriter, frame_row
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
+from topocli.graph.views import heading_bin
 from topocli.sim.pool import map_tasks, register_results
 from topocli.sim.scene import Part, Quad, SceneSpec
 from topocli.storage import write_json_atomic
@@ -525,9 +526,12 @@ def render_drone(scene, pose, size: int) -> np.ndarray:
     return rgb
 
 
-def tile_graph(p: AerialPreset, env: str, files: dict[tuple[int, int], str]) -> TopoGraph:
+def tile_graph(
+    p: AerialPreset, env: str, files: dict[tuple[int, int], str], root: Path
+) -> TopoGraph:
     """One macro node per tile (kind ``cell`` at the tile centre, on the ground), 4-neighbour
-    ``adjacent`` edges, ``headings`` micro nodes each (yaw = the image's up direction)."""
+    ``adjacent`` edges, ``headings`` micro nodes each (yaw = the image's up direction), the
+    view files ``files[(macro, heading)]`` relative to the graph directory ``root``."""
     n = int(round(p.world_m / p.tile_m))
     macros, micro = [], 0
     for j in range(n):
@@ -551,9 +555,13 @@ def tile_graph(p: AerialPreset, env: str, files: dict[tuple[int, int], str]) -> 
         for j in range(n - 1)
         for i in range(n)
     ]
-    return TopoGraph(
-        macros, edges, meta={"source": "aerial", "environment": env, "tile_m": p.tile_m}
-    )
+    meta = {
+        "source": "aerial",
+        "environment": env,
+        "tile_m": p.tile_m,
+        "camera": {"kind": "top-down", "altitude_m": SATELLITE_ALTITUDE_M, "tile_m": p.tile_m},
+    }
+    return TopoGraph(macros, edges, meta=meta, root=root, source=str(root / "graph.json"))
 
 
 def label(pose, p: AerialPreset) -> tuple[int, int]:
@@ -562,9 +570,8 @@ def label(pose, p: AerialPreset) -> tuple[int, int]:
     m = tile_of(view_centre(pose), p.world_m, p.tile_m)
     if m < 0:
         return -1, -1
-    step = 2 * math.pi / p.headings
-    h = int(round(((pose[3] - math.pi / 2) % (2 * math.pi)) / step)) % p.headings
-    return m * p.headings + h, m
+    # micro view h has its image up at yaw π/2 + h · 2π / headings
+    return m * p.headings + heading_bin(pose[3] - math.pi / 2, p.headings), m
 
 
 def plan_worlds(p: AerialPreset, seed: int) -> list[dict]:
@@ -613,21 +620,7 @@ def simulate_world(task: dict) -> dict:
                         render_tile(scenes["summer"], i, j, p, 2 * math.pi * h / p.headings),
                     )
                     files[(j * n + i, h)] = rel
-        graph = tile_graph(p, task["env"], files)
-        graph = TopoGraph(
-            graph.macro_nodes,
-            graph.edges,
-            meta={
-                **graph.meta,
-                "camera": {
-                    "kind": "top-down",
-                    "altitude_m": SATELLITE_ALTITUDE_M,
-                    "tile_m": p.tile_m,
-                },
-            },
-            root=gdir,
-            source=str(gdir / "graph.json"),
-        )
+        graph = tile_graph(p, task["env"], files, gdir)
         save_graph(graph, gdir)
         f = 0
         for split, frames, season in task["sets"]:
