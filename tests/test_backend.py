@@ -46,9 +46,9 @@ def test_unknown_config_field_is_refused():
         backend_class("sad").config_for(None, {"colour": 1})
 
 
-def test_prediction_from_scores_keeps_top10():
+def test_prediction_from_scores_keeps_the_top_20():
     p = Prediction.from_scores(np.arange(30, dtype=np.float32))
-    assert p.ranking.tolist() == list(range(29, 19, -1)) and p.scores.dtype == np.float32
+    assert p.ranking.tolist() == list(range(29, 9, -1)) and p.scores.dtype == np.float32
     assert Prediction.from_scores(np.array([0.1, 0.3])).ranking.tolist() == [1, 0]
 
 

@@ -122,7 +122,7 @@ def test_vpr_compare_prints_place_recognition_recall_both_denominators(cli, tiny
         assert extra == 1
         for k in ("vpr@1", "vpr@5", "mna", "r@1"):
             assert m[f"{k}/all"]["mean"] == pytest.approx(m[k]["mean"] * n / (n + 1))
-        curve = [m[f"vpr@{k}"]["mean"] for k in range(1, 11)]
+        curve = [m[f"vpr@{k}"]["mean"] for k in range(1, 21)]
         assert curve == sorted(curve) and b["sets"]["test"]["vpr_recall_curve"] == curve
     kmeans = next(b for b in doc["backends"] if b["spec"] == "netvlad:kmeans")
     assert kmeans["sets"]["test"]["metrics"]["vpr@5"]["mean"] > 0.5  # far above chance (5/N)

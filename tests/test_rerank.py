@@ -108,7 +108,7 @@ def test_patchnetvlad_backend_reranks_only_its_top_candidates(tiny_dataset):
     assert np.allclose(np.sort(pred.scores[idx]), np.sort(glob[idx]))
     assert (
         pred.ranking[5:].tolist()
-        == [i for i in np.argsort(-glob, kind="stable") if i not in top5][:5]
+        == [i for i in np.argsort(-glob, kind="stable") if i not in top5][: len(pred.ranking) - 5]
     )
 
 

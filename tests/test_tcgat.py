@@ -3,8 +3,10 @@ cross-attention, the shared fusion block and time-constrained graph attention.""
 
 import math
 
+import numpy as np
 import pytest
 import torch
+from conftest import assert_checkpoint_reproduces, assert_history_matters
 from torch.nn import functional as F
 
 from topocli.nn.tcgat import DeformableCrossAttention, NoiseFilter, SharedFusionBlock, tc_gat
@@ -101,3 +103,211 @@ def test_tc_gat_is_the_identity_at_theta_zero_and_time_uniform_gat_for_equal_gap
         0, 0
     ] == pytest.approx(0.0)
     assert torch.equal(tc_gat(v[:1], t[:1]), v[:1])
+
+
+# -- the dual-branch network and the backend ------------------------------------------------
+FAST = {
+    "image_size": 32,  # the tiny renders' own size
+    "pca_dim": 16,
+    "pca_samples": 200,
+    "epochs": 2,
+    "envs_per_epoch": 2,
+    "queries_per_epoch": 24,
+    "clusters": 8,
+    "dim": 32,
+    "batch_size": 6,
+    "window": 3,
+}
+
+
+def test_depth_encoder_is_a_truncated_resnet18_on_one_channel():
+    from topocli.features.backbones import ResNet
+    from topocli.nn.tcgat import DepthEncoder
+
+    torch.manual_seed(4)
+    enc = DepthEncoder()
+    levels = enc(torch.rand(2, 1, 64, 64))
+    assert [tuple(x.shape[1:]) for x in levels] == [
+        (64, 32, 32),
+        (64, 16, 16),
+        (128, 8, 8),
+        (256, 4, 4),
+    ]  # output strides 2, 4, 8, 16: the RGB levels' grids
+    ref = ResNet(18)  # torchvision key names: its checkpoint loads, stem summed to one channel
+    enc.load_resnet18(ref.state_dict())
+    assert torch.allclose(enc.conv1.weight, ref.conv1.weight.sum(dim=1, keepdim=True))
+    assert torch.equal(enc.layer3[1].conv2.weight, ref.layer3[1].conv2.weight)
+    with pytest.raises(ValueError, match="not a ResNet-18"):
+        enc.load_resnet18({"conv1.weight": ref.conv1.weight})
+
+
+def test_frozen_rgb_levels_compose_to_the_backbone_and_the_fusion_starts_as_rgb_only():
+    from topocli.features.backbones import create_backbone
+    from topocli.nn.tcgat import TCGATNet
+
+    levels = ("block0", "block2", "block4", "block10")
+    x, d = torch.randn(2, 3, 64, 64), torch.rand(2, 1, 64, 64)
+    ref = create_backbone("efficientnet-lite0").forward_stages(x, ["block10"])["block10"]
+    torch.manual_seed(5)
+    rgb = TCGATNet(create_backbone("efficientnet-lite0"), levels, (64, 64), "none", 8)
+    nets = {}
+    for fusion in ("add", "nfm", "sffm"):
+        torch.manual_seed(5)
+        nets[fusion] = TCGATNet(create_backbone("efficientnet-lite0"), levels, (64, 64), fusion, 8)
+        nets[fusion].netvlad.load_state_dict(rgb.netvlad.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(rgb.local_features(x, None), ref, atol=1e-4)  # BN folded
+        assert rgb.level_shapes == [(16, 32, 32), (24, 16, 16), (40, 8, 8), (112, 4, 4)]
+        for fusion, net in nets.items():  # zeroed depth paths: F_fusion = F_R at the start
+            net.eval()
+            assert torch.allclose(net(x, d), rgb(x, None), atol=1e-5), fusion
+    net = nets["sffm"]
+    assert net.sffm.patch == (8, 4, 2, 1)  # every level embedded on the last level's grid
+    assert not any(p.requires_grad for p in net.rgb.parameters())
+    trainable = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(trainable, lr=1e-2)
+    net.train()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    for _ in range(2):
+        opt.zero_grad()
+        v = net(x, d)
+        (v[0] @ v[1]).backward()  # pull the two descriptors together
+        opt.step()
+    after = net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("rgb."))
+    assert not torch.equal(before["sffm.unembed.0.weight"], after["sffm.unembed.0.weight"])
+    with torch.no_grad():
+        net.eval()
+        assert not torch.allclose(net(x, d), rgb(x, None), atol=1e-4)  # depth now counts
+        d2 = torch.rand(2, 1, 64, 64)
+        assert not torch.allclose(net(x, d), net(x, d2), atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def trained_tcgat(tiny_dataset_master, tmp_path_factory):
+    from topocli.backend import create_backend
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset_master)  # tcgat writes no feature cache into the dataset
+    b = create_backend("tcgat", params={"tcgat": FAST}, seed=0)
+    report = b.fit(ds)
+    out = tmp_path_factory.mktemp("tcgat") / "ck"
+    b.save(out)
+    return ds, b, report, out
+
+
+def test_tcgat_trains_deterministically_and_its_checkpoint_predicts_the_same(trained_tcgat):
+    from topocli.backend import create_backend
+
+    ds, b, report, out = trained_tcgat
+    losses = [h["loss"] for h in report.history]
+    assert len(losses) == 2 and all(np.isfinite(losses)) and report.history[0]["triplets"] > 0
+    again = create_backend("tcgat", params={"tcgat": FAST}, seed=0)
+    assert [h["loss"] for h in again.fit(ds).history] == losses  # seeded
+    info = b.train_info
+    assert info["pca"]["dim"] == 16 and info["descriptor_dim"] == 8 * 112
+    assert info["schedule"]["paper"].startswith("SGD momentum 0.9")
+    assert b.state_dict()["pca.components"].shape == (16, 8 * 112)
+    assert not any(k.startswith("net.rgb.") for k in b.state_dict())  # the frozen backbone
+    assert_checkpoint_reproduces(b, ds, out.parent / "again")
+
+
+def test_tc_gat_refines_each_query_over_the_frames_before_it(trained_tcgat):
+    from topocli.backend import create_backend
+
+    ds, b, _, out = trained_tcgat
+    assert_history_matters(b, ds, temporal=True)
+    for variant in ("sffm", "gat"):  # inference variants of the same training
+        other = create_backend(f"tcgat:{variant}", checkpoint=out)
+        assert_history_matters(other, ds, temporal=variant == "gat")
+    # step 3 by hand: the PCA'd descriptors of frames 1-3 (window 3), Eq. (5)-(7) on them
+    seq = ds.sequences(["test"])[0]
+    b.prepare(ds.environments[seq.env_id].graph)
+    frames = list(seq.frames(b.modalities))[:4]
+    b.reset()
+    got = [b.step(f).scores for f in frames][-1]
+    v = torch.from_numpy(b.describe_frames(frames[1:4]))
+    t = torch.tensor([f.t for f in frames[1:4]], dtype=torch.float64)
+    q = tc_gat(v, t, theta=0.8, eta=20.0)[-1].numpy()
+    assert np.allclose(got, b.db @ q, atol=1e-5)
+
+
+def _strip_depth(root):
+    """The dataset without depth: frames.csv depth columns emptied, graph views without it."""
+    import csv
+    import json
+
+    for p in root.glob("envs/*/sequences/*/frames.csv"):
+        rows = list(csv.DictReader(p.open()))
+        for row in rows:
+            row["depth"] = ""
+        with p.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    for p in root.glob("envs/*/graph/graph.json"):
+        doc = json.loads(p.read_text())
+        for m in doc["macro_nodes"]:
+            for v in m.get("views", []):
+                v.pop("depth", None)
+        p.write_text(json.dumps(doc))
+
+
+class _MeanDepth(torch.nn.Module):
+    """A stand-in monocular depth network: 1 + 4 × the mean intensity, in metres."""
+
+    def forward(self, x):
+        return 1.0 + 4.0 * x.mean(dim=1, keepdim=True)
+
+
+def test_tcgat_refuses_data_without_depth_unless_a_depth_model_gives_it(
+    trained_tcgat, tiny_dataset, cli, tmp_path
+):
+    _, _, _, ck = trained_tcgat
+    _strip_depth(tiny_dataset)
+    r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
+            "--out", tmp_path / "p.csv")  # fmt: skip
+    assert r.code == 2 and "backend 'tcgat' needs depth, which dataset" in r.err
+    assert len(r.err.strip().splitlines()) <= 2 and "Traceback" not in r.err
+    r = cli("train", "--backend", "tcgat", tiny_dataset, "--out", tmp_path / "ck")
+    assert r.code == 2 and "has no depth image" in r.err and "Traceback" not in r.err
+    assert not (tmp_path / "ck").exists()
+    model = tmp_path / "depth.pt2"  # a torch.export program with a dynamic batch size
+    batch = torch.export.Dim("n", min=1)
+    torch.export.save(
+        torch.export.export(
+            _MeanDepth(), (torch.rand(2, 3, 32, 32),), dynamic_shapes=({0: batch},)
+        ),
+        str(model),
+    )
+    r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
+            "--depth-model", model, "--out", tmp_path / "p.csv")  # fmt: skip
+    assert r.code == 0, r
+    assert (tmp_path / "p.csv").is_file()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a model")
+    r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
+            "--depth-model", bad, "--out", tmp_path / "q.csv")  # fmt: skip
+    assert r.code == 2 and f"{bad}: not a TorchScript depth model" in r.err
+    r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
+            "--depth-model", bad.with_suffix(".pt2"), "--out", tmp_path / "q.csv")  # fmt: skip
+    assert r.code == 2 and "depth model file not found" in r.err
+    r = cli("localize", "--backend", "sad", tiny_dataset, "--depth-model", model,
+            "--out", tmp_path / "r.csv")  # fmt: skip
+    assert r.code == 2 and "--depth-model: none of sad reads depth" in r.err
+    # the RGB-only row of Table IV needs no depth at all
+    r = cli("train", "--backend", "tcgat:rgb", tiny_dataset, "--out", tmp_path / "rgb",
+            *[f"--set={k}={v}" for k, v in FAST.items()])  # fmt: skip
+    assert r.code == 0, r
+
+
+def test_bench_reports_tcgat_latency_memory_and_throughput():
+    from topocli.eval.bench import bench_backend
+
+    res = bench_backend("tcgat", [4], repeats=1, frames=4, image_size=32)
+    size = res["sizes"][0]
+    assert {"extract", "aggregate", "localize"} <= set(size["step_ms"])
+    mem = size["memory_bytes"]
+    assert mem["activations_per_frame"] > 1e6 and mem["map_descriptors"] == 16 * 64 * 112 * 4
+    assert mem["window"] == 4 * 64 * 112 * 4  # the default window of 5 frames holds 4 here
+    assert size["descriptors"]["images_per_s"] > 0 and size["descriptors"]["input_hw"] == [224, 224]

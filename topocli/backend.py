@@ -74,7 +74,7 @@ def lazy_attributes(package: str, module: str) -> Callable[[str], Any]:
     return __getattr__
 
 
-TOP_K = 10
+TOP_K = 20  # predictions keep the top 20: Recall@20 (the RGB-D paper) is computable
 STAGES = ("extract", "localize", "rerank")
 
 
@@ -89,7 +89,7 @@ class Prediction:
     """A backend's answer for one frame.
 
     ``scores``: float32, one per micro node, higher is better. ``ranking``: micro ids, best
-    first, at least the top 10 (or every node when fewer). ``timings``: seconds per stage.
+    first, at least the top 20 (or every node when fewer). ``timings``: seconds per stage.
     """
 
     scores: np.ndarray
@@ -216,6 +216,10 @@ class Localizer(abc.ABC):
     @abc.abstractmethod
     def prepare(self, graph: TopoGraph) -> None:
         """Embed the map once (everything that does not depend on the current frame)."""
+
+    def reconfigured(self) -> None:  # noqa: B027 - most backends read the config when used
+        """``config`` was replaced after construction (a checkpoint loaded with overrides or an
+        inference variant): refresh what was derived from it."""
 
     def reset(self) -> None:  # noqa: B027 - stateless backends need no reset
         """A new sequence begins: clear any temporal state."""
@@ -560,6 +564,7 @@ def _create_base(
         obj = _from_checkpoint(cls, spec, variant, checkpoint, device)
         if overrides:  # validated and type-converted like any config
             obj.config = cls.config_for(None, {**dataclasses.asdict(obj.config), **overrides})
+            obj.reconfigured()
         return obj
     obj = cls(cls.config_for(variant, overrides), device=device, seed=seed)
     obj.variant = variant
@@ -582,6 +587,7 @@ def _from_checkpoint(cls, spec: str, variant: str | None, checkpoint, device: st
             )
         obj.config = dataclasses.replace(obj.config, **changes)
         obj.variant = variant
+        obj.reconfigured()
     return obj
 
 

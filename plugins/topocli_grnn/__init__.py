@@ -19,9 +19,10 @@ Training (§III-C2, the loop of :mod:`topocli.nn.graph_localizer` shared with ``
 ``stgln``): cross-entropy on the ground-truth micro node of each frame, batches of 32 sequences
 (graphs of different sizes stacked block-diagonally, no padding) stepped with the state carried
 and truncated back-propagation every 8 frames, Adam with weight decay 0.001, learning rate
-1e-4 × 0.7 every 20 epochs, on cached features; a held-out tenth of the training sequences gives
-a validation MNA per epoch; the training state is saved every epoch when a work directory is set,
-and a rerun resumes from it.
+1e-4 × 0.7 every 20 epochs (the default schedule scales this to 20 epochs, decay every 5), on
+cached features; a held-out tenth of the training *scenes* (never trained on) gives a validation
+MNA per epoch and the best epoch is kept; the training state is saved every epoch when a work
+directory is set, and a rerun resumes from it.
 """
 
 from __future__ import annotations

@@ -106,6 +106,10 @@ def bench_cmd(
         desc = any("descriptors" in size for size in res["sizes"])
         if desc:
             t.add_column("descriptors\n[images/s]", justify="right")
+        mem = any("memory_bytes" in size for size in res["sizes"])
+        if mem:
+            t.add_column("activations\n[MB/frame]", justify="right")
+            t.add_column("kept\n[MB]", justify="right")
         rerank = any("rerank_ms_per_candidate" in size for size in res["sizes"])
         if rerank:
             t.add_column("map", justify="right")
@@ -133,6 +137,14 @@ def bench_cmd(
                     f"{d['images_per_s']:.0f} at {d['input_hw'][0]}×{d['input_hw'][1]}"
                     if d
                     else "—"
+                )
+            if mem:
+                m = size.get("memory_bytes") or {}
+                kept = sum(v for k, v in m.items() if k != "activations_per_frame")
+                cells += (
+                    [f"{m.get('activations_per_frame', 0) / 1e6:.1f}", f"{kept / 1e6:.2f}"]
+                    if m
+                    else ["—"] * 2
                 )
             if roof:
                 cells += [

@@ -77,3 +77,41 @@ GRIDS_HELP = (
     "Also write prediction grids (N queries, each beside its top-5 map images, framed green or "
     "red by the ground truth) and per-frame timelines of predicted vs true place."
 )
+
+
+DEPTH_MODEL_HELP = (
+    "A local monocular depth network (e.g. an exported Monodepth2: a torch.export .pt2 or a "
+    "TorchScript .pt) that gives depth to backends reading depth (tcgat) on data without "
+    "depth images: float N×3×H×W RGB in [0, 1] → N×1×H×W metres. Loading it runs what the file holds: give only one you trust."
+)
+
+
+def with_depth_model(
+    params: dict[str, dict], specs: list[str], path: Path | None
+) -> dict[str, dict]:
+    """``--depth-model FILE`` as ``--param NAME.depth_model=FILE`` for every backend among
+    ``specs`` whose config has that field; an error when none has it."""
+    import dataclasses
+
+    from topocli.backend import backend_class, parse_spec
+
+    if path is None:
+        return params
+    if not path.is_file():
+        raise InputError(f"{path}: depth model file not found")
+    names = sorted(
+        {
+            name
+            for name in (parse_spec(s)[0] for s in specs)
+            if dataclasses.is_dataclass(cfg := backend_class(name).Config)
+            and "depth_model" in {f.name for f in dataclasses.fields(cfg)}
+        }
+    )
+    if not names:
+        raise InputError(
+            f"--depth-model: none of {', '.join(specs)} reads depth from a depth model (tcgat does)"
+        )
+    out = {k: dict(v) for k, v in params.items()}
+    for name in names:
+        out.setdefault(name, {})["depth_model"] = str(path)
+    return out

@@ -9,6 +9,7 @@ import click
 
 from topocli.backend import installed_backends
 from topocli.cli.common import (
+    DEPTH_MODEL_HELP,
     GRIDS_HELP,
     PARAM_HELP,
     default_eval_sets,
@@ -16,6 +17,7 @@ from topocli.cli.common import (
     parse_params,
     safe_name,
     split_list,
+    with_depth_model,
 )
 from topocli.cli.console import info, out, progress_bar
 from topocli.data.native import load_dataset
@@ -40,8 +42,8 @@ from topocli.storage import (
 )
 
 
-def print_tables(results: dict, fmt: str, switches=None, paired=None) -> None:
-    rendered = render(results, fmt, switches, paired)
+def print_tables(results: dict, fmt: str, switches=None, paired=None, recall_at=None) -> None:
+    rendered = render(results, fmt, switches, paired, recall_at)
     if fmt == "rich":
         for t in rendered:
             out.print(t)
@@ -66,7 +68,7 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None) -> None:
     help="Output directory (default: runs/<dataset>-compare); replaced atomically.",
 )
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default="rich", show_default=True)
-@click.option("--plot", is_flag=True, help="Also write recall.png (R@N curves, N = 1..10).")
+@click.option("--plot", is_flag=True, help="Also write recall.png (R@N curves, N = 1..20).")
 @click.option(
     "--radius", type=float, default=None, help="Recall@N@ρ radius in metres (default: dataset's)."
 )
@@ -76,6 +78,7 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None) -> None:
     help="Set of the R@N table and plot (default: test-ph when compared, as the MAV paper, else the last set).",
 )
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
+@click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
 @click.option("--grids", type=click.IntRange(min=0), default=0, help=GRIDS_HELP)
 @click.option(
     "--overwrite",
@@ -94,6 +97,7 @@ def compare_cmd(
     radius: float | None,
     recall_set: str | None,
     params: tuple[str, ...],
+    depth_model: Path | None,
     grids: int,
     overwrite: bool,
     seed: int,
@@ -140,7 +144,7 @@ def compare_cmd(
             ),
             on_frame=advance,
             keep_runs=runs,
-            params=parse_params(params),
+            params=with_depth_model(parse_params(params), specs, depth_model),
             on_train=lambda spec: info(
                 f"compare: training {spec} on the train set (no --checkpoint given)"
             ),
@@ -196,6 +200,13 @@ def render_md_tables(results: dict) -> str:
     "variant, e.g. MLF=mlf,TC=temporal,GC=rerank!=none.",
 )
 @click.option(
+    "--recall-at",
+    default=None,
+    metavar="N,N,…",
+    help="The recall table at these N instead: R@N (within one hop) and Recall@N@ρ (within the "
+    "dataset's radius), e.g. 1,5,20 as the RGB-D paper; N up to 20.",
+)
+@click.option(
     "--paired",
     default=None,
     metavar="A,B",
@@ -209,6 +220,7 @@ def report_cmd(
     recall_set: str | None,
     only: str | None,
     switches: str | None,
+    recall_at: str | None,
     paired: str | None,
 ) -> None:
     """Re-render the tables (and plot) of a results.json without recomputing; several files
@@ -230,10 +242,33 @@ def report_cmd(
         pair = tuple(split_list(paired) or ())
         if len(pair) != 2:
             raise InputError(f"--paired {paired!r}: expected two rows, A,B")
-    print_tables(results, fmt, parse_switches(switches) if switches else None, pair)
+    at = None
+    if recall_at:
+        try:
+            at = tuple(int(n) for n in split_list(recall_at) or ())
+        except ValueError:
+            raise InputError(f"--recall-at {recall_at!r}: expected comma-separated N") from None
+        depth = _curve_depth(results)
+        if not at or min(at) < 1 or max(at) > depth:
+            raise InputError(
+                f"--recall-at {recall_at!r}: N must lie in 1..{depth} (the depth of "
+                f"{results_file}'s recall curves)"
+            )
+    print_tables(results, fmt, parse_switches(switches) if switches else None, pair, at)
     if plot_path:
         plot_recall(results, plot_path)
         info(f"wrote {plot_path}")
+
+
+def _curve_depth(results: dict) -> int:
+    """The shortest recall curve among the results' rows (10 for results before TOP_K = 20)."""
+    depths = [
+        len(st["hop_recall_curve"])
+        for b in results["backends"]
+        for st in b.get("sets", {}).values()
+        if st.get("hop_recall_curve")
+    ]
+    return min(depths, default=0)
 
 
 COMMANDS = [compare_cmd, report_cmd]

@@ -8,11 +8,13 @@ import click
 
 from topocli.backend import Localizer, create_backend, effective_config
 from topocli.cli.common import (
+    DEPTH_MODEL_HELP,
     GRIDS_HELP,
     PARAM_HELP,
     default_eval_sets,
     parse_params,
     safe_name,
+    with_depth_model,
 )
 from topocli.cli.console import info, out, progress_bar
 from topocli.data.native import load_dataset
@@ -49,6 +51,7 @@ from topocli.storage import check_replaceable
     "--radius", type=float, default=None, help="Recall@N@ρ radius in metres (default: dataset's)."
 )
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
+@click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
 @click.option("--grids", type=click.IntRange(min=0), default=0, help=GRIDS_HELP)
 @click.option(
     "--explain",
@@ -71,6 +74,7 @@ def localize_cmd(
     out_path: Path | None,
     radius: float | None,
     params: tuple[str, ...],
+    depth_model: Path | None,
     grids: int,
     explain: int,
     overwrite: bool,
@@ -91,7 +95,8 @@ def localize_cmd(
         seqs = ds.sequences(sets)
     out_path = out_path or Path("runs") / safe_name(ds.name) / safe_name(spec) / "predictions.csv"
     check_replaceable(out_path, overwrite, reading=(Path(ds.root),), own=is_predictions_csv)
-    backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=parse_params(params))
+    params_ = with_depth_model(parse_params(params), [spec], depth_model)
+    backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params_)
     if explain and type(backend).explain is Localizer.explain:
         raise InputError(f"--explain: backend {spec!r} draws no explanation pictures")
     total = sum(len(s) for s in seqs)

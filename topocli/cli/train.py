@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from topocli.backend import create_backend, split_wrappers
-from topocli.cli.common import parse_overrides, split_list
+from topocli.cli.common import DEPTH_MODEL_HELP, parse_overrides, split_list, with_depth_model
 from topocli.cli.console import info, out
 from topocli.data.native import load_dataset
 from topocli.storage import check_replaceable, json_has_schema
@@ -28,6 +28,7 @@ from topocli.storage import check_replaceable, json_has_schema
     metavar="KEY=VALUE",
     help="Override a config field (JSON value, e.g. --set epochs=12 --set lr=1e-3); repeatable.",
 )
+@click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
 @click.option(
     "--overwrite",
     is_flag=True,
@@ -40,6 +41,7 @@ def train_cmd(
     out_dir: Path,
     sets: str,
     overrides: tuple[str, ...],
+    depth_model: Path | None,
     overwrite: bool,
     seed: int,
 ) -> None:
@@ -52,7 +54,8 @@ def train_cmd(
     train_sets = split_list(sets) or ["train"]
     ds.sequences(train_sets)
     base, _ = split_wrappers(spec)
-    backend = create_backend(spec, seed=seed, params={base: parse_overrides(overrides)})
+    params = with_depth_model({base: parse_overrides(overrides)}, [spec], depth_model)
+    backend = create_backend(spec, seed=seed, params=params)
     if not backend.trainable:
         backend.fit(ds, train_sets)  # raises the training-free message
     # Resumable training state beside the checkpoint: an interrupted run continues from it.

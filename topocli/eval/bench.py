@@ -115,9 +115,12 @@ def bench_backend(
                 desc, verifier = backend, getattr(backend, "verifier", None)
             if verifier is not None:
                 entry["rerank_ms_per_candidate"] = rerank_cost(desc, verifier, loaded[0])
-            thr = descriptor_throughput(backend, [f.rgb for f in loaded])
+            thr = descriptor_throughput(backend, loaded)
             if thr:
                 entry["descriptors"] = thr
+            memory = getattr(backend, "memory_bytes", None)
+            if memory is not None:  # what a step keeps and writes (backends that count it)
+                entry["memory_bytes"] = memory()
             flops = backend.flops_per_step()
             if flops:
                 if peak is None:
@@ -143,21 +146,29 @@ def bench_backend(
     }
 
 
-def descriptor_throughput(backend, images: list[np.ndarray], repeats: int = 3) -> dict | None:
+def descriptor_throughput(backend, frames: list, repeats: int = 3) -> dict | None:
     """Images a second through the backbone and the backend's descriptor head, in one batch
-    of ``images`` at the backend's input size (best of ``repeats``), for backends that describe
-    stage maps (NetVLAD, Patch-NetVLAD, CSMG); None for others."""
-    provider, describe = getattr(backend, "provider", None), getattr(backend, "describe", None)
-    if provider is None or describe is None or not images:
+    of ``frames`` at the backend's input size (best of ``repeats``), for backends that describe
+    stage maps (NetVLAD, Patch-NetVLAD, CSMG) or whole frames (``describe_frames``: TC-GAT's
+    two branches, fusion and NetVLAD); None for others."""
+    if not frames:
         return None
-    ex = provider.extractor
-    batch = np.stack([ex.resize(im) for im in images])
+    whole = getattr(backend, "describe_frames", None)
+    provider, describe = getattr(backend, "provider", None), getattr(backend, "describe", None)
+    if whole is not None:
+        run, hw = (lambda: whole(frames)), list(backend.hw)
+    elif provider is not None and describe is not None:
+        ex = provider.extractor
+        batch = np.stack([ex.resize(f.rgb) for f in frames])
+        run, hw = (lambda: describe(ex.forward(batch))), list(batch.shape[1:3])
+    else:
+        return None
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        describe(ex.forward(batch))
+        run()
         best = min(best, time.perf_counter() - t0)
-    return {"images_per_s": len(images) / best, "input_hw": list(batch.shape[1:3])}
+    return {"images_per_s": len(frames) / best, "input_hw": hw}
 
 
 def rerank_cost(backend, verifier, frame, candidates: int = 20, repeats: int = 3) -> dict:

@@ -1,4 +1,4 @@
-"""Per-frame prediction files: one CSV row per frame with the top-10 micro ids, their scores and
+"""Per-frame prediction files: one CSV row per frame with the top-20 micro ids, their scores and
 the ground truth (``-1`` = unknown)."""
 
 from __future__ import annotations

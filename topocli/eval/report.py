@@ -86,17 +86,21 @@ def table_accuracy(results: dict) -> Table:
     )
 
 
-def table_recall(results: dict) -> Table:
-    """R@1/5/10 and Recall@1@ρ on the recall set, then step latency (ms) over all sets."""
+def table_recall(results: dict, at: tuple[int, ...] | None = None) -> Table:
+    """R@1/5/10, P@5/10 and Recall@1@ρ on the recall set, then step latency (ms) over all sets;
+    with ``at`` (e.g. 1, 5, 20, the RGB-D paper's), R@N by hops and Recall@N@ρ by metres at
+    those N instead."""
     split = results["recall_set"]
     rho = results["dataset"]["recall_radius_m"]
     label = SET_LABELS.get(split, split)
-    groups = [
-        (label, ["R@1", "R@5", "R@10", "P@5", "P@10", f"Recall@1@{rho:g}m"]),
-        ("Latency per step [ms]", ["median", "p95"]),
-    ]
+    if at:
+        cols = [f"R@{n}" for n in at] + [f"Recall@{n}@{rho:g}m" for n in at]
+        keys = tuple(f"r@{n}" for n in at) + tuple(f"recall@{n}@rho" for n in at)
+    else:
+        cols = ["R@1", "R@5", "R@10", "P@5", "P@10", f"Recall@1@{rho:g}m"]
+        keys = ("r@1", "r@5", "r@10", "p@5", "p@10", "recall@1@rho")
+    groups = [(label, cols), ("Latency per step [ms]", ["median", "p95"])]
     rows = []
-    keys = ("r@1", "r@5", "r@10", "p@5", "p@10", "recall@1@rho")
     for b in results["backends"]:
         cells: list[Any] = [_metric(b, split, k) for k in keys]
         total = b.get("latency", {}).get("total")
@@ -402,12 +406,17 @@ def table_paired(results: dict, a: str, b: str, seed: int = 0) -> Table:
     )
 
 
-def tables_for(results: dict, switches=None, paired: tuple[str, str] | None = None) -> list[Table]:
+def tables_for(
+    results: dict,
+    switches=None,
+    paired: tuple[str, str] | None = None,
+    recall_at: tuple[int, ...] | None = None,
+) -> list[Table]:
     if paired:
         return [table_paired(results, *paired, seed=results.get("seed", 0))]
     if switches:
         return [table_ablation(results, switches)]
-    tables = [table_accuracy(results), table_recall(results)]
+    tables = [table_accuracy(results), table_recall(results, recall_at)]
     if _has(results, "vpr@1"):
         tables.append(table_place_recognition(results))
     if any(
@@ -420,10 +429,10 @@ def tables_for(results: dict, switches=None, paired: tuple[str, str] | None = No
     return tables
 
 
-def render(results: dict, fmt: str, switches=None, paired=None) -> str | list:
+def render(results: dict, fmt: str, switches=None, paired=None, recall_at=None) -> str | list:
     """Render the tables (with ``switches``: the ablation table; with ``paired`` = (A, B): the
     paired test of two rows); ``rich`` returns renderables, the others text."""
-    tables = tables_for(results, switches, paired)
+    tables = tables_for(results, switches, paired, recall_at)
     if fmt == "rich":
         return render_rich(tables)
     if fmt == "md":
@@ -488,7 +497,8 @@ def select_backends(results: dict, specs: list[str], where: str) -> dict:
 
 
 def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Path:
-    """R@N curves (N = 1..10) on one set, one line per backend, like Fig. 6 of the MAV paper."""
+    """R@N curves (N = 1 .. the predictions' depth, 20; older results 10) on one set, one line
+    per backend, like Fig. 6 of the MAV paper."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -498,12 +508,13 @@ def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Pat
     vpr = any(b.get("sets", {}).get(split, {}).get("vpr_recall_curve") for b in results["backends"])
     fig, axes = plt.subplots(1, 3 if vpr else 2, figsize=(15 if vpr else 10, 4), dpi=110)
     rho = results["dataset"]["recall_radius_m"]
-    drawn = 0
+    drawn, longest = 0, 1
     for b in results["backends"]:
         s = b.get("sets", {}).get(split)
         if b["status"] != "ok" or not s or not s["hop_recall_curve"]:
             continue
         n = list(range(1, len(s["hop_recall_curve"]) + 1))
+        longest = max(longest, len(n))
         # Ten colours, then the same colours dashed with other markers: no two lines look alike.
         style = {
             "color": f"C{drawn % 10}",
@@ -525,7 +536,7 @@ def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Pat
         ax.set_xlabel("N")
         ax.set_ylabel("recall")
         ax.set_ylim(0, 1.02)
-        ax.set_xticks(range(1, 11))
+        ax.set_xticks([1, *range(5, longest + 1, 5)] if longest > 10 else range(1, longest + 1))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     from topocli.graph.plot import save_png

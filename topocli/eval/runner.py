@@ -1,7 +1,7 @@
 """Runs a backend over the sequences of a dataset and scores the predictions.
 
 The runner embeds each environment's graph once (``prepare``), then feeds every sequence of
-that environment frame by frame (``reset`` + ``step``), keeping the top-10 of each prediction
+that environment frame by frame (``reset`` + ``step``), keeping the top-20 of each prediction
 and per-stage timings. :func:`evaluate` turns the runs into per-environment metrics and their
 mean ± std per evaluation set (DESIGN §6).
 """
@@ -19,7 +19,7 @@ from topocli.data.model import Dataset, Sequence
 from topocli.eval import metrics as M
 from topocli.graph.model import TopoGraph
 
-RECALL_NS = tuple(range(1, 11))
+RECALL_NS = tuple(range(1, TOP_K + 1))
 
 
 @dataclass

@@ -17,7 +17,7 @@ same data): cross-entropy on each frame's ground-truth micro node, batches of se
 whose graphs are stacked block-diagonally (no padding), each sequence stepped from its first
 frame to its last with the state carried and truncated back-propagation every ``window``
 frames, Adam with weight decay, a step learning-
-rate decay, a held-out tenth of the sequences giving a validation MNA per epoch, and a resumable
+rate decay, a held-out tenth of the training *scenes* giving a validation MNA per epoch, and a resumable
 state (model, optimiser, scheduler, history) in ``work_dir`` saved after every epoch.
 """
 

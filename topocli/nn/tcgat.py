@@ -165,7 +165,17 @@ class SharedFusionBlock(nn.Module):
         fbar = self.mlp(self.ln2(z1)) + z1
         fbar = fbar.transpose(1, 2).reshape(fr.shape[0], -1, gh, gw)
         up = self.unembed[level](fbar)
+        # a map not divisible by the patch: the uncovered rim gets nothing from depth
+        dh, dw = fr.shape[2] - up.shape[2], fr.shape[3] - up.shape[3]
+        up = F.pad(up, (0, max(dw, 0), 0, max(dh, 0)))
         return fr + up[..., : fr.shape[2], : fr.shape[3]]
+
+    def zero_init_output(self) -> None:
+        """F̄_D starts at zero (the inverse embeddings zeroed), so F_fusion = F_R at the start of
+        training: the network starts as the RGB-only NetVLAD and learns what depth adds."""
+        for m in self.unembed:
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
 
 
 def tc_gat(
@@ -196,3 +206,178 @@ def tc_gat(
         w = torch.where(others, w, torch.zeros_like(w))
     alpha = w / w.sum(dim=1, keepdim=True).clamp(min=1e-30)
     return (1.0 - theta) * v + theta * alpha @ v
+
+
+# -- the dual-branch network (§III-B, §III-C) ------------------------------------------------
+class DepthEncoder(nn.Module):
+    """The depth branch: ResNet-18 truncated after ``layer3`` (§III-B: "truncated ResNet18 with
+    residual connections"), one input channel. Four levels at output strides 2, 4, 8 and 16 —
+    the stem convolution (64), ``layer1`` (64), ``layer2`` (128), ``layer3`` (256) — the strides
+    of the RGB levels, so that each pair of levels shares its grid. Key names are torchvision's
+    (``conv1``, ``bn1``, ``layer1.0.conv1`` …): :meth:`load_resnet18` reads a torchvision
+    checkpoint, summing the stem's RGB kernels into the one depth channel."""
+
+    channels = (64, 64, 128, 256)
+
+    def __init__(self) -> None:
+        super().__init__()
+        from topocli.features.backbones import BatchNorm2d, _BasicBlock
+
+        self.conv1 = nn.Conv2d(1, 64, 7, 2, 3, bias=False)
+        self.bn1 = BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        cin, layers = 64, []
+        for planes, stride in ((64, 1), (128, 2), (256, 2)):
+            layers.append(
+                nn.Sequential(_BasicBlock(cin, planes, stride), _BasicBlock(planes, planes, 1))
+            )
+            cin = planes
+        self.layer1, self.layer2, self.layer3 = layers
+
+    def load_resnet18(self, state: dict[str, torch.Tensor]) -> None:
+        """Initialise from torchvision ResNet-18 weights (``layer4`` and ``fc`` are dropped)."""
+        own = self.state_dict()
+        picked = {k: v for k, v in state.items() if k in own}
+        if "conv1.weight" in picked and picked["conv1.weight"].shape[1] == 3:
+            picked["conv1.weight"] = picked["conv1.weight"].sum(dim=1, keepdim=True)
+        missing = sorted(set(own) - set(picked))
+        if missing:
+            raise ValueError(
+                f"not a ResNet-18 state dict (missing {missing[0]} and {len(missing) - 1} more)"
+            )
+        self.load_state_dict(picked, strict=True)
+
+    def forward(self, depth: torch.Tensor) -> list[torch.Tensor]:
+        x1 = self.relu(self.bn1(self.conv1(depth)))
+        x2 = self.layer1(self.maxpool(x1))
+        x3 = self.layer2(x2)
+        return [x1, x2, x3, self.layer3(x3)]
+
+
+class FrozenLevels(nn.Module):
+    """A pretrained backbone cut into segments that end at the named level stages; frozen (no
+    parameter is trained, batch norm in eval mode and folded into its convolutions) but
+    differentiable, so that fused features can pass through the next segment with gradients
+    flowing back to the fusion modules."""
+
+    def __init__(self, backbone, levels: tuple[str, ...]):
+        super().__init__()
+        from topocli.features.backbones import fold_batchnorm
+
+        names = [n for n, _ in backbone._stages]
+        idx = [names.index(s) for s in levels]
+        if idx != sorted(idx) or len(set(idx)) != len(idx):
+            raise ValueError(f"levels must be distinct stages of {backbone.name} in network order")
+        self.backbone = fold_batchnorm(backbone).eval()
+        for p in self.backbone.parameters():
+            p.requires_grad_(False)
+        mods = [m for _, m in backbone._stages]
+        starts = [0, *[i + 1 for i in idx[:-1]]]
+        self.segments = [mods[a : b + 1] for a, b in zip(starts, idx, strict=True)]
+        self.levels = tuple(levels)
+
+    def train(self, mode: bool = True):  # the frozen backbone stays in eval mode
+        super().train(mode)
+        self.backbone.eval()
+        return self
+
+    def segment(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        for m in self.segments[i]:
+            x = m(x)
+        return x
+
+
+class TCGATNet(nn.Module):
+    """Image pair (RGB, depth) → NetVLAD descriptor of F_fusion at the last level.
+
+    ``fusion`` selects the row of Table IV: ``"none"`` (RGB only: NetVLAD on F_R⁴), ``"add"``
+    (RGB + depth, late addition: F_R⁴ + a 1 × 1 projection of F_D⁴), ``"nfm"`` (the same with
+    the noise filter on F_D⁴), ``"sffm"`` (the method: at every level i, F_fusion^i = F_R^i +
+    F̄_D^i with F̄_D^i from the shared fusion block over F_R^i and NFM(F_D^i), and F_fusion^i is
+    what the next RGB segment reads — the fusion is in the RGB stream, so levels 1-3 shape the
+    features that NetVLAD pools at level 4). Every depth path starts at zero output (zeroed
+    projections), so training starts from the RGB-only network."""
+
+    FUSIONS = ("none", "add", "nfm", "sffm")
+
+    def __init__(
+        self,
+        backbone,
+        levels: tuple[str, ...],
+        image_hw: tuple[int, int],
+        fusion: str = "sffm",
+        clusters: int = 64,
+        dim: int = 256,
+        heads: int = 4,
+        ratio: int = 4,
+        alpha: float = 100.0,
+    ):
+        super().__init__()
+        from topocli.nn.netvlad import NetVLAD
+
+        if fusion not in self.FUSIONS:
+            raise ValueError(f"fusion must be one of {', '.join(self.FUSIONS)}")
+        if len(levels) != 4:
+            raise ValueError("the RGB branch needs four level stages (§III-B)")
+        self.fusion = fusion
+        self.rgb = FrozenLevels(backbone, levels)
+        with torch.no_grad():
+            x = torch.zeros(1, 3, *image_hw)
+            shapes = []
+            for i in range(4):
+                x = self.rgb.segment(i, x)
+                shapes.append(tuple(x.shape[1:]))
+        self.level_shapes = shapes  # (C, H, W) per level
+        c_last = shapes[-1][0]
+        if fusion != "none":
+            self.depth = DepthEncoder()
+        if fusion == "sffm":
+            last_h, last_w = shapes[-1][1:]
+            patch = tuple(max(1, h // last_h) for _, h, _ in shapes)  # every level on the last grid
+            tokens = tuple((h // p) * (w // p) for (_, h, w), p in zip(shapes, patch, strict=True))
+            self.nfm = nn.ModuleList(NoiseFilter() for _ in range(4))
+            self.sffm = SharedFusionBlock(
+                tuple(s[0] for s in shapes),
+                tokens,
+                patch,
+                dim=dim,
+                heads=heads,
+                ratio=ratio,
+                depth_channels=DepthEncoder.channels,
+            )
+            self.sffm.zero_init_output()
+        elif fusion in ("add", "nfm"):
+            if fusion == "nfm":
+                self.nfm = nn.ModuleList([NoiseFilter()])
+            self.late = nn.Conv2d(DepthEncoder.channels[-1], c_last, 1)
+            nn.init.zeros_(self.late.weight)
+            nn.init.zeros_(self.late.bias)
+        self.netvlad = NetVLAD(clusters, c_last, alpha=alpha)
+
+    def trainable_state(self) -> dict[str, torch.Tensor]:
+        """The state that a checkpoint keeps: everything but the frozen RGB backbone."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("rgb.")}
+
+    def local_features(self, rgb: torch.Tensor, depth: torch.Tensor | None) -> torch.Tensor:
+        """F_fusion at the last level (F_R⁴ for ``fusion="none"``)."""
+        fd = self.depth(depth) if self.fusion != "none" else None
+        x = rgb
+        for i in range(4):
+            x = self.rgb.segment(i, x)
+            if self.fusion == "sffm":
+                d = fd[i]
+                if d.shape[2:] != x.shape[2:]:  # odd sizes: the two branches round differently
+                    d = F.interpolate(d, size=x.shape[2:], mode="bilinear", align_corners=False)
+                x = self.sffm(i, x, self.nfm[i](d))
+        if self.fusion in ("add", "nfm"):
+            d = fd[-1]
+            if self.fusion == "nfm":
+                d = self.nfm[0](d)
+            if d.shape[2:] != x.shape[2:]:
+                d = F.interpolate(d, size=x.shape[2:], mode="bilinear", align_corners=False)
+            x = x + self.late(d)
+        return x
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None) -> torch.Tensor:
+        return self.netvlad(self.local_features(rgb, depth))
