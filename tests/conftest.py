@@ -101,6 +101,19 @@ def cli(capsys):
     return run
 
 
+def clear_depth(frames_csv: Path) -> None:
+    """Empty the depth column of a sequence's frames.csv (the sequence then has no depth)."""
+    import csv
+
+    rows = list(csv.DictReader(frames_csv.open()))
+    for row in rows:
+        row["depth"] = ""
+    with frames_csv.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
 def assert_checkpoint_reproduces(loc, ds, path: Path) -> None:
     """Saving ``loc`` and loading it back gives the same scores on the first test sequence."""
     loc.save(path)

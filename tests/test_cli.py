@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import clear_depth
 
 from topocli.backend import Localizer, Prediction, register, unregister
 from topocli.eval.predictions import COLUMNS
@@ -154,14 +155,7 @@ class _NeedsDepth(Localizer):
 
 def test_missing_modality_is_refused_before_work(cli, tiny_dataset, tmp_path):
     # Remove depth from one test sequence: the dataset then lacks depth for the test set.
-    p = next(tiny_dataset.glob("envs/test-*/sequences/*/frames.csv"))
-    rows = list(csv.DictReader(p.open()))
-    for row in rows:
-        row["depth"] = ""
-    with p.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    clear_depth(next(tiny_dataset.glob("envs/test-*/sequences/*/frames.csv")))
     register(_NeedsDepth)
     try:
         r = cli(

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import assert_checkpoint_reproduces, assert_history_matters
+from conftest import assert_checkpoint_reproduces, assert_history_matters, clear_depth
 from torch.nn import functional as F
 
 from topocli.nn.tcgat import DeformableCrossAttention, NoiseFilter, SharedFusionBlock, tc_gat
@@ -234,17 +234,10 @@ def test_tc_gat_refines_each_query_over_the_frames_before_it(trained_tcgat):
 
 def _strip_depth(root):
     """The dataset without depth: frames.csv depth columns emptied, graph views without it."""
-    import csv
     import json
 
     for p in root.glob("envs/*/sequences/*/frames.csv"):
-        rows = list(csv.DictReader(p.open()))
-        for row in rows:
-            row["depth"] = ""
-        with p.open("w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        clear_depth(p)
     for p in root.glob("envs/*/graph/graph.json"):
         doc = json.loads(p.read_text())
         for m in doc["macro_nodes"]:

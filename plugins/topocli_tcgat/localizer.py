@@ -189,7 +189,10 @@ class TCGATLocalizer(Localizer):
 
         if img.shape[:2] == self.hw:
             return img
-        return cv2.resize(img, self.hw[::-1], interpolation=cv2.INTER_AREA)
+        shrink = img.shape[0] * img.shape[1] > self.hw[0] * self.hw[1]
+        return cv2.resize(
+            img, self.hw[::-1], interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        )
 
     def _depth(self, d: np.ndarray) -> np.ndarray:
         import cv2
