@@ -304,3 +304,19 @@ def test_bench_reports_tcgat_latency_memory_and_throughput():
     assert mem["activations_per_frame"] > 1e6 and mem["map_descriptors"] == 16 * 64 * 112 * 4
     assert mem["window"] == 4 * 64 * 112 * 4  # the default window of 5 frames holds 4 here
     assert size["descriptors"]["images_per_s"] > 0 and size["descriptors"]["input_hw"] == [224, 224]
+
+
+def test_bench_runs_a_trained_backend_beside_its_baseline(trained_tcgat, cli):
+    import json
+
+    _, b, _, ck = trained_tcgat
+    r = cli("bench", "--backend", "tcgat,sad", "--checkpoint", f"tcgat={ck}", "--nodes", "4",
+            "--repeats", "1", "--frames", "2", "--format", "json")  # fmt: skip
+    assert r.code == 0, r
+    tc, sad = json.loads(r.out)["results"]
+    assert tc["backend"] == "tcgat" and sad["backend"] == "sad"
+    # the trained network: the PCA'd 16-d descriptors of the checkpoint, at its 32² input
+    assert tc["sizes"][0]["memory_bytes"]["map_descriptors"] == 16 * 16 * 4
+    assert tc["sizes"][0]["descriptors"]["input_hw"] == [32, 32]
+    r = cli("bench", "--backend", "sad", "--checkpoint", "a", "--checkpoint", "b")
+    assert r.code == 2 and "one DIR for every backend" in r.err

@@ -8,10 +8,11 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from topocli.cli.common import split_list
+from topocli.cli.common import parse_checkpoints, split_list
 from topocli.cli.console import info, out
 from topocli.errors import InputError
 from topocli.eval.bench import bench_backend, plot_bench
+from topocli.eval.compare import checkpoint_for
 from topocli.storage import write_json_atomic
 
 
@@ -29,7 +30,13 @@ from topocli.storage import write_json_atomic
     "--frames", type=click.IntRange(1), default=20, show_default=True, help="Steps per run."
 )
 @click.option("--image-size", type=click.IntRange(16, 512), default=64, show_default=True)
-@click.option("--checkpoint", type=click.Path(path_type=Path), default=None)
+@click.option(
+    "--checkpoint",
+    "checkpoints",
+    multiple=True,
+    help="A checkpoint DIR for every backend, or BACKEND=DIR per backend (repeatable), so that "
+    "a trained backend and its baseline run in one bench.",
+)
 @click.option(
     "--format", "fmt", type=click.Choice(["rich", "json"]), default="rich", show_default=True
 )
@@ -50,7 +57,7 @@ def bench_cmd(
     repeats: int,
     frames: int,
     image_size: int,
-    checkpoint: Path | None,
+    checkpoints: tuple[str, ...],
     fmt: str,
     out_path: Path | None,
     plot_path: Path | None,
@@ -63,6 +70,12 @@ def bench_cmd(
         raise InputError(f"--nodes {nodes!r}: expected comma-separated integers") from None
     if not sizes or min(sizes) < 2:
         raise InputError("--nodes needs sizes of at least 2 macro nodes")
+    plain = [v for v in checkpoints if "=" not in v]
+    if len(plain) > 1:
+        raise InputError("--checkpoint: one DIR for every backend, or BACKEND=DIR for each")
+    if plain and not Path(plain[0]).is_dir():
+        raise InputError(f"{plain[0]}: checkpoint directory not found")
+    per_spec = parse_checkpoints(tuple(v for v in checkpoints if "=" in v))
     results = []
     chosen = split_list(specs)
     if not chosen:
@@ -76,7 +89,7 @@ def bench_cmd(
                 frames,
                 image_size,
                 seed,
-                str(checkpoint) if checkpoint else None,
+                checkpoint_for(spec, per_spec) or (plain[0] if plain else None),
                 on_size=lambda m, spec=spec: info(f"bench: {spec} at {m} macro nodes"),
             )
         )
