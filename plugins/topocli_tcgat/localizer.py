@@ -207,17 +207,24 @@ class TCGATLocalizer(Localizer):
         from topocli.data.images import read_dataset_rgb, read_depth
 
         rgb = np.stack([self._rgb(read_dataset_rgb(p)) for p in rgb_paths])
+        reads = self.uses_depth and self.depth_model is None
+        depths = [read_depth(d) if reads and d is not None else None for d in depth_paths]
+        return rgb, self._depth_inputs(rgb, depths, rgb_paths)
+
+    def _depth_inputs(self, rgb: np.ndarray, depths: list, names: list) -> np.ndarray | None:
+        """The depth branch's input for resized ``rgb``: None when depth is unused, else the
+        depth model's prediction, else ``depths`` (metres; one missing is refused, naming it)."""
         if not self.uses_depth:
-            return rgb, None
+            return None
         if self.depth_model is not None:
-            return rgb, self._predicted_depth(rgb)
-        missing = [str(r) for r, d in zip(rgb_paths, depth_paths, strict=True) if d is None]
+            return self._predicted_depth(rgb)
+        missing = [n for n, d in zip(names, depths, strict=True) if d is None]
         if missing:
             raise BackendError(
-                f"tcgat: {missing[0]} has no depth image; give a dataset with depth (the "
-                "simulator, a TUM RGB-D import) or --depth-model FILE"
+                f"tcgat: {missing[0] or 'a frame'} has no depth image; give a dataset with depth "
+                "(the simulator, a TUM RGB-D import) or --depth-model FILE"
             )
-        return rgb, np.stack([self._depth(read_depth(p)) for p in depth_paths])
+        return np.stack([self._depth(d) for d in depths])
 
     def _predicted_depth(self, rgb: np.ndarray) -> np.ndarray:
         out = [self.depth_model(rgb[s : s + 32]) for s in range(0, len(rgb), 32)]
@@ -254,17 +261,7 @@ class TCGATLocalizer(Localizer):
         """Descriptors of live frames (RGB and, where used, depth arrays): ``topocli bench``'s
         throughput and :meth:`step`."""
         rgb = np.stack([self._rgb(f.rgb) for f in frames])
-        depth = None
-        if self.uses_depth:
-            if self.depth_model is not None:
-                depth = self._predicted_depth(rgb)
-            else:
-                if any(f.depth is None for f in frames):
-                    where = next(f for f in frames if f.depth is None).path or "a frame"
-                    raise BackendError(
-                        f"tcgat: {where} has no depth; give depth or --depth-model FILE"
-                    )
-                depth = np.stack([self._depth(f.depth) for f in frames])
+        depth = self._depth_inputs(rgb, [f.depth for f in frames], [f.path for f in frames])
         return self.describe(rgb, depth)
 
     # -- training ---------------------------------------------------------------------------
