@@ -287,7 +287,7 @@ def test_tcgat_refuses_data_without_depth_unless_a_depth_model_gives_it(
     assert r.code == 2 and "depth model file not found" in r.err
     r = cli("localize", "--backend", "sad", tiny_dataset, "--depth-model", model,
             "--out", tmp_path / "r.csv")  # fmt: skip
-    assert r.code == 2 and "--depth-model: none of sad reads depth" in r.err
+    assert r.code == 2 and "--depth-model: none of sad reads a depth model" in r.err
     # the RGB-only row of Table IV needs no depth at all
     r = cli("train", "--backend", "tcgat:rgb", tiny_dataset, "--out", tmp_path / "rgb",
             *[f"--set={k}={v}" for k, v in FAST.items()])  # fmt: skip

@@ -456,7 +456,7 @@ def backend_card(name: str) -> BackendCard:
 
 # Wrappers that turn any backend's per-frame scores into something else, addressed as a suffix
 # of the backend spec (``netvlad:kmeans+seq``; DESIGN §10).
-WRAPPERS = ("seq",)
+WRAPPERS = ("seq", "rrf")
 
 
 LABEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
@@ -532,6 +532,10 @@ def create_backend(
             from topocli.temporal import SeqConfig, SequenceLocalizer
 
             obj = SequenceLocalizer(obj, config_from_dict(SeqConfig, over[w], f"wrapper {w}"))
+        elif w == "rrf":
+            from topocli.temporal import RRFConfig, RRFLocalizer
+
+            obj = RRFLocalizer(obj, config_from_dict(RRFConfig, over[w], f"wrapper {w}"))
     return obj
 
 

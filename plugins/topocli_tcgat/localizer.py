@@ -14,6 +14,7 @@ from topocli.backend import FitReport, Localizer, Prediction, StageTimer
 from topocli.errors import BackendError, InputError
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.graph.model import TopoGraph
+from topocli.nn.local_model import LocalModel
 from topocli.nn.tcgat import TCGATNet, tc_gat
 from topocli_tcgat import CARD
 
@@ -94,48 +95,24 @@ class TCGATConfig:
             raise ValueError("pca_dim >= 0 and clusters >= 2 required")
 
 
-class DepthModel:
-    """A user-supplied monocular depth network from a local file: a ``torch.export`` program
-    (``.pt2``, written by ``torch.export.save``; export it with a dynamic batch size) or a
-    TorchScript module (``.pt``, ``torch.jit.save``). Both formats can carry code or pickled
-    objects that run when loaded: load only files you trust, as you would run a program."""
+class DepthModel(LocalModel):
+    """A user-supplied monocular depth network from a local file (:class:`topocli.nn.local_model.
+    LocalModel`: a ``torch.export`` ``.pt2`` or a TorchScript ``.pt``; load only files you
+    trust): float N × 3 × H × W RGB in [0, 1] → N × 1 × H × W metres."""
 
     def __init__(self, path: str | Path):
-        import warnings
+        super().__init__(path, "depth model")
 
-        self.path = Path(path)
-        if not self.path.is_file():
-            raise InputError(f"{self.path}: depth model file not found")
-        kind = "torch.export program" if self.path.suffix == ".pt2" else "TorchScript depth model"
-        try:
-            if self.path.suffix == ".pt2":
-                self.module = torch.export.load(str(self.path)).module()
-            else:
-                with warnings.catch_warnings():  # deprecated in favour of torch.export
-                    warnings.simplefilter("ignore", DeprecationWarning)
-                    self.module = torch.jit.load(str(self.path), map_location="cpu").eval()
-        except Exception as exc:  # noqa: BLE001 - any unreadable file is the user's input problem
-            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-            raise InputError(f"{self.path}: not a {kind} ({first})") from None
-
-    @torch.no_grad()
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         """N × H × W × 3 uint8 → N × H × W float32 metres."""
-        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float() / 255.0
-        try:
-            y = self.module(x)
-        except Exception as exc:  # noqa: BLE001
-            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-            raise BackendError(f"{self.path}: the depth model failed ({first})") from None
-        if isinstance(y, (tuple, list)):
-            y = y[0]
+        y = self.run(rgb)
         if y.ndim == 4 and y.shape[1] == 1:
             y = y[:, 0]
         n, h, w = rgb.shape[:3]
         if tuple(y.shape) != (n, h, w):
-            raise BackendError(
-                f"{self.path}: the depth model returned {tuple(y.shape)} for {n} images of "
-                f"{h} × {w}; expected N × 1 × H × W metres"
+            raise self.fail(
+                f"returned {tuple(y.shape)} for {n} images of {h} × {w}; expected N × 1 × H × W "
+                "metres"
             )
         return y.float().numpy()
 

@@ -86,11 +86,25 @@ DEPTH_MODEL_HELP = (
 )
 
 
-def with_depth_model(
-    params: dict[str, dict], specs: list[str], path: Path | None
+SEGMENTER_HELP = (
+    "A local semantic segmentation network (a torch.export .pt2 or a TorchScript .pt) that "
+    "gives class images to backends reading semantics (s2g) instead of the dataset's: float "
+    "N×3×H×W RGB in [0, 1] → class scores N×C×H×W or ids N×H×W in the label order of the "
+    "backend's category table (e.g. --param s2g.categories=cityscapes). Loading it runs what "
+    "the file holds: give only one you trust."
+)
+FUSION_HELP = (
+    "rrf: the multi-view Bayes filter of the semantic-scene-graph paper (noise-free odometry "
+    "motion, reciprocal rank fusion of the last views) over each backend's per-frame scores "
+    "(NAME+rrf; settings with --param rrf.KEY=VALUE)."
+)
+
+
+def with_model_file(
+    params: dict[str, dict], specs: list[str], path: Path | None, field: str, flag: str, what: str
 ) -> dict[str, dict]:
-    """``--depth-model FILE`` as ``--param NAME.depth_model=FILE`` for every backend among
-    ``specs`` whose config has that field; an error when none has it."""
+    """``FLAG FILE`` as ``--param NAME.FIELD=FILE`` for every backend among ``specs`` whose
+    config has ``field``; an error when none has it. ``what`` names the file in errors."""
     import dataclasses
 
     from topocli.backend import backend_class, parse_spec
@@ -98,20 +112,41 @@ def with_depth_model(
     if path is None:
         return params
     if not path.is_file():
-        raise InputError(f"{path}: depth model file not found")
+        raise InputError(f"{path}: {what} file not found")
     names = sorted(
         {
             name
             for name in (parse_spec(s)[0] for s in specs)
             if dataclasses.is_dataclass(cfg := backend_class(name).Config)
-            and "depth_model" in {f.name for f in dataclasses.fields(cfg)}
+            and field in {f.name for f in dataclasses.fields(cfg)}
         }
     )
     if not names:
-        raise InputError(
-            f"--depth-model: none of {', '.join(specs)} reads depth from a depth model (tcgat does)"
-        )
+        raise InputError(f"{flag}: none of {', '.join(specs)} reads a {what}")
     out = {k: dict(v) for k, v in params.items()}
     for name in names:
-        out.setdefault(name, {})["depth_model"] = str(path)
+        out.setdefault(name, {})[field] = str(path)
     return out
+
+
+def with_depth_model(
+    params: dict[str, dict], specs: list[str], path: Path | None
+) -> dict[str, dict]:
+    """``--depth-model FILE`` for the backends that read depth from a depth model (tcgat)."""
+    return with_model_file(params, specs, path, "depth_model", "--depth-model", "depth model")
+
+
+def with_segmenter(params: dict[str, dict], specs: list[str], path: Path | None) -> dict[str, dict]:
+    """``--segmenter FILE`` for the backends that read semantics from a segmenter (s2g)."""
+    return with_model_file(params, specs, path, "segmenter", "--segmenter", "segmenter")
+
+
+def with_fusion(spec: str, fusion: str | None) -> str:
+    """``spec`` wrapped in the ``--fusion`` wrapper (``netvlad`` → ``netvlad+rrf``), a row
+    label kept last; unchanged when it is wrapped so already or no fusion is asked."""
+    from topocli.backend import split_label, split_wrappers
+
+    if not fusion or fusion in split_wrappers(spec)[1]:
+        return spec
+    body, label = split_label(spec)
+    return f"{body}+{fusion}" + (f"@{label}" if label else "")

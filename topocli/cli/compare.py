@@ -10,14 +10,18 @@ import click
 from topocli.backend import installed_backends
 from topocli.cli.common import (
     DEPTH_MODEL_HELP,
+    FUSION_HELP,
     GRIDS_HELP,
     PARAM_HELP,
+    SEGMENTER_HELP,
     default_eval_sets,
     parse_checkpoints,
     parse_params,
     safe_name,
     split_list,
     with_depth_model,
+    with_fusion,
+    with_segmenter,
 )
 from topocli.cli.console import info, out, progress_bar
 from topocli.data.native import load_dataset
@@ -79,6 +83,8 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None, recall_at=
 )
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
 @click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
+@click.option("--segmenter", type=click.Path(path_type=Path), default=None, help=SEGMENTER_HELP)
+@click.option("--fusion", type=click.Choice(["rrf"]), default=None, help=FUSION_HELP)
 @click.option("--grids", type=click.IntRange(min=0), default=0, help=GRIDS_HELP)
 @click.option(
     "--overwrite",
@@ -98,6 +104,8 @@ def compare_cmd(
     recall_set: str | None,
     params: tuple[str, ...],
     depth_model: Path | None,
+    segmenter: Path | None,
+    fusion: str | None,
     grids: int,
     overwrite: bool,
     seed: int,
@@ -107,6 +115,8 @@ def compare_cmd(
         raise InputError("--radius must be positive")
     ds = load_dataset(dataset)
     specs = split_list(backends) or list(installed_backends())
+    if fusion:  # each row and its fused row beside it, so the table shows the fusion's effect
+        specs = list(dict.fromkeys(x for spec in specs for x in (spec, with_fusion(spec, fusion))))
     twice = sorted({s for s in specs if specs.count(s) > 1})
     if twice:
         raise InputError(
@@ -144,7 +154,9 @@ def compare_cmd(
             ),
             on_frame=advance,
             keep_runs=runs,
-            params=with_depth_model(parse_params(params), specs, depth_model),
+            params=with_segmenter(
+                with_depth_model(parse_params(params), specs, depth_model), specs, segmenter
+            ),
             on_train=lambda spec: info(
                 f"compare: training {spec} on the train set (no --checkpoint given)"
             ),

@@ -9,12 +9,16 @@ import click
 from topocli.backend import Localizer, create_backend, effective_config
 from topocli.cli.common import (
     DEPTH_MODEL_HELP,
+    FUSION_HELP,
     GRIDS_HELP,
     PARAM_HELP,
+    SEGMENTER_HELP,
     default_eval_sets,
     parse_params,
     safe_name,
     with_depth_model,
+    with_fusion,
+    with_segmenter,
 )
 from topocli.cli.console import info, out, progress_bar
 from topocli.data.native import load_dataset
@@ -52,6 +56,8 @@ from topocli.storage import check_replaceable
 )
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
 @click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
+@click.option("--segmenter", type=click.Path(path_type=Path), default=None, help=SEGMENTER_HELP)
+@click.option("--fusion", type=click.Choice(["rrf"]), default=None, help=FUSION_HELP)
 @click.option("--grids", type=click.IntRange(min=0), default=0, help=GRIDS_HELP)
 @click.option(
     "--explain",
@@ -75,12 +81,15 @@ def localize_cmd(
     radius: float | None,
     params: tuple[str, ...],
     depth_model: Path | None,
+    segmenter: Path | None,
+    fusion: str | None,
     grids: int,
     explain: int,
     overwrite: bool,
     seed: int,
 ) -> None:
     """Localize every frame; write predictions and print metrics where ground truth exists."""
+    spec = with_fusion(spec, fusion)
     if split and seq_path:
         raise InputError("give either --set or --sequence, not both")
     ds = load_dataset(dataset)
@@ -95,7 +104,9 @@ def localize_cmd(
         seqs = ds.sequences(sets)
     out_path = out_path or Path("runs") / safe_name(ds.name) / safe_name(spec) / "predictions.csv"
     check_replaceable(out_path, overwrite, reading=(Path(ds.root),), own=is_predictions_csv)
-    params_ = with_depth_model(parse_params(params), [spec], depth_model)
+    params_ = with_segmenter(
+        with_depth_model(parse_params(params), [spec], depth_model), [spec], segmenter
+    )
     backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params_)
     if explain and type(backend).explain is Localizer.explain:
         raise InputError(f"--explain: backend {spec!r} draws no explanation pictures")

@@ -1,6 +1,7 @@
 """Temporal wrappers that work for any backend (DESIGN §10): they take a Localizer's per-frame
 scores and use only frames up to the current one."""
 
+from topocli.temporal.rrf import RRFConfig, RRFLocalizer, reciprocal_ranks, rrf
 from topocli.temporal.seqslam import (
     SeqConfig,
     SequenceLocalizer,
@@ -10,6 +11,10 @@ from topocli.temporal.seqslam import (
 )
 
 __all__ = [
+    "RRFConfig",
+    "RRFLocalizer",
+    "reciprocal_ranks",
+    "rrf",
     "SeqConfig",
     "SequenceLocalizer",
     "SequenceMatcher",

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topocli.backend import Localizer, Prediction, StageTimer
+from topocli.backend import Localizer
+from topocli.temporal.wrapper import ScoreWrapper
 
 STD_FLOOR = 1e-12  # a flat window (all differences equal) enhances to 0, not to 0 / 0
 
@@ -154,7 +155,7 @@ class SequenceMatcher:
         return -best
 
 
-class SequenceLocalizer(Localizer):
+class SequenceLocalizer(ScoreWrapper):
     """Any Localizer with SeqSLAM sequence matching over its per-frame scores (``name+seq``).
 
     The inner backend does all the image work; this wrapper turns each of its predictions into a
@@ -164,74 +165,14 @@ class SequenceLocalizer(Localizer):
     """
 
     name = "seq"
-    temporal = True
     Config = SeqConfig
 
     def __init__(self, inner: Localizer, config: SeqConfig | None = None):
-        super().__init__(config, device=inner.device, seed=inner.seed)
-        self.inner = inner
-        self.name = f"{inner.name}+seq"
-        self.modalities = inner.modalities
-        self.trainable = inner.trainable
-        self.variant = inner.variant
+        super().__init__(inner, config)
         self.matcher = SequenceMatcher(self.config)
 
-    # -- delegated to the inner backend -----------------------------------------------------
-    @property
-    def needs_training(self) -> bool:
-        return self.inner.needs_training
-
-    def fit(self, data, sets=("train",), progress=None):
-        self.inner.work_dir = self.work_dir
-        report = self.inner.fit(data, sets, progress)
-        self.train_info = self.inner.train_info
-        return report
-
-    def training_key(self) -> tuple:
-        return self.inner.training_key()
-
-    def init_untrained(self) -> None:
-        self.inner.init_untrained()
-
-    def flops_per_step(self) -> int | None:
-        return self.inner.flops_per_step()
-
-    def state_dict(self) -> dict[str, np.ndarray]:
-        return self.inner.state_dict()
-
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        self.inner.load_state_dict(state)
-
-    def save(self, path, metrics=None, overwrite=True):
-        """The inner backend's checkpoint; ``+seq`` is applied again when a spec is parsed."""
-        return self.inner.save(path, metrics=metrics, overwrite=overwrite)
-
-    @classmethod
-    def load(cls, path, device="cpu"):
-        from topocli.errors import BackendError
-
-        raise BackendError(
-            "a +seq checkpoint is its inner backend's: load that backend, then wrap it in "
-            "SequenceLocalizer"
-        )
-
-    def prepare(self, graph) -> None:
-        self.inner.prepare(graph)
+    def clear(self) -> None:
         self.matcher.reset()
 
-    def warm(self, seq) -> None:
-        self.inner.warm(seq)
-
-    # -- the sequence search ----------------------------------------------------------------
-    def reset(self) -> None:
-        self.inner.reset()
-        self.matcher.reset()
-
-    def step(self, frame) -> Prediction:
-        pred = self.inner.step(frame)
-        timer = StageTimer()
-        with timer("localize"):
-            seq_scores = self.matcher.push(difference_from_scores(pred.scores))
-        timings = dict(pred.timings)
-        timings["localize"] = timings.get("localize", 0.0) + timer.timings["localize"]
-        return Prediction.from_scores(seq_scores, timings)
+    def fuse(self, scores: np.ndarray, frame) -> np.ndarray:
+        return self.matcher.push(difference_from_scores(scores))

@@ -1,0 +1,164 @@
+"""The multi-view Bayes filter of 004_fbef92ff8774d780.txt §3.2 as a wrapper for any backend
+(``name+rrf``, or ``--fusion rrf`` on ``localize`` and ``compare``).
+
+The seed fuses each new view into a belief over places with a Bayes filter whose motion model is
+noise-free (a forward move along the route shifts the belief exactly, no marginalisation) and
+whose Bayes-rule update is replaced by reciprocal rank fusion (Cormack, Clarke & Büttcher,
+"Reciprocal rank fusion outperforms Condorcet and individual rank learning methods", SIGIR 2009:
+``RRF(d) = Σ_r 1 / (k + r(d))``, k = 60). Its belief lives on a finer grid than the classifier's
+places and is marginalised to places to read it.
+
+Here the belief lives on the micro nodes (place × heading), which every backend scores; a
+classifier's place scores reach all the views of a place alike. For the current frame t and
+each of the last ``length`` − 1 viewpoints τ kept (each at least ``spacing`` metres of travel
+from the previous one, the seed's episodes of n = 4 views after moves of 1–10 m), the noise-free
+motion model carries every hypothesis m back to where it implies the camera was at τ: m's place
+position plus the odometry displacement from t to τ expressed in m's heading, and m's heading
+turned by the odometry's change of yaw; the hypothesis at τ is the micro node of the nearest
+place (within ``radius``) with the nearest heading. The fused score of m is
+
+    1 / (k + rank_t(m)) + Σ_τ 1 / (k + rank_τ(π_τ(m)))
+
+with ranks 1 = best (ties share the best rank), so a hypothesis that the earlier views, moved
+by the odometry, also ranked high wins. Odometry is the frames' relative poses only (the change
+from one frame to the next, never a position on the map); frames without a pose, or
+``motion="none"``, keep every hypothesis where it is (plain rank fusion over time).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from topocli.backend import Localizer
+from topocli.data.model import Frame
+from topocli.graph.model import TopoGraph
+from topocli.temporal.wrapper import ScoreWrapper
+
+MOTIONS = ("odometry", "none")
+
+
+@dataclass
+class RRFConfig:
+    k: float = 60.0  # Cormack et al.'s constant
+    length: int = 4  # viewpoints fused, the current one included (the seed's n = 4)
+    spacing: float = 1.0  # metres of travel between fused viewpoints (the seed's 1 m step); 0: all
+    motion: str = "odometry"  # "odometry": noise-free motion from frame poses; "none": stay put
+    radius: float | None = None  # farthest implied position from a place; None: 1.5 × median edge
+
+    def __post_init__(self) -> None:
+        if self.k < 0:
+            raise ValueError("k must be >= 0")
+        if self.length < 1:
+            raise ValueError("length must be >= 1")
+        if self.spacing < 0:
+            raise ValueError("spacing must be >= 0 metres")
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {', '.join(MOTIONS)}")
+        if self.radius is not None and self.radius <= 0:
+            raise ValueError("radius must be > 0 metres")
+
+
+def reciprocal_ranks(scores: np.ndarray, k: float) -> np.ndarray:
+    """``1 / (k + rank)`` per item, rank 1 = the highest score, tied items sharing the best rank
+    of their tie (so a place classifier's equal view scores are not ordered by id)."""
+    from scipy.stats import rankdata
+
+    return 1.0 / (k + rankdata(-np.asarray(scores, dtype=np.float64), method="min"))
+
+
+def rrf(rank_lists: list[np.ndarray], k: float = 60.0) -> np.ndarray:
+    """Reciprocal rank fusion of score vectors over the same items: Σ_r 1 / (k + rank_r)."""
+    return np.sum([reciprocal_ranks(s, k) for s in rank_lists], axis=0)
+
+
+class MotionModel:
+    """Noise-free motion on a graph's micro nodes: where each hypothesis implies the camera was
+    when the odometry says it was at relative pose (dx, dy, dyaw) in the current camera frame."""
+
+    def __init__(self, graph: TopoGraph, radius: float | None = None):
+        from scipy.spatial import cKDTree
+
+        self.xy = np.zeros((graph.n_macro, 2))  # indexed by macro id
+        for m in graph.macro_nodes:
+            self.xy[m.id] = m.position[:2]
+        self.tree = cKDTree(self.xy)
+        self.macro_of = graph.macro_of
+        self.yaw = graph.micro_yaw
+        if radius is None:
+            lengths = [e.length for e in graph.edges if e.length > 0]
+            radius = 1.5 * float(np.median(lengths)) if lengths else np.inf
+        self.radius = radius
+        width = max(len(m.views) for m in graph.macro_nodes)
+        self.members = np.full((graph.n_macro, width), -1, dtype=np.int64)
+        for m in graph.macro_nodes:
+            ids = [v.id for v in m.views]
+            self.members[m.id, : len(ids)] = ids
+
+    def implied(self, dx: float, dy: float, dyaw: float) -> np.ndarray:
+        """Micro id per hypothesis m (−1: off the map)."""
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        pos = self.xy[self.macro_of] + np.stack([c * dx - s * dy, s * dx + c * dy], axis=1)
+        dist, place = self.tree.query(pos)
+        cand = self.members[place]  # (M, views)
+        heading = self.yaw + dyaw
+        diff = np.abs(np.angle(np.exp(1j * (self.yaw[np.maximum(cand, 0)] - heading[:, None]))))
+        diff[cand < 0] = np.inf
+        out = cand[np.arange(len(cand)), diff.argmin(axis=1)]
+        out[dist > self.radius] = -1
+        return out
+
+
+def relative_pose(now: tuple, then: tuple) -> tuple[float, float, float]:
+    """``then`` in the camera frame of ``now`` (x forward along yaw, y to the left), and the
+    change of yaw from now to then; poses are (x, y, z, yaw)."""
+    c, s = np.cos(now[3]), np.sin(now[3])
+    dx, dy = then[0] - now[0], then[1] - now[1]
+    return c * dx + s * dy, -s * dx + c * dy, then[3] - now[3]
+
+
+class RRFLocalizer(ScoreWrapper):
+    """Any Localizer with the seed's multi-view Bayes filter (noise-free motion, RRF update)."""
+
+    name = "rrf"
+    Config = RRFConfig
+
+    def __init__(self, inner: Localizer, config: RRFConfig | None = None):
+        super().__init__(inner, config)
+        self.motion: MotionModel | None = None
+        self._views: deque = deque(maxlen=max(self.config.length - 1, 0))
+        self._last_pose = None
+        self._travel = 0.0
+
+    def prepare(self, graph: TopoGraph) -> None:
+        self.motion = MotionModel(graph, self.config.radius)
+        super().prepare(graph)
+
+    def clear(self) -> None:
+        self._views.clear()
+        self._last_pose = None
+        self._travel = 0.0
+
+    def fuse(self, scores: np.ndarray, frame: Frame) -> np.ndarray:
+        c = self.config
+        rr = reciprocal_ranks(scores, c.k)
+        fused = rr.copy()
+        pose = frame.pose
+        for then_pose, then_rr in self._views:
+            if c.motion == "none" or pose is None or then_pose is None or self.motion is None:
+                fused += then_rr
+                continue
+            src = self.motion.implied(*relative_pose(pose, then_pose))
+            fused += np.where(src >= 0, then_rr[np.maximum(src, 0)], 0.0)
+        # Travel since the last kept viewpoint decides whether this one is kept.
+        if pose is not None and self._last_pose is not None:
+            self._travel += float(
+                np.hypot(pose[0] - self._last_pose[0], pose[1] - self._last_pose[1])
+            )
+        self._last_pose = pose
+        if self._views.maxlen and (not self._views or pose is None or self._travel >= c.spacing):
+            self._views.appendleft((pose, rr))
+            self._travel = 0.0
+        return fused
