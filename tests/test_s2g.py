@@ -172,7 +172,7 @@ def test_rrf_wrapper_fuses_the_last_views_moved_by_the_odometry():
     rows = rng.normal(size=(3, n))
     # Every frame faces +x and moves 1 m forward: places 1, 2, 3; micro 4 · place faces +x.
     poses = [(1.0 + t, 0.0, 0.0, 0.0) for t in range(3)]
-    wrap = RRFLocalizer(Fixed(rows), RRFConfig(length=3, spacing=0.5))
+    wrap = RRFLocalizer(Fixed(rows), RRFConfig(length=3, spacing=0.5, resolution=100.0))
     wrap.prepare(g)
     wrap.reset()
     out = [
@@ -320,3 +320,26 @@ def test_fused_row_uses_only_odometry_not_positions(tiny_dataset):
     moved = run_backend(create_backend("sad+rrf"), ds, [seq]).sequences[0].ranking
     assert np.array_equal(base, moved)
     assert math.isfinite(float(base[0][0]))
+
+
+def test_motion_model_carries_the_true_state_back_to_the_true_node(tiny_dataset_master):
+    """The state nearest a frame's true pose, moved back by the odometry to a frame 5 steps
+    earlier, sees that frame's ground-truth place (93 % on the tiny world; 83 % on the default
+    benchmark's test set, whose places are 2.4 m apart)."""
+    from scipy.spatial import cKDTree
+
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset_master)
+    hit = total = 0
+    for seq in ds.sequences(["test", "tr-t", "tr-a"]):
+        g = ds.env_of(seq).graph
+        mm = MotionModel(g)
+        states = cKDTree(np.c_[mm.pos, 0.3 * np.cos(mm.yaw), 0.3 * np.sin(mm.yaw)])
+        for now, then in zip(seq.records[5:], seq.records[:-5], strict=True):
+            x, y, _, yaw = now.pose
+            k = states.query([x, y, 0.3 * np.cos(yaw), 0.3 * np.sin(yaw)])[1]
+            src = mm.implied(*relative_pose(now.pose, then.pose))[k]
+            hit += src >= 0 and g.macro_of[src] == then.gt_macro
+            total += 1
+    assert total > 40 and hit / total >= 0.85

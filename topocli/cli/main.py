@@ -18,6 +18,7 @@ from topocli.errors import TopocliError
 # only when their command runs, so ``--help`` and ``--version`` never import torch, faiss or
 # pybullet (tests/test_cli.py checks every entry resolves to its command, and no torch import).
 COMMANDS = {
+    "active": ("active", "active_group", "Active localisation: next-best-view planning."),
     "backends": ("backends", "backends_cmd", "List installed localizer backends."),
     "bench": ("bench", "bench_cmd", "Measure prepare and per-stage step latency."),
     "build-graph": ("build_graph", "build_graph_cmd", "Build a topological graph from a map."),

@@ -8,16 +8,19 @@ whose Bayes-rule update is replaced by reciprocal rank fusion (Cormack, Clarke &
 ``RRF(d) = Σ_r 1 / (k + r(d))``, k = 60). Its belief lives on a finer grid than the classifier's
 places and is marginalised to places to read it.
 
-Here the belief lives on the micro nodes (place × heading), which every backend scores; a
-classifier's place scores reach all the views of a place alike. For the current frame t and
-each of the last ``length`` − 1 viewpoints τ kept (each at least ``spacing`` metres of travel
-from the previous one, the seed's episodes of n = 4 views after moves of 1–10 m), the noise-free
-motion model carries every hypothesis m back to where it implies the camera was at τ: m's place
-position plus the odometry displacement from t to τ expressed in m's heading, and m's heading
-turned by the odometry's change of yaw; the hypothesis at τ is the micro node of the nearest
-place (within ``radius``) with the nearest heading. The fused score of m is
+Here the belief lives on a grid finer than the places, as the seed's: states every
+``resolution`` metres near the places at ``headings`` headings, plus the micro nodes themselves;
+each state reads out as the micro node it sees (the nearest place's view with the nearest
+heading), and the belief is marginalised to the micro nodes, which every backend scores, by
+taking each one's best state (a classifier's place scores reach all the views of a place alike).
+For the current frame t and each of the last ``length`` − 1 viewpoints τ kept (each at least
+``spacing`` metres of travel from the previous one, the seed's episodes of n = 4 views after
+moves of 1–10 m), the noise-free motion model carries every state s back to where it implies
+the camera was at τ: s's position plus the odometry displacement from t to τ expressed in s's
+heading, s's heading turned by the odometry's change of yaw, and π_τ(s) the micro node seen
+from there. The fused score of s is
 
-    1 / (k + rank_t(m)) + Σ_τ 1 / (k + rank_τ(π_τ(m)))
+    1 / (k + rank_t(m(s))) + Σ_τ 1 / (k + rank_τ(π_τ(s)))
 
 with ranks 1 = best (ties share the best rank), so a hypothesis that the earlier views, moved
 by the odometry, also ranked high wins. Odometry is the frames' relative poses only (the change
@@ -47,6 +50,8 @@ class RRFConfig:
     spacing: float = 1.0  # metres of travel between fused viewpoints (the seed's 1 m step); 0: all
     motion: str = "odometry"  # "odometry": noise-free motion from frame poses; "none": stay put
     radius: float | None = None  # farthest implied position from a place; None: 1.5 × median edge
+    resolution: float = 0.5  # metres between the filter's grid states (finer than the places)
+    headings: int = 8  # headings per grid state
 
     def __post_init__(self) -> None:
         if self.k < 0:
@@ -59,6 +64,8 @@ class RRFConfig:
             raise ValueError(f"motion must be one of {', '.join(MOTIONS)}")
         if self.radius is not None and self.radius <= 0:
             raise ValueError("radius must be > 0 metres")
+        if self.resolution <= 0 or self.headings < 1:
+            raise ValueError("resolution > 0 metres and headings >= 1 required")
 
 
 def reciprocal_ranks(scores: np.ndarray, k: float) -> np.ndarray:
@@ -75,18 +82,28 @@ def rrf(rank_lists: list[np.ndarray], k: float = 60.0) -> np.ndarray:
 
 
 class MotionModel:
-    """Noise-free motion on a graph's micro nodes: where each hypothesis implies the camera was
-    when the odometry says it was at relative pose (dx, dy, dyaw) in the current camera frame."""
+    """Noise-free motion over a fine state space (the seed's Bayes-filter grid, finer than the
+    places): states are cells of ``resolution`` metres within ``radius`` of a place, each at
+    ``headings`` headings, plus every micro node itself (its place's position and its heading).
+    Each state reads out as one micro node — the nearest place's view with the nearest heading
+    — and :meth:`implied` carries every state back by a relative pose to the micro node the
+    camera would have seen from there; :meth:`marginal` reads a state vector out per micro node
+    (the best state of each, the seed's marginalisation to the classifier's places)."""
 
-    def __init__(self, graph: TopoGraph, radius: float | None = None):
+    def __init__(
+        self,
+        graph: TopoGraph,
+        radius: float | None = None,
+        resolution: float = 0.5,
+        headings: int = 8,
+    ):
         from scipy.spatial import cKDTree
 
         self.xy = np.zeros((graph.n_macro, 2))  # indexed by macro id
         for m in graph.macro_nodes:
             self.xy[m.id] = m.position[:2]
         self.tree = cKDTree(self.xy)
-        self.macro_of = graph.macro_of
-        self.yaw = graph.micro_yaw
+        self.micro_yaw = graph.micro_yaw
         if radius is None:
             lengths = [e.length for e in graph.edges if e.length > 0]
             radius = 1.5 * float(np.median(lengths)) if lengths else np.inf
@@ -96,18 +113,47 @@ class MotionModel:
         for m in graph.macro_nodes:
             ids = [v.id for v in m.views]
             self.members[m.id, : len(ids)] = ids
+        # The states: every micro node, then grid cells near the places at every heading.
+        pos = [self.xy[graph.macro_of]]
+        yaw = [graph.micro_yaw]
+        reach = radius / 2 if np.isfinite(radius) else 4 * resolution  # where a camera can be
+        lo, hi = self.xy.min(0) - reach, self.xy.max(0) + reach
+        gx, gy = np.meshgrid(
+            *(np.arange(a, b + 1e-9, resolution) for a, b in zip(lo, hi, strict=True))
+        )
+        cells = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        cells = cells[self.tree.query(cells)[0] <= reach]
+        turn = 2 * np.pi * np.arange(headings) / headings
+        pos.append(np.repeat(cells, headings, axis=0))
+        yaw.append(np.tile(turn, len(cells)))
+        self.pos = np.concatenate(pos)
+        self.yaw = np.concatenate(yaw)
+        self.state_micro = self._micro_at(self.pos, self.yaw)
+        self.n_micro = graph.n_micro
 
-    def implied(self, dx: float, dy: float, dyaw: float) -> np.ndarray:
-        """Micro id per hypothesis m (−1: off the map)."""
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        pos = self.xy[self.macro_of] + np.stack([c * dx - s * dy, s * dx + c * dy], axis=1)
+    def _micro_at(self, pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+        """The micro node seen from each (position, heading): the nearest place's view with the
+        nearest heading; −1 farther than ``radius`` from every place."""
         dist, place = self.tree.query(pos)
-        cand = self.members[place]  # (M, views)
-        heading = self.yaw + dyaw
-        diff = np.abs(np.angle(np.exp(1j * (self.yaw[np.maximum(cand, 0)] - heading[:, None]))))
+        cand = self.members[place]  # (S, views)
+        diff = np.abs(np.angle(np.exp(1j * (self.micro_yaw[np.maximum(cand, 0)] - yaw[:, None]))))
         diff[cand < 0] = np.inf
         out = cand[np.arange(len(cand)), diff.argmin(axis=1)]
         out[dist > self.radius] = -1
+        return out
+
+    def implied(self, dx: float, dy: float, dyaw: float) -> np.ndarray:
+        """Per state, the micro node seen at relative pose (dx, dy, dyaw) of the state's camera
+        frame (−1: off the map)."""
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        pos = self.pos + np.stack([c * dx - s * dy, s * dx + c * dy], axis=1)
+        return self._micro_at(pos, self.yaw + dyaw)
+
+    def marginal(self, state_scores: np.ndarray) -> np.ndarray:
+        """The best state's score for each micro node (every micro node is a state itself)."""
+        out = np.full(self.n_micro, -np.inf)
+        ok = self.state_micro >= 0
+        np.maximum.at(out, self.state_micro[ok], state_scores[ok])
         return out
 
 
@@ -117,6 +163,26 @@ def relative_pose(now: tuple, then: tuple) -> tuple[float, float, float]:
     c, s = np.cos(now[3]), np.sin(now[3])
     dx, dy = then[0] - now[0], then[1] - now[1]
     return c * dx + s * dy, -s * dx + c * dy, then[3] - now[3]
+
+
+def fuse_views(
+    motion: MotionModel | None, pose: tuple | None, rr: np.ndarray, past: list[tuple]
+) -> np.ndarray:
+    """The filter's micro-node scores for the current view (pose, reciprocal ranks ``rr``) and
+    earlier ones ``past`` [(pose, rr), …]: each state's reciprocal ranks summed over the views,
+    the earlier ones moved by the odometry, then each micro node's best state. Without a motion
+    model or a current pose, the views' reciprocal ranks are summed as they are."""
+    if motion is None or pose is None:
+        return rr + sum((then_rr for _, then_rr in past), np.zeros_like(rr))
+    here = np.maximum(motion.state_micro, 0)
+    fused = np.where(motion.state_micro >= 0, rr[here], 0.0)
+    for then_pose, then_rr in past:
+        if then_pose is None:  # no odometry to that view: its hypotheses stay where they are
+            fused += np.where(motion.state_micro >= 0, then_rr[here], 0.0)
+            continue
+        src = motion.implied(*relative_pose(pose, then_pose))
+        fused += np.where(src >= 0, then_rr[np.maximum(src, 0)], 0.0)
+    return motion.marginal(fused)
 
 
 class RRFLocalizer(ScoreWrapper):
@@ -133,7 +199,9 @@ class RRFLocalizer(ScoreWrapper):
         self._travel = 0.0
 
     def prepare(self, graph: TopoGraph) -> None:
-        self.motion = MotionModel(graph, self.config.radius)
+        self.motion = MotionModel(
+            graph, self.config.radius, self.config.resolution, self.config.headings
+        )
         super().prepare(graph)
 
     def clear(self) -> None:
@@ -144,14 +212,9 @@ class RRFLocalizer(ScoreWrapper):
     def fuse(self, scores: np.ndarray, frame: Frame) -> np.ndarray:
         c = self.config
         rr = reciprocal_ranks(scores, c.k)
-        fused = rr.copy()
         pose = frame.pose
-        for then_pose, then_rr in self._views:
-            if c.motion == "none" or pose is None or then_pose is None or self.motion is None:
-                fused += then_rr
-                continue
-            src = self.motion.implied(*relative_pose(pose, then_pose))
-            fused += np.where(src >= 0, then_rr[np.maximum(src, 0)], 0.0)
+        mm = self.motion if c.motion == "odometry" else None
+        fused = fuse_views(mm, pose, rr, list(self._views))
         # Travel since the last kept viewpoint decides whether this one is kept.
         if pose is not None and self._last_pose is not None:
             self._travel += float(

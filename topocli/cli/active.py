@@ -1,0 +1,228 @@
+"""``topocli active``: next-best-view planning (nearest-neighbour Q-learning) over a backend's
+single-view scores, trained on one set's flights and tested on another's (topocli.active)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import click
+import numpy as np
+
+from topocli.cli.common import PARAM_HELP, parse_overrides, parse_params
+from topocli.cli.console import info, out, progress_bar
+from topocli.data.native import load_dataset
+from topocli.errors import InputError
+from topocli.storage import atomic_directory, json_has_schema, write_json_atomic
+
+SCHEMA = "topocli.policy/1"
+CONFIG_HELP = (
+    "An ActiveConfig field as KEY=VALUE (views, actions, step, gamma, alpha, k, epsilon, "
+    "episodes, test_episodes, rrf_k); repeatable."
+)
+
+
+def _routes(ds, spec, checkpoint, params, seed, sets):
+    """{env id: (graph, [Route, …])} with the backend's scores of every frame of ``sets``."""
+    from topocli.active import Route
+    from topocli.backend import create_backend
+
+    backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params)
+    if backend.temporal:
+        raise InputError(
+            f"--backend {spec}: active localisation plans from single views; {spec} keeps state "
+            "across frames (use a single-view backend, e.g. s2g, netvlad)"
+        )
+    if backend.needs_training:
+        raise InputError(f"--backend {spec}: needs a --checkpoint (it is trainable)")
+    seqs = ds.sequences(sets)
+    by_env: dict = {}
+    for s in seqs:
+        by_env.setdefault(s.env_id, []).append(s)
+    envs = {}
+    with progress_bar(f"scores of {spec}", sum(len(s) for s in seqs)) as advance:
+        for env_id, env_seqs in by_env.items():
+            graph = ds.env_of(env_seqs[0]).graph
+            backend.prepare(graph)
+            routes = []
+            for s in env_seqs:
+                if any(r.pose is None for r in s.records):
+                    raise InputError(f"{s.root}: active localisation needs a pose for every frame")
+                backend.reset()
+                scores = []
+                for frame in s.frames(backend.modalities):
+                    scores.append(backend.step(frame).scores)
+                    advance()
+                routes.append(
+                    Route(
+                        poses=np.array([r.pose for r in s.records], dtype=np.float64),
+                        scores=np.stack(scores),
+                        gt_macro=np.asarray(s.gt_macro),
+                    )
+                )
+            envs[env_id] = (graph, routes)
+    return envs
+
+
+@click.group("active")
+def active_group() -> None:
+    """Active localisation: learn where to move next (next-best view) and test it."""
+
+
+@active_group.command("train")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--backend", "spec", default="s2g", show_default=True, help="Single-view backend.")
+@click.option("--checkpoint", type=click.Path(path_type=Path), default=None)
+@click.option("--set", "split", default="test", show_default=True, help="Flights to learn on.")
+@click.option("--param", "params", multiple=True, help=PARAM_HELP)
+@click.option("--config", "config", multiple=True, metavar="KEY=VALUE", help=CONFIG_HELP)
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True)
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out that is a policy.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, overwrite, seed):
+    """Learn a next-best-view planner on the flights of --set (one per environment)."""
+    from safetensors.numpy import save_file
+
+    from topocli.active import ActiveConfig, Environment, train_planner
+    from topocli.backend import config_from_dict
+
+    cfg = config_from_dict(ActiveConfig, parse_overrides(config, "--config"), "--config")
+    ds = load_dataset(dataset)
+    from topocli.storage import check_replaceable
+
+    check_replaceable(
+        out_dir, overwrite, reading=(Path(ds.root),), own=is_policy, protect_data=True
+    )
+    params_ = parse_params(params)
+    envs = _routes(ds, spec, checkpoint, params_, seed, [split])
+    per_env = max(1, cfg.episodes // len(envs))
+    info(f"active: {per_env} training episodes in each of {len(envs)} environments")
+    arrays, meta = {}, {}
+    rng = np.random.default_rng(seed)
+    for env_id, (graph, routes) in envs.items():
+        q = train_planner(Environment(graph, routes, cfg), per_env, rng)
+        arrays[f"{env_id}/states"] = np.ascontiguousarray(q.states)
+        arrays[f"{env_id}/q"] = np.ascontiguousarray(q.q)
+        meta[env_id] = {"anchors": len(q.states), "places": graph.n_macro}
+    from topocli.data.native import dataset_fingerprint
+
+    with atomic_directory(out_dir, overwrite, (Path(ds.root),), is_policy, True) as tmp:
+        write_json_atomic(
+            tmp / "policy.json",
+            {
+                "schema": SCHEMA,
+                "backend": spec,
+                "checkpoint": str(checkpoint) if checkpoint else None,
+                "params": params_,
+                "set": split,
+                "seed": seed,
+                "config": dataclasses.asdict(cfg),
+                "dataset": ds.name,
+                "dataset_fingerprint": dataset_fingerprint(ds.root),
+                "environments": meta,
+            },
+        )
+        save_file(arrays, str(tmp / "policy.safetensors"))
+    out.print(f"wrote policy {out_dir} ({len(envs)} environments, {per_env} episodes each)")
+
+
+def is_policy(path: Path) -> bool:
+    return json_has_schema(path / "policy.json", SCHEMA)
+
+
+def load_policy(path: Path) -> tuple[dict, dict]:
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    pfile = path / "policy.json"
+    if not is_policy(path):
+        raise InputError(f"{pfile}: not a topocli policy (run `topocli active train` first)")
+    doc = json.loads(pfile.read_text(encoding="utf-8"))
+    try:
+        arrays = load_file(str(path / "policy.safetensors"))
+    except (SafetensorError, OSError) as exc:
+        raise InputError(f"{path / 'policy.safetensors'}: unreadable policy ({exc})") from None
+    return doc, arrays
+
+
+@active_group.command("eval")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--policy", "policy_dir", type=click.Path(path_type=Path), required=True)
+@click.option("--set", "split", default="test-night", show_default=True, help="Flights to test on.")
+@click.option("--out", "out_path", type=click.Path(path_type=Path), default=None, help="JSON.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def active_eval_cmd(dataset, policy_dir, split, out_path, seed):
+    """Top-1 accuracy of random actions (VPR) and of the planner (VPR + NBV) on --set."""
+    from topocli.active import NNQ, ActiveConfig, Environment, evaluate
+    from topocli.backend import config_from_dict
+    from topocli.eval.metrics import paired_difference
+
+    doc, arrays = load_policy(policy_dir)
+    cfg = config_from_dict(ActiveConfig, doc["config"], str(policy_dir / "policy.json"))
+    ds = load_dataset(dataset)
+    envs = _routes(ds, doc["backend"], doc["checkpoint"], doc["params"], doc["seed"], [split])
+    missing = sorted(set(envs) - set(doc["environments"]))
+    if missing:
+        raise InputError(
+            f"{policy_dir}: no planner for environment {missing[0]} of set {split!r} (it was "
+            f"trained on set {doc['set']!r})"
+        )
+    per_env = max(1, cfg.test_episodes // len(envs))
+    rows: dict = {"VPR (random actions)": [], "VPR + NBV": []}
+    per_env_out = {}
+    for env_id, (graph, routes) in envs.items():
+        q = NNQ(graph.n_macro, cfg.actions, cfg.k, cfg.alpha, cfg.gamma)
+        q.states, q.q = arrays[f"{env_id}/states"], arrays[f"{env_id}/q"].astype(np.float64)
+        env = Environment(graph, routes, cfg)
+        res = evaluate(
+            env,
+            {
+                "VPR (random actions)": lambda s, g: int(g.integers(cfg.actions)),
+                "VPR + NBV": lambda s, g, q=q: q.act(s, g, 0.0),
+            },
+            per_env,
+            seed,
+        )
+        for name, r in res.items():
+            rows[name].append(r)
+        per_env_out[env_id] = {
+            n: {k: v for k, v in r.items() if k != "hits"} for n, r in res.items()
+        }
+    summary = {}
+    for name, rs in rows.items():
+        summary[name] = {
+            "top1": float(np.mean([r["top1"] for r in rs])),
+            "top1_final": float(np.mean([r["top1_final"] for r in rs])),
+            "metres": float(np.mean([r["metres"] for r in rs])),
+        }
+    paired = paired_difference(
+        [r["hits"] for r in rows["VPR + NBV"]], [r["hits"] for r in rows["VPR (random actions)"]]
+    )
+    out.print(
+        f"active localisation on {split} ({len(envs)} environments, {per_env} episodes each, "
+        f"{cfg.views} views; planner trained on {doc['set']} with {doc['backend']})"
+    )
+    out.print("| planner | top-1 (every view) | top-1 (last view) | metres per episode |")
+    out.print("|---|---:|---:|---:|")
+    for name, s in summary.items():
+        out.print(f"| {name} | {s['top1']:.3f} | {s['top1_final']:.3f} | {s['metres']:.1f} |")
+    out.print(
+        f"NBV − random: {paired['diff']:+.3f} (95 % interval {paired['ci_low']:+.3f} … "
+        f"{paired['ci_high']:+.3f}, McNemar p {paired['p_mcnemar']:.2g})"
+    )
+    if out_path is not None:
+        write_json_atomic(
+            out_path,
+            {
+                "schema": "topocli.active-results/1",
+                "set": split,
+                "policy": doc,
+                "summary": summary,
+                "paired": paired,
+                "environments": per_env_out,
+            },
+        )
+
+
+COMMANDS = [active_group]
