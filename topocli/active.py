@@ -45,8 +45,8 @@ class ActiveConfig:
     alpha: float = 0.1
     k: int = 4  # NNQL's neighbourhood
     epsilon: float = 0.1  # ε-greedy exploration in training (not stated by the seed)
-    episodes: int = 10_000  # training episodes in all, spread evenly over the environments
-    test_episodes: int = 1_000  # test episodes in all
+    episodes: int = 10_000  # training episodes per environment (the seed's, in its one campus)
+    test_episodes: int = 1_000  # test episodes per environment
     rrf_k: float = 60.0  # the filter's reciprocal-rank constant (Cormack et al.)
 
     def __post_init__(self) -> None:

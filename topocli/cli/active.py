@@ -96,7 +96,7 @@ def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, 
     )
     params_ = parse_params(params)
     envs = _routes(ds, spec, checkpoint, params_, seed, [split])
-    per_env = max(1, cfg.episodes // len(envs))
+    per_env = cfg.episodes
     info(f"active: {per_env} training episodes in each of {len(envs)} environments")
     arrays, meta = {}, {}
     rng = np.random.default_rng(seed)
@@ -168,7 +168,7 @@ def active_eval_cmd(dataset, policy_dir, split, out_path, seed):
             f"{policy_dir}: no planner for environment {missing[0]} of set {split!r} (it was "
             f"trained on set {doc['set']!r})"
         )
-    per_env = max(1, cfg.test_episodes // len(envs))
+    per_env = cfg.test_episodes
     rows: dict = {"VPR (random actions)": [], "VPR + NBV": []}
     per_env_out = {}
     for env_id, (graph, routes) in envs.items():

@@ -41,6 +41,7 @@ from topocli.graph.model import TopoGraph
 from topocli.temporal.wrapper import ScoreWrapper
 
 MOTIONS = ("odometry", "none")
+HEADING_BINS = 72  # 5° bins of the motion model's heading lookup
 
 
 @dataclass
@@ -128,19 +129,50 @@ class MotionModel:
         yaw.append(np.tile(turn, len(cells)))
         self.pos = np.concatenate(pos)
         self.yaw = np.concatenate(yaw)
+        self._build_lookup(graph)
         self.state_micro = self._micro_at(self.pos, self.yaw)
         self.n_micro = graph.n_micro
 
+    def _build_lookup(self, graph: TopoGraph) -> None:
+        """Rasters for :meth:`_micro_at`: the nearest place of every ``cell`` × ``cell`` square
+        over the map (−1 farther than ``radius``; at most ~4 M cells, 0.1 m on maps up to
+        200 m across) and, per place and heading bin (``HEADING_BINS`` = 5° each), its view
+        with the nearest heading — lookups instead of a tree query per state and frame."""
+        margin = self.radius if np.isfinite(self.radius) else 1.0
+        self.lo = self.xy.min(0) - margin
+        span = self.xy.max(0) + margin - self.lo
+        self.cell = max(0.1, float(np.sqrt(span[0] * span[1] / 4e6)))
+        shape = np.maximum(np.ceil(span / self.cell).astype(int), 1)
+        cx, cy = np.meshgrid(
+            *((np.arange(n) + 0.5) * self.cell + o for n, o in zip(shape, self.lo, strict=True)),
+            indexing="ij",
+        )
+        dist, place = self.tree.query(np.stack([cx.ravel(), cy.ravel()], axis=1))
+        place[dist > self.radius] = -1
+        self.cell_place = place.reshape(shape).astype(np.int32)
+        centres = 2 * np.pi * np.arange(HEADING_BINS) / HEADING_BINS
+        cand = self.members  # (places, views)
+        diff = np.abs(
+            np.angle(
+                np.exp(
+                    1j * (self.micro_yaw[np.maximum(cand, 0)][:, None, :] - centres[None, :, None])
+                )
+            )
+        )
+        diff[np.broadcast_to(cand[:, None, :] < 0, diff.shape)] = np.inf
+        self.place_heading = np.take_along_axis(cand, diff.argmin(axis=2), axis=1)  # (places, bins)
+
     def _micro_at(self, pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
         """The micro node seen from each (position, heading): the nearest place's view with the
-        nearest heading; −1 farther than ``radius`` from every place."""
-        dist, place = self.tree.query(pos)
-        cand = self.members[place]  # (S, views)
-        diff = np.abs(np.angle(np.exp(1j * (self.micro_yaw[np.maximum(cand, 0)] - yaw[:, None]))))
-        diff[cand < 0] = np.inf
-        out = cand[np.arange(len(cand)), diff.argmin(axis=1)]
-        out[dist > self.radius] = -1
-        return out
+        nearest heading (to the raster's 0.1 m and 5°); −1 farther than ``radius`` from every
+        place or off the raster."""
+        idx = np.floor((pos - self.lo) / self.cell).astype(np.int64)
+        shape = np.array(self.cell_place.shape)
+        inside = ((idx >= 0) & (idx < shape)).all(axis=1)
+        idx = np.where(inside[:, None], idx, 0)
+        place = np.where(inside, self.cell_place[idx[:, 0], idx[:, 1]], -1)
+        hb = np.rint(yaw / (2 * np.pi / HEADING_BINS)).astype(np.int64) % HEADING_BINS
+        return np.where(place >= 0, self.place_heading[np.maximum(place, 0), hb], -1)
 
     def implied(self, dx: float, dy: float, dyaw: float) -> np.ndarray:
         """Per state, the micro node seen at relative pose (dx, dy, dyaw) of the state's camera
