@@ -218,10 +218,11 @@ class S2GLocalizer(Localizer):
 
     def _fit_gcn(self, data: list[tuple[np.ndarray, np.ndarray]]) -> None:
         c = self.config
-        torch.manual_seed(self.seed)
         gen = torch.Generator().manual_seed(self.seed)
         d = feature_dim(c.descriptor)
-        self.net = S2GNet(d, c.hidden, c.layers, self.n_classes)
+        with torch.random.fork_rng(devices=[]):  # seeded weights, the global stream untouched
+            torch.manual_seed(self.seed)
+            self.net = S2GNet(d, c.hidden, c.layers, self.n_classes)
         opt = torch.optim.Adam(self.net.parameters(), lr=c.lr)
         y = torch.from_numpy(self.labels)
         self.net.train()
