@@ -29,7 +29,7 @@ day flights of the test scenes (``test``) and is tested on their night flights
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -80,9 +80,14 @@ class Route:
 def place_state(scores: np.ndarray, macro_of: np.ndarray, n_places: int) -> np.ndarray:
     """The class-specific reciprocal-rank vector: 1 / rank of every place (ties share the best
     rank), a place scoring as its best micro node."""
-    place = np.full(n_places, -np.inf)
-    np.maximum.at(place, macro_of, scores)
-    return reciprocal_ranks(place, 0.0).astype(np.float32)
+    return reciprocal_ranks(best_per_place(scores, macro_of, n_places), 0.0).astype(np.float32)
+
+
+def best_per_place(scores: np.ndarray, macro_of: np.ndarray, n_places: int) -> np.ndarray:
+    """Each place's score: the best of its micro nodes' scores."""
+    best = np.full(n_places, -np.inf)
+    np.maximum.at(best, macro_of, scores)
+    return best
 
 
 class NNQ:
@@ -155,8 +160,7 @@ class Environment:
 
     def true_rank(self, belief: np.ndarray, place: int) -> int:
         """1-based rank of ``place`` among the places by their best micro node's belief."""
-        best = np.full(self.graph.n_macro, -np.inf)
-        np.maximum.at(best, self.macro_of, belief)
+        best = best_per_place(belief, self.macro_of, self.graph.n_macro)
         return int((best > best[place]).sum()) + 1
 
     def episode(self, policy, rng: np.random.Generator, start: tuple[int, int]):
@@ -224,7 +228,3 @@ def evaluate(env: Environment, policies: dict, episodes: int, seed: int) -> dict
             "hits": np.array(hits, dtype=bool),
         }
     return out
-
-
-def config_dict(config: ActiveConfig) -> dict:
-    return asdict(config)
