@@ -24,7 +24,7 @@ from topocli.sim.toy_dataset import generate_toy_dataset
 def test_load_tiny_dataset(tiny_dataset):
     ds = load_dataset(tiny_dataset)
     assert list(ds.sets) == ["train", "tr-t", "tr-a", "test", "test-shift"]
-    assert ds.modalities() == frozenset({"rgb", "depth", "semantics"})
+    assert ds.modalities() == frozenset({"rgb", "depth", "semantics", "pose"})
     seq = ds.sets["test"][0]
     f = seq.frame(0)
     assert f.rgb.shape == (32, 32, 3) and f.rgb.dtype == np.uint8

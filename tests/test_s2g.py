@@ -1,6 +1,7 @@
 """Semantic scene graphs (topocli.features.scene_graph), the s2g place classifiers and the
 multi-view Bayes filter with reciprocal rank fusion (topocli.temporal.rrf)."""
 
+import json
 import math
 import warnings
 
@@ -343,3 +344,44 @@ def test_motion_model_carries_the_true_state_back_to_the_true_node(tiny_dataset_
             hit += src >= 0 and g.macro_of[src] == then.gt_macro
             total += 1
     assert total > 40 and hit / total >= 0.85
+
+
+def test_rrf_with_odometry_refuses_frames_without_poses(cli, tiny_dataset):
+    """Without poses the motion model would keep every hypothesis on its node while the camera
+    moves (the real rtabmap loop: NetVLAD 0.48 → 0.11 MNA); refuse it before any work."""
+    import csv
+
+    for path in (tiny_dataset / "envs").glob("*/sequences/*/frames.csv"):
+        rows = list(csv.DictReader(path.open()))
+        for row in rows:
+            row.update(x="", y="", z="", yaw="")
+        with path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    r = cli("localize", "--backend", "sad+rrf", tiny_dataset, "--set", "test")
+    assert r.code == 2 and "needs pose" in r.err and str(tiny_dataset) in r.err
+    assert "Traceback" not in r.err and len(r.err.strip().splitlines()) <= 2
+    # compare keeps the other rows and marks the fused one failed with the reason.
+    out = tiny_dataset.parent / "cmp"
+    r = cli(
+        "compare",
+        tiny_dataset,
+        "--sets",
+        "test",
+        "--backends",
+        "sad",
+        "--fusion",
+        "rrf",
+        "--out",
+        out,
+    )
+    assert r.code == 0, r.err
+    rows = {e["spec"]: e for e in json.loads((out / "results.json").read_text())["backends"]}
+    assert rows["sad"]["status"] != "error"
+    assert rows["sad+rrf"]["status"] == "error" and "needs pose" in rows["sad+rrf"]["error"]
+    # Without the motion model (plain rank fusion over time) and without the wrapper it runs.
+    for args in (("--param", "rrf.motion=none"), ()):
+        backend = "sad+rrf" if args else "sad"
+        r = cli("localize", "--backend", backend, tiny_dataset, "--set", "test", *args)
+        assert r.code == 0, r.err

@@ -21,7 +21,9 @@ if TYPE_CHECKING:
     from topocli.data.occupancy import Occupancy
     from topocli.graph.model import TopoGraph
 
-MODALITIES = ("rgb", "depth", "semantics")
+MODALITIES = ("rgb", "depth", "semantics", "pose")
+# Modalities of frames only: a map view always has a pose, so a graph never lacks this one.
+FRAME_MODALITIES = frozenset({"pose"})
 NO_GT = -1
 
 
@@ -202,7 +204,7 @@ class Dataset:
         for s in seqs:
             mods &= s.modalities
         for env_id in {s.env_id for s in seqs}:
-            mods &= self.environments[env_id].graph.modalities
+            mods &= self.environments[env_id].graph.modalities | FRAME_MODALITIES
         return frozenset(mods)
 
     def env_of(self, seq: Sequence) -> Environment:

@@ -225,6 +225,10 @@ class RRFLocalizer(ScoreWrapper):
 
     def __init__(self, inner: Localizer, config: RRFConfig | None = None):
         super().__init__(inner, config)
+        if self.config.motion == "odometry":
+            # The motion model reads each frame's pose: refuse pose-free data before any work
+            # (without odometry every hypothesis would stay on its node while the camera moves).
+            self.modalities = frozenset(self.modalities | {"pose"})
         self.motion: MotionModel | None = None
         self._views: deque = deque(maxlen=max(self.config.length - 1, 0))
         self._last_pose = None
