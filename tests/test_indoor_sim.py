@@ -10,11 +10,11 @@ from conftest import tree_digest
 
 from topocli.data.native import load_dataset
 from topocli.graph.voxels import _segment_blocked
+from topocli.markers import marker_image
 from topocli.sim.flight import FlightPlanner
 from topocli.sim.indoor import IndoorPreset, generate_indoor_dataset
 from topocli.sim.render import Camera, PybulletScene
 from topocli.sim.scene import CLASSES, STYLES, generate_scene, scene_occupancy
-from topocli.sim.textures import marker_image
 
 TINY = IndoorPreset(
     image_size=32,

@@ -417,11 +417,13 @@ def generate_scene(
             tex = floor_tex if cls == "floor" else wall_tex
             spec.quads.append(Quad(quad, tex, cls, spec.uv(tex)))
     if markers:
-        from topocli.sim.textures import marker_image
+        from topocli.markers import marker_image
 
         for k in range(len(spec.rooms)):
             mid = (marker_base + k) % 512
-            spec.textures.append(marker_image(mid))
+            # A wall quad's texture reads mirrored from inside the room (u runs to the viewer's
+            # left, see _hang): store the marker mirrored so that the camera sees it as printed.
+            spec.textures.append(np.ascontiguousarray(marker_image(mid)[:, ::-1]))
             spec.texture_m.append(1.0)
             pose = _hang(
                 rng, spec, k, "picture", len(spec.textures) - 1, size=(0.4, 0.4), marker=True

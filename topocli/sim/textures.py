@@ -171,30 +171,3 @@ def tile(
     else:
         raise ValueError(f"unknown texture family {family!r}")
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
-
-
-def marker_image(marker_id: int, px: int = 96) -> np.ndarray:
-    """The thesis's visual marker (003_c733fd39a2eeff5e.txt §3.1): three concentric black square
-    outlines with equal spacing around a 3 × 3 grid of cells, each filled (bit 1) or empty (bit 0),
-    encoding a 9-bit id (0..511), row by row from the top left."""
-    if not 0 <= marker_id < 512:
-        raise ValueError("marker ids are 9-bit (0..511)")
-    img = np.full((px, px), 255, dtype=np.uint8)
-    u = px / 16.0  # 16 units: 3 rings of 1 unit with 1-unit gaps, a 4-unit centre, 1-unit margin
-    for ring in range(3):
-        o = int(round((1 + 2 * ring) * u))
-        img[o : px - o, o : px - o] = 0
-        i = int(round((2 + 2 * ring) * u))
-        img[i : px - i, i : px - i] = 255
-    c0 = 6 * u
-    cell = 4 * u / 3
-    for k in range(9):
-        if (marker_id >> (8 - k)) & 1:
-            r, c = divmod(k, 3)
-            y0, x0 = int(round(c0 + r * cell + 0.2 * cell)), int(round(c0 + c * cell + 0.2 * cell))
-            y1, x1 = (
-                int(round(c0 + (r + 1) * cell - 0.2 * cell)),
-                int(round(c0 + (c + 1) * cell - 0.2 * cell)),
-            )
-            img[y0:y1, x0:x1] = 0
-    return np.repeat(img[:, :, None], 3, axis=2)
