@@ -27,10 +27,19 @@ def room_of(x: float, y: float, rooms) -> int | None:
     return None  # in a doorway
 
 
-def measure(dataset: Path, sets: list[str], fov_deg: float = 90.0) -> dict:
+def measure(dataset: Path, sets: list[str], fov_deg: float = 90.0, rescan_every: int = 20) -> dict:
     ds = load_dataset(dataset)
-    cfg = DetectorConfig(fov_deg=fov_deg)
-    totals = dict(frames=0, labelled=0, agree=0, in_view=0, reads=0, false_reads=0)
+    cfg = DetectorConfig(fov_deg=fov_deg, rescan_every=rescan_every)
+    totals = dict(
+        frames=0,
+        labelled=0,
+        agree=0,
+        in_view=0,
+        in_view_rooms=0,
+        in_view_agree=0,
+        reads=0,
+        false_reads=0,
+    )
     per_seq = []
     t0 = time.perf_counter()
     for seq in ds.sequences(sets):
@@ -53,6 +62,9 @@ def measure(dataset: Path, sets: list[str], fov_deg: float = 90.0) -> dict:
             truth = room_of(rec.pose[0], rec.pose[1], scene["rooms"])
             if truth is None:
                 continue
+            if row.seen:  # a marker in view: is the nearest one in the camera's room?
+                totals["in_view_rooms"] += 1
+                totals["in_view_agree"] += room_of_id.get(row.nearest) == truth
             labelled += 1
             agree += room_of_id.get(row.label) == truth
         totals["frames"] += len(rows)
@@ -69,10 +81,14 @@ def measure(dataset: Path, sets: list[str], fov_deg: float = 90.0) -> dict:
     t = totals
     return {
         "dataset": str(dataset),
+        "rescan_every": rescan_every,
         "sets": sets,
         **t,
         "agreement": t["agree"] / t["labelled"] if t["labelled"] else None,
         "coverage": t["labelled"] / t["frames"] if t["frames"] else None,
+        "in_view_agreement": t["in_view_agree"] / t["in_view_rooms"]
+        if t["in_view_rooms"]
+        else None,
         "false_read_rate": t["false_reads"] / t["reads"] if t["reads"] else 0.0,
         "seconds": round(time.perf_counter() - t0, 1),
         "sequences": per_seq,
@@ -84,13 +100,15 @@ def main() -> None:
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--sets", default="test")
     ap.add_argument("--fov", type=float, default=90.0)
+    ap.add_argument("--rescan-every", type=int, default=20)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
-    res = measure(a.dataset, a.sets.split(","), a.fov)
+    res = measure(a.dataset, a.sets.split(","), a.fov, a.rescan_every)
     print(
         f"{res['frames']} frames, {res['labelled']} labelled in a room "
         f"(coverage {res['coverage']:.2f}), agreement with the true room {res['agreement']:.3f}; "
-        f"{res['in_view']} frames with a marker read, {res['false_reads']} false reads of "
+        f"{res['in_view']} frames with a marker read (its room the camera's in "
+        f"{res['in_view_agreement'] or 0:.3f}), {res['false_reads']} false reads of "
         f"{res['reads']} ({res['seconds']} s)"
     )
     if a.json:

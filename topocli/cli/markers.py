@@ -122,10 +122,12 @@ def detect_cmd(images, fov_deg, focal_px, marker_size, max_distance, as_json) ->
 @click.option(
     "--rescan-every",
     type=click.IntRange(min=1),
-    default=20,
+    default=1,
     show_default=True,
-    help="Frames between full scans (between them only the regions of markers already found "
-    "are searched, as the thesis's real-time detector does); 1 scans every frame fully.",
+    help="Frames between full scans; between them only the regions of markers already found "
+    "are searched. The thesis's real-time detector scans every 20 frames; offline, every "
+    "frame (1) finds the markers that come into view between (labelled share 0.44 → 0.71 on "
+    "a simulated walk).",
 )
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out.")
 def label_cmd(

@@ -37,6 +37,7 @@ class LabelledFrame:
     label: int | None  # id of the last marker seen; None before the first
     seen: tuple[int, ...]  # ids found in this frame
     distance: float | None  # metres to the nearest marker in this frame
+    nearest: int | None = None  # id of the nearest marker in this frame
 
 
 def _natural_key(path: Path):
@@ -101,7 +102,12 @@ def label_walk(frames, config: DetectorConfig | None = None, keep=None) -> list[
             last = nearest.id
         rows.append(
             LabelledFrame(
-                k, name, last, tuple(d.id for d in found), nearest.distance if nearest else None
+                k,
+                name,
+                last,
+                tuple(d.id for d in found),
+                nearest.distance if nearest else None,
+                nearest.id if nearest else None,
             )
         )
         if keep is not None:

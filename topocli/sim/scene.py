@@ -784,6 +784,31 @@ def _make_item(rng, kind, room, ceiling):
     return None
 
 
+def _clear_of_doors(rng, spec: SceneSpec, k: int, side: int, w: float) -> tuple[int, float]:
+    """A wall of room k and a position along it where a ``w``-wide flat object spans no
+    doorway (10 cm clear), starting from ``side``."""
+    x0, y0, x1, y1 = spec.rooms[k]
+    for attempt in range(200):
+        if attempt:
+            side = int(rng.integers(4))
+        axis, at, lo, hi = (
+            ("y", y0, x0, x1),
+            ("x", x1, y0, y1),
+            ("y", y1, x0, x1),
+            ("x", x0, y0, y1),
+        )[side]
+        c = float(rng.uniform(lo + w / 2 + 0.1, hi - w / 2 - 0.1))
+        if not any(
+            k in d["rooms"]
+            and d["axis"] == axis
+            and abs(d["at"] - at) <= WALL_T
+            and abs(d["centre"] - c) < (d["width"] + w) / 2 + 0.1
+            for d in spec.doors
+        ):
+            return side, c
+    return side, c  # a room whose walls are all doorways: as it comes
+
+
 def _hang(
     rng, spec: SceneSpec, k: int, cls: str, tex: int, size=None, marker: bool = False
 ) -> dict:
@@ -793,8 +818,13 @@ def _hang(
     zc = float(rng.uniform(1.2, min(spec.ceiling - 0.3 - hgt / 2, 1.8)))
     side = int(rng.integers(4))
     off = 0.02
-    if side in (0, 2):
+    if marker:  # a marker over a doorway would read mirrored from the next room: not there
+        side, c = _clear_of_doors(rng, spec, k, side, w)
+    elif side in (0, 2):
         c = float(rng.uniform(x0 + w / 2 + 0.1, x1 - w / 2 - 0.1))
+    else:
+        c = float(rng.uniform(y0 + w / 2 + 0.1, y1 - w / 2 - 0.1))
+    if side in (0, 2):
         y = y0 + off if side == 0 else y1 - off
         a, b = (c - w / 2, c + w / 2) if side == 0 else (c + w / 2, c - w / 2)
         corners = [
@@ -805,7 +835,6 @@ def _hang(
         ]
         pose = {"position": [c, y, zc], "normal_yaw": math.pi / 2 if side == 0 else -math.pi / 2}
     else:
-        c = float(rng.uniform(y0 + w / 2 + 0.1, y1 - w / 2 - 0.1))
         x = x1 - off if side == 1 else x0 + off
         a, b = (c - w / 2, c + w / 2) if side == 1 else (c + w / 2, c - w / 2)
         corners = [
