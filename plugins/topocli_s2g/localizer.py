@@ -26,6 +26,7 @@ from topocli.features.scene_graph import (
     node_features,
 )
 from topocli.graph.model import TopoGraph
+from topocli.localizers.place_classifier import random_crops
 from topocli_s2g import CARD
 
 __all__ = ["METHODS", "S2GConfig", "S2GLocalizer", "S2GNet", "crop_views"]
@@ -70,20 +71,8 @@ class S2GConfig:
 
 
 def crop_views(labels: np.ndarray, n: int, min_scale: float, rng: np.random.Generator):
-    """``n`` random crops of a class image (side share in [min_scale, 1], anywhere inside it),
-    each resized back to the image's size by nearest neighbour (class ids stay ids)."""
-    import cv2
-
-    h, w = labels.shape
-    out = []
-    for _ in range(n):
-        s = rng.uniform(min_scale, 1.0)
-        ch, cw = max(1, round(h * s)), max(1, round(w * s))
-        y0 = int(rng.integers(0, h - ch + 1))
-        x0 = int(rng.integers(0, w - cw + 1))
-        crop = labels[y0 : y0 + ch, x0 : x0 + cw].astype(np.int32)
-        out.append(cv2.resize(crop, (w, h), interpolation=cv2.INTER_NEAREST))
-    return out
+    """``n`` random crops of a class image, resized back by nearest neighbour (ids stay ids)."""
+    return random_crops(labels, n, min_scale, rng, nearest=True)
 
 
 class S2GNet(nn.Module):

@@ -1,0 +1,27 @@
+"""``transfer``: the transfer-learning place classifier of the indoor-navigation thesis
+(003_c733fd39a2eeff5e.txt §5.3.3): a pretrained CNN frozen up to its last convolution, then one
+fully connected hidden layer of 250 ReLU units and a softmax over the places, trained on each
+map in ``prepare`` (topocli.localizers.place_classifier: views, random crops, and with
+``transfer:hsv`` the thesis's lightness copies).
+
+The thesis uses Inception V3 (2,048 pooled features); topocli ships EfficientNet-Lite0's
+ImageNet weights (1,280 pooled features of its last convolution, the ``head`` stage), and
+``--param transfer.backbone=resnet50 --param transfer.weights=FILE`` takes a local torchvision
+checkpoint. Not stated by the thesis: the optimiser (Adam 1e-3), batch 32, 30 epochs.
+"""
+
+from __future__ import annotations
+
+from topocli.backend import BackendCard, lazy_attributes
+
+__all__ = ["CARD", "TransferConfig", "TransferLocalizer"]
+
+CARD = BackendCard(
+    name="transfer",
+    variants={"hsv": {"hsv": True}, "micro": {"classes": "micro"}},
+    modalities=frozenset({"rgb"}),
+    trainable=False,
+    temporal=False,
+)
+
+__getattr__ = lazy_attributes(__name__, ".localizer")

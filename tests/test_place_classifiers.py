@@ -1,0 +1,149 @@
+"""The thesis's place classifiers (bovw, transfer, geocnn) and their shared base: the network
+of §6.2.1 to the weight, the lightness augmentation of §5.1.1, dense SIFT, fitting on a map."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from topocli.backend import create_backend
+from topocli.data.images import write_rgb
+from topocli.data.model import Frame
+from topocli.graph.io import save_graph
+from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
+from topocli.localizers.place_classifier import lightness_copies, random_crops
+
+
+def rgb_map(root, n_places=4, views=4, size=64, seed=0) -> TopoGraph:
+    """Places whose views are distinct pictures (blobs and bars of their own colours)."""
+    rng = np.random.default_rng(seed)
+    (root / "images").mkdir(parents=True)
+    macros = []
+    for i in range(n_places):
+        vs = []
+        for k in range(views):
+            img = cv2.resize(
+                rng.uniform(0, 255, (8, 8, 3)).astype(np.uint8), (size, size), cv2.INTER_CUBIC
+            )
+            for _ in range(6):
+                x, y = rng.integers(0, size - 12, 2)
+                img[y : y + 12, x : x + int(rng.integers(3, 12))] = rng.integers(0, 255, 3)
+            rel = f"images/{i}_{k}.png"
+            write_rgb(root / rel, img)
+            vs.append(MicroNode(id=views * i + k, macro=i, yaw=k * 2 * math.pi / views, image=rel))
+        macros.append(MacroNode(id=i, position=(float(i), 0.0, 0.0), kind="keyframe", views=vs))
+    g = TopoGraph(macros, [Edge(i, i + 1, 1.0) for i in range(n_places - 1)], root=root)
+    save_graph(g, root)
+    return g
+
+
+def test_geocnn_is_the_thesis_network_to_the_weight():
+    from topocli_geocnn.localizer import GeoCNN
+
+    net = GeoCNN(10)
+    counts = [sum(p.numel() for p in m.parameters()) for m in net.convs]
+    assert counts == [7104, 124448, 92952, 185872]  # §6.2.1's weights column
+    inception = sum(p.numel() for p in [*net.left.parameters(), *net.right.parameters()])
+    assert inception == 4912
+    assert sum(p.numel() for p in net.fc.parameters()) == 627400
+    assert sum(p.numel() for p in net.out.parameters()) == 2010
+    x = torch.zeros(1, 3, 300, 300)
+    sizes = []
+    for conv in net.convs:
+        x = conv(x)
+        sizes.append(tuple(x.shape[1:]))
+    assert sizes == [(48, 98, 98), (32, 45, 45), (24, 35, 35), (16, 14, 14)]
+    assert not any(isinstance(m, torch.nn.modules.pooling._MaxPoolNd) for m in net.modules())
+    assert net(torch.zeros(2, 3, 300, 300)).shape == (2, 10)
+
+
+def test_lightness_copies_scale_the_value_channel_and_clip():
+    img = np.full((4, 4, 3), (200, 100, 50), np.uint8)
+    copies = lightness_copies(img)
+    v = [cv2.cvtColor(c, cv2.COLOR_RGB2HSV)[0, 0, 2] for c in copies]
+    assert v == pytest.approx([40, 80, 255, 255], abs=2)  # 200 × 0.2, 0.4, 1.4 → clipped, 1.6
+    h0 = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)[0, 0, 0]
+    assert all(abs(int(cv2.cvtColor(c, cv2.COLOR_RGB2HSV)[0, 0, 0]) - int(h0)) <= 2 for c in copies)
+
+
+def test_random_crops_keep_the_size_and_change_the_view():
+    img = np.arange(48 * 48 * 3, dtype=np.uint8).reshape(48, 48, 3)
+    crops = random_crops(img, 4, 0.7, np.random.default_rng(0))
+    assert all(c.shape == img.shape and c.dtype == np.uint8 for c in crops)
+    assert any(not np.array_equal(c, img) for c in crops)
+
+
+def test_dense_sift_takes_a_fixed_grid_of_cells():
+    from topocli_bovw.localizer import dense_sift
+
+    grey = np.random.default_rng(0).integers(0, 255, (128, 96), dtype=np.uint8)
+    d = dense_sift(grey, step=8, cell=16)
+    assert d.shape == (15 * 11, 128)  # centres 8, 16, …, 120 by 8, …, 88: whole cells inside
+
+
+@pytest.mark.parametrize(
+    "spec, params, floor",
+    [
+        ("bovw", {"words": 64, "hidden": [64, 64], "epochs": 40}, 14),
+        ("bovw:hist", {"words": 64, "hidden": [64], "epochs": 40}, 12),
+        ("transfer", {"epochs": 40}, 14),
+        ("geocnn", {"epochs": 15, "augment": 1, "batch": 16, "dropout": 0.0}, 12),
+    ],
+)
+def test_classifiers_recognise_the_places_of_the_map_they_fitted_on(tmp_path, spec, params, floor):
+    g = rgb_map(tmp_path)
+    name = spec.split(":")[0]
+    loc = create_backend(spec, params={name: params})
+    loc.prepare(g)
+    right = sum(
+        int(g.macro_of[loc.step(Frame(rgb=g.load_view(i, "rgb"))).ranking[0]] == g.macro_of[i])
+        for i in range(g.n_micro)
+    )
+    assert right >= floor, (spec, right)  # 16 views of 4 places; chance is 4
+    expected = g.n_micro * (1 + loc.config.augment)
+    assert loc.samples == expected
+
+
+def test_classifier_is_deterministic_and_hsv_multiplies_the_training_set(tmp_path):
+    g = rgb_map(tmp_path)
+    frame = Frame(rgb=g.load_view(3, "rgb"))
+    params = {"bovw": {"words": 32, "hidden": [32], "epochs": 5, "augment": 2}}
+    a, b = create_backend("bovw", params=params), create_backend("bovw", params=params)
+    a.prepare(g)
+    b.prepare(g)
+    assert np.array_equal(a.step(frame).scores, b.step(frame).scores)
+    h = create_backend("bovw:hsv", params=params)
+    h.prepare(g)
+    assert h.samples == 5 * a.samples  # each image and its four lightness copies
+    micro = create_backend("bovw:micro", params=params)
+    micro.prepare(g)
+    assert micro.step(frame).scores.shape == (g.n_micro,) and micro.n_classes == g.n_micro
+
+
+def test_classifiers_run_as_compare_rows(cli, tiny_dataset, tmp_path):
+    out = tmp_path / "cmp"
+    r = cli(
+        "compare",
+        tiny_dataset,
+        "--sets",
+        "test",
+        "--backends",
+        "bovw,transfer",
+        "--out",
+        out,
+        "--param",
+        "bovw.words=32",
+        "--param",
+        "bovw.epochs=3",
+        "--param",
+        "transfer.epochs=3",
+    )
+    assert r.code == 0, r.err
+    import json
+
+    rows = {e["spec"]: e for e in json.loads((out / "results.json").read_text())["backends"]}
+    assert all(rows[s]["status"] != "error" for s in ("bovw", "transfer")), rows
