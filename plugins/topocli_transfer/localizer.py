@@ -18,6 +18,7 @@ class TransferConfig(PlaceClassifierConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None
     hidden: int = 250  # the thesis's hidden layer
+    image_size: int | None = None  # resize to this square before the network (None: as given)
     feature_batch: int = 64
 
 
@@ -41,8 +42,18 @@ class TransferLocalizer(PlaceClassifier):
     def encode(self, images: list[np.ndarray]) -> np.ndarray:
         """The frozen network's last convolution, averaged over the image (its pooled
         features, the input of the thesis's trained layers)."""
+        import cv2
+
         model = self._backbone()
         last = model.stage_names[-1]
+        side = self.config.image_size
+        if side is not None:
+            images = [
+                img
+                if img.shape[:2] == (side, side)
+                else cv2.resize(img, (side, side), interpolation=cv2.INTER_LINEAR)
+                for img in images
+            ]
         out = []
         bs = self.config.feature_batch
         for start in range(0, len(images), bs):

@@ -162,6 +162,48 @@ class PlaceClassifier(Localizer):
                     opt.step()
         self.net.eval()
 
+    # -- the flip experiment (§5.5.2, §6.2.2) ----------------------------------------------
+    def flip_experiment(self, graph: TopoGraph, chunk: int = 64) -> dict:
+        """The thesis's geometric-variance test on one map: every training image also
+        mirrored left-right, a random half of the mirrored copies added to training as one
+        more class, "flipped", the other half classified after training: Correct (flipped),
+        Tricked (the class of the image it was mirrored from) or Missed (any other).
+
+        Leaves the classifier fitted with the extra class (re-``prepare`` to localize)."""
+        t0 = time.perf_counter()
+        c = self.config
+        rng = np.random.default_rng(self.seed)
+        images, labels = training_views(graph, c, rng)
+        flipped = [np.ascontiguousarray(img[:, ::-1]) for img in images]
+        order = rng.permutation(len(images))
+        train, test = order[: len(order) // 2], order[len(order) // 2 :]
+        n = graph.n_macro if c.classes == "macro" else graph.n_micro
+        self.macro_of, self.n_classes = np.asarray(graph.macro_of), n + 1
+        x = self.fit_encode(images + [flipped[i] for i in train])
+        y = np.concatenate([labels, np.full(len(train), n, dtype=np.int64)])
+        self.samples = len(y)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.net = self.make_net(int(np.prod(x.shape[1:])), self.n_classes)
+        self._train(x, torch.from_numpy(y))
+        pred = np.concatenate(
+            [
+                self.class_scores([flipped[i] for i in test[k : k + chunk]]).argmax(1)
+                for k in range(0, len(test), chunk)
+            ]
+        )
+        correct = pred == n
+        tricked = pred == labels[test]
+        return {
+            "test_images": int(len(test)),
+            "train_images": int(len(y)),
+            "classes": int(n + 1),
+            "correct": float(correct.mean()),
+            "tricked": float(tricked.mean()),
+            "missed": float((~correct & ~tricked).mean()),
+            "seconds": round(time.perf_counter() - t0, 1),
+        }
+
     # -- one frame -------------------------------------------------------------------------
     def class_scores(self, images: list[np.ndarray]) -> np.ndarray:
         """N × classes log-probabilities."""
