@@ -8,12 +8,15 @@ from collections import Counter
 import networkx as nx
 import numpy as np
 import pytest
+from conftest import make_graph
 from scipy.spatial import cKDTree
 
 from topocli.data.images import write_rgb
 from topocli.data.occupancy import Occupancy
+from topocli.errors import GraphError
 from topocli.graph.grid import GridGraphParams, build_grid_graph
 from topocli.graph.io import load_graph
+from topocli.graph.model import Edge, TopoGraph
 from topocli.graph.poses import PoseRecord, quaternion_yaw, read_trajectory
 from topocli.graph.trajectory import TrajectoryGraphParams, build_trajectory_graph
 from topocli.graph.voxels import (
@@ -240,6 +243,39 @@ def test_trajectory_views_one_per_heading_bin():
         poses, TrajectoryGraphParams(spacing=5.0, merge_radius=0.5, views=8)
     )
     assert len(g8.macro_nodes[0].views) == 7  # 45° bins: 225° is empty (200° falls in the 180° bin)
+
+
+def test_region_graph_is_the_thesis_map(tmp_path):
+    """8 nodes a region by default, and each odometry connection names the node of each region
+    facing the other (its starting node, 003 §2.4); the graph round-trips through graph.json."""
+    from topocli.graph.io import save_graph
+
+    poses = []
+    for k in range(80):  # a 4 m square walked twice, turning on the spot at every corner
+        leg, r = divmod(k % 40, 10)
+        x, y = [(0.4 * r, 0), (4, 0.4 * r), (4 - 0.4 * r, 4), (0, 4 - 0.4 * r)][leg]
+        for turn in range(8 if r == 0 else 1):
+            yaw = [0, math.pi / 2, math.pi, -math.pi / 2][leg] + turn * math.pi / 4
+            poses.append(PoseRecord(t=len(poses) * 0.1, x=x, y=y, z=1.0, yaw=yaw))
+    g = build_trajectory_graph(poses, TrajectoryGraphParams(spacing=1.0, merge_radius=0.5))
+    assert max(len(m.views) for m in g.macro_nodes) == 8
+    assert all(e.views is not None for e in g.edges)
+    for e in g.edges:
+        a, b = g.macro_nodes[e.source], g.macro_nodes[e.target]
+        bearing = math.atan2(b.position[1] - a.position[1], b.position[0] - a.position[0])
+        yaw = next(v.yaw for v in a.views if v.id == e.views[0])
+        off = abs(math.remainder(yaw - bearing, 2 * math.pi))
+        best = min(abs(math.remainder(v.yaw - bearing, 2 * math.pi)) for v in a.views)
+        assert off == pytest.approx(best)
+    save_graph(g, tmp_path / "g")
+    again = load_graph(tmp_path / "g")
+    assert [e.views for e in again.edges] == [e.views for e in g.edges]
+
+
+def test_edge_views_must_belong_to_their_ends():
+    g = make_graph(2, [(0, 1)], views=2)
+    with pytest.raises(GraphError, match="view 0 is not a micro node of 1"):
+        TopoGraph(g.macro_nodes, [Edge(0, 1, 1.0, "odometry", (0, 0))])
 
 
 def test_grid_graph_cells_and_adjacency():

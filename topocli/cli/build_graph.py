@@ -53,7 +53,10 @@ def _band(value: str | None) -> tuple[float, float] | None:
     help="Graph directory to create.",
 )
 @click.option(
-    "--views", type=click.IntRange(1, 64), default=None, help="Micro nodes per place (default 4)."
+    "--views",
+    type=click.IntRange(1, 64),
+    default=None,
+    help="Micro nodes per place (default 4; 8 for --trajectory region graphs, the thesis's).",
 )
 @click.option(
     "--clearance", type=float, default=0.3, show_default=True, help="Voxels: metres from obstacles."
@@ -162,7 +165,7 @@ def build_graph_cmd(
                 tp = TrajectoryGraphParams(
                     spacing=spacing,
                     merge_radius=0.5 if merge_radius is None else merge_radius,
-                    views=views or 4,
+                    views=views or 8,
                 )
                 graph = build_trajectory_graph(poses, tp, tmp, str(trajectory))
         src = voxels or trajectory

@@ -110,6 +110,7 @@ def graph_from_dict(
                 target=_need(e, "target", int, source, where),
                 length=_need(e, "length", float, source, where),
                 kind=_need(e, "kind", str, source, where) if "kind" in e else "free-line",
+                views=_edge_views(e, source, where),
             )
         )
     meta = doc.get("meta", {})
@@ -153,10 +154,25 @@ def graph_to_dict(graph: TopoGraph) -> dict[str, Any]:
         "meta": graph.meta,
         "macro_nodes": macros,
         "edges": [
-            {"source": e.source, "target": e.target, "length": float(e.length), "kind": e.kind}
+            {
+                "source": e.source,
+                "target": e.target,
+                "length": float(e.length),
+                "kind": e.kind,
+                **({"views": list(e.views)} if e.views is not None else {}),
+            }
             for e in graph.edges
         ],
     }
+
+
+def _edge_views(e: dict, source: str, where: str) -> tuple[int, int] | None:
+    if "views" not in e:
+        return None
+    v = e["views"]
+    if not (isinstance(v, list) and len(v) == 2 and all(type(x) is int for x in v)):
+        raise GraphError(f"{source}: {where}.views must be two micro node ids [source's, target's]")
+    return (v[0], v[1])
 
 
 def save_graph(graph: TopoGraph, directory: str | Path) -> Path:

@@ -55,6 +55,10 @@ class Edge:
     target: int
     length: float
     kind: str = "free-line"
+    # Optional: the micro node of each end that faces the other (source's, target's) — the
+    # thesis's "starting node" of a region-graph connection (003 §2.4), so a planner knows
+    # which way to turn before it leaves.
+    views: tuple[int, int] | None = None
 
 
 class TopoGraph:
@@ -140,6 +144,12 @@ class TopoGraph:
                 self._fail(f"edge {e.source}-{e.target}: unknown kind {e.kind!r}")
             if not (np.isfinite(e.length) and e.length >= 0):
                 self._fail(f"edge {e.source}-{e.target}: length must be a finite number >= 0")
+            if e.views is not None:
+                for end, v in zip((e.source, e.target), e.views, strict=True):
+                    if v not in {m.id for m in self.macro_nodes[end].views}:
+                        self._fail(
+                            f"edge {e.source}-{e.target}: view {v} is not a micro node of {end}"
+                        )
 
     # -- structure --------------------------------------------------------------------------
     @property

@@ -24,7 +24,7 @@ class TrajectoryGraphParams:
     spacing: float = 1.0  # metres of travel between places
     merge_radius: float = 0.5  # metres: a revisit this close to an earlier place joins it
     view_radius: float | None = None  # metres around a place for its views (default: spacing / 2)
-    views: int = 4  # heading bins (8 for the thesis's regions)
+    views: int = 8  # heading bins: the thesis's 8 nodes a region, 45° apart
 
     def __post_init__(self) -> None:
         if not self.spacing > 0:
@@ -63,6 +63,18 @@ def assign_places(poses: list[PoseRecord], p: TrajectoryGraphParams):
     return np.array(places), np.array(frame_place), edges
 
 
+def facing_views(macros: list[MacroNode], a: int, b: int) -> tuple[int, int]:
+    """The micro node of place ``a`` whose heading points nearest to place ``b``, and the one of
+    ``b`` pointing nearest to ``a`` (the thesis's starting node of a connection)."""
+
+    def facing(src: MacroNode, dst: MacroNode) -> int:
+        bearing = np.arctan2(dst.position[1] - src.position[1], dst.position[0] - src.position[0])
+        off = [abs(np.angle(np.exp(1j * (v.yaw - bearing)))) for v in src.views]
+        return src.views[int(np.argmin(off))].id
+
+    return facing(macros[a], macros[b]), facing(macros[b], macros[a])
+
+
 def build_trajectory_graph(
     poses: list[PoseRecord],
     params: TrajectoryGraphParams | None = None,
@@ -82,7 +94,10 @@ def build_trajectory_graph(
         macros.append(
             MacroNode(id=m, position=tuple(float(c) for c in place), kind="region", views=views)
         )
-    out_edges = [Edge(a, b, float(length), "odometry") for (a, b), length in sorted(edges.items())]
+    out_edges = [
+        Edge(a, b, float(length), "odometry", facing_views(macros, a, b))
+        for (a, b), length in sorted(edges.items())
+    ]
     meta = {
         "source": "trajectory",
         "builder": "topocli.graph.trajectory",
