@@ -18,12 +18,12 @@ $(STAMP): pyproject.toml
 # GRNN's GC module and Patch-NetVLAD fit their clusters and WPCA per map instead of training;
 # CSMG trains 10 epochs (its paper's rate, 1e-3, is the default). The thesis's place classifiers
 # fit on each map with fewer crops (bovw, transfer: 5 a view; geocnn, trained from scratch at
-# 300 x 300: none, 10 epochs).
+# 300 x 300: none, 6 epochs).
 DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad,netvlad:kmeans-pca512,patchnetvlad:5,csmg,tcgat,s2g,s2g+rrf,bovw,transfer,geocnn,goln,stgln,grnn
 DEMO_BRIEF := $(foreach b,grnn goln stgln,--param $(b).epochs=10 --param $(b).lr=0.001) --param csmg.epochs=10 \
 	--param tcgat.image_size=128 --param tcgat.epochs=2 --param tcgat.queries_per_epoch=240 \
 	--param tcgat.pca_dim=256 --param bovw.augment=5 --param transfer.augment=5 \
-	--param geocnn.augment=0 --param geocnn.epochs=10
+	--param geocnn.augment=0 --param geocnn.epochs=6
 
 demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview
