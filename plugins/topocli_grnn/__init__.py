@@ -37,6 +37,7 @@ CARD = BackendCard(
         "place": {"tc_views": "place"},
         "l2": {"feature_norm": "l2"},
         "xu": {"product_input": True},
+        "l2xu": {"feature_norm": "l2", "product_input": True},
         "sgc": {"rerank": "sgc"},
         "nogc": {"rerank": "none"},
         "nomlf": {"mlf": False},
