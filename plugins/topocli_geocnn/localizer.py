@@ -39,6 +39,14 @@ class GeoCNN(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.fc = nn.Linear(28 * 14 * 8, hidden)
         self.out = nn.Linear(hidden, n_classes)
+        # Keras's initialisation (the thesis's graph is a Keras model: conv2d_1, dense_1, …):
+        # Glorot-uniform weights, zero biases. PyTorch's default draws a third of the variance
+        # and, through four wide convolutions, the signal fades until the output is the class
+        # prior (measured: on a demo map with no crops, every frame got the same scores).
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d | nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for conv in self.convs:
