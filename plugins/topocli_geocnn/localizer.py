@@ -8,7 +8,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from topocli.localizers.place_classifier import PlaceClassifier, PlaceClassifierConfig
+from topocli.localizers.place_classifier import (
+    PlaceClassifier,
+    PlaceClassifierConfig,
+    to_square,
+)
 from topocli_geocnn import CARD
 
 INPUT = 300  # the thesis's input side
@@ -62,16 +66,7 @@ class GeoCNNLocalizer(PlaceClassifier):
 
     def encode(self, images: list[np.ndarray]) -> np.ndarray:
         """The images at the thesis's 300 × 300, uint8 (converted per batch)."""
-        import cv2
-
-        return np.stack(
-            [
-                img
-                if img.shape[:2] == (INPUT, INPUT)
-                else cv2.resize(img, (INPUT, INPUT), interpolation=cv2.INTER_LINEAR)
-                for img in images
-            ]
-        )
+        return np.stack(to_square(images, INPUT))
 
     def batch(self, x: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float() / 255.0

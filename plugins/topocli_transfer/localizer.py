@@ -9,7 +9,11 @@ import torch
 from torch import nn
 
 from topocli.features.backbones import create_backbone, fold_batchnorm
-from topocli.localizers.place_classifier import PlaceClassifier, PlaceClassifierConfig
+from topocli.localizers.place_classifier import (
+    PlaceClassifier,
+    PlaceClassifierConfig,
+    to_square,
+)
 from topocli_transfer import CARD
 
 
@@ -42,18 +46,10 @@ class TransferLocalizer(PlaceClassifier):
     def encode(self, images: list[np.ndarray]) -> np.ndarray:
         """The frozen network's last convolution, averaged over the image (its pooled
         features, the input of the thesis's trained layers)."""
-        import cv2
-
         model = self._backbone()
         last = model.stage_names[-1]
-        side = self.config.image_size
-        if side is not None:
-            images = [
-                img
-                if img.shape[:2] == (side, side)
-                else cv2.resize(img, (side, side), interpolation=cv2.INTER_LINEAR)
-                for img in images
-            ]
+        if self.config.image_size is not None:
+            images = to_square(images, self.config.image_size)
         out = []
         bs = self.config.feature_batch
         for start in range(0, len(images), bs):

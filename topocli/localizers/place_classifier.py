@@ -66,6 +66,18 @@ def random_crops(
     return out
 
 
+def to_square(images: list[np.ndarray], side: int) -> list[np.ndarray]:
+    """The images resized to ``side`` × ``side`` (bilinear; those already that size as they are)."""
+    import cv2
+
+    return [
+        img
+        if img.shape[:2] == (side, side)
+        else cv2.resize(img, (side, side), interpolation=cv2.INTER_LINEAR)
+        for img in images
+    ]
+
+
 def lightness_copies(img: np.ndarray, factors=HSV_FACTORS) -> list[np.ndarray]:
     """The image with its HSV value channel scaled by each factor, clipped at the maximum."""
     import cv2
@@ -134,16 +146,22 @@ class PlaceClassifier(Localizer):
         t0 = time.perf_counter()
         c = self.config
         rng = np.random.default_rng(self.seed)
-        self.macro_of = np.asarray(graph.macro_of)
-        self.n_classes = graph.n_macro if c.classes == "macro" else graph.n_micro
         images, labels = training_views(graph, c, rng)
-        x = self.fit_encode(images)
-        self.samples = len(labels)
-        with torch.random.fork_rng(devices=[]):  # seeded weights, the global stream untouched
-            torch.manual_seed(self.seed)
-            self.net = self.make_net(int(np.prod(x.shape[1:])), self.n_classes)
-        self._train(x, torch.from_numpy(labels))
+        self._fit(graph, self.fit_encode(images), labels, self.places(graph))
         self.fit_seconds = time.perf_counter() - t0
+
+    def places(self, graph: TopoGraph) -> int:
+        """The number of classes of a map: its places, or its views with ``classes=micro``."""
+        return graph.n_macro if self.config.classes == "macro" else graph.n_micro
+
+    def _fit(self, graph: TopoGraph, x: np.ndarray, y: np.ndarray, n_classes: int) -> None:
+        """A new network for ``n_classes`` (seeded weights, the global stream untouched),
+        trained on the encoded inputs ``x`` and classes ``y``."""
+        self.macro_of, self.n_classes, self.samples = np.asarray(graph.macro_of), n_classes, len(y)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.net = self.make_net(int(np.prod(x.shape[1:])), n_classes)
+        self._train(x, torch.from_numpy(y))
 
     def _train(self, x: np.ndarray, y: torch.Tensor) -> None:
         c = self.config
@@ -177,15 +195,10 @@ class PlaceClassifier(Localizer):
         flipped = [np.ascontiguousarray(img[:, ::-1]) for img in images]
         order = rng.permutation(len(images))
         train, test = order[: len(order) // 2], order[len(order) // 2 :]
-        n = graph.n_macro if c.classes == "macro" else graph.n_micro
-        self.macro_of, self.n_classes = np.asarray(graph.macro_of), n + 1
+        n = self.places(graph)
         x = self.fit_encode(images + [flipped[i] for i in train])
         y = np.concatenate([labels, np.full(len(train), n, dtype=np.int64)])
-        self.samples = len(y)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(self.seed)
-            self.net = self.make_net(int(np.prod(x.shape[1:])), self.n_classes)
-        self._train(x, torch.from_numpy(y))
+        self._fit(graph, x, y, n + 1)
         pred = np.concatenate(
             [
                 self.class_scores([flipped[i] for i in test[k : k + chunk]]).argmax(1)
@@ -205,17 +218,20 @@ class PlaceClassifier(Localizer):
         }
 
     # -- one frame -------------------------------------------------------------------------
-    def class_scores(self, images: list[np.ndarray]) -> np.ndarray:
-        """N × classes log-probabilities."""
+    def log_probs(self, x: np.ndarray) -> np.ndarray:
+        """N × classes log-probabilities of encoded inputs."""
         with torch.no_grad():
-            return torch.log_softmax(self.net(self.batch(self.encode(images))), dim=1).numpy()
+            return torch.log_softmax(self.net(self.batch(x)), dim=1).numpy()
+
+    def class_scores(self, images: list[np.ndarray]) -> np.ndarray:
+        """N × classes log-probabilities of images."""
+        return self.log_probs(self.encode(images))
 
     def step(self, frame: Frame) -> Prediction:
         timer = StageTimer()
         with timer("extract"):
             x = self.encode([frame.rgb])
         with timer("localize"):
-            with torch.no_grad():
-                logp = torch.log_softmax(self.net(self.batch(x)), dim=1)[0].numpy()
+            logp = self.log_probs(x)[0]
             scores = logp[self.macro_of] if self.config.classes == "macro" else logp
         return Prediction.from_scores(scores.astype(np.float32), timer.timings)
