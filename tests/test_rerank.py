@@ -100,7 +100,8 @@ def test_patchnetvlad_backend_reranks_only_its_top_candidates(tiny_dataset):
     assert set(pred.timings) == {"extract", "localize", "rerank"}
     from topocli.backend import StageTimer
 
-    _, glob = b.retrieve(frame, StageTimer())
+    _, ids, glob = b.retrieve(frame, StageTimer())
+    assert ids.tolist() == list(range(g.n_micro))  # a small map: every micro node searched
     top5 = set(np.argsort(-glob, kind="stable")[:5].tolist())
     assert set(pred.ranking[:5].tolist()) == top5  # re-ranking permutes the NetVLAD top-5 only
     idx = sorted(top5)

@@ -103,6 +103,24 @@ class Prediction:
         scores = np.asarray(scores, dtype=np.float32)
         return cls(scores=scores, ranking=rank_scores(scores, k), timings=dict(timings or {}))
 
+    @classmethod
+    def from_candidates(
+        cls,
+        ids: np.ndarray,
+        sims: np.ndarray,
+        n: int,
+        timings: dict[str, float] | None = None,
+        k: int = TOP_K,
+    ):
+        """From the scores of some micro nodes only (an approximate search's shortlist; the
+        others score ``-inf``), ranked without sorting all ``n``; ties go to the lower id."""
+        ids = np.asarray(ids, dtype=np.int64)
+        sims = np.asarray(sims, dtype=np.float32)
+        order = np.lexsort((ids, -sims.astype(np.float64)))[:k]
+        scores = np.full(n, -np.inf, dtype=np.float32)
+        scores[ids] = sims
+        return cls(scores=scores, ranking=ids[order], timings=dict(timings or {}))
+
 
 @dataclass
 class FitReport:
@@ -220,6 +238,11 @@ class Localizer(abc.ABC):
     def reconfigured(self) -> None:  # noqa: B027 - most backends read the config when used
         """``config`` was replaced after construction (a checkpoint loaded with overrides or an
         inference variant): refresh what was derived from it."""
+
+    def search_info(self) -> dict[str, Any] | None:
+        """How the last prepared map is searched (retrieval backends: exact or which
+        approximate index, topocli.search.index); None for backends that do not search."""
+        return None
 
     def reset(self) -> None:  # noqa: B027 - stateless backends need no reset
         """A new sequence begins: clear any temporal state."""

@@ -15,7 +15,8 @@ from topocli.features.input_size import InputSize
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.nn.csmg import CSMGNet, count_flops, csmg_loss
-from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_scores
+from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
+from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_csmg import CARD
 
 __all__ = ["CSMGConfig", "CSMGLocalizer"]
@@ -27,7 +28,7 @@ DEFAULT_STAGE = "block10"  # EfficientNet-Lite0's last stride-16 stage (112-d)
 
 
 @dataclass
-class CSMGConfig:
+class CSMGConfig(SearchConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None  # a local VGG16 (or other) checkpoint: backbone vgg16, stage conv4
     stage: str = ""  # "": conv4 for vgg16, block10 (stride 16) for the default backbone
@@ -58,6 +59,7 @@ class CSMGConfig:
     kmeans_descriptors: int = 20_000  # x_g vectors of the map views for the centroids' k-means
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {', '.join(FUSIONS)}")
         if self.retrieval not in RETRIEVALS:
@@ -71,10 +73,10 @@ class CSMGConfig:
         InputSize.parse(self.image_size)
 
 
-class CSMGLocalizer(StageMaps, Localizer):
+class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     card = CARD
     Config = CSMGConfig
-    inference_fields = frozenset({"retrieval", "top_n", "fusion"})
+    inference_fields = SEARCH_FIELDS | {"retrieval", "top_n", "fusion"}
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)
@@ -342,6 +344,8 @@ class CSMGLocalizer(StageMaps, Localizer):
         self.use_images_of(graph.view_path(0))
         feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
         self.db_omega, self.db_f = self.describe(feats)
+        # the search runs on Ω (Alg. 1's first stage), or on the semi-global descriptor alone
+        self.index_map(self.db_f if self.config.retrieval == "semi" else self.db_omega)
 
     def step(self, frame) -> Prediction:
         timer = StageTimer()
@@ -353,17 +357,16 @@ class CSMGLocalizer(StageMaps, Localizer):
                 f"{q_omega.shape[1]} dimensions, the map's {self.db_omega.shape[1]}; use a fixed "
                 "image_size"
             )
+        mode = self.config.retrieval
+        if mode != "graph":
+            return self.predict(q_f[0] if mode == "semi" else q_omega[0], timer)
         with timer("localize"):
-            mode = self.config.retrieval
-            # Alg. 1: simscore = [Ω^q]ᵀ [Ω^r_1 … Ω^r_N] (the semi-global descriptor alone: semi)
-            scores = self.db_f @ q_f[0] if mode == "semi" else self.db_omega @ q_omega[0]
-        if mode == "graph":
-            with timer("rerank"):
-                n = min(self.config.top_n, len(scores))
-                cand = np.argsort(-scores, kind="stable")[:n]
-                rescore = self.db_f[cand] @ q_f[0]  # cosine of FS(Φ^r) and FS(Φ^q)
-                order = fuse_orders(
-                    cand, cand[np.argsort(-rescore, kind="stable")], self.config.fusion
-                )
-                scores = reordered_scores(scores, cand, order)
-        return Prediction.from_scores(scores, timer.timings)
+            # Alg. 1: simscore = [Ω^q]ᵀ [Ω^r_1 … Ω^r_N]
+            ids, sims = self.search.candidates(q_omega[0], self.config.top_n)
+        with timer("rerank"):
+            n = min(self.config.top_n, len(ids))
+            cand = ids[np.lexsort((ids, -sims.astype(np.float64)))[:n]]
+            rescore = self.db_f[cand] @ q_f[0]  # cosine of FS(Φ^r) and FS(Φ^q)
+            order = fuse_orders(cand, cand[np.argsort(-rescore, kind="stable")], self.config.fusion)
+            ids, sims = reordered_candidates(ids, sims, cand, order)
+        return Prediction.from_candidates(ids, sims, len(self.search), timer.timings)

@@ -9,7 +9,7 @@ import numpy as np
 
 from topocli.backend import Prediction, StageTimer
 from topocli.features.extract import FeatureSpec
-from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig
+from topocli.nn.graph_localizer import SUBGRAPH_FIELDS, GraphLocalizer, GraphTrainingConfig
 from topocli.nn.grnn import GRNN
 from topocli.nn.netvlad_retrieval import NetVLADConfig
 from topocli.rerank.consistency import GeometricConsistency
@@ -53,7 +53,7 @@ class GRNNConfig(GraphTrainingConfig):
 class GRNNLocalizer(GraphLocalizer):
     card = CARD
     Config = GRNNConfig
-    inference_fields = frozenset({"rerank", "rerank_top"})
+    inference_fields = SUBGRAPH_FIELDS | {"rerank", "rerank_top"}
 
     @property
     def graph_ops(self) -> tuple[str, ...]:
@@ -127,15 +127,16 @@ class GRNNLocalizer(GraphLocalizer):
 
     def step(self, frame) -> Prediction:
         timer = StageTimer()
-        p = self.network_step(frame, timer)
+        ids, p = self.network_step(frame, timer)
+        n_micro = self.graph.n_micro
         if self.config.rerank == "none":
-            return Prediction.from_scores(p, timer.timings)
+            return Prediction.from_candidates(ids, p, n_micro, timer.timings)
         with timer("rerank"):
             n = min(self.config.rerank_top, len(p))
-            cand = np.argsort(-p, kind="stable")[:n]
+            top = np.lexsort((ids, -p))[:n]
+            cand, pc = ids[top], p[top]
             g = self.gc.consistency(frame, cand)
-            fused = p[cand] * g  # §III-B5: consistency times probability
-            order = cand[np.lexsort((-p[cand], -fused))]
+            fused = pc * g  # §III-B5: consistency times probability
             out = p - 2.0
-            out[order] = 2.0 - np.arange(n) / max(n, 1)
-        return Prediction.from_scores(out, timer.timings)
+            out[top[np.lexsort((-pc, -fused))]] = 2.0 - np.arange(n) / max(n, 1)
+        return Prediction.from_candidates(ids, out, n_micro, timer.timings)

@@ -11,13 +11,14 @@ import numpy as np
 from topocli.backend import Localizer, Prediction, StageTimer
 from topocli.data.model import Frame
 from topocli.graph.model import TopoGraph
+from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_hog import CARD
 
 BLOCK_NORMS = ("L1", "L1-sqrt", "L2", "L2-Hys")
 
 
 @dataclass
-class HogConfig:
+class HogConfig(SearchConfig):
     width: int = 512  # resized image width in pixels (VPR-Bench's winSize)
     height: int = 512  # resized image height in pixels
     orientations: int = 9  # unsigned orientation bins per cell
@@ -26,6 +27,7 @@ class HogConfig:
     block_norm: str = "L2-Hys"  # per-block normalisation (skimage's names)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.orientations < 1:
             raise ValueError("orientations must be positive")
         if self.pixels_per_cell < 1 or self.cells_per_block < 1:
@@ -61,19 +63,23 @@ def hog_descriptor(rgb: np.ndarray, cfg: HogConfig) -> np.ndarray:
     return h / norm if norm > 0 else h
 
 
-class HogLocalizer(Localizer):
+class HogLocalizer(SearchesMap, Localizer):
     card = CARD
     Config = HogConfig
+    inference_fields = SEARCH_FIELDS
 
     def prepare(self, graph: TopoGraph) -> None:
-        self._db = np.stack(
-            [hog_descriptor(graph.load_view(i, "rgb"), self.config) for i in range(graph.n_micro)]
+        self.index_map(
+            np.stack(
+                [
+                    hog_descriptor(graph.load_view(i, "rgb"), self.config)
+                    for i in range(graph.n_micro)
+                ]
+            )
         )
 
     def step(self, frame: Frame) -> Prediction:
         timer = StageTimer()
         with timer("extract"):
             q = hog_descriptor(frame.rgb, self.config)
-        with timer("localize"):
-            cosine = self._db @ q  # both sides are unit vectors
-        return Prediction.from_scores(cosine, timer.timings)
+        return self.predict(q, timer)  # cosine: both sides are unit vectors

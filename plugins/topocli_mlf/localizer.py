@@ -13,11 +13,12 @@ from topocli.features.extract import FeatureSpec
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
 from topocli.graph.model import TopoGraph
+from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_mlf import CARD
 
 
 @dataclass
-class MLFConfig:
+class MLFConfig(SearchConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None
     image_size: int | None = None  # None: the images' own size (as the graph localizers)
@@ -27,6 +28,7 @@ class MLFConfig:
     normalize: str = "none"  # "none" (the paper's features) or "l2" (the vector before the PCA)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.pca_on not in ("train", "map"):
             raise ValueError("pca_on must be 'train' or 'map'")
         if self.normalize not in ("none", "l2"):
@@ -35,9 +37,10 @@ class MLFConfig:
             raise ValueError("feature_dim must be >= 0")
 
 
-class MLFLocalizer(Localizer):
+class MLFLocalizer(SearchesMap, Localizer):
     card = CARD
     Config = MLFConfig
+    inference_fields = SEARCH_FIELDS
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
@@ -103,7 +106,7 @@ class MLFLocalizer(Localizer):
             self.pca = self._fit_pca(raw)
         elif self.config.feature_dim and self.pca is None:
             raise BackendError(f"{self.name}: not trained: run topocli train or give a checkpoint")
-        self._db = self._project(raw)
+        self.index_map(self._project(raw))
 
     def warm(self, seq) -> None:
         feats = self._project(self._raw(self.provider.for_paths([r.rgb for r in seq.records])))
@@ -116,6 +119,4 @@ class MLFLocalizer(Localizer):
             q = self._warm.get(key)
             if q is None:
                 q = self._project(self._raw(self.provider.for_frame(frame.rgb, frame.path)))[0]
-        with timer("localize"):
-            s = self._db @ q
-        return Prediction.from_scores(s.astype(np.float64), timer.timings)
+        return self.predict(q, timer)

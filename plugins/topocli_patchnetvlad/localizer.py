@@ -9,8 +9,9 @@ import numpy as np
 
 from topocli.backend import Prediction, StageTimer
 from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
-from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_scores
+from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
 from topocli.rerank.verifier import GeometricVerifier, RerankConfig
+from topocli.search.index import SEARCH_FIELDS
 from topocli_patchnetvlad import CARD
 
 
@@ -40,9 +41,15 @@ class PatchNetVLADConfig(NetVLADConfig):
 class PatchNetVLADLocalizer(NetVLADBase):
     card = CARD
     Config = PatchNetVLADConfig
-    inference_fields = frozenset(
-        {"rerank_top", "scorer", "fusion", "rrf_k", "patch_sizes", "patch_weights", "patch_stride"}
-    )
+    inference_fields = SEARCH_FIELDS | {
+        "rerank_top",
+        "scorer",
+        "fusion",
+        "rrf_k",
+        "patch_sizes",
+        "patch_weights",
+        "patch_stride",
+    }
 
     def prepare(self, graph) -> None:
         super().prepare(graph)
@@ -56,17 +63,13 @@ class PatchNetVLADLocalizer(NetVLADBase):
 
     def step(self, frame) -> Prediction:
         timer = StageTimer()
-        qmap, scores = self.retrieve(frame, timer)
+        qmap, ids, sims = self.retrieve(frame, timer, self.config.rerank_top)
         with timer("rerank"):
-            n = (
-                len(scores)
-                if self.config.rerank_top <= 0
-                else min(self.config.rerank_top, len(scores))
-            )
-            cand = np.argsort(-scores, kind="stable")[:n]
+            n = len(ids) if self.config.rerank_top <= 0 else min(self.config.rerank_top, len(ids))
+            cand = ids[np.lexsort((ids, -sims.astype(np.float64)))[:n]]
             gc = self.verifier.score(self.verifier.describe(qmap.reshape(self.map_shape)), cand)
             order = fuse_orders(
                 cand, cand[np.argsort(-gc, kind="stable")], self.config.fusion, self.config.rrf_k
             )
-            out = reordered_scores(scores, cand, order)
-        return Prediction.from_scores(out, timer.timings)
+            ids, sims = reordered_candidates(ids, sims, cand, order)
+        return Prediction.from_candidates(ids, sims, len(self.search), timer.timings)

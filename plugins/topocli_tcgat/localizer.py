@@ -16,6 +16,7 @@ from topocli.features.pca import PCAProjection, unit_rows
 from topocli.graph.model import TopoGraph
 from topocli.nn.local_model import LocalModel
 from topocli.nn.tcgat import TCGATNet, tc_gat
+from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_tcgat import CARD
 
 __all__ = ["DEFAULT_LEVELS", "DepthModel", "TCGATConfig", "TCGATLocalizer"]
@@ -32,7 +33,7 @@ OPTIMIZERS = ("adam", "sgd")
 
 
 @dataclass
-class TCGATConfig:
+class TCGATConfig(SearchConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None  # a local VGG16 checkpoint (backbone vgg16): the paper's branch
     levels: str = ""  # four stage names, comma-separated ("": DEFAULT_LEVELS of the backbone)
@@ -75,6 +76,7 @@ class TCGATConfig:
     batch_size: int = 8  # queries per step (each with its positive and negatives)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.fusion not in TCGATNet.FUSIONS:
             raise ValueError(f"fusion must be one of {', '.join(TCGATNet.FUSIONS)}")
         if self.aggregation not in AGGREGATIONS:
@@ -117,12 +119,12 @@ class DepthModel(LocalModel):
         return y.float().numpy()
 
 
-class TCGATLocalizer(Localizer):
+class TCGATLocalizer(SearchesMap, Localizer):
     card = CARD
     Config = TCGATConfig
     # the depth model too: a network trained on measured depth run on estimated depth is the
     # paper's Table V
-    inference_fields = frozenset({"aggregation", "window", "theta", "eta", "depth_model"})
+    inference_fields = SEARCH_FIELDS | {"aggregation", "window", "theta", "eta", "depth_model"}
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
@@ -499,7 +501,7 @@ class TCGATLocalizer(Localizer):
                 "with depth or --depth-model FILE"
             )
         self.db = self.describe(*self.load_pairs(rgb, depth))
-        self._db_t = torch.from_numpy(self.db)
+        self.index_map(self.db)
         self.reset()  # a new map: no window carried over from another
 
     def reset(self) -> None:
@@ -531,7 +533,4 @@ class TCGATLocalizer(Localizer):
                 times = torch.tensor(self._hist_t, dtype=torch.float64)
                 q = tc_gat(nodes, times, c.theta, c.eta, use_time=c.aggregation == "tcgat")
                 v = q[-1].numpy()
-        # in torch: numpy's BLAS threads spin beside torch's (topocli.features.pca)
-        with timer("localize"), torch.inference_mode():
-            scores = (self._db_t @ torch.from_numpy(np.ascontiguousarray(v))).numpy()
-        return Prediction.from_scores(scores, timer.timings)
+        return self.predict(v, timer)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from contextlib import closing
 from pathlib import Path
 
 import click
@@ -27,7 +28,8 @@ from topocli.cli.console import info, out, progress_bar
 from topocli.data.native import load_dataset
 from topocli.errors import InputError
 from topocli.eval.compare import compare
-from topocli.eval.predictions import write_predictions
+from topocli.eval.executors import EXECUTORS, make_executor
+from topocli.eval.predictions import append_predictions
 from topocli.eval.report import (
     FORMATS,
     RESULTS_SCHEMA,
@@ -91,6 +93,25 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None, recall_at=
     is_flag=True,
     help="Replace an existing --out that is not an earlier compare output (never a dataset).",
 )
+@click.option(
+    "--executor",
+    type=click.Choice(EXECUTORS),
+    default="local",
+    show_default=True,
+    help="Where the jobs run: this process, --jobs worker processes, or a Ray cluster "
+    "(pip install 'topocli[ray]'); the metrics are the same (docs/scale.md).",
+)
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Workers of --executor process (default: one per core) or of a local Ray instance.",
+)
+@click.option(
+    "--address",
+    default=None,
+    help="A running Ray cluster to join (ray start --head prints it), e.g. 10.0.0.5:6379.",
+)
 @click.option("--seed", type=int, default=0, show_default=True)
 def compare_cmd(
     dataset: Path,
@@ -108,6 +129,9 @@ def compare_cmd(
     fusion: str | None,
     grids: int,
     overwrite: bool,
+    executor: str,
+    jobs: int | None,
+    address: str | None,
     seed: int,
 ) -> None:
     """Compare backends on DATASET: Table I-style accuracy table and recall/latency table."""
@@ -129,9 +153,11 @@ def compare_cmd(
             f"--recall-set {recall_set!r} is not among the compared sets ({', '.join(chosen)})"
         )
     out_dir = out_dir or Path("runs") / f"{safe_name(ds.name)}-compare"
-    runs: dict = {}
+    runs: dict | None = {} if grids else None  # whole runs are kept only for the pictures
     total = len(specs) * sum(len(s) for s in ds.sequences(chosen))
+    ex = make_executor(executor, jobs, address)
     with (
+        closing(ex),
         atomic_directory(
             out_dir,
             overwrite,
@@ -154,6 +180,10 @@ def compare_cmd(
             ),
             on_frame=advance,
             keep_runs=runs,
+            executor=ex,
+            on_sequences=lambda spec, seq_runs: append_predictions(
+                seq_runs, tmp / "predictions" / f"{safe_name(spec)}.csv"
+            ),
             params=with_segmenter(
                 with_depth_model(parse_params(params), specs, depth_model), specs, segmenter
             ),
@@ -166,10 +196,11 @@ def compare_cmd(
             from topocli.eval.pictures import write_pictures
 
             results["pictures"] = write_pictures(ds, runs, tmp, grids, safe_name)
+        for entry in results["backends"]:  # a row that failed part-way keeps no predictions
+            if entry["status"] != "ok":
+                (tmp / "predictions" / f"{safe_name(entry['spec'])}.csv").unlink(missing_ok=True)
         write_json_atomic(tmp / "results.json", results)
         write_text_atomic(tmp / "tables.md", render_md_tables(results))
-        for spec, run in runs.items():
-            write_predictions(run.sequences, tmp / "predictions" / f"{safe_name(spec)}.csv")
         if plot:
             plot_recall(results, tmp / "recall.png")
     print_tables(results, fmt)

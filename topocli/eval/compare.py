@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from topocli.backend import (
     backend_class,
+    check_modalities,
     create_backend,
     effective_config,
     parse_spec,
@@ -17,7 +21,15 @@ from topocli.data.model import Dataset
 from topocli.data.native import dataset_fingerprint
 from topocli.errors import TopocliError
 from topocli.eval.report import RESULTS_SCHEMA
-from topocli.eval.runner import BackendRun, evaluate, latency, run_backend
+from topocli.eval.runner import (
+    BackendRun,
+    SequenceRun,
+    aggregate,
+    env_results,
+    evaluate,
+    latency,
+    latency_of,
+)
 
 
 def results_entry(
@@ -40,6 +52,7 @@ def results_entry(
         "sets": evaluate(dataset, run, sets, radius, seed),
         "latency": latency(run),
         "prepare_s": run.prepare_s,
+        **({"search": run.search} if run.search else {}),
     }
 
 
@@ -106,66 +119,97 @@ def compare(
     on_train: Callable[[str], None] | None = None,
     on_train_progress: Callable[[str], None] | None = None,
     params: dict[str, dict] | None = None,
+    executor=None,
+    on_sequences: Callable[[str, list[SequenceRun]], None] | None = None,
 ) -> dict:
     """Run every backend; a backend that cannot run on this data becomes a row saying why.
 
     Unknown backend names fail before any work starts (they are typos, not results). A trainable
     backend given no checkpoint is first trained on the dataset's ``train`` set (recorded in its
     entry as ``trained``).
+
+    The work runs as jobs on ``executor`` (topocli.eval.executors; default: this process) and is
+    scored one environment at a time as it arrives: only the environments' metrics, per-frame
+    hits and timings are kept, each environment's predictions go to ``on_sequences`` (``compare
+    --out`` writes them to disk), and whole runs are kept only in ``keep_runs`` when given.
     """
+    from topocli.eval.executors import LocalExecutor
+
+    ex = executor or LocalExecutor()
+    started = time.perf_counter()
     checkpoints = checkpoints or {}
     for spec in specs:
         backend_class(parse_spec(spec)[0])
     fingerprint = dataset_fingerprint(dataset.root)
-    dataset.sequences(sets)  # unknown set names fail here
-    n_frames = sum(len(s) for s in dataset.sequences(sets))
-    entries = []
-    trained_by_key: dict[tuple, tuple[str, dict, dict, dict]] = {}
-    for spec in specs:
-        if on_start:
-            on_start(spec, n_frames)
-        ckpt = checkpoint_for(spec, checkpoints)
+    all_seqs = dataset.sequences(sets)  # unknown set names fail here
+    n_frames = sum(len(s) for s in all_seqs)
+    env_ids = list(dict.fromkeys(s.env_id for s in all_seqs))
+    rows = [_Row(spec, checkpoint_for(spec, checkpoints)) for spec in specs]
+    for row in rows:  # each row's backend, built here (typos and bad settings fail fast)
         try:
-            backend = create_backend(spec, checkpoint=ckpt, seed=seed, params=params)
-            leaks = checkpoint_warnings(backend, dataset, sets, fingerprint) if ckpt else []
-            for w in leaks:
-                logging.getLogger("topocli").warning("compare: %s: %s", spec, w)
-            trained = None
-            if backend.needs_training and ckpt is None and "train" in dataset.sets:
-                # No checkpoint given: train briefly on this dataset's training set first.
-                key = backend.training_key()
-                if key in trained_by_key:  # a variant that learns the same weights: reuse them
-                    first, state, info, trained = trained_by_key[key]
-                    backend.load_state_dict(state)
-                    backend.train_info = dict(info)
-                    trained = {**trained, "shared_with": first}
-                else:
-                    if on_train:
-                        on_train(spec)
-                    report = backend.fit(dataset, ["train"], progress=on_train_progress)
-                    trained = {
-                        "sets": ["train"],
-                        "epochs": report.epochs,
-                        "seconds": report.seconds,
-                    }
-                    trained_by_key[key] = (spec, backend.state_dict(), backend.train_info, trained)
-            run = run_backend(
-                backend, dataset, dataset.sequences(sets), spec=spec, on_frame=on_frame
+            row.backend = create_backend(row.spec, checkpoint=row.ckpt, seed=seed, params=params)
+            row.leaks = (
+                checkpoint_warnings(row.backend, dataset, sets, fingerprint) if row.ckpt else []
             )
-        except TopocliError as exc:
-            entries.append(failed_entry(spec, exc.message))
-            continue
+            for w in row.leaks:
+                logging.getLogger("topocli").warning("compare: %s: %s", row.spec, w)
         except Exception as exc:  # noqa: BLE001 - one backend's bug must not lose the other rows
-            entries.append(failed_entry(spec, f"internal error: {type(exc).__name__}: {exc}"))
+            row.error = _message(exc)
+    _train(rows, dataset, ex, seed, params, on_train, on_train_progress)
+    if ex.parallel:
+        _extract_features(rows, dataset, all_seqs, ex)
+    radius_m = radius or dataset.recall_radius_m
+    per_frames = {s: sum(len(q) for q in all_seqs if q.split == s) for s in sets}
+    entries = []
+    for row in rows:
+        if row.error is not None:
+            entries.append(failed_entry(row.spec, row.error))
+            continue
+        if on_start:
+            on_start(row.spec, n_frames)
+        results = _run_row(row, dataset, env_ids, sets, ex, seed, params)
+        per_env, timings, prepare_s, search, kept = {}, [], {}, {}, []
+        for env_id, res in zip(env_ids, results, strict=True):
+            if res.error is not None:
+                row.error = res.error
+                break
+            graph = dataset.environments[env_id].graph
+            per_env[env_id] = env_results(graph, res.sequences, sets, radius_m)
+            timings.extend(r.timings for r in res.sequences)
+            prepare_s[env_id] = res.prepare_s
+            if res.search is not None:
+                search[env_id] = res.search
+            if on_sequences:
+                on_sequences(row.spec, res.sequences)
+            if keep_runs is not None:
+                kept.extend(res.sequences)
+            if on_frame:
+                for _ in range(sum(len(r.frame) for r in res.sequences)):
+                    on_frame()
+        if row.error is not None:
+            entries.append(failed_entry(row.spec, row.error))
             continue
         if keep_runs is not None:
-            keep_runs[spec] = run
-        entry = results_entry(spec, dataset, run, sets, radius, str(ckpt) if ckpt else None, seed)
-        entry["trained"] = trained
-        if ckpt and leaks:
-            entry["warnings"] = leaks
-        entry["config"] = effective_config(backend)
+            keep_runs[row.spec] = BackendRun(row.spec, kept, prepare_s, search)
+        name, variant = parse_spec(row.spec)
+        entry = {
+            "spec": row.spec,
+            "name": name,
+            "variant": variant,
+            "checkpoint": str(row.ckpt) if row.ckpt else None,
+            "status": "ok",
+            "error": None,
+            "sets": aggregate(per_env, per_frames, sets, radius_m, seed),
+            "latency": latency_of(timings),
+            "prepare_s": prepare_s,
+            **({"search": search} if search else {}),
+            "trained": row.trained,
+        }
+        if row.ckpt and row.leaks:
+            entry["warnings"] = row.leaks
+        entry["config"] = effective_config(row.backend)
         entries.append(entry)
+        row.backend = None  # its model's memory goes before the next row's
     return {
         "schema": RESULTS_SCHEMA,
         "dataset": {
@@ -179,4 +223,164 @@ def compare(
         "recall_set": recall_set or ("test-ph" if "test-ph" in sets else sets[-1]),
         "seed": seed,
         "backends": entries,
+        "run": {
+            "executor": ex.name,
+            "workers": ex.workers,
+            "wall_s": round(time.perf_counter() - started, 3),
+            **peak_rss_mb(),
+        },
     }
+
+
+def peak_rss_mb() -> dict[str, float]:
+    """Peak resident memory of this process, and of its largest finished worker process."""
+    import resource
+
+    kb = 1024.0  # ru_maxrss is in kilobytes on Linux
+    out = {"peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kb, 1)}
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    if children:
+        out["peak_rss_mb_worker"] = round(children / kb, 1)
+    return out
+
+
+@dataclass
+class _Row:
+    spec: str
+    ckpt: str | None
+    backend: Any = None
+    leaks: list[str] = field(default_factory=list)
+    trained: dict | None = None
+    error: str | None = None
+    state: dict | None = None  # trained weights, for workers that build the backend anew
+    train_info: dict | None = None
+
+
+def _message(exc: Exception) -> str:
+    if isinstance(exc, TopocliError):
+        return exc.message
+    return f"internal error: {type(exc).__name__}: {exc}"
+
+
+def _recipe(row: _Row, seed: int, params, state=None, info=None):
+    from topocli.eval.executors import BackendRecipe
+
+    key = f"{row.spec}|{row.ckpt}|{seed}|{id(state) if state is not None else ''}"
+    return BackendRecipe(key, row.spec, row.ckpt, seed, params, state, info)
+
+
+def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None:
+    """Train every row that needs it and has no checkpoint, once per distinct training (a
+    variant that learns the same weights loads them); trainings run as jobs in parallel on a
+    parallel executor, in this process otherwise."""
+    from topocli.eval.executors import TrainJob
+
+    if "train" not in dataset.sets:
+        return
+    todo = [r for r in rows if r.error is None and r.backend.needs_training and r.ckpt is None]
+    first: dict[tuple, _Row] = {}
+    for r in todo:
+        first.setdefault(r.backend.training_key(), r)
+    leaders = list(first.values())
+    if ex.parallel:
+        for r in leaders:
+            if on_train:
+                on_train(r.spec)
+        jobs = [TrainJob(str(dataset.root), _recipe(r, seed, params)) for r in leaders]
+        for r, out in zip(leaders, ex.map(jobs), strict=True):
+            if isinstance(out, str):
+                r.error = out
+                continue
+            r.state, r.train_info, r.trained = out
+            r.backend.load_state_dict(r.state)
+            r.backend.train_info = dict(r.train_info)
+    else:
+        for r in leaders:
+            if on_train:
+                on_train(r.spec)
+            try:
+                report = r.backend.fit(dataset, ["train"], progress=on_train_progress)
+                r.trained = {"sets": ["train"], "epochs": report.epochs, "seconds": report.seconds}
+                r.state, r.train_info = r.backend.state_dict(), dict(r.backend.train_info)
+            except Exception as exc:  # noqa: BLE001 - one backend's bug must not lose the others
+                r.error = _message(exc)
+    for r in todo:
+        lead = first[r.backend.training_key()]
+        if lead is r:
+            continue
+        if lead.error is not None:
+            r.error = lead.error
+            continue
+        r.backend.load_state_dict(lead.state)
+        r.backend.train_info = dict(lead.train_info)
+        r.state, r.train_info = lead.state, lead.train_info
+        r.trained = {**lead.trained, "shared_with": lead.spec}
+
+
+def _extract_features(rows, dataset, seqs, ex) -> None:
+    """Backbone features of every map view and frame, one job per environment's map and per
+    sequence, for each distinct backbone setting of the rows (what each run job then reads from
+    the shared cache)."""
+    from topocli.eval.executors import FeatureJob
+    from topocli.features.provider import FeatureProvider
+
+    specs: dict[str, tuple] = {}
+    envs = list(dict.fromkeys(s.env_id for s in seqs))
+    for r in rows:
+        if r.error is not None:
+            continue
+        b = getattr(r.backend, "inner", r.backend)
+        if hasattr(b, "use_images_of") and envs:  # stage maps: the input size of these images
+            b.use_images_of(dataset.environments[envs[0]].graph.view_path(0))
+        p = getattr(b, "provider", None)
+        if isinstance(p, FeatureProvider) and "rgb" in b.modalities:
+            specs.setdefault(repr(p.extractor.spec), (p.extractor.spec, p.extractor.batch_size))
+    groups = []
+    for env_id in envs:
+        g = dataset.environments[env_id].graph
+        groups.append(tuple(str(g.view_path(i)) for i in range(g.n_micro)))
+    groups += [tuple(str(rec.rgb) for rec in s.records) for s in seqs]
+    jobs = [
+        FeatureJob(str(dataset.root), spec, bs, paths)
+        for spec, bs in specs.values()
+        for paths in groups
+        if paths
+    ]
+    for _ in ex.map(jobs):
+        pass
+
+
+def _run_row(row, dataset, env_ids, sets, ex, seed, params):
+    """Each environment's :class:`~topocli.eval.executors.RunResult`, in ``env_ids`` order."""
+    from topocli.eval.executors import RunJob, do_run
+
+    if not ex.parallel:  # this process: the row's own backend, every environment in turn
+        check = _check(row, dataset, sets)
+        if check is not None:
+            return [check] * len(env_ids)
+        return (
+            do_run(
+                RunJob(str(dataset.root), None, e, tuple(sets)), backend=row.backend, data=dataset
+            )
+            for e in env_ids
+        )
+    check = _check(row, dataset, sets)
+    if check is not None:
+        return [check] * len(env_ids)
+    recipe = _recipe(row, seed, params, row.state, row.train_info)
+    return ex.map(RunJob(str(dataset.root), recipe, e, tuple(sets)) for e in env_ids)
+
+
+def _check(row, dataset, sets):
+    """A RunResult with the error when the row's backend cannot read these sets' data."""
+    from topocli.eval.executors import RunResult
+
+    try:
+        check_modalities(
+            row.backend,
+            dataset.modalities(sequences=dataset.sequences(sets)),
+            f"dataset {dataset.root}",
+        )
+    except TopocliError as exc:
+        return RunResult(error=exc.message)
+    return None

@@ -42,8 +42,17 @@ def one_hop_accuracy(pred_macro: np.ndarray, gt_macro: np.ndarray, hops: np.ndar
     """Fraction of frames whose top-1 macro node is at most one hop from the ground truth."""
     pred_macro, gt_macro = np.asarray(pred_macro), np.asarray(gt_macro)
     _frames(pred_macro, gt_macro)
+    return float(np.mean(_hops_at(hops, pred_macro, gt_macro) <= 1))
+
+
+def _hops_at(hops, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hop counts at index pairs: ``hops`` is the M × M matrix or a function of (a, b), such as
+    :meth:`TopoGraph.hops_between <topocli.graph.model.TopoGraph.hops_between>` for a graph
+    too large for the matrix."""
+    if callable(hops):
+        return hops(a, b)
     assert hops.ndim == 2 and hops.shape[0] == hops.shape[1], "hops must be M x M"
-    return float(np.mean(hops[pred_macro, gt_macro] <= 1))
+    return hops[a, b]
 
 
 def _recall_curve(hit: np.ndarray, ns: Iterable[int]) -> dict[int, float]:
@@ -63,7 +72,7 @@ def hop_recall_at_n(
     ranked_macro, gt_macro = np.asarray(ranked_macro), np.asarray(gt_macro)
     _frames(ranked_macro, gt_macro)
     assert ranked_macro.ndim == 2 and ranked_macro.shape[1] >= 1
-    return _recall_curve(hops[ranked_macro, gt_macro[:, None]] <= 1, ns)
+    return _recall_curve(_hops_at(hops, ranked_macro, gt_macro[:, None]) <= 1, ns)
 
 
 def place_recall_at_n(

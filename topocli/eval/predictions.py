@@ -19,10 +19,11 @@ COLUMNS = (
 )
 
 
-def predictions_csv(runs: list[SequenceRun]) -> str:
+def predictions_csv(runs: list[SequenceRun], header: bool = True) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
+    if header:
+        w.writerow(COLUMNS)
     for r in runs:
         for k in range(len(r.frame)):
             w.writerow(
@@ -36,6 +37,18 @@ def predictions_csv(runs: list[SequenceRun]) -> str:
 
 def write_predictions(runs: list[SequenceRun], path: str | Path) -> Path:
     return write_text_atomic(path, predictions_csv(runs))
+
+
+def append_predictions(runs: list[SequenceRun], path: str | Path) -> Path:
+    """Add ``runs``' rows to ``path`` (the header first when it is new): a streaming compare
+    writes each environment's predictions as they arrive, inside its temporary output
+    directory (which becomes ``--out`` only when complete)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = not path.exists()
+    with open(path, "a", encoding="utf-8", newline="") as fh:
+        fh.write(predictions_csv(runs, header=new))
+    return path
 
 
 def is_predictions_csv(path: str | Path) -> bool:

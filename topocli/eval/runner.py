@@ -45,6 +45,7 @@ class BackendRun:
     spec: str
     sequences: list[SequenceRun]
     prepare_s: dict[str, float]
+    search: dict[str, dict] = field(default_factory=dict)  # env -> how its map was searched
 
 
 def run_sequence(
@@ -98,13 +99,16 @@ def run_backend(
     by_env: dict[str, list[Sequence]] = {}
     for s in sequences:
         by_env.setdefault(s.env_id, []).append(s)
-    runs, prepare_s = [], {}
+    runs, prepare_s, search = [], {}, {}
     for env_id, env_seqs in by_env.items():
         t0 = time.perf_counter()
         backend.prepare(dataset.environments[env_id].graph)
         prepare_s[env_id] = time.perf_counter() - t0
         runs.extend(run_sequence(backend, s, on_frame) for s in env_seqs)
-    return BackendRun(spec=spec or backend.name, sequences=runs, prepare_s=prepare_s)
+        info = backend.search_info()  # after the steps: what they did (re-localisations)
+        if info is not None:
+            search[env_id] = info
+    return BackendRun(spec=spec or backend.name, sequences=runs, prepare_s=prepare_s, search=search)
 
 
 # Hit rates whose per-frame hits results.json keeps (for confidence intervals and paired tests).
@@ -133,10 +137,10 @@ def env_metrics(
     width = int((ranking[0] >= 0).sum())  # graphs with fewer than 10 micro nodes rank them all
     ranking = ranking[:, :width]
     ranked_macro = graph.macro_of[ranking]
-    hops = graph.hop_distances
+    hops = graph.hops_between  # the M × M matrix on small graphs, searches on large ones
     if hits is not None:  # per-frame 0/1 of the HIT_METRICS, in frame order
         hits["mna"] = ranked_macro[:, 0] == gt_macro
-        hits["oha"] = hops[ranked_macro[:, 0], gt_macro] <= 1
+        hits["oha"] = hops(ranked_macro[:, 0], gt_macro) <= 1
     out = {
         "mna": M.macro_node_accuracy(ranked_macro[:, 0], gt_macro),
         "oha": M.one_hop_accuracy(ranked_macro[:, 0], gt_macro, hops),
@@ -179,60 +183,66 @@ def unpack_hits(text: str) -> np.ndarray:
     return np.frombuffer(text.encode("ascii"), dtype=np.uint8) == ord("1")
 
 
-def evaluate(
-    dataset: Dataset,
-    run: BackendRun,
+def env_results(
+    graph: TopoGraph, runs: list[SequenceRun], sets: list[str], radius_m: float
+) -> dict[str, tuple[dict[str, float], dict[str, np.ndarray]] | None]:
+    """Per set, one environment's metrics and per-frame hits (None without ground truth), from
+    its runs alone: a streaming compare scores each environment as it finishes and keeps only
+    this."""
+    out = {}
+    for split in sets:
+        mine = [r for r in runs if r.split == split]
+        if not mine:
+            continue
+        hits: dict[str, np.ndarray] = {}
+        # frames in (sequence id, frame) order whatever the run's order: the per-frame hits
+        # of two backends line up for paired tests, and the bootstrap sees one order
+        m = env_metrics(graph, sorted(mine, key=lambda r: r.seq_id), radius_m, hits)
+        out[split] = None if m is None else (m, hits)
+    return out
+
+
+def aggregate(
+    per_env: dict[str, dict[str, tuple[dict[str, float], dict[str, np.ndarray]] | None]],
+    n_frames: dict[str, int],
     sets: list[str],
-    radius_m: float | None = None,
+    radius: float,
     seed: int = 0,
 ) -> dict:
-    """Per-set results: per-environment metrics, their mean ± std and 95 % bootstrap interval
-    (:func:`~topocli.eval.metrics.bootstrap_mean_ci`, seeded) for the :data:`HIT_METRICS`,
-    per-frame hits of those, recall curves, frame counts."""
-    radius = radius_m or dataset.recall_radius_m
+    """Per-set results from each environment's :func:`env_results` (``per_env``: env → set →
+    result) and the frame count of each set: mean ± std and 95 % bootstrap interval over the
+    environments (:func:`~topocli.eval.metrics.bootstrap_mean_ci`, seeded) for the
+    :data:`HIT_METRICS`, per-frame hits of those, recall curves, frame counts."""
     out: dict[str, dict] = {}
     for split in sets:
-        per_env: dict[str, dict[str, float]] = {}
-        env_hits: dict[str, dict[str, np.ndarray]] = {}
-        seq_runs = [r for r in run.sequences if r.split == split]
-        for env_id in sorted({r.env_id for r in seq_runs}):
-            hits: dict[str, np.ndarray] = {}
-            # frames in (sequence id, frame) order whatever the run's order: the per-frame hits
-            # of two backends line up for paired tests, and the bootstrap sees one order
-            m = env_metrics(
-                dataset.environments[env_id].graph,
-                sorted((r for r in seq_runs if r.env_id == env_id), key=lambda r: r.seq_id),
-                radius,
-                hits,
-            )
-            if m is not None:
-                per_env[env_id] = m
-                env_hits[env_id] = hits
+        done = {e: r[split] for e, r in sorted(per_env.items()) if r.get(split) is not None}
+        per_env_m = {e: m for e, (m, _) in done.items()}
+        env_hits = {e: h for e, (_, h) in done.items()}
         counts = ("frames", "no_match_frames")
         names = sorted(
-            {k for m in per_env.values() for k in m if k not in counts}, key=_metric_order
+            {k for m in per_env_m.values() for k in m if k not in counts}, key=_metric_order
         )
         metrics = {}
         for name in names:
-            vals = {e: m[name] for e, m in per_env.items() if name in m}
+            vals = {e: m[name] for e, m in per_env_m.items() if name in m}
             mean, std = M.mean_std(vals)
             metrics[name] = {"mean": mean, "std": std, "per_env": vals}
             if name in HIT_METRICS:
                 per = [env_hits[e][name] for e in sorted(env_hits) if name in env_hits[e]]
                 metrics[name]["ci95"] = list(M.bootstrap_mean_ci(per, seed=seed))
         out[split] = {
-            "n_envs": len(per_env),
-            "n_frames": int(sum(len(r.frame) for r in seq_runs)),
-            "n_frames_with_gt": int(sum(m["frames"] for m in per_env.values())),
-            "n_frames_no_match": int(sum(m["no_match_frames"] for m in per_env.values())),
+            "n_envs": len(per_env_m),
+            "n_frames": int(n_frames.get(split, 0)),
+            "n_frames_with_gt": int(sum(m["frames"] for m in per_env_m.values())),
+            "n_frames_no_match": int(sum(m["no_match_frames"] for m in per_env_m.values())),
             "hits": {
                 e: {k: pack_hits(v) for k, v in h.items()} for e, h in sorted(env_hits.items())
             },
             "radius_m": radius,
             "metrics": metrics,
-            "hop_recall_curve": [metrics[f"r@{n}"]["mean"] for n in RECALL_NS] if per_env else [],
+            "hop_recall_curve": [metrics[f"r@{n}"]["mean"] for n in RECALL_NS] if per_env_m else [],
             "metric_recall_curve": [metrics[f"recall@{n}@rho"]["mean"] for n in RECALL_NS]
-            if per_env
+            if per_env_m
             else [],
             "vpr_recall_curve": [metrics[f"vpr@{n}"]["mean"] for n in RECALL_NS]
             if "vpr@1" in metrics
@@ -241,15 +251,38 @@ def evaluate(
     return out
 
 
+def evaluate(
+    dataset: Dataset,
+    run: BackendRun,
+    sets: list[str],
+    radius_m: float | None = None,
+    seed: int = 0,
+) -> dict:
+    """Per-set results of a whole run (:func:`env_results` of each environment, then
+    :func:`aggregate`)."""
+    radius = radius_m or dataset.recall_radius_m
+    per_env = {
+        env_id: env_results(
+            dataset.environments[env_id].graph,
+            [r for r in run.sequences if r.env_id == env_id],
+            sets,
+            radius,
+        )
+        for env_id in sorted({r.env_id for r in run.sequences if r.split in sets})
+    }
+    n_frames = {s: sum(len(r.frame) for r in run.sequences if r.split == s) for s in sets}
+    return aggregate(per_env, n_frames, sets, radius, seed)
+
+
 def latency(run: BackendRun) -> dict[str, dict[str, float]]:
     """Median and p95 per stage over every step of the run (seconds)."""
-    stages = sorted({s for r in run.sequences for s in r.timings}, key=lambda s: (s == "total", s))
-    return {
-        s: M.latency_summary(
-            np.concatenate([r.timings[s] for r in run.sequences if s in r.timings])
-        )
-        for s in stages
-    }
+    return latency_of([r.timings for r in run.sequences])
+
+
+def latency_of(timings: list[dict[str, np.ndarray]]) -> dict[str, dict[str, float]]:
+    """:func:`latency` from the sequences' stage timings alone (what a streaming run keeps)."""
+    stages = sorted({s for t in timings for s in t}, key=lambda s: (s == "total", s))
+    return {s: M.latency_summary(np.concatenate([t[s] for t in timings if s in t])) for s in stages}
 
 
 def _metric_order(name: str) -> tuple:

@@ -7,6 +7,7 @@ directly; ``graph.macro_of[micro]`` maps a micro node back to its macro node.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -180,6 +181,66 @@ class TopoGraph:
         hops = shortest_path(self.adjacency, method="D", directed=False, unweighted=True)
         hops.setflags(write=False)
         return hops
+
+    # Graphs up to this many macro nodes keep the all-pairs hop matrix (8 MB at 1 000); larger
+    # ones answer hops_between by breadth-first search from the nodes asked about.
+    DENSE_HOPS_MAX = 4096
+
+    def hops_between(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Hop counts between macro nodes ``a`` and ``b`` (index arrays of one broadcast shape;
+        ``inf`` when unreachable), without an M × M matrix on a large graph: one breadth-first
+        search per distinct node of ``b``, 256 at a time (memory 256 × M)."""
+        a, b = np.broadcast_arrays(np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64))
+        if self.n_macro <= self.DENSE_HOPS_MAX:
+            return self.hop_distances[a, b]
+        from scipy.sparse.csgraph import shortest_path
+
+        targets, where = np.unique(b, return_inverse=True)
+        where = where.reshape(b.shape)
+        out = np.empty(a.shape, dtype=np.float64)
+        for s in range(0, len(targets), 256):
+            block = shortest_path(
+                self.adjacency, directed=False, unweighted=True, indices=targets[s : s + 256]
+            )
+            sel = (where >= s) & (where < s + 256)
+            out[sel] = block[where[sel] - s, a[sel]]
+        return out
+
+    def within_hops(self, macro: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sorted ids of the macro nodes at most ``k`` hops from ``macro``, itself included;
+        their hop counts from it)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        d = dijkstra(self.adjacency, directed=False, unweighted=True, indices=[int(macro)], limit=k)
+        ids = np.flatnonzero(d[0] <= k)
+        return ids, d[0][ids].astype(np.int64)
+
+    def subgraph(self, macros: np.ndarray) -> tuple[TopoGraph, np.ndarray]:
+        """The graph induced by the macro nodes ``macros`` (sorted ids), renumbered from 0 in
+        that order, and the original ids of its micro nodes (its micro id k is ``micro[k]``)."""
+        macros = np.asarray(macros, dtype=np.int64)
+        new_of = {int(m): k for k, m in enumerate(macros)}
+        micro_new: dict[int, int] = {}
+        nodes = []
+        for k, m in enumerate(macros):
+            node = self.macro_nodes[int(m)]
+            views = []
+            for v in node.views:
+                micro_new[v.id] = len(micro_new)
+                views.append(dataclasses.replace(v, id=micro_new[v.id], macro=k))
+            nodes.append(dataclasses.replace(node, id=k, views=views))
+        edges = [
+            dataclasses.replace(
+                e,
+                source=new_of[e.source],
+                target=new_of[e.target],
+                views=None if e.views is None else tuple(micro_new[v] for v in e.views),
+            )
+            for e in self.edges
+            if e.source in new_of and e.target in new_of
+        ]
+        sub = TopoGraph(nodes, edges, self.meta, self.root, f"{self.source} (subgraph)")
+        return sub, np.array(sorted(micro_new, key=micro_new.get), dtype=np.int64)
 
     def neighbors(self, macro: int) -> np.ndarray:
         a = self.adjacency

@@ -39,6 +39,7 @@ from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
 from topocli.graph.model import TopoGraph
 from topocli.nn.graph import GraphBatch
+from topocli.nn.subgraph import SubgraphStepper
 from topocli.storage import write_json_atomic, write_with_atomic
 
 
@@ -75,6 +76,13 @@ class GraphTrainingConfig:
     validation: float = 0.1  # share of training *scenes* held out for the per-epoch MNA
     patience: int | None = None  # stop after this many epochs without a better validation MNA
     keep_best: bool = True  # end with the weights of the best validation epoch
+    # Large maps (topocli.nn.subgraph): above subgraph_above macro nodes each step runs on the
+    # subgraph_hops-hop window around the previous estimate, re-localised by node-feature
+    # search when its best probability falls below lost_below; smaller graphs run whole (the
+    # papers' behaviour). Inference only: a checkpoint trained on small graphs runs on large.
+    subgraph_above: int = 2000
+    subgraph_hops: int = 4
+    lost_below: float = 0.05
 
     def __post_init__(self) -> None:
         if self.window < 1 or self.batch_sequences < 1:
@@ -87,6 +95,8 @@ class GraphTrainingConfig:
             raise ValueError("patience must be >= 1")
         if self.feature_norm not in ("none", "l2"):
             raise ValueError("feature_norm must be 'none' or 'l2'")
+        if self.subgraph_above < 0 or self.subgraph_hops < 1 or not 0 <= self.lost_below < 1:
+            raise ValueError("subgraph_above >= 0, subgraph_hops >= 1, 0 <= lost_below < 1")
 
     @property
     def decay_step(self) -> int:
@@ -130,10 +140,14 @@ def validation_split(
     return val, train, [e for e in envs if e in held]
 
 
+SUBGRAPH_FIELDS = frozenset({"subgraph_above", "subgraph_hops", "lost_below"})
+
+
 class GraphLocalizer(Localizer):
     """Base of the learned graph localizers; subclasses give the features and the network."""
 
     trainable = True
+    inference_fields = SUBGRAPH_FIELDS
     graph_ops: ClassVar[tuple[str, ...]] = ("mean", "gcn")  # GraphBatch operators the net uses
 
     def __init__(self, config=None, *, device="cpu", seed=0):
@@ -143,6 +157,7 @@ class GraphLocalizer(Localizer):
         self.model = self.build_model()
         self.pca: PCAProjection | None = None
         self.prepared: Any = None
+        self.windows: SubgraphStepper | None = None
         self._state: Any = None
         self._warm: dict[Path, np.ndarray] = {}
 
@@ -483,13 +498,26 @@ class GraphLocalizer(Localizer):
     def prepare(self, graph: TopoGraph) -> None:
         if self.pca is None:
             raise BackendError(f"{self.name}: not trained: run topocli train or give a checkpoint")
-        x = torch.from_numpy(self.node_features(graph))
+        x = self.node_features(graph)
         self.graph = graph
-        self.prepared = self.model.prepare(x, self._batch([graph]))
+        self.windows = None
+        if graph.n_macro > self.config.subgraph_above:
+            self.prepared = None
+            self.windows = SubgraphStepper(
+                graph,
+                x,
+                lambda sub, rows: self.model.prepare(rows, self._batch([sub])),
+                self.config,
+                self.seed,
+            )
+        else:
+            self.prepared = self.model.prepare(torch.from_numpy(x), self._batch([graph]))
         self.reset()
 
     def reset(self) -> None:
         self._state = None
+        if getattr(self, "windows", None) is not None:
+            self.windows.reset()
 
     def warm(self, seq) -> None:
         feats = self._project(self.provider.for_paths([r.rgb for r in seq.records]))
@@ -501,18 +529,31 @@ class GraphLocalizer(Localizer):
             return self._warm[key]
         return self._project(self.provider.for_frame(frame.rgb, frame.path))
 
-    def network_step(self, frame, timer: StageTimer) -> np.ndarray:
-        """Features and one step of the network: the micro-node probabilities."""
+    def network_step(self, frame, timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
+        """Features and one step of the network: (the micro ids it ran on — every node, or a
+        large map's window — and their probabilities)."""
         with timer("extract"):
             u = torch.from_numpy(self.frame_features(frame))
         with timer("localize"):
+            if self.windows is not None:
+                return self.windows.step(u)
             logp, self._state = self.prepared.step(u, self._state)
-            return logp.exp().numpy().astype(np.float64)
+            return np.arange(self.graph.n_micro), logp.exp().numpy().astype(np.float64)
 
     def step(self, frame) -> Prediction:
         timer = StageTimer()
-        p = self.network_step(frame, timer)
-        return Prediction.from_scores(p, timer.timings)
+        ids, p = self.network_step(frame, timer)
+        return Prediction.from_candidates(ids, p, self.graph.n_micro, timer.timings)
+
+    def search_info(self) -> dict[str, Any] | None:
+        if self.windows is None:
+            return None
+        return {
+            "subgraph_hops": self.config.subgraph_hops,
+            "macro_nodes": self.graph.n_macro,
+            "relocalisations": self.windows.relocalisations,
+            "steps": self.windows.steps,
+        }
 
 
 class PreparedModel:

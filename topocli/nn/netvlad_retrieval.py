@@ -26,10 +26,11 @@ from topocli.features.input_size import InputSize
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.nn.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
+from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 
 
 @dataclass
-class NetVLADConfig:
+class NetVLADConfig(SearchConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None  # local backbone checkpoint (resnet / vgg16)
     # local descriptors: this stage's feature map; block10 is Lite0's last stride-16 stage
@@ -63,6 +64,7 @@ class NetVLADConfig:
     queries_per_epoch: int = 2000  # sampled training frames per epoch
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.clusters < 2:
             raise ValueError("clusters must be >= 2")
         if self.fit_on not in ("map", "train"):
@@ -79,7 +81,7 @@ _MAP_FITS: dict[str, tuple[dict[str, np.ndarray], dict]] = {}
 MAP_FITS_KEPT = 64
 
 
-class NetVLADDescriptor(StageMaps):
+class NetVLADDescriptor(StageMaps, SearchesMap):
     """NetVLAD descriptors of a map and its queries — local stage maps from the feature cache,
     the NetVLAD layer (k-means initialised, optionally triplet-trained), WPCA — with no
     Localizer interface: the component that :class:`NetVLADBase` retrieves with and that
@@ -306,8 +308,6 @@ class NetVLADDescriptor(StageMaps):
 
     # -- inference --------------------------------------------------------------------------
     def prepare(self, graph: TopoGraph) -> None:
-        import faiss
-
         self.use_images_of(graph.view_path(0))
         feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
         if not self.initialised:
@@ -316,8 +316,7 @@ class NetVLADDescriptor(StageMaps):
             self._fit_on_map(feats)
         self.db_maps = feats
         self.db = self.describe(feats)
-        self.index = faiss.IndexFlatIP(self.db.shape[1])
-        self.index.add(self.db)
+        self.index_map(self.db)
 
     def _fit_on_map(self, feats: np.ndarray) -> None:
         """k-means (and WPCA) on one map's images; the same fit for the same map and settings
@@ -360,16 +359,18 @@ class NetVLADDescriptor(StageMaps):
         h.update(np.ascontiguousarray(feats).tobytes())
         return h.hexdigest()
 
-    def retrieve(self, frame, timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
-        """(the frame's stage map, NetVLAD similarity of every micro node)."""
+    def retrieve(
+        self, frame, timer: StageTimer, at_least: int = 0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(the frame's stage map, the searched micro ids and their NetVLAD similarities: every
+        micro node, or an approximate index's shortlist — at least ``at_least`` — on a large
+        map)."""
         with timer("extract"):
             qmap = self.query_map(frame)
             q = self.describe(qmap)
         with timer("localize"):
-            sims, ids = self.index.search(q, self.index.ntotal)
-            scores = np.empty(self.index.ntotal, dtype=np.float32)
-            scores[ids[0]] = sims[0]
-        return qmap[0], scores
+            ids, sims = self.search.candidates(q[0], at_least)
+        return qmap[0], ids, sims
 
 
 class NetVLADBase(NetVLADDescriptor, Localizer):
@@ -379,6 +380,7 @@ class NetVLADBase(NetVLADDescriptor, Localizer):
     temporal = False
     trainable = True
     Config = NetVLADConfig
+    inference_fields = SEARCH_FIELDS
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)
@@ -386,5 +388,5 @@ class NetVLADBase(NetVLADDescriptor, Localizer):
 
     def step(self, frame) -> Prediction:
         timer = StageTimer()
-        _, scores = self.retrieve(frame, timer)
-        return Prediction.from_scores(scores, timer.timings)
+        _, ids, sims = self.retrieve(frame, timer)
+        return Prediction.from_candidates(ids, sims, len(self.search), timer.timings)

@@ -38,12 +38,24 @@ def reordered_scores(scores: np.ndarray, cand: np.ndarray, order: np.ndarray) ->
     ``order`` (best first): their similarities are permuted into that order, so the scores stay
     similarities (what ``+seq`` and any score fusion read), and every other id keeps its
     retrieval order below them."""
-    out = np.asarray(scores, dtype=np.float32).copy()
+    return reordered_candidates(np.arange(len(scores)), scores, cand, order)[1]
+
+
+def reordered_candidates(
+    ids: np.ndarray, sims: np.ndarray, cand: np.ndarray, order: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reordered_scores` over the searched ids only (every micro node, or an approximate
+    index's shortlist): (the ids sorted, their scores with ``cand`` put in ``order``)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    by_id = np.argsort(ids, kind="stable")
+    ids = ids[by_id]
+    out = np.asarray(sims, dtype=np.float32)[by_id].copy()
     if len(cand) == 0:
-        return out
-    top = np.sort(out[cand])[::-1]
+        return ids, out
+    at = np.searchsorted(ids, np.asarray(cand))
+    top = np.sort(out[at])[::-1]
     rest = np.ones(len(out), bool)
-    rest[cand] = False
+    rest[at] = False
     out[rest] = np.minimum(out[rest], np.nextafter(top[-1], np.float32(-np.inf)))
-    out[np.asarray(order)] = top
-    return out
+    out[np.searchsorted(ids, np.asarray(order))] = top
+    return ids, out

@@ -56,6 +56,9 @@ class ScoreWrapper(Localizer):
     def flops_per_step(self) -> int | None:
         return self.inner.flops_per_step()
 
+    def search_info(self):
+        return self.inner.search_info()
+
     def state_dict(self) -> dict[str, np.ndarray]:
         return self.inner.state_dict()
 

@@ -1,0 +1,142 @@
+"""compare's executors (issue 21): the same metrics whether jobs run in this process, in worker
+processes or on a local Ray instance; streamed predictions; bad executor settings refused."""
+
+import importlib.util
+import json
+
+import pytest
+
+from topocli.data.native import load_dataset
+from topocli.errors import InputError
+from topocli.eval.compare import compare
+from topocli.eval.executors import make_executor
+
+# training-free (sad, hog), a backbone read through the shared feature cache (mlf, trained
+# here: its PCA), and a trained graph network (goln) whose weights travel to the workers
+SPECS = ["sad", "hog", "mlf", "goln"]
+PARAMS = {
+    "hog": {"width": 32, "height": 32},
+    "mlf": {"feature_dim": 8},
+    "goln": {"feature_dim": 8, "hidden": 16, "epochs": 1},
+}
+
+
+def _metrics(doc: dict) -> str:
+    """Everything results.json says about accuracy (not timings, not where it ran)."""
+    rows = [
+        {
+            k: e[k]
+            for k in ("spec", "status", "error", "sets", "config", "trained", "search")
+            if k in e
+        }
+        for e in doc["backends"]
+    ]
+    for r in rows:
+        if r.get("trained"):
+            r["trained"] = {k: v for k, v in r["trained"].items() if k != "seconds"}
+    return json.dumps(rows, sort_keys=True)
+
+
+@pytest.fixture(scope="module")
+def local_result(tiny_dataset_master):
+    ds = load_dataset(tiny_dataset_master)
+    return compare(ds, SPECS, ["test", "test-shift"], params=PARAMS)
+
+
+def _fresh(tiny_dataset_master, tmp_path):
+    """A copy without the feature cache: the workers extract the features themselves."""
+    import shutil
+
+    dst = tmp_path / "ds"
+    shutil.copytree(tiny_dataset_master, dst, ignore=shutil.ignore_patterns(".topocli-cache"))
+    return load_dataset(dst)
+
+
+def test_worker_processes_give_byte_identical_metrics(local_result, tiny_dataset_master, tmp_path):
+    assert all(e["status"] == "ok" for e in local_result["backends"]), local_result["backends"]
+    ex = make_executor("process", jobs=2)
+    try:
+        par = compare(
+            _fresh(tiny_dataset_master, tmp_path),
+            SPECS,
+            ["test", "test-shift"],
+            params=PARAMS,
+            executor=ex,
+        )
+    finally:
+        ex.close()
+    assert par["run"]["executor"] == "process" and par["run"]["workers"] == 2
+    assert _metrics(par) == _metrics(local_result)
+    assert local_result["run"]["executor"] == "local" and local_result["run"]["peak_rss_mb"] > 0
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None,
+    reason="Ray is not installed (pip install 'topocli[ray]'): the Ray executor is not tested",
+)
+def test_a_local_ray_instance_with_two_workers_gives_byte_identical_metrics(
+    local_result, tiny_dataset_master, tmp_path
+):
+    ex = make_executor("ray", jobs=2)
+    try:
+        par = compare(
+            _fresh(tiny_dataset_master, tmp_path),
+            SPECS,
+            ["test", "test-shift"],
+            params=PARAMS,
+            executor=ex,
+        )
+    finally:
+        ex.close()
+    assert par["run"]["executor"] == "ray" and par["run"]["workers"] == 2
+    assert _metrics(par) == _metrics(local_result)
+
+
+def test_a_failing_row_stays_a_row_on_workers(tiny_dataset_master, tmp_path):
+    ex = make_executor("process", jobs=2)
+    try:
+        doc = compare(
+            _fresh(tiny_dataset_master, tmp_path),
+            ["sad", "grnn"],
+            ["test"],
+            executor=ex,
+            checkpoints={"grnn": str(tmp_path / "missing")},
+        )
+    finally:
+        ex.close()
+    rows = {e["spec"]: e for e in doc["backends"]}
+    assert rows["sad"]["status"] == "ok"
+    assert rows["grnn"]["status"] == "error" and "missing" in rows["grnn"]["error"]
+
+
+def test_cli_streams_predictions_and_refuses_bad_executor_settings(cli, tiny_dataset, tmp_path):
+    out = tmp_path / "cmp"
+    res = cli(
+        "compare",
+        str(tiny_dataset),
+        "--backends",
+        "sad",
+        "--sets",
+        "test,test-shift",
+        "--executor",
+        "process",
+        "--jobs",
+        "2",
+        "--out",
+        str(out),
+    )
+    assert res.code == 0, res.err
+    doc = json.loads((out / "results.json").read_text())
+    lines = (out / "predictions" / "sad.csv").read_text().splitlines()
+    n = sum(doc["backends"][0]["sets"][s]["n_frames"] for s in ("test", "test-shift"))
+    assert len(lines) == n + 1 and lines[0].startswith("env,sequence,set")
+    for args, msg in [
+        (["--executor", "local", "--jobs", "2"], "--jobs is for"),
+        (["--address", "1.2.3.4:6379"], "--address is for --executor ray"),
+    ]:
+        bad = cli(
+            "compare", str(tiny_dataset), "--backends", "sad", *args, "--out", str(tmp_path / "x")
+        )
+        assert bad.code != 0 and msg in bad.err and "Traceback" not in bad.err
+    with pytest.raises(InputError):
+        make_executor("slurm")

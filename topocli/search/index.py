@@ -1,0 +1,227 @@
+"""Nearest-neighbour search over a map's micro-node descriptors (DESIGN §5, large maps).
+
+A retrieval backend scores a query descriptor against every micro node of the map. Up to
+``index_above`` micro nodes that is one exact matrix-vector product (the papers' protocol, and
+what every small map gets); above it, :class:`MapIndex` builds an approximate faiss index on the
+map — an inverted file of fast-scan product codes over a PCA of the descriptors (IVF-PQ, the
+default) or an HNSW graph — searches it for a shortlist and re-scores the shortlist exactly
+against the float descriptors, so the returned similarities are exact and only recall can
+suffer. Which search a row used is stated in its ``results.json`` entry (``search``).
+
+Builds are deterministic for a given seed: faiss's k-means and PCA are seeded and the training
+sample is drawn from the seed; the HNSW graph is built on one thread (a multi-threaded HNSW
+insert order depends on thread timing).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+KINDS = ("auto", "exact", "ivfpq", "hnsw")
+SEARCH_FIELDS = frozenset(
+    {"index", "index_above", "nlist", "nprobe", "pca", "pq", "shortlist", "hnsw_m", "ef_search"}
+)
+
+
+@dataclass
+class SearchConfig:
+    """Config fields of every retrieval backend (mixed into its Config)."""
+
+    # auto: exact up to index_above micro nodes, ivfpq above; exact | ivfpq | hnsw: always that
+    index: str = "auto"
+    index_above: int = 100_000
+    nlist: int = 0  # IVF lists; 0: 4·√N rounded to a power of two, 64 … 65 536
+    nprobe: int = 16  # IVF lists visited per query
+    pca: int = 128  # unit descriptors are PCA-reduced to this many dimensions for the lists
+    pq: str = "PQ32x4fs"  # faiss code of the IVF lists (PQ<m>x4fs fast-scan, PQ<m>, SQ8, …)
+    shortlist: int = 64  # approximate candidates re-scored exactly (re-rankers ask for more)
+    hnsw_m: int = 32  # HNSW links per node (index=hnsw)
+    ef_search: int = 128  # HNSW search depth (index=hnsw)
+
+    def __post_init__(self) -> None:
+        check_search_config(self)
+
+
+def check_search_config(c: Any) -> None:
+    if c.index not in KINDS:
+        raise ValueError(f"index must be one of {', '.join(KINDS)}")
+    if c.index_above < 0 or c.nlist < 0 or c.nprobe < 1 or c.shortlist < 1 or c.pca < 0:
+        raise ValueError(
+            "index_above >= 0, nlist >= 0, nprobe >= 1, shortlist >= 1 and pca >= 0 required"
+        )
+    if c.hnsw_m < 4 or c.ef_search < 1:
+        raise ValueError("hnsw_m >= 4 and ef_search >= 1 required")
+
+
+def auto_nlist(n: int) -> int:
+    """4·√N lists rounded to the nearest power of two, 64 … 65 536 (faiss's guideline)."""
+    return int(min(65_536, max(64, 2 ** round(math.log2(4 * math.sqrt(max(n, 1)))))))
+
+
+class MapIndex:
+    """Search over the rows of ``db`` (N × D float32) by inner product.
+
+    :meth:`search` returns the ``k`` best micro ids (descending similarity; ties to the lower
+    id) and their exact similarities; :meth:`scores` a dense score per micro node (exact search:
+    every node; approximate: the shortlist, ``-inf`` elsewhere).
+    """
+
+    def __init__(self, db: np.ndarray, config: Any, seed: int = 0):
+        check_search_config(config)
+        self.db = np.ascontiguousarray(db, dtype=np.float32)
+        self.config = config
+        self.seed = seed
+        n = len(self.db)
+        kind = config.index
+        if kind == "auto":
+            kind = "ivfpq" if n > config.index_above else "exact"
+        # an index needs enough points to train its lists; tiny maps are searched exactly
+        if kind == "ivfpq" and n < 39 * self._nlist(n):
+            kind = "exact"
+        self.kind = kind
+        self.build_s = 0.0
+        self._index = None
+        self.n = n
+        if kind != "exact":
+            t0 = time.perf_counter()
+            self._index = self._build_ivf() if kind == "ivfpq" else self._build_hnsw()
+            self.build_s = time.perf_counter() - t0
+            self.db = None  # the index holds the float descriptors it re-scores with
+
+    @property
+    def approximate(self) -> bool:
+        return self.kind != "exact"
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _nlist(self, n: int) -> int:
+        return self.config.nlist or auto_nlist(n)
+
+    def _build_ivf(self):
+        """PCA to ``pca`` dimensions (unit descriptors only), ``nlist`` inverted lists of
+        fast-scan product codes, and an exact re-scoring of the shortlist against the float
+        descriptors (faiss's RFlat), trained on 40 points a list."""
+        import faiss
+
+        n, d = self.db.shape
+        nlist = self._nlist(n)
+        # unit vectors: L2 ranks as the inner product does and survives a PCA's centring; the
+        # similarity is then 1 - ‖q - x‖² / 2 exactly. Others are searched by inner product.
+        self.unit = bool(np.abs(np.linalg.norm(self.db, axis=1) - 1.0).max() < 1e-3)
+        pca = self.config.pca if self.unit and 0 < self.config.pca < d else 0
+        spec = (f"PCA{pca}," if pca else "") + f"IVF{nlist},{self.config.pq},RFlat"
+        metric = faiss.METRIC_L2 if self.unit else faiss.METRIC_INNER_PRODUCT
+        index = faiss.index_factory(d, spec, metric)
+        rng = np.random.default_rng(self.seed)
+        index.train(self.db[np.sort(rng.choice(n, size=min(n, 40 * nlist), replace=False))])
+        index.add(self.db)
+        self._ivf = faiss.extract_index_ivf(index)
+        self._ivf.nprobe = min(self.config.nprobe, nlist)
+        self.nlist, self.pca = nlist, pca
+        return index
+
+    def _build_hnsw(self):
+        import faiss
+
+        index = faiss.IndexHNSWFlat(
+            self.db.shape[1], self.config.hnsw_m, faiss.METRIC_INNER_PRODUCT
+        )
+        with _one_thread():
+            index.add(self.db)
+        index.hnsw.efSearch = max(self.config.ef_search, self.config.shortlist)
+        return index
+
+    def info(self) -> dict[str, Any]:
+        """What ``results.json`` states about the search of one map."""
+        out: dict[str, Any] = {"index": self.kind, "micro_nodes": self.n}
+        if self.kind == "ivfpq":
+            out.update(
+                nlist=self.nlist,
+                nprobe=min(self.config.nprobe, self.nlist),
+                pca=self.pca,
+                codes=self.config.pq,
+                shortlist=self.config.shortlist,
+            )
+        elif self.kind == "hnsw":
+            out.update(m=self.config.hnsw_m, ef_search=self._index.hnsw.efSearch)
+        if self.approximate:
+            out["build_s"] = round(self.build_s, 3)
+        return out
+
+    # -- queries ----------------------------------------------------------------------------
+    def candidates(self, q: np.ndarray, at_least: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The shortlist (every node for exact search; approximate: ``shortlist`` nodes, or
+        ``at_least`` for a re-ranker that needs more) and its exact similarities."""
+        q = np.ascontiguousarray(np.asarray(q, dtype=np.float32).reshape(-1))
+        if not self.approximate:
+            return np.arange(len(self.db)), _dot(self.db, q)
+        k = min(max(self.config.shortlist, at_least), self.n)
+        dist, ids = self._index.search(q[None, :], k)
+        keep = ids[0] >= 0
+        sims = dist[0][keep]
+        if self.kind == "ivfpq" and self.unit:
+            sims = 1.0 - 0.5 * sims  # squared L2 between unit vectors → cosine
+        return ids[0][keep], sims.astype(np.float32)
+
+    def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        ids, sims = self.candidates(q)
+        order = np.lexsort((ids, -sims.astype(np.float64)))[:k]
+        return ids[order], sims[order]
+
+    def scores(self, q: np.ndarray) -> np.ndarray:
+        ids, sims = self.candidates(q)
+        if not self.approximate:
+            return sims.astype(np.float32, copy=False)
+        out = np.full(self.n, -np.inf, dtype=np.float32)
+        out[ids] = sims
+        return out
+
+
+def _dot(db: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``db @ q`` in torch, on the networks' threads (numpy's BLAS threads keep spinning after a
+    call and slow the next network step: topocli.features.pca)."""
+    import torch
+
+    with torch.inference_mode():
+        return (torch.from_numpy(db) @ torch.from_numpy(q)).numpy()
+
+
+class _one_thread:
+    """faiss on one OpenMP thread inside the block (deterministic HNSW inserts)."""
+
+    def __enter__(self):
+        import faiss
+
+        self._n = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(1)
+
+    def __exit__(self, *exc: object) -> None:
+        import faiss
+
+        faiss.omp_set_num_threads(self._n)
+
+
+class SearchesMap:
+    """Mixin of a retrieval backend whose Config is a :class:`SearchConfig`: ``index_map`` in
+    ``prepare``, ``predict`` in ``step``; ``search_info`` is what results.json states."""
+
+    search: MapIndex | None = None
+
+    def index_map(self, db: np.ndarray) -> None:
+        self.search = MapIndex(db, self.config, self.seed)
+
+    def predict(self, q: np.ndarray, timer):
+        from topocli.backend import Prediction
+
+        with timer("localize"):
+            ids, sims = self.search.candidates(q)
+        return Prediction.from_candidates(ids, sims, len(self.search), timer.timings)
+
+    def search_info(self) -> dict[str, Any] | None:
+        return self.search.info() if self.search is not None else None
