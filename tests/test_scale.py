@@ -33,7 +33,7 @@ def test_auto_search_is_exact_on_small_maps_and_approximate_above_the_threshold(
     big = MapIndex(db, SearchConfig(index_above=10_000))
     info = big.info()
     assert big.kind == "ivfpq" and info["nlist"] == auto_nlist(20_000) == 512
-    assert info["nprobe"] == 16 and info["shortlist"] == 64 and info["build_s"] >= 0
+    assert info["nprobe"] == 128 and info["shortlist"] == 64 and info["build_s"] >= 0
     # too few points to train the lists: searched exactly whatever was asked
     assert MapIndex(db[:1000], SearchConfig(index="ivfpq", nlist=512)).kind == "exact"
 

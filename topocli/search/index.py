@@ -36,7 +36,7 @@ class SearchConfig:
     index: str = "auto"
     index_above: int = 100_000
     nlist: int = 0  # IVF lists; 0: 4·√N rounded to a power of two, 64 … 65 536
-    nprobe: int = 16  # IVF lists visited per query
+    nprobe: int = 128  # IVF lists visited per query (≈ 0.99 of exact R@1 at 1 M: docs/scale.md)
     pca: int = 128  # unit descriptors are PCA-reduced to this many dimensions for the lists
     pq: str = "PQ32x4fs"  # faiss code of the IVF lists (PQ<m>x4fs fast-scan, PQ<m>, SQ8, …)
     shortlist: int = 64  # approximate candidates re-scored exactly (re-rankers ask for more)
