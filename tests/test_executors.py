@@ -52,32 +52,17 @@ def _fresh(tiny_dataset_master, tmp_path):
     return load_dataset(dst)
 
 
-def test_worker_processes_give_byte_identical_metrics(local_result, tiny_dataset_master, tmp_path):
-    assert all(e["status"] == "ok" for e in local_result["backends"]), local_result["backends"]
-    ex = make_executor("process", jobs=2)
-    try:
-        par = compare(
-            _fresh(tiny_dataset_master, tmp_path),
-            SPECS,
-            ["test", "test-shift"],
-            params=PARAMS,
-            executor=ex,
-        )
-    finally:
-        ex.close()
-    assert par["run"]["executor"] == "process" and par["run"]["workers"] == 2
-    assert _metrics(par) == _metrics(local_result)
-    assert local_result["run"]["executor"] == "local" and local_result["run"]["peak_rss_mb"] > 0
-
-
-@pytest.mark.skipif(
+NO_RAY = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None,
     reason="Ray is not installed (pip install 'topocli[ray]'): the Ray executor is not tested",
 )
-def test_a_local_ray_instance_with_two_workers_gives_byte_identical_metrics(
-    local_result, tiny_dataset_master, tmp_path
-):
-    ex = make_executor("ray", jobs=2)
+
+
+@pytest.mark.parametrize("kind", ["process", pytest.param("ray", marks=NO_RAY)])
+def test_two_workers_give_byte_identical_metrics(kind, local_result, tiny_dataset_master, tmp_path):
+    """Worker processes, and a local Ray instance with 2 workers, against this process."""
+    assert all(e["status"] == "ok" for e in local_result["backends"]), local_result["backends"]
+    ex = make_executor(kind, jobs=2)
     try:
         par = compare(
             _fresh(tiny_dataset_master, tmp_path),
@@ -88,8 +73,9 @@ def test_a_local_ray_instance_with_two_workers_gives_byte_identical_metrics(
         )
     finally:
         ex.close()
-    assert par["run"]["executor"] == "ray" and par["run"]["workers"] == 2
+    assert par["run"]["executor"] == kind and par["run"]["workers"] == 2
     assert _metrics(par) == _metrics(local_result)
+    assert local_result["run"]["executor"] == "local" and local_result["run"]["peak_rss_mb"] > 0
 
 
 def test_a_failing_row_stays_a_row_on_workers(tiny_dataset_master, tmp_path):
