@@ -105,7 +105,7 @@ def grnn(args) -> dict:
     import torch
     from topocli_grnn import GRNNConfig, GRNNLocalizer
 
-    from topocli.features.pca import PCAProjection
+    from topocli.features.pca import PCAProjection, unit_rows
     from topocli.nn.subgraph import SubgraphStepper
     from topocli.sim.large import grid_graph
 
@@ -143,10 +143,16 @@ def grnn(args) -> dict:
         out["full_step_ms_median"] = statistics.median(times[1:] or times)
         del full, batch_full, state
     for hops in args.hops:
-        # tracking only (lost_below 0): untrained weights give near-uniform probabilities that
-        # would count as lost at every frame
+        # the window's own cost: tracking only (untrained weights give estimates that do not
+        # follow the walk, so every lost test would fire); the map-wide search each frame is
+        # timed on its own below
         cfg = GRNNConfig(
-            rerank="none", gc_train=False, subgraph_hops=hops, subgraph_above=0, lost_below=0.0
+            rerank="none",
+            gc_train=False,
+            subgraph_hops=hops,
+            subgraph_above=0,
+            lost_below=0.0,
+            lost_margin=-1.0,
         )
         t0 = time.perf_counter()
         win = SubgraphStepper(
@@ -169,6 +175,12 @@ def grnn(args) -> dict:
         }
         if "full_step_ms_median" in out:
             row["speedup_vs_full"] = out["full_step_ms_median"] / row["step_ms_median"]
+        qs = [unit_rows(u.numpy())[0] for u in feats[:50]]
+        t0 = time.perf_counter()
+        for q in qs:
+            win.search.search(q, 1)
+        row["lost_test_search_ms"] = (time.perf_counter() - t0) / len(qs) * 1e3
+        row["lost_test_search"] = win.search.kind
         out.setdefault("window", []).append(row)
         print(json.dumps(row), flush=True)
     return out

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from conftest import make_graph
 
 from topocli.backend import Prediction
@@ -245,3 +246,39 @@ def test_unit_descriptors_are_searched_on_a_pca_and_keep_exact_cosines():
     assert not scaled.unit and scaled.info()["pca"] == 0
     ids, sims = scaled.search(q[0], 5)
     assert np.allclose(sims, 2.0 * (lm.db[ids] @ q[0]), atol=1e-4)
+
+
+class _Peaked:
+    """A stand-in network: probabilities peaked on the window's node most like the frame."""
+
+    def __init__(self, rows):
+        self.rows = rows
+
+    def step(self, u, state):
+        return torch.log_softmax(10.0 * (self.rows @ u[0]), dim=0), None
+
+
+def test_the_window_relocalises_when_a_place_outside_it_is_much_more_like_the_frame():
+    from types import SimpleNamespace
+
+    from topocli.nn.subgraph import SubgraphStepper
+
+    g = grid_graph(10, 1, views=1)  # a corridor of 10 places
+    x = np.eye(10, dtype=np.float32)  # each place's feature points its own way
+    cfg = SimpleNamespace(subgraph_hops=1, lost_below=0.0, lost_margin=0.1)
+    w = SubgraphStepper(g, x, lambda sub, rows: _Peaked(rows), cfg)
+    ids, p = w.step(torch.from_numpy(x[[2]]))
+    assert w.centre == 2 and sorted(ids.tolist()) == [1, 2, 3] and w.relocalisations == 1
+    ids, _ = w.step(torch.from_numpy(x[[8]]))  # the camera is now at place 8, far outside
+    assert w.relocalisations == 2 and sorted(ids.tolist()) == [7, 8, 9]
+    w.step(torch.from_numpy(x[[7]]))  # inside the window: no re-localisation
+    assert w.relocalisations == 2
+    off = SubgraphStepper(
+        g,
+        x,
+        lambda sub, rows: _Peaked(rows),
+        SimpleNamespace(**{**vars(cfg), "lost_margin": -1.0}),
+    )
+    off.step(torch.from_numpy(x[[2]]))
+    ids, _ = off.step(torch.from_numpy(x[[8]]))
+    assert off.relocalisations == 1 and 8 not in ids.tolist()  # the test turned off: stuck

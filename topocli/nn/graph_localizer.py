@@ -77,12 +77,14 @@ class GraphTrainingConfig:
     patience: int | None = None  # stop after this many epochs without a better validation MNA
     keep_best: bool = True  # end with the weights of the best validation epoch
     # Large maps (topocli.nn.subgraph): above subgraph_above macro nodes each step runs on the
-    # subgraph_hops-hop window around the previous estimate, re-localised by node-feature
-    # search when its best probability falls below lost_below; smaller graphs run whole (the
+    # subgraph_hops-hop window around the recent estimate, re-localised by node-feature search
+    # when lost (best probability below lost_below, or a place outside it lost_margin more like
+    # the frame than any inside; topocli.nn.subgraph); smaller graphs run whole (the
     # papers' behaviour). Inference only: a checkpoint trained on small graphs runs on large.
     subgraph_above: int = 2000
     subgraph_hops: int = 4
     lost_below: float = 0.05
+    lost_margin: float = 0.1
 
     def __post_init__(self) -> None:
         if self.window < 1 or self.batch_sequences < 1:
@@ -140,7 +142,7 @@ def validation_split(
     return val, train, [e for e in envs if e in held]
 
 
-SUBGRAPH_FIELDS = frozenset({"subgraph_above", "subgraph_hops", "lost_below"})
+SUBGRAPH_FIELDS = frozenset({"subgraph_above", "subgraph_hops", "lost_below", "lost_margin"})
 
 
 class GraphLocalizer(Localizer):

@@ -7,11 +7,12 @@ nodes within ``subgraph_hops`` hops of it, their views and the edges among them,
 network's recurrent state carried for those nodes (rows of one state over the whole graph; a node
 entering the window starts from zero). Nodes outside the window score 0.
 
-Two things re-centre the window from scratch ("re-localisation"): the first frame of a sequence
-(there is no previous estimate) and a frame whose best probability inside the window falls below
-``lost_below`` (the window no longer holds the camera). Both pick the micro node whose node
-feature is closest (cosine) to the frame's, over the whole map (topocli.search.index), and centre
-the window on its place.
+Every frame, the micro node whose node feature is closest (cosine) to the frame's is searched over
+the whole map (topocli.search.index). The window is re-centred on its place ("re-localisation")
+on the first frame of a sequence (there is no previous estimate) and when the window is lost:
+its best probability falls below ``lost_below``, or that map-wide nearest place lies outside
+the window and is more than ``lost_margin`` more similar to the frame than anything inside it
+(``lost_margin`` < 0 turns that test off).
 
 The window follows the estimate with hysteresis: it is re-centred on the estimate once that lies
 more than k/2 hops from its centre, so a window is prepared (the network's frame-independent
@@ -35,8 +36,9 @@ class Window:
     """One prepared k-hop window: its micro ids in the full graph, each one's hop count from
     the centre, and the network's step."""
 
-    def __init__(self, micro: np.ndarray, depth: np.ndarray, prepared: Any):
+    def __init__(self, micro: np.ndarray, depth: np.ndarray, prepared: Any, macros=()):
         self.micro = micro
+        self.macros = frozenset(int(m) for m in macros)
         self.depth = depth
         self.micro_t = torch.from_numpy(micro)
         self.prepared = prepared
@@ -56,7 +58,11 @@ class SubgraphStepper:
 
         self.graph, self.x, self.prepare_fn = graph, x, prepare_fn
         self.hops, self.lost_below = config.subgraph_hops, config.lost_below
-        self.search = MapIndex(unit_rows(np.asarray(x, dtype=np.float32)), SearchConfig(), seed)
+        self.lost_margin = config.lost_margin
+        self.xn = unit_rows(np.asarray(x, dtype=np.float32))
+        # approximate above 10 000 micro nodes: an exact search of every frame would cost more
+        # than the window's step (16 ms over 80 000 × 512 features on one thread)
+        self.search = MapIndex(self.xn, SearchConfig(index_above=10_000), seed)
         self._windows: OrderedDict[int, Window] = OrderedDict()
         self.relocalisations = 0
         self.steps = 0
@@ -72,7 +78,8 @@ class SubgraphStepper:
             macros, hops = self.graph.within_hops(centre, self.hops)
             sub, micro = self.graph.subgraph(macros)
             depth = hops[np.searchsorted(macros, self.graph.macro_of[micro])]
-            win = Window(micro, depth, self.prepare_fn(sub, torch.from_numpy(self.x[micro])))
+            prepared = self.prepare_fn(sub, torch.from_numpy(self.x[micro]))
+            win = Window(micro, depth, prepared, macros)
             self._windows[centre] = win
             while len(self._windows) > self.CACHE:
                 self._windows.popitem(last=False)
@@ -80,21 +87,18 @@ class SubgraphStepper:
             self._windows.move_to_end(centre)
         return win
 
-    def relocalise(self, u: np.ndarray) -> int:
-        """The place of the micro node most like the frame, over the whole map."""
-        self.relocalisations += 1
-        ids, _ = self.search.search(unit_rows(u.reshape(1, -1))[0], 1)
-        return int(self.graph.macro_of[ids[0]])
-
     def step(self, u: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """(the window's micro ids, their probabilities) for the frame features ``u`` (1 × d)."""
         self.steps += 1
+        q = unit_rows(u.numpy().reshape(1, -1))[0]
+        ids, sims = self.search.search(q, 1)  # the micro node most like the frame, map-wide
+        nearest = int(self.graph.macro_of[ids[0]])
         if self.centre is None:
-            self.centre = self.relocalise(u.numpy())
+            self.centre, self.relocalisations = nearest, self.relocalisations + 1
         win = self.window(self.centre)
         p = self._step_on(win, u)
-        if p.max() < self.lost_below:
-            self.centre = self.relocalise(u.numpy())
+        if self._lost(win, p, nearest, float(sims[0]), q):
+            self.centre, self.relocalisations = nearest, self.relocalisations + 1
             self.state = None  # a state from the wrong place would mislead
             win = self.window(self.centre)
             p = self._step_on(win, u)
@@ -104,6 +108,16 @@ class SubgraphStepper:
         if win.depth[best] > self.hops // 2:
             self.centre = int(self.graph.macro_of[win.micro[best]])
         return win.micro, p
+
+    def _lost(self, win: Window, p: np.ndarray, nearest: int, sim: float, q: np.ndarray) -> bool:
+        """The window no longer holds the camera: its best probability is below
+        ``lost_below``, or the map's most similar place lies outside it and is more than
+        ``lost_margin`` more similar to the frame than anything inside it."""
+        if p.max() < self.lost_below:
+            return True
+        if self.lost_margin < 0 or nearest in win.macros:
+            return False
+        return sim > float((self.xn[win.micro] @ q).max()) + self.lost_margin
 
     def _step_on(self, win: Window, u: torch.Tensor) -> np.ndarray:
         logp, new = win.prepared.step(u, _gather(self.state, win.micro_t))

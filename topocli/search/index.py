@@ -8,9 +8,10 @@ default) or an HNSW graph — searches it for a shortlist and re-scores the shor
 against the float descriptors, so the returned similarities are exact and only recall can
 suffer. Which search a row used is stated in its ``results.json`` entry (``search``).
 
-Builds are deterministic for a given seed: faiss's k-means and PCA are seeded and the training
-sample is drawn from the seed; the HNSW graph is built on one thread (a multi-threaded HNSW
-insert order depends on thread timing).
+Builds and searches run on one faiss thread: deterministic (a multi-threaded HNSW insert order
+depends on thread timing; k-means, PCA and the training sample are seeded), and faiss's OpenMP
+threads, once started, slowed every later network step on 2 cores (a GRNN window step from 31
+to 530 ms).
 """
 
 from __future__ import annotations
@@ -89,7 +90,10 @@ class MapIndex:
         self.n = n
         if kind != "exact":
             t0 = time.perf_counter()
-            self._index = self._build_ivf() if kind == "ivfpq" else self._build_hnsw()
+            # on one thread: faiss's OpenMP threads, once started, kept slowing the networks'
+            # threads of every later step (a GRNN window step 31 → 530 ms on 2 cores)
+            with _one_thread():
+                self._index = self._build_ivf() if kind == "ivfpq" else self._build_hnsw()
             self.build_s = time.perf_counter() - t0
             self.db = None  # the index holds the float descriptors it re-scores with
 
@@ -132,8 +136,7 @@ class MapIndex:
         index = faiss.IndexHNSWFlat(
             self.db.shape[1], self.config.hnsw_m, faiss.METRIC_INNER_PRODUCT
         )
-        with _one_thread():
-            index.add(self.db)
+        index.add(self.db)
         index.hnsw.efSearch = max(self.config.ef_search, self.config.shortlist)
         return index
 
@@ -162,7 +165,10 @@ class MapIndex:
         if not self.approximate:
             return np.arange(len(self.db)), _dot(self.db, q)
         k = min(max(self.config.shortlist, at_least), self.n)
-        dist, ids = self._index.search(q[None, :], k)
+        # one query on one thread: faiss's OpenMP threads would otherwise spin after each
+        # search and starve the networks' threads (a GRNN window step went from 16 to 500 ms)
+        with _one_thread():
+            dist, ids = self._index.search(q[None, :], k)
         keep = ids[0] >= 0
         sims = dist[0][keep]
         if self.kind == "ivfpq" and self.unit:
