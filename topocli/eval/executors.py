@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -246,7 +246,15 @@ class RayExecutor:
         self._task = ray.remote(num_cpus=1)(_ray_call)
 
     def map(self, jobs: Iterable) -> Iterator:
-        refs = [self._task.remote(j) for j in jobs]
+        shared: dict[int, Any] = {}  # a row's trained weights go to the object store once
+        refs = []
+        for j in jobs:
+            state = getattr(getattr(j, "recipe", None), "state", None)
+            if isinstance(j, RunJob) and state is not None:
+                if id(state) not in shared:
+                    shared[id(state)] = self._ray.put(state)
+                j = replace(j, recipe=replace(j.recipe, state=shared[id(state)]))
+            refs.append(self._task.remote(j))
         for ref in refs:
             yield self._ray.get(ref)
 
@@ -256,7 +264,11 @@ class RayExecutor:
 
 
 def _ray_call(job):
+    import ray
+
     _init_worker(1)
+    if isinstance(job, RunJob) and isinstance(job.recipe.state, ray.ObjectRef):
+        job = replace(job, recipe=replace(job.recipe, state=ray.get(job.recipe.state)))
     return _call(job)
 
 
