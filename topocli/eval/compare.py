@@ -354,19 +354,16 @@ def _run_row(row, dataset, env_ids, sets, ex, seed, params):
     """Each environment's :class:`~topocli.eval.executors.RunResult`, in ``env_ids`` order."""
     from topocli.eval.executors import RunJob, do_run
 
+    check = _check(row, dataset, sets)
+    if check is not None:
+        return [check] * len(env_ids)
     if not ex.parallel:  # this process: the row's own backend, every environment in turn
-        check = _check(row, dataset, sets)
-        if check is not None:
-            return [check] * len(env_ids)
         return (
             do_run(
                 RunJob(str(dataset.root), None, e, tuple(sets)), backend=row.backend, data=dataset
             )
             for e in env_ids
         )
-    check = _check(row, dataset, sets)
-    if check is not None:
-        return [check] * len(env_ids)
     recipe = _recipe(row, seed, params, row.state, row.train_info)
     return ex.map(RunJob(str(dataset.root), recipe, e, tuple(sets)) for e in env_ids)
 
