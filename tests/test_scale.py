@@ -282,3 +282,18 @@ def test_the_window_relocalises_when_a_place_outside_it_is_much_more_like_the_fr
     off.step(torch.from_numpy(x[[2]]))
     ids, _ = off.step(torch.from_numpy(x[[8]]))
     assert off.relocalisations == 1 and 8 not in ids.tolist()  # the test turned off: stuck
+
+
+def test_top_order_is_the_full_sort_s_first_k():
+    from topocli.backend import top_order
+
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n = int(rng.integers(1, 60))
+        s = rng.integers(0, 6, n).astype(np.float64)  # many ties
+        s[rng.random(n) < 0.1] = np.nan
+        s[rng.random(n) < 0.1] = -np.inf
+        ids = rng.permutation(1000)[:n]
+        full = np.lexsort((ids, -s))
+        for k in (0, 1, 5, n, n + 3):
+            assert np.array_equal(top_order(ids, s, k), full[:k]), (trial, k)

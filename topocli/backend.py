@@ -78,10 +78,23 @@ TOP_K = 20  # predictions keep the top 20: Recall@20 (the RGB-D paper) is comput
 STAGES = ("extract", "localize", "rerank")
 
 
+def top_order(ids: np.ndarray, scores: np.ndarray, k: int) -> np.ndarray:
+    """Positions of the ``k`` best of ``scores`` (descending; ties go to the lower id, NaN
+    last): the one ranking rule of every prediction, shortlist re-ranking and search. Only the
+    values at or above the k-th are sorted, so a step does not sort a whole map."""
+    neg = -np.asarray(scores, dtype=np.float64)
+    ids = np.asarray(ids)
+    pos = np.arange(len(neg))
+    if 0 < k < len(neg):
+        kth = np.partition(neg, k - 1)[k - 1]
+        if not np.isnan(kth):
+            pos = np.flatnonzero(neg <= kth)
+    return pos[np.lexsort((ids[pos], neg[pos]))][: max(k, 0)]
+
+
 def rank_scores(scores: np.ndarray, k: int = TOP_K) -> np.ndarray:
     """Micro ids by descending score; ties go to the lower id (a stable, reproducible order)."""
-    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
-    return order[: min(k, len(order))].astype(np.int64)
+    return top_order(np.arange(len(scores)), scores, k).astype(np.int64)
 
 
 @dataclass
@@ -116,10 +129,9 @@ class Prediction:
         others score ``-inf``), ranked without sorting all ``n``; ties go to the lower id."""
         ids = np.asarray(ids, dtype=np.int64)
         sims = np.asarray(sims, dtype=np.float32)
-        order = np.lexsort((ids, -sims.astype(np.float64)))[:k]
         scores = np.full(n, -np.inf, dtype=np.float32)
         scores[ids] = sims
-        return cls(scores=scores, ranking=ids[order], timings=dict(timings or {}))
+        return cls(scores=scores, ranking=ids[top_order(ids, sims, k)], timings=dict(timings or {}))
 
 
 @dataclass

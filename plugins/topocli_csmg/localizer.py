@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from topocli.backend import FitReport, Localizer, Prediction, StageTimer
+from topocli.backend import FitReport, Localizer, Prediction, StageTimer, top_order
 from topocli.errors import BackendError
 from topocli.features.input_size import InputSize
 from topocli.features.stage_maps import StageMaps
@@ -365,7 +365,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
             ids, sims = self.search.candidates(q_omega[0], self.config.top_n)
         with timer("rerank"):
             n = min(self.config.top_n, len(ids))
-            cand = ids[np.lexsort((ids, -sims.astype(np.float64)))[:n]]
+            cand = ids[top_order(ids, sims, n)]
             rescore = self.db_f[cand] @ q_f[0]  # cosine of FS(Φ^r) and FS(Φ^q)
             order = fuse_orders(cand, cand[np.argsort(-rescore, kind="stable")], self.config.fusion)
             ids, sims = reordered_candidates(ids, sims, cand, order)

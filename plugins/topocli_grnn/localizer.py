@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topocli.backend import Prediction, StageTimer
+from topocli.backend import Prediction, StageTimer, top_order
 from topocli.features.extract import FeatureSpec
 from topocli.nn.graph_localizer import SUBGRAPH_FIELDS, GraphLocalizer, GraphTrainingConfig
 from topocli.nn.grnn import GRNN
@@ -133,7 +133,7 @@ class GRNNLocalizer(GraphLocalizer):
             return Prediction.from_candidates(ids, p, n_micro, timer.timings)
         with timer("rerank"):
             n = min(self.config.rerank_top, len(p))
-            top = np.lexsort((ids, -p))[:n]
+            top = top_order(ids, p, n)
             cand, pc = ids[top], p[top]
             g = self.gc.consistency(frame, cand)
             fused = pc * g  # §III-B5: consistency times probability

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topocli.backend import Prediction, StageTimer
+from topocli.backend import Prediction, StageTimer, top_order
 from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
 from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
 from topocli.rerank.verifier import GeometricVerifier, RerankConfig
@@ -66,7 +66,7 @@ class PatchNetVLADLocalizer(NetVLADBase):
         qmap, ids, sims = self.retrieve(frame, timer, self.config.rerank_top)
         with timer("rerank"):
             n = len(ids) if self.config.rerank_top <= 0 else min(self.config.rerank_top, len(ids))
-            cand = ids[np.lexsort((ids, -sims.astype(np.float64)))[:n]]
+            cand = ids[top_order(ids, sims, n)]
             gc = self.verifier.score(self.verifier.describe(qmap.reshape(self.map_shape)), cand)
             order = fuse_orders(
                 cand, cand[np.argsort(-gc, kind="stable")], self.config.fusion, self.config.rrf_k

@@ -176,8 +176,10 @@ class MapIndex:
         return ids[0][keep], sims.astype(np.float32)
 
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        from topocli.backend import top_order
+
         ids, sims = self.candidates(q)
-        order = np.lexsort((ids, -sims.astype(np.float64)))[:k]
+        order = top_order(ids, sims, k)
         return ids[order], sims[order]
 
     def scores(self, q: np.ndarray) -> np.ndarray:
@@ -199,7 +201,8 @@ def _dot(db: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 class _one_thread:
-    """faiss on one OpenMP thread inside the block (deterministic HNSW inserts)."""
+    """faiss on one OpenMP thread inside the block (see the module docstring: deterministic
+    builds, and no spinning OpenMP threads beside the networks')."""
 
     def __enter__(self):
         import faiss
