@@ -20,6 +20,17 @@ from topocli.backend import (
 from topocli.data.model import Dataset
 from topocli.data.native import dataset_fingerprint
 from topocli.errors import TopocliError
+from topocli.eval.executors import (
+    BackendRecipe,
+    FeatureJob,
+    LocalExecutor,
+    RunJob,
+    RunResult,
+    TrainJob,
+    do_run,
+    failure,
+    train_backend,
+)
 from topocli.eval.report import RESULTS_SCHEMA
 from topocli.eval.runner import (
     BackendRun,
@@ -41,6 +52,26 @@ def results_entry(
     checkpoint: str | None = None,
     seed: int = 0,
 ) -> dict:
+    return ok_entry(
+        spec,
+        checkpoint,
+        evaluate(dataset, run, sets, radius, seed),
+        latency(run),
+        run.prepare_s,
+        run.search,
+    )
+
+
+def ok_entry(
+    spec: str,
+    checkpoint: str | None,
+    sets: dict,
+    latency_doc: dict,
+    prepare_s: dict[str, float],
+    search: dict[str, dict],
+) -> dict:
+    """A results.json row that ran: its per-set results, latency, map preparation times and,
+    for searching backends, how each map was searched."""
     name, variant = parse_spec(spec)
     return {
         "spec": spec,
@@ -49,10 +80,10 @@ def results_entry(
         "checkpoint": checkpoint,
         "status": "ok",
         "error": None,
-        "sets": evaluate(dataset, run, sets, radius, seed),
-        "latency": latency(run),
-        "prepare_s": run.prepare_s,
-        **({"search": run.search} if run.search else {}),
+        "sets": sets,
+        "latency": latency_doc,
+        "prepare_s": prepare_s,
+        **({"search": search} if search else {}),
     }
 
 
@@ -133,8 +164,6 @@ def compare(
     hits and timings are kept, each environment's predictions go to ``on_sequences`` (``compare
     --out`` writes them to disk), and whole runs are kept only in ``keep_runs`` when given.
     """
-    from topocli.eval.executors import LocalExecutor
-
     ex = executor or LocalExecutor()
     started = time.perf_counter()
     checkpoints = checkpoints or {}
@@ -154,7 +183,7 @@ def compare(
             for w in row.leaks:
                 logging.getLogger("topocli").warning("compare: %s: %s", row.spec, w)
         except Exception as exc:  # noqa: BLE001 - one backend's bug must not lose the other rows
-            row.error = _message(exc)
+            row.error = failure(exc)
     _train(rows, dataset, ex, seed, params, on_train, on_train_progress)
     if ex.parallel:
         _extract_features(rows, dataset, all_seqs, ex)
@@ -191,20 +220,15 @@ def compare(
             continue
         if keep_runs is not None:
             keep_runs[row.spec] = BackendRun(row.spec, kept, prepare_s, search)
-        name, variant = parse_spec(row.spec)
-        entry = {
-            "spec": row.spec,
-            "name": name,
-            "variant": variant,
-            "checkpoint": str(row.ckpt) if row.ckpt else None,
-            "status": "ok",
-            "error": None,
-            "sets": aggregate(per_env, per_frames, sets, radius_m, seed),
-            "latency": latency_of(timings),
-            "prepare_s": prepare_s,
-            **({"search": search} if search else {}),
-            "trained": row.trained,
-        }
+        entry = ok_entry(
+            row.spec,
+            str(row.ckpt) if row.ckpt else None,
+            aggregate(per_env, per_frames, sets, radius_m, seed),
+            latency_of(timings),
+            prepare_s,
+            search,
+        )
+        entry["trained"] = row.trained
         if row.ckpt and row.leaks:
             entry["warnings"] = row.leaks
         entry["config"] = effective_config(row.backend)
@@ -256,15 +280,7 @@ class _Row:
     train_info: dict | None = None
 
 
-def _message(exc: Exception) -> str:
-    if isinstance(exc, TopocliError):
-        return exc.message
-    return f"internal error: {type(exc).__name__}: {exc}"
-
-
 def _recipe(row: _Row, seed: int, params, state=None, info=None):
-    from topocli.eval.executors import BackendRecipe
-
     key = f"{row.spec}|{row.ckpt}|{seed}|{id(state) if state is not None else ''}"
     return BackendRecipe(key, row.spec, row.ckpt, seed, params, state, info)
 
@@ -273,8 +289,6 @@ def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None
     """Train every row that needs it and has no checkpoint, once per distinct training (a
     variant that learns the same weights loads them); trainings run as jobs in parallel on a
     parallel executor, in this process otherwise."""
-    from topocli.eval.executors import TrainJob
-
     if "train" not in dataset.sets:
         return
     todo = [r for r in rows if r.error is None and r.backend.needs_training and r.ckpt is None]
@@ -299,11 +313,11 @@ def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None
             if on_train:
                 on_train(r.spec)
             try:
-                report = r.backend.fit(dataset, ["train"], progress=on_train_progress)
-                r.trained = {"sets": ["train"], "epochs": report.epochs, "seconds": report.seconds}
-                r.state, r.train_info = r.backend.state_dict(), dict(r.backend.train_info)
+                r.state, r.train_info, r.trained = train_backend(
+                    r.backend, dataset, on_train_progress
+                )
             except Exception as exc:  # noqa: BLE001 - one backend's bug must not lose the others
-                r.error = _message(exc)
+                r.error = failure(exc)
     for r in todo:
         lead = first[r.backend.training_key()]
         if lead is r:
@@ -321,7 +335,6 @@ def _extract_features(rows, dataset, seqs, ex) -> None:
     """Backbone features of every map view and frame, one job per environment's map and per
     sequence, for each distinct backbone setting of the rows (what each run job then reads from
     the shared cache)."""
-    from topocli.eval.executors import FeatureJob
     from topocli.features.provider import FeatureProvider
 
     specs: dict[str, tuple] = {}
@@ -352,8 +365,6 @@ def _extract_features(rows, dataset, seqs, ex) -> None:
 
 def _run_row(row, dataset, env_ids, sets, ex, seed, params):
     """Each environment's :class:`~topocli.eval.executors.RunResult`, in ``env_ids`` order."""
-    from topocli.eval.executors import RunJob, do_run
-
     check = _check(row, dataset, sets)
     if check is not None:
         return [check] * len(env_ids)
@@ -370,8 +381,6 @@ def _run_row(row, dataset, env_ids, sets, ex, seed, params):
 
 def _check(row, dataset, sets):
     """A RunResult with the error when the row's backend cannot read these sets' data."""
-    from topocli.eval.executors import RunResult
-
     try:
         check_modalities(
             row.backend,

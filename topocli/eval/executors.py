@@ -25,7 +25,7 @@ path (a shared file system on a cluster).
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -114,18 +114,28 @@ def _worker_backend(recipe: BackendRecipe):
     return _BACKENDS[recipe.key]
 
 
-def do_train(job: TrainJob) -> tuple[dict, dict, dict] | str:
+def failure(exc: Exception) -> str:
+    """A row's error as its results.json row says it: the message of an error the user can act
+    on, else the internal error's type and text."""
     from topocli.errors import TopocliError
 
-    try:
-        b = build_backend(job.recipe)
-        report = b.fit(_dataset(job.dataset), ["train"])
-        trained = {"sets": ["train"], "epochs": report.epochs, "seconds": report.seconds}
-        return b.state_dict(), dict(b.train_info), trained
-    except TopocliError as exc:
+    if isinstance(exc, TopocliError):
         return exc.message
+    return f"internal error: {type(exc).__name__}: {exc}"
+
+
+def train_backend(b, data, progress=None) -> tuple[dict, dict, dict]:
+    """Train ``b`` on ``data``'s train set: (weights, train_info, the row's training record)."""
+    report = b.fit(data, ["train"], progress=progress)
+    trained = {"sets": ["train"], "epochs": report.epochs, "seconds": report.seconds}
+    return b.state_dict(), dict(b.train_info), trained
+
+
+def do_train(job: TrainJob) -> tuple[dict, dict, dict] | str:
+    try:
+        return train_backend(build_backend(job.recipe), _dataset(job.dataset))
     except Exception as exc:  # noqa: BLE001 - a row's failure, reported in its row
-        return f"internal error: {type(exc).__name__}: {exc}"
+        return failure(exc)
 
 
 def do_features(job: FeatureJob) -> int:
@@ -140,24 +150,16 @@ def do_features(job: FeatureJob) -> int:
 
 def do_run(job: RunJob, backend=None, data=None) -> RunResult:
     """One backend on one environment; ``backend`` and ``data`` given: this process's own."""
-    import time
-
-    from topocli.errors import TopocliError
-    from topocli.eval.runner import run_sequence
+    from topocli.eval.runner import run_environment
 
     try:
         data = data if data is not None else _dataset(job.dataset)
         b = backend if backend is not None else _worker_backend(job.recipe)
         seqs = [s for s in data.sequences(list(job.sets)) if s.env_id == job.env_id]
-        t0 = time.perf_counter()
-        b.prepare(data.environments[job.env_id].graph)
-        prepare_s = time.perf_counter() - t0
-        runs = [run_sequence(b, s) for s in seqs]
-        return RunResult(runs, prepare_s, b.search_info())
-    except TopocliError as exc:
-        return RunResult(error=exc.message)
+        runs, prepare_s, search = run_environment(b, data.environments[job.env_id].graph, seqs)
+        return RunResult(runs, prepare_s, search)
     except Exception as exc:  # noqa: BLE001 - a row's failure, reported in its row
-        return RunResult(error=f"internal error: {type(exc).__name__}: {exc}")
+        return RunResult(error=failure(exc))
 
 
 def _call(job):
@@ -286,6 +288,3 @@ def make_executor(name: str, jobs: int | None = None, address: str | None = None
     if name == "process":
         return ProcessExecutor(jobs or os.cpu_count() or 1)
     return RayExecutor(jobs, address)
-
-
-Callback = Callable[..., None]

@@ -101,14 +101,28 @@ def run_backend(
         by_env.setdefault(s.env_id, []).append(s)
     runs, prepare_s, search = [], {}, {}
     for env_id, env_seqs in by_env.items():
-        t0 = time.perf_counter()
-        backend.prepare(dataset.environments[env_id].graph)
-        prepare_s[env_id] = time.perf_counter() - t0
-        runs.extend(run_sequence(backend, s, on_frame) for s in env_seqs)
-        info = backend.search_info()  # after the steps: what they did (re-localisations)
+        env_runs, prepare_s[env_id], info = run_environment(
+            backend, dataset.environments[env_id].graph, env_seqs, on_frame
+        )
+        runs.extend(env_runs)
         if info is not None:
             search[env_id] = info
     return BackendRun(spec=spec or backend.name, sequences=runs, prepare_s=prepare_s, search=search)
+
+
+def run_environment(
+    backend: Localizer,
+    graph: TopoGraph,
+    sequences: list[Sequence],
+    on_frame: Callable[[], None] | None = None,
+) -> tuple[list[SequenceRun], float, dict | None]:
+    """One environment: its map prepared once, then every sequence stepped (runs, seconds the
+    preparation took, how the map was searched — read after the steps, which it counts)."""
+    t0 = time.perf_counter()
+    backend.prepare(graph)
+    prepare_s = time.perf_counter() - t0
+    runs = [run_sequence(backend, s, on_frame) for s in sequences]
+    return runs, prepare_s, backend.search_info()
 
 
 # Hit rates whose per-frame hits results.json keeps (for confidence intervals and paired tests).
