@@ -72,14 +72,16 @@ class LatentMap:
         return np.ascontiguousarray(self._embed(z, rng)), truth
 
 
-def grid_graph(width: int, height: int, views: int = 8) -> TopoGraph:
-    """Places on a width × height grid, 1 m apart, 4-connected, ``views`` headings each (no
-    images: for search and message passing over node features given separately)."""
+def grid_graph(width: int, height: int, views: int = 8, image: str | None = None) -> TopoGraph:
+    """Places on a width × height grid, 1 m apart, 4-connected, ``views`` headings each; every
+    view's image is ``image`` (None: no images, for search and message passing over node
+    features given separately)."""
     nodes = []
     for k in range(width * height):
         x, y = k % width, k // width
         vs = [
-            MicroNode(id=k * views + v, macro=k, yaw=2 * math.pi * v / views) for v in range(views)
+            MicroNode(id=k * views + v, macro=k, yaw=2 * math.pi * v / views, image=image)
+            for v in range(views)
         ]
         nodes.append(MacroNode(id=k, position=(float(x), float(y), 0.0), kind="cell", views=vs))
     edges = [Edge(k, k + 1, 1.0) for k in range(width * height) if (k % width) < width - 1]
@@ -103,22 +105,9 @@ def write_large_dataset(
     out = Path(out)
     writer = DatasetWriter(out, name=f"large-grid-{side}x{side}", source="topocli.sim.large")
     env_dir = writer.env_dir("grid-000")
-    g = grid_graph(side, side, views)
     tile = np.full((8, 8, 3), 127, np.uint8)
     write_rgb(env_dir / "graph" / "images" / "view.png", tile)
-    micro = [
-        MicroNode(id=v.id, macro=v.macro, yaw=v.yaw, image="images/view.png") for v in g.micro_nodes
-    ]
-    nodes = [
-        MacroNode(
-            id=m.id,
-            position=m.position,
-            kind=m.kind,
-            views=micro[m.id * views : (m.id + 1) * views],
-        )
-        for m in g.macro_nodes
-    ]
-    save_graph(TopoGraph(nodes, g.edges, meta=g.meta), env_dir / "graph")
+    save_graph(grid_graph(side, side, views, image="images/view.png"), env_dir / "graph")
     writer.add_environment("grid-000")
     rng = np.random.default_rng(seed)
     moves = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])
