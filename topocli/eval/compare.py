@@ -188,6 +188,7 @@ def compare(
     if ex.parallel:
         _extract_features(rows, dataset, all_seqs, ex)
     radius_m = radius or dataset.recall_radius_m
+    modalities = dataset.modalities(sequences=all_seqs)  # what every row is checked against
     per_frames = {s: sum(len(q) for q in all_seqs if q.split == s) for s in sets}
     entries = []
     for row in rows:
@@ -196,7 +197,7 @@ def compare(
             continue
         if on_start:
             on_start(row.spec, n_frames)
-        results = _run_row(row, dataset, env_ids, sets, ex, seed, params)
+        results = _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params)
         per_env, timings, prepare_s, search, kept = {}, [], {}, {}, []
         for env_id, res in zip(env_ids, results, strict=True):
             if res.error is not None:
@@ -363,9 +364,9 @@ def _extract_features(rows, dataset, seqs, ex) -> None:
         pass
 
 
-def _run_row(row, dataset, env_ids, sets, ex, seed, params):
+def _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params):
     """Each environment's :class:`~topocli.eval.executors.RunResult`, in ``env_ids`` order."""
-    check = _check(row, dataset, sets)
+    check = _check(row, modalities, dataset.root)
     if check is not None:
         return [check] * len(env_ids)
     if not ex.parallel:  # this process: the row's own backend, every environment in turn
@@ -379,14 +380,11 @@ def _run_row(row, dataset, env_ids, sets, ex, seed, params):
     return ex.map(RunJob(str(dataset.root), recipe, e, tuple(sets)) for e in env_ids)
 
 
-def _check(row, dataset, sets):
-    """A RunResult with the error when the row's backend cannot read these sets' data."""
+def _check(row, modalities, root):
+    """A RunResult with the error when the row's backend needs a modality the compared sets
+    (``modalities``) lack."""
     try:
-        check_modalities(
-            row.backend,
-            dataset.modalities(sequences=dataset.sequences(sets)),
-            f"dataset {dataset.root}",
-        )
+        check_modalities(row.backend, modalities, f"dataset {root}")
     except TopocliError as exc:
         return RunResult(error=exc.message)
     return None

@@ -518,7 +518,7 @@ class GraphLocalizer(Localizer):
 
     def reset(self) -> None:
         self._state = None
-        if getattr(self, "windows", None) is not None:
+        if self.windows is not None:
             self.windows.reset()
 
     def warm(self, seq) -> None:

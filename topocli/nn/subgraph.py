@@ -91,14 +91,16 @@ class SubgraphStepper:
         """(the window's micro ids, their probabilities) for the frame features ``u`` (1 × d)."""
         self.steps += 1
         q = unit_rows(u.numpy().reshape(1, -1))[0]
-        ids, sims = self.search.search(q, 1)  # the micro node most like the frame, map-wide
-        nearest = int(self.graph.macro_of[ids[0]])
+        # the micro node most like the frame, map-wide: searched when the first frame or a lost
+        # test needs it (every frame with the similarity test on, only on doubt without it)
+        nearest = None if self.centre is not None and self.lost_margin < 0 else self._nearest(q)
         if self.centre is None:
-            self.centre, self.relocalisations = nearest, self.relocalisations + 1
+            self.centre, self.relocalisations = nearest[0], self.relocalisations + 1
         win = self.window(self.centre)
         p = self._step_on(win, u)
-        if self._lost(win, p, nearest, float(sims[0]), q):
-            self.centre, self.relocalisations = nearest, self.relocalisations + 1
+        if self._lost(win, p, nearest, q):
+            nearest = nearest or self._nearest(q)
+            self.centre, self.relocalisations = nearest[0], self.relocalisations + 1
             self.state = None  # a state from the wrong place would mislead
             win = self.window(self.centre)
             p = self._step_on(win, u)
@@ -109,15 +111,21 @@ class SubgraphStepper:
             self.centre = int(self.graph.macro_of[win.micro[best]])
         return win.micro, p
 
-    def _lost(self, win: Window, p: np.ndarray, nearest: int, sim: float, q: np.ndarray) -> bool:
+    def _nearest(self, q: np.ndarray) -> tuple[int, float]:
+        """(the place of the micro node most like the frame over the whole map, its cosine)."""
+        ids, sims = self.search.search(q, 1)
+        return int(self.graph.macro_of[ids[0]]), float(sims[0])
+
+    def _lost(self, win: Window, p: np.ndarray, nearest, q: np.ndarray) -> bool:
         """The window no longer holds the camera: its best probability is below
-        ``lost_below``, or the map's most similar place lies outside it and is more than
-        ``lost_margin`` more similar to the frame than anything inside it."""
+        ``lost_below``, or the map's most similar place (``nearest``: place, cosine) lies
+        outside it and is more than ``lost_margin`` more similar to the frame than anything
+        inside it."""
         if p.max() < self.lost_below:
             return True
-        if self.lost_margin < 0 or nearest in win.macros:
+        if self.lost_margin < 0 or nearest[0] in win.macros:
             return False
-        return sim > float((self.xn[win.micro] @ q).max()) + self.lost_margin
+        return nearest[1] > float((self.xn[win.micro] @ q).max()) + self.lost_margin
 
     def _step_on(self, win: Window, u: torch.Tensor) -> np.ndarray:
         logp, new = win.prepared.step(u, _gather(self.state, win.micro_t))
