@@ -126,3 +126,19 @@ def test_cli_streams_predictions_and_refuses_bad_executor_settings(cli, tiny_dat
         assert bad.code != 0 and msg in bad.err and "Traceback" not in bad.err
     with pytest.raises(InputError):
         make_executor("slurm")
+
+
+def test_a_training_that_changes_its_config_is_still_shared_with_its_twin(tiny_dataset_master):
+    # more PCA dimensions than the training maps have images: GRNN's fit shrinks feature_dim,
+    # which changes its training key after the fit (it once raised KeyError here)
+    ds = load_dataset(tiny_dataset_master)
+    params = {
+        "grnn": {"feature_dim": 2_000, "hidden": 16, "phi_v_out": 8, "epochs": 1},
+        "grnn:nogc": {"gc_train": False},
+    }
+    doc = compare(ds, ["grnn:nogc", "grnn:nogc@twin"], ["test"], params=params)
+    rows = {e["spec"]: e for e in doc["backends"]}
+    assert [rows[s]["status"] for s in rows] == ["ok", "ok"], rows
+    assert rows["grnn:nogc@twin"]["trained"]["shared_with"] == "grnn:nogc"
+    assert rows["grnn:nogc"]["config"]["feature_dim"] < 2_000
+    assert rows["grnn:nogc"]["sets"] == rows["grnn:nogc@twin"]["sets"]

@@ -293,9 +293,12 @@ def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None
     if "train" not in dataset.sets:
         return
     todo = [r for r in rows if r.error is None and r.backend.needs_training and r.ckpt is None]
+    # keys taken before any training: a fit may change its backend's config (GRNN shrinks a
+    # PCA larger than the training images allow), and with it the key
+    keys = {id(r): r.backend.training_key() for r in todo}
     first: dict[tuple, _Row] = {}
     for r in todo:
-        first.setdefault(r.backend.training_key(), r)
+        first.setdefault(keys[id(r)], r)
     leaders = list(first.values())
     if ex.parallel:
         for r in leaders:
@@ -320,7 +323,7 @@ def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None
             except Exception as exc:  # noqa: BLE001 - one backend's bug must not lose the others
                 r.error = failure(exc)
     for r in todo:
-        lead = first[r.backend.training_key()]
+        lead = first[keys[id(r)]]
         if lead is r:
             continue
         if lead.error is not None:
