@@ -124,6 +124,44 @@ def test_classifier_is_deterministic_and_hsv_multiplies_the_training_set(tmp_pat
     assert micro.step(frame).scores.shape == (g.n_micro,) and micro.n_classes == g.n_micro
 
 
+def test_fit_images_learns_labelled_pictures_the_same_as_a_map(tmp_path):
+    """The thesis's protocol (labelled frames, no map): fitting on the map's views as plain
+    labelled images gives the classifier prepare() fits, and a wrong label is refused."""
+    g = rgb_map(tmp_path)
+    params = {"bovw": {"words": 64, "hidden": [64, 64], "epochs": 40, "augment": 2}}
+    a, b = create_backend("bovw", params=params), create_backend("bovw", params=params)
+    a.prepare(g)
+    views = [g.load_view(i, "rgb") for i in range(g.n_micro)]
+    b.fit_images(views, g.macro_of, g.n_macro)
+    assert b.samples == a.samples == 3 * g.n_micro
+    assert np.array_equal(a.class_scores(views[:5]), b.class_scores(views[:5]))
+    assert (b.class_scores(views).argmax(1) == np.asarray(g.macro_of)).mean() >= 0.75
+    with pytest.raises(ValueError, match="labels must lie in 0"):
+        b.fit_images(views[:2], [0, g.n_macro], g.n_macro)
+
+
+def test_thesis_split_holds_out_random_frames_or_whole_blocks():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "thesis_split.py"
+    spec = importlib.util.spec_from_file_location("thesis_split", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    keys = [(s, k) for s in ("a", "b") for k in range(100)]
+    tr, va, te = mod.split(keys, "random", 20, np.random.default_rng(0))
+    assert (len(tr), len(va), len(te)) == (160, 20, 20)  # the thesis's 80 / 10 / 10
+    assert len(np.intersect1d(tr, te)) == 0 and len(np.union1d(np.union1d(tr, va), te)) == 200
+    tr, va, te = mod.split(keys, "blocks", 20, np.random.default_rng(0))
+    assert (len(tr), len(va), len(te)) == (120, 40, 40)
+    for s in (0, 100):  # each test block is 20 consecutive frames of one sequence
+        block = te[(te >= s) & (te < s + 100)]
+        assert len(block) == 20 and block.max() - block.min() == 19
+    # no test frame is next to a training frame of its sequence
+    near = {(keys[i][0], keys[i][1] + d) for i in tr for d in (-1, 1)}
+    assert sum(keys[i] in near for i in te) <= 4  # only at the two edges of each test block
+
+
 def test_classifiers_run_as_compare_rows(cli, tiny_dataset, tmp_path):
     out = tmp_path / "cmp"
     r = cli(

@@ -91,20 +91,28 @@ def lightness_copies(img: np.ndarray, factors=HSV_FACTORS) -> list[np.ndarray]:
     return out
 
 
+def augmented(
+    images: list[np.ndarray], labels, config: PlaceClassifierConfig, rng: np.random.Generator
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Each image, ``config.augment`` random crops of it and, with ``hsv``, the lightness
+    copies of all of those, every one with its image's label."""
+    out, out_labels = [], []
+    for img, label in zip(images, labels, strict=True):
+        batch = [img, *random_crops(img, config.augment, config.crop_scale, rng)]
+        if config.hsv:
+            batch += [c for im in batch for c in lightness_copies(im)]
+        out += batch
+        out_labels += [int(label)] * len(batch)
+    return out, np.array(out_labels, dtype=np.int64)
+
+
 def training_views(
     graph: TopoGraph, config: PlaceClassifierConfig, rng: np.random.Generator
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """The training images of one map and their classes (see the module's docstring)."""
-    images, labels = [], []
-    for i in range(graph.n_micro):
-        view = graph.load_view(i, "rgb")
-        label = int(graph.macro_of[i]) if config.classes == "macro" else i
-        batch = [view, *random_crops(view, config.augment, config.crop_scale, rng)]
-        if config.hsv:
-            batch += [c for img in batch for c in lightness_copies(img)]
-        images += batch
-        labels += [label] * len(batch)
-    return images, np.array(labels, dtype=np.int64)
+    views = [graph.load_view(i, "rgb") for i in range(graph.n_micro)]
+    labels = np.asarray(graph.macro_of) if config.classes == "macro" else range(graph.n_micro)
+    return augmented(views, labels, config, rng)
 
 
 class PlaceClassifier(Localizer):
@@ -157,11 +165,27 @@ class PlaceClassifier(Localizer):
     def _fit(self, graph: TopoGraph, x: np.ndarray, y: np.ndarray, n_classes: int) -> None:
         """A new network for ``n_classes`` (seeded weights, the global stream untouched),
         trained on the encoded inputs ``x`` and classes ``y``."""
-        self.macro_of, self.n_classes, self.samples = np.asarray(graph.macro_of), n_classes, len(y)
+        self.macro_of = np.asarray(graph.macro_of)
+        self._fit_classes(x, y, n_classes)
+
+    def _fit_classes(self, x: np.ndarray, y: np.ndarray, n_classes: int) -> None:
+        self.n_classes, self.samples = n_classes, len(y)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             self.net = self.make_net(int(np.prod(x.shape[1:])), n_classes)
         self._train(x, torch.from_numpy(y))
+
+    def fit_images(self, images: list[np.ndarray], labels, n_classes: int) -> None:
+        """Fit on any labelled images (classes 0 … ``n_classes`` − 1), augmented as a map's
+        views are — the thesis's own protocol, frames of a walk labelled by place
+        (``benchmarks/thesis_split.py``); then :meth:`class_scores` classifies images."""
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(self.seed)
+        imgs, y = augmented(images, labels, self.config, rng)
+        if y.size and not 0 <= y.min() <= y.max() < n_classes:
+            raise ValueError(f"labels must lie in 0 … {n_classes - 1}")
+        self._fit_classes(self.fit_encode(imgs), y, n_classes)
+        self.fit_seconds = time.perf_counter() - t0
 
     def _train(self, x: np.ndarray, y: torch.Tensor) -> None:
         c = self.config
