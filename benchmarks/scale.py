@@ -2,12 +2,19 @@
 10 000-place graph with and without the k-hop window, and ``compare`` on 1 vs 2 workers.
 
     .venv/bin/python benchmarks/scale.py retrieval --micro 1000000 --out runs/scale-retrieval.json
+    .venv/bin/python benchmarks/scale.py spectrum data/default --out benchmarks/data/netvlad512_spectrum.json
+    .venv/bin/python benchmarks/scale.py calibrate data/default --out runs/scale-calibrate.json
     .venv/bin/python benchmarks/scale.py grnn --places 10000 --out runs/scale-grnn.json
     .venv/bin/python benchmarks/scale.py compare --out runs/scale-compare.json  # needs ray
 
 Every ratio is against a baseline measured in the same run on the same machine (exact search;
 GRNN on the whole graph; one worker). Latencies are per single query on one thread, as a robot
-localises one frame at a time.
+localises one frame at a time; the retrieval rows also give the cost a query when a sequence's
+queries are searched as one batch (still one thread).
+
+The retrieval set is calibrated to real descriptors (``spectrum``: the covariance spectrum and
+shared mean of NetVLAD-512 descriptors of the default benchmark's maps, measured by the
+``spectrum`` sub-command; ``--spectrum none`` for the earlier isotropic 64-d latent).
 """
 
 from __future__ import annotations
@@ -30,6 +37,114 @@ def _one_thread():
     torch.set_num_threads(1)
 
 
+SPECTRUM = Path(__file__).parent / "data" / "netvlad512_spectrum.json"
+
+
+def load_spectrum(arg: str) -> tuple[list[float] | None, float]:
+    """(eigenvalues, mean norm) of a spectrum file; ``none``: the isotropic latent."""
+    if arg == "none":
+        return None, 0.0
+    doc = json.loads(Path(arg).read_text())
+    return doc["eigenvalues"], float(doc["mean_norm"])
+
+
+def _pooled(args):
+    """A backend fitted on the dataset's first map, its descriptors of every map view of every
+    environment (one descriptor space), and the offset of each environment's views in them."""
+    from topocli.backend import create_backend
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(args.dataset)
+    envs = list(ds.environments)
+    loc = create_backend(args.backend, seed=args.seed)
+    loc.prepare(ds.environments[envs[0]].graph)
+    parts, start = [], {}
+    for env_id in envs:
+        g = ds.environments[env_id].graph
+        start[env_id] = sum(len(x) for x in parts)
+        feats = loc.provider.for_paths([g.view_path(i) for i in range(g.n_micro)])
+        parts.append(np.asarray(loc.describe(feats), dtype=np.float32))
+    return ds, envs, loc, np.concatenate(parts), start
+
+
+def spectrum(args) -> dict:
+    """The covariance spectrum of a backend's descriptors of every map view of a dataset, all
+    described with the clusters and WPCA fitted on the first map (one descriptor space)."""
+    _, envs, _, db, _ = _pooled(args)
+    db = db.astype(np.float64)
+    ev = np.linalg.svd(db - db.mean(0), compute_uv=False) ** 2 / len(db)
+    share = np.cumsum(ev) / ev.sum()
+    return {
+        "what": (
+            f"eigenvalues of the covariance of {args.backend} descriptors: clusters and WPCA "
+            f"fitted on the map of {envs[0]}, then every map view of the {len(envs)} "
+            f"environments of {args.dataset} described with them ({len(db)} x {db.shape[1]})"
+        ),
+        "made_by": "benchmarks/scale.py spectrum",
+        "participation_ratio": float(ev.sum() ** 2 / np.sum(ev**2)),
+        "half_variance_dims": int(np.searchsorted(share, 0.5) + 1),
+        "ninety_percent_dims": int(np.searchsorted(share, 0.9) + 1),
+        "mean_norm": round(float(np.linalg.norm(db.mean(0))), 4),
+        "eigenvalues": [float(f"{v:.4g}") for v in ev],
+    }
+
+
+def calibrate(args) -> dict:
+    """How hard real descriptors are for an inverted file, against the synthetic sets: the
+    dataset's map views pooled (``spectrum``'s descriptor space) and every ``--every``-th frame
+    of its ``--set`` sequences as queries; then a synthetic set of the same size and queries
+    per ``--noise``. For each, the share of queries whose IVF top-1 is the exact top-1, by the
+    share of ``--lists`` probed."""
+    import faiss
+
+    from topocli.sim.large import LatentMap
+
+    ds, _, loc, db, start = _pooled(args)
+    qs, truth = [], []
+    for seq in ds.sequences([args.set]):
+        keep = [k for k, r in enumerate(seq.records) if r.gt_micro >= 0][:: args.every]
+        feats = loc.provider.for_paths([seq.records[k].rgb for k in keep])
+        qs.append(np.asarray(loc.describe(feats), dtype=np.float32))
+        truth += [start[seq.env_id] + seq.records[k].gt_micro for k in keep]
+    q, truth = np.concatenate(qs), np.array(truth)
+    ev, offset = load_spectrum(args.spectrum)
+    sets = {"real": (db, q, truth)}
+    for noise in args.noise:
+        lm = LatentMap(
+            len(db) - len(db) % 8,
+            dim=db.shape[1],
+            latent=db.shape[1],
+            seed=0,
+            spectrum=ev,
+            offset=offset,
+        )
+        sets[f"synthetic, noise {noise}"] = (lm.db, *lm.queries(len(q), noise=noise, seed=1))
+    iso = LatentMap(len(db) - len(db) % 8, dim=db.shape[1], latent=64, seed=0)
+    sets["isotropic latent 64, noise 0.5"] = (iso.db, *iso.queries(len(q), noise=0.5, seed=1))
+    out = {"dataset": str(args.dataset), "backend": args.backend, "lists": args.lists, "sets": {}}
+    for name, (x, qq, tt) in sets.items():
+        flat = faiss.IndexFlatIP(x.shape[1])
+        flat.add(x)
+        _, top = flat.search(qq, 1)
+        ivf = faiss.index_factory(x.shape[1], f"IVF{args.lists},Flat", faiss.METRIC_L2)
+        ivf.train(x)
+        ivf.add(x)
+        row = {
+            "micro_nodes": len(x),
+            "queries": len(qq),
+            "exact_r@1": float(np.mean(top[:, 0] == tt)),
+        }
+        agree = {}
+        for nprobe in (1, 2, 4, 8, 16, 32):
+            ivf.nprobe = nprobe
+            _, got = ivf.search(qq, 1)
+            agree[f"{nprobe / args.lists:.3f}"] = float(np.mean(got[:, 0] == top[:, 0]))
+        row["same_top1_by_share_probed"] = agree
+        out["sets"][name] = row
+        print(name, json.dumps(row), flush=True)
+    return out
+
+
 def retrieval(args) -> dict:
     import faiss
 
@@ -37,7 +152,11 @@ def retrieval(args) -> dict:
     from topocli.sim.large import LatentMap
 
     t0 = time.perf_counter()
-    lm = LatentMap(args.micro, dim=args.dim, latent=args.latent, seed=args.seed)
+    ev, offset = load_spectrum(args.spectrum)
+    latent = args.latent or (args.dim if ev is not None else 64)
+    lm = LatentMap(
+        args.micro, dim=args.dim, latent=latent, seed=args.seed, spectrum=ev, offset=offset
+    )
     q, truth = lm.queries(args.queries, noise=args.noise, seed=args.seed + 1)
     gen_s = time.perf_counter() - t0
     # exact: the baseline (one query at a time on one thread, and batched on every core)
@@ -46,7 +165,8 @@ def retrieval(args) -> dict:
     t0 = time.perf_counter()
     _, top = flat.search(q, 1)
     batch_ms = (time.perf_counter() - t0) / len(q) * 1e3
-    exact_r1 = float(np.mean(top[:, 0] == truth))
+    exact_top = top[:, 0]
+    exact_r1 = float(np.mean(exact_top == truth))
     _one_thread()
     single = []
     for j in range(min(50, len(q))):
@@ -64,20 +184,26 @@ def retrieval(args) -> dict:
     ivf = index._ivf
     for nprobe in args.nprobe:
         ivf.nprobe = nprobe
-        times, hits = [], 0
+        times, top1 = [], []
         for j in range(len(q)):
             t0 = time.perf_counter()
             ids, _ = index.search(q[j], 1)
             times.append((time.perf_counter() - t0) * 1e3)
-            hits += int(ids[0] == truth[j])
-        r1 = hits / len(q)
+            top1.append(ids[0])
+        top1 = np.array(top1)
+        t0 = time.perf_counter()
+        index.search_batch(q, 1)
+        batched = (time.perf_counter() - t0) / len(q) * 1e3
+        r1 = float(np.mean(top1 == truth))
         rows.append(
             {
                 "nprobe": nprobe,
                 "ms_per_query_mean": statistics.fmean(times),
                 "ms_per_query_median": statistics.median(times),
+                "ms_per_query_batched": batched,
                 "r@1": r1,
                 "of_exact_r@1": r1 / exact_r1 if exact_r1 else float("nan"),
+                "same_top1_as_exact": float(np.mean(top1 == exact_top)),
                 "speedup_vs_exact_single": statistics.median(single) / statistics.median(times),
             }
         )
@@ -85,7 +211,9 @@ def retrieval(args) -> dict:
     return {
         "micro_nodes": args.micro,
         "dim": args.dim,
-        "latent": args.latent,
+        "latent": latent,
+        "spectrum": args.spectrum,
+        "offset": offset,
         "noise": args.noise,
         "queries": len(q),
         "generate_s": gen_s,
@@ -291,8 +419,9 @@ def main(argv=None) -> int:
     r = sub.add_parser("retrieval")
     r.add_argument("--micro", type=int, default=1_000_000)
     r.add_argument("--dim", type=int, default=512)
-    r.add_argument("--latent", type=int, default=64)
-    r.add_argument("--noise", type=float, default=0.5)
+    r.add_argument("--latent", type=int, default=0, help="0: dim with a spectrum, else 64")
+    r.add_argument("--spectrum", default=str(SPECTRUM), help="a spectrum file, or none")
+    r.add_argument("--noise", type=float, default=1.0)
     r.add_argument("--queries", type=int, default=1000)
     r.add_argument("--shortlist", type=int, default=64)
     r.add_argument("--nprobe", type=int, nargs="+", default=[16, 32, 64, 128])
@@ -312,18 +441,35 @@ def main(argv=None) -> int:
     one = sub.add_parser("stream-one")
     one.add_argument("dataset")
     one.add_argument("out")
+    sp = sub.add_parser("spectrum")
+    ca = sub.add_parser("calibrate")
+    for x in (sp, ca):
+        x.add_argument("dataset", type=Path)
+        x.add_argument("--backend", default="netvlad:kmeans-pca512")
+    ca.add_argument("--set", default="test")
+    ca.add_argument("--every", type=int, default=4)
+    ca.add_argument("--lists", type=int, default=64)
+    ca.add_argument("--spectrum", default=str(SPECTRUM))
+    ca.add_argument("--noise", type=float, nargs="+", default=[1.0, 2.0])
     w = sub.add_parser("workers")
     w.add_argument("data", type=Path)
     w.add_argument("--backends", type=lambda t: t.split(","), default=["hog", "mlf", "sad"])
     w.add_argument("--sets", type=lambda t: t.split(","), default=["test"])
     w.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    for s in (r, g, st, w):
+    for s in (r, g, st, w, sp, ca):
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     if args.what == "stream-one":
         return stream_one(args.dataset, args.out)
-    run = {"retrieval": retrieval, "grnn": grnn, "stream": stream, "workers": workers}[args.what]
+    run = {
+        "retrieval": retrieval,
+        "grnn": grnn,
+        "stream": stream,
+        "workers": workers,
+        "spectrum": spectrum,
+        "calibrate": calibrate,
+    }[args.what]
     doc = {"benchmark": f"scale-{args.what}", **run(args)}
     text = json.dumps(doc, indent=2)
     print(text)

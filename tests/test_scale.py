@@ -54,6 +54,31 @@ def test_approximate_search_keeps_exact_recall_and_exact_scores(clustered, kind)
     assert dense.shape == (len(db),) and np.isneginf(dense).sum() == len(db) - 64
 
 
+@pytest.mark.parametrize("kind", ["exact", "ivfpq"])
+def test_batched_search_answers_each_query_as_a_single_search(clustered, kind):
+    db, q, _ = clustered
+    index = MapIndex(db, SearchConfig(index=kind, nprobe=32))
+    ids, sims = index.search_batch(q[:40], 5)
+    assert ids.shape == sims.shape == (40, 5)
+    for j in range(40):
+        one_ids, one_sims = index.search(q[j], 5)
+        assert np.array_equal(ids[j], one_ids) and np.allclose(sims[j], one_sims, atol=1e-6)
+
+
+def test_calibrated_latent_map_has_the_measured_spectrum_and_shared_mean():
+    ev = 1.0 / np.arange(1, 65) ** 0.7  # a decaying spectrum, like real NetVLAD's
+    lm = LatentMap(16_000, dim=64, latent=64, seed=0, spectrum=ev, offset=0.3)
+    x = lm.db - lm.db.mean(0)
+    got = np.linalg.svd(x, compute_uv=False) ** 2
+    pr = lambda e: e.sum() ** 2 / np.sum(e**2)  # noqa: E731 — participation ratio
+    assert abs(pr(got) - pr(ev)) < 0.15 * pr(ev)
+    assert abs(np.linalg.norm(lm.db.mean(0)) - 0.3) < 0.03
+    flat = LatentMap(16_000, dim=64, latent=64, seed=0)
+    assert pr(np.linalg.svd(flat.db - flat.db.mean(0), compute_uv=False) ** 2) > 1.5 * pr(ev)
+    with pytest.raises(ValueError, match="spectrum needs 64"):
+        LatentMap(800, dim=64, latent=64, spectrum=ev[:10])
+
+
 def test_approximate_index_builds_are_deterministic(clustered):
     db, q, _ = clustered
     a = MapIndex(db, SearchConfig(index="ivfpq"), seed=3)

@@ -42,9 +42,10 @@ class Frame:
     path: Path | None = None  # the RGB file, when the frame came from disk (feature-cache key)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FrameRecord:
-    """What frames.csv says about one frame; image paths are absolute."""
+    """What frames.csv says about one frame; image paths are absolute. Slotted: a sequence of
+    100 000 frames keeps 100 000 of these in memory (no per-record ``__dict__``)."""
 
     index: int
     t: float

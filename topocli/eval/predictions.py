@@ -21,7 +21,12 @@ COLUMNS = (
 
 def predictions_csv(runs: list[SequenceRun], header: bool = True) -> str:
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    _write_rows(buf, runs, header)
+    return buf.getvalue()
+
+
+def _write_rows(fh, runs: list[SequenceRun], header: bool) -> None:
+    w = csv.writer(fh, lineterminator="\n")
     if header:
         w.writerow(COLUMNS)
     for r in runs:
@@ -32,7 +37,6 @@ def predictions_csv(runs: list[SequenceRun], header: bool = True) -> str:
                 + [f"{v:.6g}" for v in r.scores[k]]
                 + [int(r.gt_micro[k]), int(r.gt_macro[k]), f"{r.timings['total'][k] * 1e3:.3f}"]
             )
-    return buf.getvalue()
 
 
 def write_predictions(runs: list[SequenceRun], path: str | Path) -> Path:
@@ -47,7 +51,7 @@ def append_predictions(runs: list[SequenceRun], path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     new = not path.exists()
     with open(path, "a", encoding="utf-8", newline="") as fh:
-        fh.write(predictions_csv(runs, header=new))
+        _write_rows(fh, runs, header=new)  # row by row: no copy of an environment's rows
     return path
 
 

@@ -161,19 +161,45 @@ class MapIndex:
     def candidates(self, q: np.ndarray, at_least: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The shortlist (every node for exact search; approximate: ``shortlist`` nodes, or
         ``at_least`` for a re-ranker that needs more) and its exact similarities."""
-        q = np.ascontiguousarray(np.asarray(q, dtype=np.float32).reshape(-1))
+        q = np.asarray(q, dtype=np.float32).reshape(1, -1)
         if not self.approximate:
-            return np.arange(len(self.db)), _dot(self.db, q)
-        k = min(max(self.config.shortlist, at_least), self.n)
-        # one query on one thread: faiss's OpenMP threads would otherwise spin after each
-        # search and starve the networks' threads (a GRNN window step went from 16 to 500 ms)
-        with _one_thread():
-            dist, ids = self._index.search(q[None, :], k)
+            return np.arange(len(self.db)), _dot(self.db, q[0])
+        ids, sims = self._search_index(q, at_least)
         keep = ids[0] >= 0
-        sims = dist[0][keep]
+        return ids[0][keep], sims[0][keep]
+
+    def _search_index(self, q: np.ndarray, at_least: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Q × k shortlist ids (−1 where fewer were found) and their exact similarities."""
+        k = min(max(self.config.shortlist, at_least), self.n)
+        # on one thread: faiss's OpenMP threads would otherwise spin after each search and
+        # starve the networks' threads (a GRNN window step went from 16 to 500 ms)
+        with _one_thread():
+            dist, ids = self._index.search(np.ascontiguousarray(q), k)
         if self.kind == "ivfpq" and self.unit:
-            sims = 1.0 - 0.5 * sims  # squared L2 between unit vectors → cosine
-        return ids[0][keep], sims.astype(np.float32)
+            dist = 1.0 - 0.5 * dist  # squared L2 between unit vectors → cosine
+        return ids, dist.astype(np.float32, copy=False)
+
+    def search_batch(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`search` of every row of ``q`` (Q × D) in one call: Q × k ids (−1 past the
+        end of a short list) and similarities, each row in :meth:`search`'s order."""
+        from topocli.backend import top_order
+
+        q = np.asarray(q, dtype=np.float32).reshape(len(q), -1)
+        if self.approximate:
+            ids, sims = self._search_index(q)
+        else:
+            sims = _dot_many(self.db, q)
+            ids = np.broadcast_to(np.arange(self.n), sims.shape)
+        k = min(k, ids.shape[1])
+        out_ids = np.full((len(q), k), -1, dtype=np.int64)
+        out_sims = np.full((len(q), k), -np.inf, dtype=np.float32)
+        for j in range(len(q)):
+            keep = ids[j] >= 0
+            row_ids, row_sims = ids[j][keep], sims[j][keep]
+            order = top_order(row_ids, row_sims, k)
+            out_ids[j, : len(order)] = row_ids[order]
+            out_sims[j, : len(order)] = row_sims[order]
+        return out_ids, out_sims
 
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         from topocli.backend import top_order
@@ -189,6 +215,14 @@ class MapIndex:
         out = np.full(self.n, -np.inf, dtype=np.float32)
         out[ids] = sims
         return out
+
+
+def _dot_many(db: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Q × N: ``q @ db.T`` in torch (see :func:`_dot`)."""
+    import torch
+
+    with torch.inference_mode():
+        return (torch.from_numpy(np.ascontiguousarray(q)) @ torch.from_numpy(db).T).numpy()
 
 
 def _dot(db: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -13,6 +13,13 @@ most of its variance in a few dozen components), which is what lets an inverted 
 them; ``latent = dim`` gives the structureless worst case. A query of micro node i is the unit
 vector of B (z_i + σ n) + ε′ — an appearance change of relative size σ in the latent space.
 
+``spectrum`` calibrates it to real descriptors: the latent coordinates are scaled to a measured
+covariance spectrum (benchmarks/data/netvlad512_spectrum.json: 8,640 real NetVLAD-512
+descriptors of the default benchmark's maps, participation ratio 120, half the variance in 60
+components, 90 % in 300) instead of all alike, and ``offset`` adds the common component real
+descriptors share (the norm of their mean, 0.34) — the structure an index's PCA and product
+codes have to cope with.
+
 :func:`grid_graph` — a building-sized topological graph: places on a W × H grid (4-connected,
 1 m apart) with ``views`` headings each, as the grid builder makes them.
 """
@@ -37,14 +44,30 @@ class LatentMap:
         views: int = 8,
         seed: int = 0,
         eps: float = 0.1,
+        spectrum=None,
+        offset: float = 0.0,
     ):
         if n_micro % views:
             raise ValueError("n_micro must be a multiple of views")
         if not 1 <= latent <= dim:
             raise ValueError("1 <= latent <= dim required")
+        if not 0 <= offset < 1:
+            raise ValueError("offset in [0, 1) required")
         self.dim, self.latent, self.views, self.seed, self.eps = dim, latent, views, seed, eps
         rng = np.random.default_rng([seed, 0])
         self.basis = np.linalg.qr(rng.standard_normal((dim, latent)))[0].astype(np.float32)
+        self.scale = None
+        if spectrum is not None:
+            ev = np.asarray(spectrum, dtype=np.float64)[:latent]
+            if len(ev) < latent or not (ev >= 0).all() or not ev.sum() > 0:
+                raise ValueError(f"spectrum needs {latent} non-negative values, not all zero")
+            self.scale = np.sqrt(ev / ev.mean()).astype(np.float32)
+        # the shared component: a fixed direction whose weight leaves unit descriptors with a
+        # mean of norm ≈ offset (their varying part has norm ≈ √latent before normalising)
+        u = np.random.default_rng([seed, 3]).standard_normal(dim)
+        self.shift = (
+            u / np.linalg.norm(u) * offset / math.sqrt(1 - offset**2) * math.sqrt(latent)
+        ).astype(np.float32)
         self.db = np.empty((n_micro, dim), np.float32)
         self.z = np.empty((n_micro, latent), np.float32)
         step = CHUNK - CHUNK % views
@@ -58,7 +81,7 @@ class LatentMap:
             self.db[s : s + len(z)] = self._embed(z, r)
 
     def _embed(self, z: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        x = z @ self.basis.T
+        x = (z if self.scale is None else z * self.scale) @ self.basis.T + self.shift
         scale = np.float32(self.eps * math.sqrt(self.latent / self.dim))
         x += rng.standard_normal(x.shape, dtype=np.float32) * scale
         x /= np.linalg.norm(x, axis=1, keepdims=True)
