@@ -175,7 +175,7 @@ def retrieval(args) -> dict:
         single.append((time.perf_counter() - t0) * 1e3)
     del flat
     faiss.omp_set_num_threads(args.build_threads)
-    cfg = SearchConfig(index="ivfpq", shortlist=args.shortlist)
+    cfg = SearchConfig(index="ivfpq", shortlist=args.shortlist, pca=args.pca, pq=args.pq)
     t0 = time.perf_counter()
     index = MapIndex(lm.db, cfg, seed=args.seed)
     build_s = time.perf_counter() - t0
@@ -423,8 +423,10 @@ def main(argv=None) -> int:
     r.add_argument("--spectrum", default=str(SPECTRUM), help="a spectrum file, or none")
     r.add_argument("--noise", type=float, default=1.0)
     r.add_argument("--queries", type=int, default=1000)
-    r.add_argument("--shortlist", type=int, default=64)
-    r.add_argument("--nprobe", type=int, nargs="+", default=[16, 32, 64, 128])
+    r.add_argument("--shortlist", type=int, default=256)
+    r.add_argument("--pca", type=int, default=0)
+    r.add_argument("--pq", default="auto")
+    r.add_argument("--nprobe", type=int, nargs="+", default=[128, 512, 1024, 2048])
     r.add_argument("--build-threads", type=int, default=2)
     g = sub.add_parser("grnn")
     g.add_argument("--places", type=int, default=10_000)

@@ -34,7 +34,8 @@ def test_auto_search_is_exact_on_small_maps_and_approximate_above_the_threshold(
     big = MapIndex(db, SearchConfig(index_above=10_000))
     info = big.info()
     assert big.kind == "ivfpq" and info["nlist"] == auto_nlist(20_000) == 512
-    assert info["nprobe"] == 128 and info["shortlist"] == 64 and info["build_s"] >= 0
+    assert info["nprobe"] == 256 and info["shortlist"] == 256 and info["build_s"] >= 0
+    assert info["codes"] == "PQ16x4fs" and info["pca"] == 0  # 4 dims a code, no PCA
     # too few points to train the lists: searched exactly whatever was asked
     assert MapIndex(db[:1000], SearchConfig(index="ivfpq", nlist=512)).kind == "exact"
 
@@ -51,7 +52,7 @@ def test_approximate_search_keeps_exact_recall_and_exact_scores(clustered, kind)
     assert np.allclose(sims, db[ids] @ q[0], atol=1e-5)  # re-scored exactly
     assert np.all(np.diff(sims) <= 0)
     dense = approx.scores(q[0])
-    assert dense.shape == (len(db),) and np.isneginf(dense).sum() == len(db) - 64
+    assert dense.shape == (len(db),) and np.isneginf(dense).sum() == len(db) - 256
 
 
 @pytest.mark.parametrize("kind", ["exact", "ivfpq"])
@@ -100,7 +101,7 @@ def test_prediction_from_candidates_ranks_like_from_scores():
 
 
 def test_search_config_validation():
-    for bad in ({"index": "lsh"}, {"nprobe": 0}, {"shortlist": 0}, {"hnsw_m": 2}):
+    for bad in ({"index": "lsh"}, {"nprobe": -1}, {"shortlist": 0}, {"hnsw_m": 2}):
         with pytest.raises(ValueError):
             SearchConfig(**bad)
 
@@ -136,7 +137,24 @@ def test_hops_between_searches_instead_of_the_matrix_on_large_graphs(monkeypatch
     fresh = make_graph(61, edges)
     assert np.array_equal(fresh.hops_between(a, b), dense)
     assert np.isinf(fresh.hops_between(np.array([60]), np.array([0]))).all()
+    assert fresh.hops_between(np.int64(3), np.int64(0)) == 3.0
+    monkeypatch.setattr(type(g), "HOPS_BLOCK", 7)  # blocks of one row (5 pairs) at a time
+    assert np.array_equal(fresh.hops_between(a, b), dense)
     assert "hop_distances" not in fresh.__dict__  # the matrix was never built
+
+
+def test_metric_recall_in_row_blocks_equals_the_whole_computation(monkeypatch):
+    from topocli.eval import metrics as M
+
+    rng = np.random.default_rng(1)
+    places = rng.uniform(0, 20, (50, 3))
+    ranked = rng.integers(0, 50, (300, 20))
+    frames = places[rng.integers(0, 50, 300)] + rng.normal(0, 1.0, (300, 3))
+    frames[::7] = np.nan  # frames without a position are left out
+    whole = M.metric_recall_at_n(ranked, frames, places, 1.5, range(1, 21))
+    monkeypatch.setattr(M, "ROW_BLOCK", 16)
+    assert M.metric_recall_at_n(ranked, frames, places, 1.5, range(1, 21)) == whole
+    assert 0 < whole[1] < whole[20] <= 1
 
 
 def test_subgraph_renumbers_nodes_and_keeps_the_edges_inside():

@@ -11,7 +11,7 @@ the right, no pooling branch — whose two 14×14×8 outputs are stacked along t
 
 Fitted in ``prepare`` (topocli.localizers.place_classifier): the map's views, random crops and,
 with ``geocnn:hsv``, the thesis's lightness copies. Not stated by the thesis: the optimiser
-(Adam 1e-3), batch 32, the epochs (20 here; its Fig. 6.4 runs 50).
+(Adam 1e-3), batch 32; 50 epochs, as its Fig. 6.4.
 """
 
 from __future__ import annotations

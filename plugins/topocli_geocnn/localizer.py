@@ -20,7 +20,7 @@ INPUT = 300  # the thesis's input side
 
 @dataclass
 class GeoCNNConfig(PlaceClassifierConfig):
-    epochs: int = 20
+    epochs: int = 50  # the thesis's Fig. 6.4 (fewer leave it under-trained: thesis_split.py)
     dropout: float = 0.1
     hidden: int = 200
 

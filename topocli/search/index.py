@@ -37,10 +37,12 @@ class SearchConfig:
     index: str = "auto"
     index_above: int = 100_000
     nlist: int = 0  # IVF lists; 0: 4·√N rounded to a power of two, 64 … 65 536
-    nprobe: int = 128  # IVF lists visited per query (≈ 0.99 of exact R@1 at 1 M: docs/scale.md)
-    pca: int = 128  # unit descriptors are PCA-reduced to this many dimensions for the lists
-    pq: str = "PQ32x4fs"  # faiss code of the IVF lists (PQ<m>x4fs fast-scan, PQ<m>, SQ8, …)
-    shortlist: int = 64  # approximate candidates re-scored exactly (re-rankers ask for more)
+    # IVF lists visited per query; 0: half of them — what keeps 0.99 of exact R@1 on
+    # descriptors calibrated to real NetVLAD ones (docs/scale.md); fewer trade recall for speed
+    nprobe: int = 0
+    pca: int = 0  # unit descriptors PCA-reduced to this many dimensions first (0: none)
+    pq: str = "auto"  # faiss code of the lists; auto: PQ<d/4>x4fs (4 dims a 4-bit code), else SQ8
+    shortlist: int = 256  # approximate candidates re-scored exactly (re-rankers ask for more)
     hnsw_m: int = 32  # HNSW links per node (index=hnsw)
     ef_search: int = 128  # HNSW search depth (index=hnsw)
 
@@ -51,9 +53,9 @@ class SearchConfig:
 def check_search_config(c: Any) -> None:
     if c.index not in KINDS:
         raise ValueError(f"index must be one of {', '.join(KINDS)}")
-    if c.index_above < 0 or c.nlist < 0 or c.nprobe < 1 or c.shortlist < 1 or c.pca < 0:
+    if c.index_above < 0 or c.nlist < 0 or c.nprobe < 0 or c.shortlist < 1 or c.pca < 0:
         raise ValueError(
-            "index_above >= 0, nlist >= 0, nprobe >= 1, shortlist >= 1 and pca >= 0 required"
+            "index_above >= 0, nlist >= 0, nprobe >= 0, shortlist >= 1 and pca >= 0 required"
         )
     if c.hnsw_m < 4 or c.ef_search < 1:
         raise ValueError("hnsw_m >= 4 and ef_search >= 1 required")
@@ -119,16 +121,24 @@ class MapIndex:
         # similarity is then 1 - ‖q - x‖² / 2 exactly. Others are searched by inner product.
         self.unit = bool(np.abs(np.linalg.norm(self.db, axis=1) - 1.0).max() < 1e-3)
         pca = self.config.pca if self.unit and 0 < self.config.pca < d else 0
-        spec = (f"PCA{pca}," if pca else "") + f"IVF{nlist},{self.config.pq},RFlat"
+        self.codes = codes = self._codes(pca or d)
+        spec = (f"PCA{pca}," if pca else "") + f"IVF{nlist},{codes},RFlat"
         metric = faiss.METRIC_L2 if self.unit else faiss.METRIC_INNER_PRODUCT
         index = faiss.index_factory(d, spec, metric)
         rng = np.random.default_rng(self.seed)
         index.train(self.db[np.sort(rng.choice(n, size=min(n, 40 * nlist), replace=False))])
         index.add(self.db)
         self._ivf = faiss.extract_index_ivf(index)
-        self._ivf.nprobe = min(self.config.nprobe, nlist)
+        self._ivf.nprobe = self.nprobe = min(self.config.nprobe or max(1, nlist // 2), nlist)
         self.nlist, self.pca = nlist, pca
         return index
+
+    def _codes(self, d: int) -> str:
+        """The lists' code: ``pq``, or for ``auto`` 4-bit fast-scan codes of 4 dimensions each
+        where ``d`` allows (an even number of them), 8-bit scalar codes otherwise."""
+        if self.config.pq != "auto":
+            return self.config.pq
+        return f"PQ{d // 4}x4fs" if d % 8 == 0 else "SQ8"
 
     def _build_hnsw(self):
         import faiss
@@ -146,9 +156,9 @@ class MapIndex:
         if self.kind == "ivfpq":
             out.update(
                 nlist=self.nlist,
-                nprobe=min(self.config.nprobe, self.nlist),
+                nprobe=self.nprobe,
                 pca=self.pca,
-                codes=self.config.pq,
+                codes=self.codes,
                 shortlist=self.config.shortlist,
             )
         elif self.kind == "hnsw":
