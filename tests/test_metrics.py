@@ -129,6 +129,54 @@ def test_env_metrics_maps_micro_to_macro_and_skips_frames_without_gt():
     assert "top1" not in m  # only for class-style (cell) graphs
 
 
+def test_env_metrics_scored_in_blocks_equal_scoring_every_frame_at_once(monkeypatch):
+    """Long evaluations are scored a block of frames at a time (bounded temporaries): the
+    metrics and per-frame hits must be exactly those of one pass, whatever the block size."""
+    import topocli.eval.runner as R
+
+    rng = np.random.default_rng(5)
+    n_macro, views = 12, 2
+    g = make_graph(n_macro, [(k, k + 1) for k in range(n_macro - 1)], views=views)
+    runs = []
+    for s in range(3):
+        n = 37 + 11 * s
+        gt_macro = rng.integers(0, n_macro, n)
+        gt_macro[rng.random(n) < 0.1] = -1  # no ground truth
+        gt_micro = np.where(gt_macro >= 0, gt_macro * views, -1)
+        near = np.clip(gt_macro[:, None] + rng.integers(-2, 3, (n, 20)), 0, n_macro - 1)
+        ranking = near * views + rng.integers(0, views, (n, 20))
+        pos = np.c_[gt_macro + rng.normal(0, 0.4, n), np.zeros((n, 2))].astype(float)
+        pos[rng.random(n) < 0.15] = np.nan  # frames without a pose
+        matches = [(int(m),) if rng.random() < 0.7 else () for m in gt_micro]
+        runs.append(
+            SequenceRun(
+                env_id="e",
+                seq_id=f"s{s}",
+                split="test",
+                frame=np.arange(n),
+                t=np.zeros(n),
+                ranking=ranking,
+                scores=np.zeros((n, 20), np.float32),
+                gt_micro=gt_micro,
+                gt_macro=gt_macro,
+                positions=pos,
+                matches=matches,
+            )
+        )
+    whole_hits: dict = {}
+    whole = env_metrics(g, runs, 0.5, whole_hits)
+    assert 0 < whole["mna"] < whole["oha"] < 1 and "vpr@1/all" in whole
+    for block in (1, 7, 50):
+        monkeypatch.setattr(R, "SCORE_BLOCK", block)
+        hits: dict = {}
+        assert env_metrics(g, runs, 0.5, hits) == whole  # exact, not approximately
+        assert list(hits) == list(whole_hits)
+        assert all(np.array_equal(hits[k], whole_hits[k]) for k in hits)
+    kept = np.concatenate([r.gt_macro for r in runs]) >= 0
+    first = np.concatenate([r.ranking[:, 0] for r in runs])[kept] // views
+    assert whole["mna"] == np.mean(first == np.concatenate([r.gt_macro for r in runs])[kept])
+
+
 def test_place_recall_is_the_true_place_among_the_top_n():
     from topocli.eval.metrics import macro_node_accuracy, place_recall_at_n
 

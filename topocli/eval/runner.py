@@ -129,6 +129,11 @@ def run_environment(
 HIT_METRICS = ("mna", "oha", "vpr@1")
 
 
+# Frames scored at a time: the metrics' per-rank temporaries (frames × 20 places, hop counts,
+# distances) are built for one block, so a 100 000-frame environment needs none of its size.
+SCORE_BLOCK = 16_384
+
+
 def env_metrics(
     graph: TopoGraph, runs: list[SequenceRun], radius_m: float, hits: dict | None = None
 ) -> dict[str, float] | None:
@@ -136,7 +141,10 @@ def env_metrics(
 
     Where frames carry match sets (place-recognition layouts), ``vpr@N`` is Recall@N over the
     frames with a true match; where some frames are known to have none, every hit rate is also
-    given over all frames with known truth (``mna/all``, ``r@N/all``, ``vpr@N/all``)."""
+    given over all frames with known truth (``mna/all``, ``r@N/all``, ``vpr@N/all``).
+
+    Scored in blocks of :data:`SCORE_BLOCK` frames: each block gives hit counts and the counts
+    add up, so the rates are exactly those of scoring every frame at once (count / frames)."""
     ranking = np.concatenate([r.ranking for r in runs])
     gt_micro = np.concatenate([r.gt_micro for r in runs])
     gt_macro = np.concatenate([r.gt_macro for r in runs])
@@ -146,46 +154,116 @@ def env_metrics(
     no_match = sum(m == () for m in matches)
     if not keep.any():
         return None
+    # graphs with fewer than 10 micro nodes rank them all: the width of the first scored frame
+    width = int((ranking[np.flatnonzero(keep)[0]] >= 0).sum())
+    counts: dict[str, int] = {}
+    sizes = {"frames": 0, "positioned": 0, "with_set": 0}
+    for i in range(0, len(ranking), SCORE_BLOCK):
+        b = slice(i, i + SCORE_BLOCK)
+        _score_block(
+            graph,
+            ranking[b, :width],
+            gt_micro[b],
+            gt_macro[b],
+            pos[b],
+            matches[b],
+            radius_m,
+            counts,
+            sizes,
+            hits,
+        )
+    out: dict[str, float] = {}
+    for name, c in counts.items():
+        n = sizes[
+            "with_set"
+            if name.startswith("vpr@")
+            else "positioned"
+            if name.startswith("recall@")
+            else "frames"
+        ]
+        out[name] = c / n
+    if not sizes["positioned"]:
+        out.update({f"recall@{n}@rho": float("nan") for n in RECALL_NS})
+    out = {k: out[k] for k in _metric_keys(graph, bool(sizes["with_set"])) if k in out}
+    if hits is not None:
+        for name in list(hits):
+            hits[name] = np.concatenate(hits[name]) if hits[name] else np.zeros(0, dtype=bool)
+    if no_match:
+        for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "p", "vpr")]:
+            scored = sizes["with_set"] if name.startswith("vpr@") else sizes["frames"]
+            out[f"{name}/all"] = M.over_all_queries(out[name], scored, no_match)
+    out["frames"] = float(sizes["frames"])
+    out["no_match_frames"] = float(no_match)
+    return out
+
+
+def _metric_keys(graph: TopoGraph, with_set: bool) -> list[str]:
+    """The metrics' keys in results.json's order."""
+    names = ["mna", "oha", "micro"]
+    if all(m.kind == "cell" for m in graph.macro_nodes):
+        names.append("top1")
+    names += [f"r@{n}" for n in RECALL_NS] + [f"p@{n}" for n in RECALL_NS]
+    names += [f"recall@{n}@rho" for n in RECALL_NS]
+    if with_set:
+        names += [f"vpr@{n}" for n in RECALL_NS]
+    return names
+
+
+def _score_block(
+    graph: TopoGraph,
+    ranking: np.ndarray,
+    gt_micro: np.ndarray,
+    gt_macro: np.ndarray,
+    pos: np.ndarray,
+    matches: list,
+    radius_m: float,
+    counts: dict[str, int],
+    sizes: dict[str, int],
+    hits: dict | None,
+) -> None:
+    """Add one block of frames' hit counts (and per-frame hits) to ``counts`` / ``hits``."""
+    keep = gt_macro >= 0
+    if not keep.any():
+        return
     ranking, gt_micro, gt_macro, pos = ranking[keep], gt_micro[keep], gt_macro[keep], pos[keep]
     matches = [m for m, k in zip(matches, keep, strict=True) if k]
-    width = int((ranking[0] >= 0).sum())  # graphs with fewer than 10 micro nodes rank them all
-    ranking = ranking[:, :width]
+    n = len(gt_macro)
     ranked_macro = graph.macro_of[ranking]
     hops = graph.hops_between  # the M × M matrix on small graphs, searches on large ones
+
+    def add(name: str, rate: float, frames: int) -> None:
+        counts[name] = counts.get(name, 0) + int(round(rate * frames))
+
     if hits is not None:  # per-frame 0/1 of the HIT_METRICS, in frame order
-        hits["mna"] = ranked_macro[:, 0] == gt_macro
-        hits["oha"] = hops(ranked_macro[:, 0], gt_macro) <= 1
-    out = {
-        "mna": M.macro_node_accuracy(ranked_macro[:, 0], gt_macro),
-        "oha": M.one_hop_accuracy(ranked_macro[:, 0], gt_macro, hops),
-        "micro": M.micro_accuracy(ranking[:, 0], gt_micro),
-    }
+        hits.setdefault("mna", []).append(ranked_macro[:, 0] == gt_macro)
+        hits.setdefault("oha", []).append(hops(ranked_macro[:, 0], gt_macro) <= 1)
+    add("mna", M.macro_node_accuracy(ranked_macro[:, 0], gt_macro), n)
+    add("oha", M.one_hop_accuracy(ranked_macro[:, 0], gt_macro, hops), n)
+    add("micro", M.micro_accuracy(ranking[:, 0], gt_micro), n)
     if all(m.kind == "cell" for m in graph.macro_nodes):
-        out["top1"] = M.top1_place_accuracy(ranked_macro[:, 0], gt_macro)
-    for n, v in M.hop_recall_at_n(ranked_macro, gt_macro, hops, RECALL_NS).items():
-        out[f"r@{n}"] = v
-    for n, v in M.place_recall_at_n(ranked_macro, gt_macro, RECALL_NS).items():
-        out[f"p@{n}"] = v
-    for n, v in M.metric_recall_at_n(
-        ranked_macro, pos, graph.positions, radius_m, RECALL_NS
-    ).items():
-        out[f"recall@{n}@rho"] = v
+        add("top1", M.top1_place_accuracy(ranked_macro[:, 0], gt_macro), n)
+    for k, v in M.hop_recall_at_n(ranked_macro, gt_macro, hops, RECALL_NS).items():
+        add(f"r@{k}", v, n)
+    for k, v in M.place_recall_at_n(ranked_macro, gt_macro, RECALL_NS).items():
+        add(f"p@{k}", v, n)
+    positioned = int(np.all(np.isfinite(pos), axis=1).sum())
+    if positioned:
+        for k, v in M.metric_recall_at_n(
+            ranked_macro, pos, graph.positions, radius_m, RECALL_NS
+        ).items():
+            add(f"recall@{k}@rho", v, positioned)
     with_set = [k for k, m in enumerate(matches) if m]
     if with_set:
         sets = [matches[k] for k in with_set]
-        for n, v in M.match_recall_at_n(ranking[with_set], sets, RECALL_NS).items():
-            out[f"vpr@{n}"] = v
+        for k, v in M.match_recall_at_n(ranking[with_set], sets, RECALL_NS).items():
+            add(f"vpr@{k}", v, len(with_set))
         if hits is not None:
-            hits["vpr@1"] = np.array(
-                [int(ranking[k, 0]) in matches[k] for k in with_set], dtype=bool
+            hits.setdefault("vpr@1", []).append(
+                np.array([int(ranking[k, 0]) in matches[k] for k in with_set], dtype=bool)
             )
-    if no_match:
-        for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "p", "vpr")]:
-            scored = len(with_set) if name.startswith("vpr@") else int(keep.sum())
-            out[f"{name}/all"] = M.over_all_queries(out[name], scored, no_match)
-    out["frames"] = float(keep.sum())
-    out["no_match_frames"] = float(no_match)
-    return out
+    sizes["frames"] += n
+    sizes["positioned"] += positioned
+    sizes["with_set"] += len(with_set)
 
 
 def pack_hits(h: np.ndarray) -> str:
