@@ -1,6 +1,7 @@
 """Semantic scene graphs (topocli.features.scene_graph), the s2g place classifiers and the
 multi-view Bayes filter with reciprocal rank fusion (topocli.temporal.rrf)."""
 
+import dataclasses
 import json
 import math
 import warnings
@@ -314,7 +315,7 @@ def test_fused_row_uses_only_odometry_not_positions(tiny_dataset):
     seq = ds.sequences(["test"])[0]
     base = run_backend(create_backend("sad+rrf"), ds, [seq]).sequences[0].ranking
     shifted = [
-        type(r)(**{**r.__dict__, "pose": (r.pose[0] + 7.0, r.pose[1] - 3.0, r.pose[2], r.pose[3])})
+        dataclasses.replace(r, pose=(r.pose[0] + 7.0, r.pose[1] - 3.0, r.pose[2], r.pose[3]))
         for r in seq.records
     ]
     seq.records = shifted
