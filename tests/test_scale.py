@@ -138,23 +138,7 @@ def test_hops_between_searches_instead_of_the_matrix_on_large_graphs(monkeypatch
     assert np.array_equal(fresh.hops_between(a, b), dense)
     assert np.isinf(fresh.hops_between(np.array([60]), np.array([0]))).all()
     assert fresh.hops_between(np.int64(3), np.int64(0)) == 3.0
-    monkeypatch.setattr(type(g), "HOPS_BLOCK", 7)  # blocks of one row (5 pairs) at a time
-    assert np.array_equal(fresh.hops_between(a, b), dense)
     assert "hop_distances" not in fresh.__dict__  # the matrix was never built
-
-
-def test_metric_recall_in_row_blocks_equals_the_whole_computation(monkeypatch):
-    from topocli.eval import metrics as M
-
-    rng = np.random.default_rng(1)
-    places = rng.uniform(0, 20, (50, 3))
-    ranked = rng.integers(0, 50, (300, 20))
-    frames = places[rng.integers(0, 50, 300)] + rng.normal(0, 1.0, (300, 3))
-    frames[::7] = np.nan  # frames without a position are left out
-    whole = M.metric_recall_at_n(ranked, frames, places, 1.5, range(1, 21))
-    monkeypatch.setattr(M, "ROW_BLOCK", 16)
-    assert M.metric_recall_at_n(ranked, frames, places, 1.5, range(1, 21)) == whole
-    assert 0 < whole[1] < whole[20] <= 1
 
 
 def test_subgraph_renumbers_nodes_and_keeps_the_edges_inside():

@@ -23,8 +23,6 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-ROW_BLOCK = 4096  # frames a block where a metric needs per-rank temporaries
-
 
 def _frames(*arrays: np.ndarray) -> int:
     n = len(arrays[0])
@@ -107,15 +105,8 @@ def metric_recall_at_n(
     ns = list(ns)
     if not ok.any():
         return {n: float("nan") for n in ns}
-    rows = np.flatnonzero(ok)
-    hit = np.empty((len(rows), ranked_macro.shape[1]), dtype=bool)
-    for i in range(0, len(rows), ROW_BLOCK):  # K × N × 3 distances a block, not all at once
-        r = rows[i : i + ROW_BLOCK]
-        d = np.linalg.norm(
-            macro_positions[ranked_macro[r]] - frame_positions[r][:, None, :], axis=2
-        )
-        hit[i : i + ROW_BLOCK] = d <= radius_m
-    return _recall_curve(hit, ns)
+    d = np.linalg.norm(macro_positions[ranked_macro[ok]] - frame_positions[ok][:, None, :], axis=2)
+    return _recall_curve(d <= radius_m, ns)
 
 
 def match_recall_at_n(

@@ -184,27 +184,16 @@ class TopoGraph:
 
     # Graphs up to this many macro nodes keep the all-pairs hop matrix (8 MB at 1 000); larger
     # ones answer hops_between by breadth-first search from the nodes asked about.
-    HOPS_BLOCK = 1 << 16  # pairs a block of hops_between on a large graph
     DENSE_HOPS_MAX = 4096
 
     def hops_between(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Hop counts between macro nodes ``a`` and ``b`` (index arrays of one broadcast shape;
         ``inf`` when unreachable), without an M × M matrix on a large graph: one breadth-first
-        search per distinct node of ``b``, 256 at a time (memory 256 × M), over blocks of
-        ``HOPS_BLOCK`` pairs along the first axis (so a 100 000-frame evaluation's top-20 needs no
-        temporaries of its whole size)."""
+        search per distinct node of ``b``, 256 at a time (memory 256 × M). Callers bound the
+        number of pairs (compare scores a block of frames at a time: runner.SCORE_BLOCK)."""
         a, b = np.broadcast_arrays(np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64))
         if self.n_macro <= self.DENSE_HOPS_MAX:
             return self.hop_distances[a, b]
-        if a.ndim == 0:
-            return self._hops_block(a.reshape(1), b.reshape(1)).reshape(())
-        out = np.empty(a.shape, dtype=np.float64)
-        rows = max(1, self.HOPS_BLOCK // max(1, int(np.prod(a.shape[1:]))))
-        for i in range(0, a.shape[0], rows):
-            out[i : i + rows] = self._hops_block(a[i : i + rows], b[i : i + rows])
-        return out
-
-    def _hops_block(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         from scipy.sparse.csgraph import shortest_path
 
         targets, where = np.unique(b, return_inverse=True)
