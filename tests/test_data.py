@@ -116,3 +116,86 @@ def test_same_seed_gives_byte_identical_dataset(tmp_path, tiny_dataset_master):
     assert tree_digest(tmp_path / "again") == tree_digest(tiny_dataset_master)
     generate_toy_dataset(tmp_path / "other", "tiny", seed=1)
     assert tree_digest(tmp_path / "other") != tree_digest(tiny_dataset_master)
+
+
+def _records(n: int, root: Path):
+    """Records with every kind of gap: no pose, no depth, a match set on some, a file outside
+    the common directory, one name with non-ASCII letters."""
+    from topocli.data.model import FrameRecord
+
+    out = []
+    for k in range(n):
+        rgb = root / "seq" / "images" / (f"{k:06d}.png" if k != 3 else "bärenzwinger.png")
+        if k == 5:
+            rgb = root / "elsewhere" / "x.png"
+        out.append(
+            FrameRecord(
+                index=2 * k,
+                t=0.1 * k,
+                pose=None if k % 4 == 1 else (float(k), -1.5, 0.25, 0.01 * k),
+                rgb=rgb,
+                depth=None if k % 3 == 0 else root / "seq" / "depth" / f"{k:06d}.png",
+                gt_micro=k if k % 5 else -1,
+                gt_macro=k // 2 if k % 5 else -1,
+                matches=(k, k + 1) if k % 6 == 2 else (() if k == 7 else None),
+            )
+        )
+    return out
+
+
+def test_frame_table_gives_back_every_record(tmp_path):
+    from topocli.data.model import FrameTable, Sequence
+
+    recs = _records(13, tmp_path)
+    table = FrameTable(recs)
+    assert len(table) == 13 and table == recs and list(table) == recs
+    assert table[3].rgb.name == "bärenzwinger.png" and table[5].rgb == tmp_path / "elsewhere/x.png"
+    assert table[-1] == recs[-1] and table[2:9:3] == recs[2:9:3]
+    with pytest.raises(IndexError):
+        table[13]
+    a, b = Sequence("s", "e", "test", table), Sequence("s", "e", "test", recs)
+    for name in ("gt_micro", "gt_macro", "frame_index", "times"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert np.array_equal(a.positions, b.positions, equal_nan=True)
+    assert a.matches == b.matches and a.modalities == b.modalities == {"rgb"}
+    one = FrameTable([recs[0]] * 4)  # one file for every frame (the streaming benchmark's)
+    assert one == [recs[0]] * 4
+
+
+def test_frame_table_is_small(tmp_path):
+    """The point of the table: a 20 000-frame index in ~0.1 KB a frame, not a list of records'
+    ~0.85 KB (docs/scale.md)."""
+    import tracemalloc
+
+    from topocli.data.model import FrameRecord, FrameTable
+
+    def recs():
+        return [
+            FrameRecord(
+                index=k,
+                t=0.05 * k,
+                pose=(0.1 * k, 0.2 * k, 0.0, 0.5),
+                rgb=tmp_path
+                / "envs"
+                / "grid-000"
+                / "sequences"
+                / "seq-003"
+                / f"images/{k:06d}.png",
+                gt_micro=k,
+                gt_macro=k // 8,
+            )
+            for k in range(20_000)
+        ]
+
+    tracemalloc.start()
+    listed = recs()
+    as_list = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    for r in listed:
+        str(r.rgb)  # pathlib caches a path's string on first use: on the records, not the table
+    tracemalloc.start()  # the table of records that exist already: only its own columns count
+    table = FrameTable(listed)
+    as_table = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    assert as_table / 20_000 < 120, as_table / 20_000
+    assert as_list > 5 * as_table and len(table) == 20_000

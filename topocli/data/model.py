@@ -1,13 +1,17 @@
 """The data model of DESIGN §4: Frame, Sequence, Environment, Dataset.
 
-Images load lazily: a Sequence holds one light :class:`FrameRecord` per frame and reads the
-image files only when a :class:`Frame` is requested, so nothing holds a whole dataset in memory.
+Images load lazily: a Sequence holds what frames.csv says about its frames — a :class:`FrameTable`
+of columns, about 90 bytes a frame, each frame's :class:`FrameRecord` made when asked for — and
+reads the image files only when a :class:`Frame` is requested, so nothing holds a whole dataset
+in memory.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator
+import os
+from collections.abc import Iterable, Iterator
+from collections.abc import Sequence as SequenceABC
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -63,14 +67,135 @@ class FrameRecord:
         return getattr(self, modality) is not None
 
 
+class FrameTable(SequenceABC):
+    """A sequence's frame records in columns: what a list of :class:`FrameRecord` holds in
+    about 0.85 KB a frame (a record, its tuple and its ``Path`` objects), in about 90 bytes — the
+    numbers in arrays and each image path as UTF-8 bytes relative to the paths' common
+    directory. Indexing makes the record (a slice: a list of them); equal to a list of the same
+    records. A 100 000-frame evaluation's frame index is 9 MB instead of 85 (docs/scale.md)."""
+
+    __slots__ = ("_index", "_t", "_pose", "_posed", "_gt", "_base", "_paths", "_matches")
+
+    def __init__(self, records: Iterable[FrameRecord]):
+        records = list(records)
+        n = len(records)
+        self._index = np.fromiter((r.index for r in records), np.int64, n)
+        self._t = np.fromiter((r.t for r in records), np.float64, n)
+        self._pose = np.zeros((n, 4))
+        self._posed = np.fromiter((r.pose is not None for r in records), bool, n)
+        for k in np.flatnonzero(self._posed):
+            self._pose[k] = records[k].pose
+        self._gt = np.array([(r.gt_micro, r.gt_macro) for r in records], np.int64).reshape(n, 2)
+        self._base: dict[str, str] = {}
+        self._paths: dict[str, np.ndarray] = {}
+        for mod in ("rgb", "depth", "semantics"):
+            paths = [getattr(r, mod) for r in records]
+            given = [str(p) for p in paths if p is not None]
+            if not given:
+                continue
+            base = os.path.commonpath(given) if len(given) > 1 else os.path.dirname(given[0])
+            if os.path.normpath(base) in map(os.path.normpath, given):  # one file for all
+                base = os.path.dirname(base)
+            cut = len(base.rstrip(os.sep)) + 1 if base else 0
+            self._base[mod] = base
+            # b"" for a missing path: a given one is never empty (its name follows the base)
+            self._paths[mod] = np.array(
+                [
+                    b"" if p is None else str(p)[cut:].encode("utf-8", "surrogateescape")
+                    for p in paths
+                ],
+                dtype=bytes,
+            )
+        has = [r.matches for r in records]
+        self._matches = None if all(m is None for m in has) else has
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def _path(self, mod: str, k: int) -> Path | None:
+        names = self._paths.get(mod)
+        if names is None or not names[k]:
+            return None
+        return Path(self._base[mod], names[k].decode("utf-8", "surrogateescape"))
+
+    def _record(self, k: int) -> FrameRecord:
+        return FrameRecord(
+            index=int(self._index[k]),
+            t=float(self._t[k]),
+            pose=tuple(float(v) for v in self._pose[k]) if self._posed[k] else None,
+            rgb=self._path("rgb", k),  # type: ignore[arg-type]
+            depth=self._path("depth", k),
+            semantics=self._path("semantics", k),
+            gt_micro=int(self._gt[k, 0]),
+            gt_macro=int(self._gt[k, 1]),
+            matches=None if self._matches is None else self._matches[k],
+        )
+
+    def __getitem__(self, k):  # type: ignore[override]
+        if isinstance(k, slice):
+            return [self._record(j) for j in range(*k.indices(len(self)))]
+        n = len(self)
+        if not -n <= k < n:
+            raise IndexError("frame index out of range")
+        return self._record(k % n)
+
+    def __iter__(self) -> Iterator[FrameRecord]:
+        return (self._record(k) for k in range(len(self)))
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, FrameTable | list | tuple):
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other, strict=True))
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"FrameTable({len(self)} frames)"
+
+    # columns without making records (the runner's and the metrics' reads)
+    @property
+    def gt_micro(self) -> np.ndarray:
+        return self._gt[:, 0].copy()
+
+    @property
+    def gt_macro(self) -> np.ndarray:
+        return self._gt[:, 1].copy()
+
+    @property
+    def frame_index(self) -> np.ndarray:
+        return self._index.copy()
+
+    @property
+    def times(self) -> np.ndarray:
+        return self._t.copy()
+
+    @property
+    def positions(self) -> np.ndarray:
+        out = self._pose[:, :3].copy()
+        out[~self._posed] = np.nan
+        return out
+
+    def has(self, modality: str) -> bool:
+        """Every frame has ``modality``."""
+        if modality == "pose":
+            return bool(self._posed.all())
+        names = self._paths.get(modality)
+        return names is not None and bool(np.all(names != b""))
+
+    @property
+    def matches(self) -> list[tuple[int, ...] | None]:
+        return [None] * len(self) if self._matches is None else list(self._matches)
+
+
 @dataclass
 class Sequence:
-    """Ordered frames of one trajectory in one environment, with its evaluation-set name."""
+    """Ordered frames of one trajectory in one environment, with its evaluation-set name.
+    ``records`` is a :class:`FrameTable` when loaded from disk; any list of records works."""
 
     id: str
     env_id: str
     split: str
-    records: list[FrameRecord]
+    records: FrameTable | list[FrameRecord]
     root: Path | None = None
 
     def __len__(self) -> int:
@@ -78,6 +203,8 @@ class Sequence:
 
     @property
     def modalities(self) -> frozenset[str]:
+        if isinstance(self.records, FrameTable):
+            return frozenset(m for m in MODALITIES if self.records.has(m))
         return frozenset(m for m in MODALITIES if all(r.has(m) for r in self.records))
 
     def frame(self, k: int, modalities: frozenset[str] | set[str] | None = None) -> Frame:
@@ -114,19 +241,39 @@ class Sequence:
 
     @property
     def gt_micro(self) -> np.ndarray:
+        if isinstance(self.records, FrameTable):
+            return self.records.gt_micro
         return np.array([r.gt_micro for r in self.records], dtype=np.int64)
 
     @property
     def gt_macro(self) -> np.ndarray:
+        if isinstance(self.records, FrameTable):
+            return self.records.gt_macro
         return np.array([r.gt_macro for r in self.records], dtype=np.int64)
 
     @property
     def matches(self) -> list[tuple[int, ...] | None]:
+        if isinstance(self.records, FrameTable):
+            return self.records.matches
         return [r.matches for r in self.records]
+
+    @property
+    def frame_index(self) -> np.ndarray:
+        if isinstance(self.records, FrameTable):
+            return self.records.frame_index
+        return np.array([r.index for r in self.records], dtype=np.int64)
+
+    @property
+    def times(self) -> np.ndarray:
+        if isinstance(self.records, FrameTable):
+            return self.records.times
+        return np.array([r.t for r in self.records], dtype=np.float64)
 
     @property
     def positions(self) -> np.ndarray:
         """N × 3 frame positions (NaN where a frame has no pose)."""
+        if isinstance(self.records, FrameTable):
+            return self.records.positions
         out = np.full((len(self.records), 3), np.nan)
         for k, r in enumerate(self.records):
             if r.pose is not None:

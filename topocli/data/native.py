@@ -24,7 +24,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from topocli.data.model import NO_GT, Dataset, Environment, FrameRecord, Sequence
+from topocli.data.model import NO_GT, Dataset, Environment, FrameRecord, FrameTable, Sequence
 from topocli.errors import DatasetError
 from topocli.storage import write_json_atomic, write_text_atomic
 
@@ -118,7 +118,7 @@ def matches_cell(matches) -> str:
     return " ".join(str(int(i)) for i in sorted(set(matches))) or NO_MATCH
 
 
-def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> list[FrameRecord]:
+def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> FrameTable:
     if not path.is_file():
         raise DatasetError(f"{path}: frames.csv not found")
     with open(path, newline="", encoding="utf-8") as fh:
@@ -169,7 +169,7 @@ def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> list[Fr
             raise DatasetError(
                 f"{path}: frame numbers must increase (frame {b.index} follows {a.index})"
             )
-    return records
+    return FrameTable(records)
 
 
 def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
