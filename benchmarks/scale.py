@@ -89,59 +89,96 @@ def spectrum(args) -> dict:
     }
 
 
-def calibrate(args) -> dict:
-    """How hard real descriptors are for an inverted file, against the synthetic sets: the
-    dataset's map views pooled (``spectrum``'s descriptor space) and every ``--every``-th frame
-    of its ``--set`` sequences as queries; then a synthetic set of the same size and queries
-    per ``--noise``. For each, the share of queries whose IVF top-1 is the exact top-1, by the
-    share of ``--lists`` probed."""
+def _ann_difficulty(x: np.ndarray, q: np.ndarray, truth: np.ndarray, lists: int) -> dict:
+    """How much an inverted file and an HNSW graph must search for exact search's answers on
+    one set: exact R@1 (micro node), then by share of ``lists`` probed (0: auto_nlist) and by
+    HNSW efSearch, the share of queries whose approximate top-1 is exact's top-1 and the
+    approximate R@1 over exact R@1 — the target's measure (issue 21), which counts only the
+    queries exact search gets right."""
     import faiss
 
+    from topocli.search.index import auto_nlist
+
+    flat = faiss.IndexFlatIP(x.shape[1])
+    flat.add(x)
+    _, top = flat.search(q, 1)
+    top = top[:, 0]
+    right = int((top == truth).sum())
+
+    def scores(got: np.ndarray) -> list[float]:
+        same = float(np.mean(got == top))
+        return [round(same, 4), round(float((got == truth).sum() / right), 4) if right else None]
+
+    nlist = lists or auto_nlist(len(x))
+    ivf = faiss.index_factory(x.shape[1], f"IVF{nlist},Flat", faiss.METRIC_L2)
+    sample = np.random.default_rng(0).choice(len(x), size=min(len(x), 40 * nlist), replace=False)
+    ivf.train(x[np.sort(sample)])
+    ivf.add(x)
+    row: dict = {"micro_nodes": len(x), "queries": len(q), "lists": nlist}
+    row["exact_r@1"] = round(right / len(q), 4)
+    row["ivf_by_share_probed"] = {}
+    for div in (64, 32, 16, 8, 4, 2):
+        ivf.nprobe = max(1, nlist // div)
+        row["ivf_by_share_probed"][f"1/{div}"] = scores(ivf.search(q, 1)[1][:, 0])
+    hnsw = faiss.IndexHNSWFlat(x.shape[1], 32, faiss.METRIC_INNER_PRODUCT)
+    hnsw.hnsw.efConstruction = 80
+    hnsw.add(x)
+    row["hnsw_by_ef_search"] = {}
+    for ef in (16, 32, 64, 128):
+        hnsw.hnsw.efSearch = ef
+        row["hnsw_by_ef_search"][str(ef)] = scores(hnsw.search(q, 1)[1][:, 0])
+    return row
+
+
+def calibrate(args) -> dict:
+    """How hard real descriptors are for approximate search, against the synthetic sets: the
+    dataset's map views pooled (``spectrum``'s descriptor space), optionally with every
+    ``--every``-th frame of the ``--distractor-sets`` (other environments' frames: a larger
+    real map, none of them a true match), and every ``--every``-th frame of the ``--sets``
+    sequences as queries; then synthetic sets of the same size and queries per ``--noise``.
+    Each set is measured by :func:`_ann_difficulty` (pairs [same top-1 as exact, of exact
+    R@1])."""
     from topocli.sim.large import LatentMap
 
     ds, _, loc, db, start = _pooled(args)
     qs, truth = [], []
-    for seq in ds.sequences([args.set]):
+    for seq in ds.sequences(args.sets):
         keep = [k for k, r in enumerate(seq.records) if r.gt_micro >= 0][:: args.every]
         feats = loc.provider.for_paths([seq.records[k].rgb for k in keep])
         qs.append(np.asarray(loc.describe(feats), dtype=np.float32))
         truth += [start[seq.env_id] + seq.records[k].gt_micro for k in keep]
     q, truth = np.concatenate(qs), np.array(truth)
+    extra = [db]
+    if args.distractor_sets:
+        for seq in ds.sequences(args.distractor_sets):
+            feats = loc.provider.for_paths([r.rgb for r in seq.records[:: args.every]])
+            extra.append(np.asarray(loc.describe(feats), dtype=np.float32))
+    real = np.concatenate(extra)
     ev, offset = load_spectrum(args.spectrum)
-    sets = {"real": (db, q, truth)}
-    for noise in args.noise:
-        lm = LatentMap(
-            len(db) - len(db) % 8,
-            dim=db.shape[1],
-            latent=db.shape[1],
-            seed=0,
-            spectrum=ev,
-            offset=offset,
-        )
-        sets[f"synthetic, noise {noise}"] = (lm.db, *lm.queries(len(q), noise=noise, seed=1))
-    iso = LatentMap(len(db) - len(db) % 8, dim=db.shape[1], latent=64, seed=0)
-    sets["isotropic latent 64, noise 0.5"] = (iso.db, *iso.queries(len(q), noise=0.5, seed=1))
-    out = {"dataset": str(args.dataset), "backend": args.backend, "lists": args.lists, "sets": {}}
-    for name, (x, qq, tt) in sets.items():
-        flat = faiss.IndexFlatIP(x.shape[1])
-        flat.add(x)
-        _, top = flat.search(qq, 1)
-        ivf = faiss.index_factory(x.shape[1], f"IVF{args.lists},Flat", faiss.METRIC_L2)
-        ivf.train(x)
-        ivf.add(x)
-        row = {
-            "micro_nodes": len(x),
-            "queries": len(qq),
-            "exact_r@1": float(np.mean(top[:, 0] == tt)),
-        }
-        agree = {}
-        for nprobe in (1, 2, 4, 8, 16, 32):
-            ivf.nprobe = nprobe
-            _, got = ivf.search(qq, 1)
-            agree[f"{nprobe / args.lists:.3f}"] = float(np.mean(got[:, 0] == top[:, 0]))
-        row["same_top1_by_share_probed"] = agree
-        out["sets"][name] = row
-        print(name, json.dumps(row), flush=True)
+    out = {
+        "dataset": str(args.dataset),
+        "backend": args.backend,
+        "query_sets": args.sets,
+        "distractor_sets": args.distractor_sets,
+        "sizes": {},
+    }
+    sizes = sorted({len(db), len(real)} | {n for n in args.sizes if len(db) < n < len(real)})
+    perm = np.random.default_rng(args.seed).permutation(len(real) - len(db)) + len(db)
+    for size in sizes:
+        x = real[np.concatenate([np.arange(len(db)), np.sort(perm[: size - len(db)])])]
+        n = size - size % 8
+        sets = {"real": (x, q, truth)}
+        for noise in args.noise:
+            lm = LatentMap(n, dim=x.shape[1], latent=x.shape[1], seed=0, spectrum=ev, offset=offset)
+            sets[f"synthetic, noise {noise}"] = (lm.db, *lm.queries(len(q), noise=noise, seed=1))
+        if size == len(db):
+            iso = LatentMap(n, dim=x.shape[1], latent=64, seed=0)
+            sets["isotropic latent 64, noise 0.5"] = (iso.db, *iso.queries(len(q), 0.5, seed=1))
+        out["sizes"][str(size)] = {}
+        for name, (xx, qq, tt) in sets.items():
+            row = _ann_difficulty(xx, qq, tt, args.lists)
+            out["sizes"][str(size)][name] = row
+            print(size, name, json.dumps(row), flush=True)
     return out
 
 
@@ -175,7 +212,9 @@ def retrieval(args) -> dict:
         single.append((time.perf_counter() - t0) * 1e3)
     del flat
     faiss.omp_set_num_threads(args.build_threads)
-    cfg = SearchConfig(index="ivfpq", shortlist=args.shortlist, pca=args.pca, pq=args.pq)
+    cfg = SearchConfig(
+        index="ivfpq", nlist=args.nlist, shortlist=args.shortlist, pca=args.pca, pq=args.pq
+    )
     t0 = time.perf_counter()
     index = MapIndex(lm.db, cfg, seed=args.seed)
     build_s = time.perf_counter() - t0
@@ -194,6 +233,9 @@ def retrieval(args) -> dict:
         t0 = time.perf_counter()
         index.search_batch(q, 1)
         batched = (time.perf_counter() - t0) / len(q) * 1e3
+        t0 = time.perf_counter()
+        index.search_batch(q, 1, threads=args.threads)
+        batched_threads = (time.perf_counter() - t0) / len(q) * 1e3
         r1 = float(np.mean(top1 == truth))
         rows.append(
             {
@@ -201,6 +243,7 @@ def retrieval(args) -> dict:
                 "ms_per_query_mean": statistics.fmean(times),
                 "ms_per_query_median": statistics.median(times),
                 "ms_per_query_batched": batched,
+                f"ms_per_query_batched_{args.threads}_threads": batched_threads,
                 "r@1": r1,
                 "of_exact_r@1": r1 / exact_r1 if exact_r1 else float("nan"),
                 "same_top1_as_exact": float(np.mean(top1 == exact_top)),
@@ -423,7 +466,9 @@ def main(argv=None) -> int:
     r.add_argument("--spectrum", default=str(SPECTRUM), help="a spectrum file, or none")
     r.add_argument("--noise", type=float, default=1.0)
     r.add_argument("--queries", type=int, default=1000)
+    r.add_argument("--nlist", type=int, default=0, help="0: 4·√N (auto_nlist)")
     r.add_argument("--shortlist", type=int, default=256)
+    r.add_argument("--threads", type=int, default=2, help="faiss threads of the batched rows")
     r.add_argument("--pca", type=int, default=0)
     r.add_argument("--pq", default="auto")
     r.add_argument("--nprobe", type=int, nargs="+", default=[128, 512, 1024, 2048])
@@ -448,11 +493,14 @@ def main(argv=None) -> int:
     for x in (sp, ca):
         x.add_argument("dataset", type=Path)
         x.add_argument("--backend", default="netvlad:kmeans-pca512")
-    ca.add_argument("--set", default="test")
-    ca.add_argument("--every", type=int, default=4)
-    ca.add_argument("--lists", type=int, default=64)
+    sets = lambda t: [x for x in t.split(",") if x]  # noqa: E731
+    ca.add_argument("--sets", type=sets, default=["test", "test-night", "test-ph", "tr-t"])
+    ca.add_argument("--every", type=int, default=2)
+    ca.add_argument("--distractor-sets", type=sets, default=["train", "tr-a"])
+    ca.add_argument("--sizes", type=int, nargs="*", default=[17_280], help="real map sizes")
+    ca.add_argument("--lists", type=int, default=0, help="0: auto_nlist (4·√N)")
     ca.add_argument("--spectrum", default=str(SPECTRUM))
-    ca.add_argument("--noise", type=float, nargs="+", default=[1.0, 2.0])
+    ca.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0])
     w = sub.add_parser("workers")
     w.add_argument("data", type=Path)
     w.add_argument("--backends", type=lambda t: t.split(","), default=["hog", "mlf", "sad"])

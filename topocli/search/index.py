@@ -178,25 +178,31 @@ class MapIndex:
         keep = ids[0] >= 0
         return ids[0][keep], sims[0][keep]
 
-    def _search_index(self, q: np.ndarray, at_least: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def _search_index(
+        self, q: np.ndarray, at_least: int = 0, threads: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Q × k shortlist ids (−1 where fewer were found) and their exact similarities."""
         k = min(max(self.config.shortlist, at_least), self.n)
-        # on one thread: faiss's OpenMP threads would otherwise spin after each search and
-        # starve the networks' threads (a GRNN window step went from 16 to 500 ms)
-        with _one_thread():
+        # on one thread by default: faiss's OpenMP threads would otherwise spin after each
+        # search and starve the networks' threads (a GRNN window step went from 16 to 500 ms)
+        with _one_thread(threads):
             dist, ids = self._index.search(np.ascontiguousarray(q), k)
         if self.kind == "ivfpq" and self.unit:
             dist = 1.0 - 0.5 * dist  # squared L2 between unit vectors → cosine
         return ids, dist.astype(np.float32, copy=False)
 
-    def search_batch(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def search_batch(
+        self, q: np.ndarray, k: int, threads: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`search` of every row of ``q`` (Q × D) in one call: Q × k ids (−1 past the
-        end of a short list) and similarities, each row in :meth:`search`'s order."""
+        end of a short list) and similarities, each row in :meth:`search`'s order. ``threads``:
+        faiss's threads for an approximate search (the queries split among them; the same
+        answers on any number)."""
         from topocli.backend import top_order
 
         q = np.asarray(q, dtype=np.float32).reshape(len(q), -1)
         if self.approximate:
-            ids, sims = self._search_index(q)
+            ids, sims = self._search_index(q, threads=threads)
         else:
             sims = _dot_many(self.db, q)
             ids = np.broadcast_to(np.arange(self.n), sims.shape)
@@ -245,14 +251,17 @@ def _dot(db: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 class _one_thread:
-    """faiss on one OpenMP thread inside the block (see the module docstring: deterministic
-    builds, and no spinning OpenMP threads beside the networks')."""
+    """faiss on one OpenMP thread (or ``threads``) inside the block (see the module docstring:
+    deterministic builds, and no spinning OpenMP threads beside the networks')."""
+
+    def __init__(self, threads: int = 1):
+        self.threads = threads
 
     def __enter__(self):
         import faiss
 
         self._n = faiss.omp_get_max_threads()
-        faiss.omp_set_num_threads(1)
+        faiss.omp_set_num_threads(self.threads)
 
     def __exit__(self, *exc: object) -> None:
         import faiss
