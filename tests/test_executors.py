@@ -4,6 +4,7 @@ processes or on a local Ray instance; streamed predictions; bad executor setting
 import importlib.util
 import json
 
+import numpy as np
 import pytest
 
 from topocli.data.native import load_dataset
@@ -142,3 +143,44 @@ def test_a_training_that_changes_its_config_is_still_shared_with_its_twin(tiny_d
     assert rows["grnn:nogc@twin"]["trained"]["shared_with"] == "grnn:nogc"
     assert rows["grnn:nogc"]["config"]["feature_dim"] < 2_000
     assert rows["grnn:nogc"]["sets"] == rows["grnn:nogc@twin"]["sets"]
+
+
+def test_this_process_steps_a_sequence_only_when_compare_asks_for_it(tiny_dataset_master):
+    """The local executor's runs are made one sequence at a time, as compare consumes them
+    (scored, written, let go): nothing is stepped before it is asked for, a failure while
+    stepping ends the environment with the row's error, and the runs are those of a whole
+    run_environment."""
+    from topocli.backend import create_backend
+    from topocli.eval.executors import RunJob, do_run
+    from topocli.eval.runner import run_environment
+
+    ds = load_dataset(tiny_dataset_master)
+    sets = tuple(ds.sets)  # every set: an environment with several sequences
+    per_env: dict = {}
+    for s in ds.sequences(list(sets)):
+        per_env[s.env_id] = per_env.get(s.env_id, 0) + 1
+    env = max(per_env, key=per_env.get)
+    assert per_env[env] >= 2
+    job = RunJob(str(ds.root), None, env, sets)
+    b = create_backend("sad", seed=0)
+    calls = []
+    step = b.step
+    b.step = lambda frame: calls.append(1) or step(frame)
+    res = do_run(job, backend=b, data=ds, stream=True)
+    assert calls == [] and res.error is None and res.prepare_s >= 0
+    first = next(res.sequences)
+    assert len(calls) == len(first.frame)  # one sequence stepped, no more
+    rest = list(res.sequences)
+    assert rest and res.error is None
+    seqs = [s for s in ds.sequences(list(sets)) if s.env_id == env]
+    whole, _, _ = run_environment(create_backend("sad", seed=0), ds.environments[env].graph, seqs)
+    streamed = [first, *rest]
+    assert [r.seq_id for r in streamed] == [r.seq_id for r in whole]
+    assert all(np.array_equal(a.ranking, w.ranking) for a, w in zip(streamed, whole, strict=True))
+
+    def broken(frame):
+        raise RuntimeError("sensor unplugged")
+
+    b.step = broken
+    res = do_run(job, backend=b, data=ds, stream=True)
+    assert list(res.sequences) == [] and "sensor unplugged" in res.error

@@ -187,3 +187,44 @@ def test_place_recall_is_the_true_place_among_the_top_n():
     assert place_recall_at_n(ranked, ranked[:, 0], (1,))[1] == macro_node_accuracy(
         ranked[:, 0], ranked[:, 0]
     )
+
+
+def test_scoring_a_sequence_at_a_time_in_any_order_equals_scoring_all(monkeypatch):
+    """SetScorer (compare's streaming path) fed the runs one by one, shuffled, gives exactly
+    env_results: the same rates and the per-frame hits in (sequence id, frame) order."""
+    from topocli.eval.runner import SetScorer, env_results
+
+    rng = np.random.default_rng(3)
+    views = 2
+    g = make_graph(30, [(k, k + 1) for k in range(29)], views=views)
+    runs = []
+    for s in range(6):
+        n = int(rng.integers(5, 40))
+        gt_micro = rng.integers(0, 60, n)
+        gt_micro[rng.random(n) < 0.1] = -1
+        runs.append(
+            SequenceRun(
+                env_id="e",
+                seq_id=f"s{5 - s}",  # ids unique in an environment, as datasets require
+                split="test" if s % 2 else "night",
+                frame=np.arange(n),
+                t=np.zeros(n),
+                ranking=rng.integers(0, 60, (n, 20)).astype(np.int32),
+                scores=np.zeros((n, 20), np.float32),
+                gt_micro=gt_micro,
+                gt_macro=np.where(gt_micro >= 0, gt_micro // views, -1),
+                positions=rng.normal(0, 5, (n, 3)),
+                matches=[(int(m),) if rng.random() < 0.7 else () for m in gt_micro],
+            )
+        )
+    whole = env_results(g, runs, ["test", "night", "absent"], 0.5)
+    assert set(whole) == {"test", "night"}
+    for order in (runs[::-1], [runs[k] for k in rng.permutation(len(runs))]):
+        scorer = SetScorer(g, ["test", "night", "absent"], 0.5)
+        for r in order:
+            scorer.add(r)
+        got = scorer.result()
+        for split in whole:
+            assert got[split][0] == whole[split][0]
+            assert list(got[split][1]) == list(whole[split][1])
+            assert all(np.array_equal(got[split][1][k], whole[split][1][k]) for k in got[split][1])

@@ -138,6 +138,10 @@ def test_hops_between_searches_instead_of_the_matrix_on_large_graphs(monkeypatch
     assert np.array_equal(fresh.hops_between(a, b), dense)
     assert np.isinf(fresh.hops_between(np.array([60]), np.array([0]))).all()
     assert fresh.hops_between(np.int64(3), np.int64(0)) == 3.0
+    for limit in (0, 1, 2, 5):  # counts above the limit are inf, on both paths
+        clipped = np.where(dense <= limit, dense, np.inf)
+        assert np.array_equal(fresh.hops_between(a, b, limit=limit), clipped)
+        assert np.array_equal(g.hops_between(a, b, limit=limit), clipped)
     assert "hop_distances" not in fresh.__dict__  # the matrix was never built
 
 

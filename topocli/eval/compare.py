@@ -35,8 +35,8 @@ from topocli.eval.report import RESULTS_SCHEMA
 from topocli.eval.runner import (
     BackendRun,
     SequenceRun,
+    SetScorer,
     aggregate,
-    env_results,
     evaluate,
     latency,
     latency_of,
@@ -160,9 +160,11 @@ def compare(
     entry as ``trained``).
 
     The work runs as jobs on ``executor`` (topocli.eval.executors; default: this process) and is
-    scored one environment at a time as it arrives: only the environments' metrics, per-frame
-    hits and timings are kept, each environment's predictions go to ``on_sequences`` (``compare
-    --out`` writes them to disk), and whole runs are kept only in ``keep_runs`` when given.
+    scored a sequence at a time as it arrives (in this process, each sequence is stepped only
+    when the previous one has been scored and let go): only the environments' metrics,
+    per-frame hits and timings are kept, each sequence's predictions go to ``on_sequences``
+    (``compare --out`` writes them to disk), and whole runs are kept only in ``keep_runs`` when
+    given.
     """
     ex = executor or LocalExecutor()
     started = time.perf_counter()
@@ -203,19 +205,26 @@ def compare(
             if res.error is not None:
                 row.error = res.error
                 break
-            graph = dataset.environments[env_id].graph
-            per_env[env_id] = env_results(graph, res.sequences, sets, radius_m)
-            timings.extend(r.timings for r in res.sequences)
+            scorer = SetScorer(dataset.environments[env_id].graph, sets, radius_m)
+            # a sequence at a time (this process's runs are made as they are asked for):
+            # scored, its predictions written, then let go unless --grids keeps it
+            for run in res.sequences:
+                scorer.add(run)
+                timings.append(run.timings)
+                if on_sequences:
+                    on_sequences(row.spec, [run])
+                if keep_runs is not None:
+                    kept.append(run)
+                if on_frame:
+                    for _ in range(len(run.frame)):
+                        on_frame()
+            if res.error is not None:  # found while stepping a streamed environment
+                row.error = res.error
+                break
+            per_env[env_id] = scorer.result()
             prepare_s[env_id] = res.prepare_s
             if res.search is not None:
                 search[env_id] = res.search
-            if on_sequences:
-                on_sequences(row.spec, res.sequences)
-            if keep_runs is not None:
-                kept.extend(res.sequences)
-            if on_frame:
-                for _ in range(sum(len(r.frame) for r in res.sequences)):
-                    on_frame()
         if row.error is not None:
             entries.append(failed_entry(row.spec, row.error))
             continue
@@ -375,7 +384,10 @@ def _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params):
     if not ex.parallel:  # this process: the row's own backend, every environment in turn
         return (
             do_run(
-                RunJob(str(dataset.root), None, e, tuple(sets)), backend=row.backend, data=dataset
+                RunJob(str(dataset.root), None, e, tuple(sets)),
+                backend=row.backend,
+                data=dataset,
+                stream=True,
             )
             for e in env_ids
         )

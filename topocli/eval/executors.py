@@ -25,6 +25,7 @@ path (a shared file system on a cluster).
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -148,18 +149,38 @@ def do_features(job: FeatureJob) -> int:
     return len(job.paths)
 
 
-def do_run(job: RunJob, backend=None, data=None) -> RunResult:
-    """One backend on one environment; ``backend`` and ``data`` given: this process's own."""
-    from topocli.eval.runner import run_environment
+def do_run(job: RunJob, backend=None, data=None, stream: bool = False) -> RunResult:
+    """One backend on one environment; ``backend`` and ``data`` given: this process's own.
+
+    ``stream``: the map is prepared now and ``sequences`` is an iterator that steps each
+    sequence as it is asked for — the caller scores and writes one sequence's run and lets it
+    go before the next is made; ``search`` is filled in, or ``error`` set, when it ends."""
+    from topocli.eval.runner import run_environment, run_sequence
 
     try:
         data = data if data is not None else _dataset(job.dataset)
         b = backend if backend is not None else _worker_backend(job.recipe)
         seqs = [s for s in data.sequences(list(job.sets)) if s.env_id == job.env_id]
-        runs, prepare_s, search = run_environment(b, data.environments[job.env_id].graph, seqs)
-        return RunResult(runs, prepare_s, search)
+        graph = data.environments[job.env_id].graph
+        if not stream:
+            runs, prepare_s, search = run_environment(b, graph, seqs)
+            return RunResult(runs, prepare_s, search)
+        t0 = time.perf_counter()
+        b.prepare(graph)
+        res = RunResult(prepare_s=time.perf_counter() - t0)
     except Exception as exc:  # noqa: BLE001 - a row's failure, reported in its row
         return RunResult(error=failure(exc))
+
+    def steps():
+        try:
+            for s in seqs:
+                yield run_sequence(b, s)
+            res.search = b.search_info()
+        except Exception as exc:  # noqa: BLE001 - as above, found while stepping
+            res.error = failure(exc)
+
+    res.sequences = steps()
+    return res
 
 
 def _call(job):

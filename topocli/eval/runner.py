@@ -8,6 +8,7 @@ mean ± std per evaluation set (DESIGN §6).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,7 +32,7 @@ class SequenceRun:
     split: str
     frame: np.ndarray  # (K,) frame index
     t: np.ndarray  # (K,)
-    ranking: np.ndarray  # (K, k) micro ids, best first
+    ranking: np.ndarray  # (K, k) micro ids (int32), best first
     scores: np.ndarray  # (K, k) their scores
     gt_micro: np.ndarray  # (K,) -1 where unknown
     gt_macro: np.ndarray  # (K,)
@@ -54,7 +55,7 @@ def run_sequence(
     backend.warm(seq)
     backend.reset()
     n = len(seq)
-    ranking = np.full((n, TOP_K), -1, dtype=np.int64)
+    ranking = np.full((n, TOP_K), -1, dtype=np.int32)  # micro ids; 80 bytes a frame
     scores = np.full((n, TOP_K), np.nan, dtype=np.float32)
     timings: dict[str, np.ndarray] = {"total": np.zeros(n)}
     for k, frame in enumerate(seq.frames(backend.modalities)):
@@ -134,6 +135,80 @@ HIT_METRICS = ("mna", "oha", "vpr@1")
 SCORE_BLOCK = 16_384
 
 
+class EnvScorer:
+    """The metrics of one environment's frames (with ground truth) accumulated a sequence at a
+    time: each sequence's hit counts are added as it arrives (:data:`SCORE_BLOCK` frames at a
+    time) and only its per-frame hits are kept, so a streaming ``compare`` can drop a
+    sequence's rankings once scored. :meth:`result` equals scoring every frame at once
+    (counts / frames), the per-frame hits in (sequence id, frame) order whatever order the
+    sequences came in."""
+
+    def __init__(self, graph: TopoGraph, radius_m: float):
+        self.graph, self.radius_m = graph, radius_m
+        self.counts: dict[str, int] = {}
+        self.sizes = {"frames": 0, "positioned": 0, "with_set": 0}
+        self.no_match = 0
+        self._hits: list[tuple[str, int, dict[str, list[np.ndarray]]]] = []
+
+    def add(self, run: SequenceRun) -> None:
+        matches = run.matches or [None] * len(run.frame)
+        self.no_match += sum(m == () for m in matches)
+        keep = run.gt_macro >= 0
+        hits: dict[str, list[np.ndarray]] = {}
+        self._hits.append((run.seq_id, len(self._hits), hits))
+        if not keep.any():
+            return
+        # graphs with fewer than 20 micro nodes rank them all: the width of the first scored
+        # frame (every frame of a run ranks as many)
+        width = int((run.ranking[np.flatnonzero(keep)[0]] >= 0).sum())
+        for i in range(0, len(run.frame), SCORE_BLOCK):
+            b = slice(i, i + SCORE_BLOCK)
+            _score_block(
+                self.graph,
+                run.ranking[b, :width],
+                run.gt_micro[b],
+                run.gt_macro[b],
+                run.positions[b],
+                matches[b],
+                self.radius_m,
+                self.counts,
+                self.sizes,
+                hits,
+            )
+
+    def result(self, hits: dict | None = None) -> dict[str, float] | None:
+        """The metrics (None without frames with ground truth); ``hits`` given: filled with
+        the per-frame 0/1 of :data:`HIT_METRICS`."""
+        if not self.sizes["frames"]:
+            return None
+        sizes = self.sizes
+        out: dict[str, float] = {}
+        for name, c in self.counts.items():
+            n = sizes[
+                "with_set"
+                if name.startswith("vpr@")
+                else "positioned"
+                if name.startswith("recall@")
+                else "frames"
+            ]
+            out[name] = c / n
+        if not sizes["positioned"]:
+            out.update({f"recall@{n}@rho": float("nan") for n in RECALL_NS})
+        out = {k: out[k] for k in _metric_keys(self.graph, bool(sizes["with_set"])) if k in out}
+        if hits is not None:
+            ordered = [h for _, _, h in sorted(self._hits, key=lambda x: x[:2])]
+            for name in dict.fromkeys(k for h in ordered for k in h):
+                parts = [a for h in ordered for a in h.get(name, [])]
+                hits[name] = np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
+        if self.no_match:
+            for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "p", "vpr")]:
+                scored = sizes["with_set"] if name.startswith("vpr@") else sizes["frames"]
+                out[f"{name}/all"] = M.over_all_queries(out[name], scored, self.no_match)
+        out["frames"] = float(sizes["frames"])
+        out["no_match_frames"] = float(self.no_match)
+        return out
+
+
 def env_metrics(
     graph: TopoGraph, runs: list[SequenceRun], radius_m: float, hits: dict | None = None
 ) -> dict[str, float] | None:
@@ -143,58 +218,13 @@ def env_metrics(
     frames with a true match; where some frames are known to have none, every hit rate is also
     given over all frames with known truth (``mna/all``, ``r@N/all``, ``vpr@N/all``).
 
-    Scored in blocks of :data:`SCORE_BLOCK` frames: each block gives hit counts and the counts
-    add up, so the rates are exactly those of scoring every frame at once (count / frames)."""
-    ranking = np.concatenate([r.ranking for r in runs])
-    gt_micro = np.concatenate([r.gt_micro for r in runs])
-    gt_macro = np.concatenate([r.gt_macro for r in runs])
-    pos = np.concatenate([r.positions for r in runs])
-    matches = [m for r in runs for m in (r.matches or [None] * len(r.frame))]
-    keep = gt_macro >= 0
-    no_match = sum(m == () for m in matches)
-    if not keep.any():
-        return None
-    # graphs with fewer than 10 micro nodes rank them all: the width of the first scored frame
-    width = int((ranking[np.flatnonzero(keep)[0]] >= 0).sum())
-    counts: dict[str, int] = {}
-    sizes = {"frames": 0, "positioned": 0, "with_set": 0}
-    for i in range(0, len(ranking), SCORE_BLOCK):
-        b = slice(i, i + SCORE_BLOCK)
-        _score_block(
-            graph,
-            ranking[b, :width],
-            gt_micro[b],
-            gt_macro[b],
-            pos[b],
-            matches[b],
-            radius_m,
-            counts,
-            sizes,
-            hits,
-        )
-    out: dict[str, float] = {}
-    for name, c in counts.items():
-        n = sizes[
-            "with_set"
-            if name.startswith("vpr@")
-            else "positioned"
-            if name.startswith("recall@")
-            else "frames"
-        ]
-        out[name] = c / n
-    if not sizes["positioned"]:
-        out.update({f"recall@{n}@rho": float("nan") for n in RECALL_NS})
-    out = {k: out[k] for k in _metric_keys(graph, bool(sizes["with_set"])) if k in out}
-    if hits is not None:
-        for name in list(hits):
-            hits[name] = np.concatenate(hits[name]) if hits[name] else np.zeros(0, dtype=bool)
-    if no_match:
-        for name in [k for k in out if k.split("@")[0] in ("mna", "oha", "r", "p", "vpr")]:
-            scored = sizes["with_set"] if name.startswith("vpr@") else sizes["frames"]
-            out[f"{name}/all"] = M.over_all_queries(out[name], scored, no_match)
-    out["frames"] = float(sizes["frames"])
-    out["no_match_frames"] = float(no_match)
-    return out
+    Scored in blocks of :data:`SCORE_BLOCK` frames, a sequence at a time (:class:`EnvScorer`):
+    each block gives hit counts and the counts add up, so the rates are exactly those of
+    scoring every frame at once (count / frames)."""
+    scorer = EnvScorer(graph, radius_m)
+    for r in runs:
+        scorer.add(r)
+    return scorer.result(hits)
 
 
 def _metric_keys(graph: TopoGraph, with_set: bool) -> list[str]:
@@ -229,7 +259,9 @@ def _score_block(
     matches = [m for m, k in zip(matches, keep, strict=True) if k]
     n = len(gt_macro)
     ranked_macro = graph.macro_of[ranking]
-    hops = graph.hops_between  # the M × M matrix on small graphs, searches on large ones
+    # every hop metric asks whether a place is within one hop (DESIGN §6): on a large graph
+    # that is a look-up in the adjacency, not a search per true place
+    hops = functools.partial(graph.hops_between, limit=1)
 
     def add(name: str, rate: float, frames: int) -> None:
         counts[name] = counts.get(name, 0) + int(round(rate * frames))
@@ -279,19 +311,38 @@ def env_results(
     graph: TopoGraph, runs: list[SequenceRun], sets: list[str], radius_m: float
 ) -> dict[str, tuple[dict[str, float], dict[str, np.ndarray]] | None]:
     """Per set, one environment's metrics and per-frame hits (None without ground truth), from
-    its runs alone: a streaming compare scores each environment as it finishes and keeps only
-    this."""
-    out = {}
-    for split in sets:
-        mine = [r for r in runs if r.split == split]
-        if not mine:
-            continue
-        hits: dict[str, np.ndarray] = {}
-        # frames in (sequence id, frame) order whatever the run's order: the per-frame hits
-        # of two backends line up for paired tests, and the bootstrap sees one order
-        m = env_metrics(graph, sorted(mine, key=lambda r: r.seq_id), radius_m, hits)
-        out[split] = None if m is None else (m, hits)
-    return out
+    its runs alone (:class:`SetScorer` is the same a sequence at a time, as compare scores)."""
+    scorer = SetScorer(graph, sets, radius_m)
+    for r in runs:
+        scorer.add(r)
+    return scorer.result()
+
+
+class SetScorer:
+    """:func:`env_results` accumulated a sequence at a time: one :class:`EnvScorer` per set."""
+
+    def __init__(self, graph: TopoGraph, sets: list[str], radius_m: float):
+        self.sets = list(sets)
+        self.scorers = {s: EnvScorer(graph, radius_m) for s in self.sets}
+        self.seen: set[str] = set()
+
+    def add(self, run: SequenceRun) -> None:
+        if run.split in self.scorers:
+            self.scorers[run.split].add(run)
+            self.seen.add(run.split)
+
+    def result(self) -> dict[str, tuple[dict[str, float], dict[str, np.ndarray]] | None]:
+        out = {}
+        for split in self.sets:
+            if split not in self.seen:
+                continue
+            # per-frame hits in (sequence id, frame) order whatever the run's order: the
+            # per-frame hits of two backends line up for paired tests, and the bootstrap
+            # sees one order
+            hits: dict[str, np.ndarray] = {}
+            m = self.scorers[split].result(hits)
+            out[split] = None if m is None else (m, hits)
+        return out
 
 
 def aggregate(

@@ -186,22 +186,39 @@ class TopoGraph:
     # ones answer hops_between by breadth-first search from the nodes asked about.
     DENSE_HOPS_MAX = 4096
 
-    def hops_between(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def hops_between(self, a: np.ndarray, b: np.ndarray, limit: int | None = None) -> np.ndarray:
         """Hop counts between macro nodes ``a`` and ``b`` (index arrays of one broadcast shape;
         ``inf`` when unreachable), without an M × M matrix on a large graph: one breadth-first
         search per distinct node of ``b``, 256 at a time (memory 256 × M). Callers bound the
-        number of pairs (compare scores a block of frames at a time: runner.SCORE_BLOCK)."""
+        number of pairs (compare scores a block of frames at a time: runner.SCORE_BLOCK).
+
+        ``limit``: counts above it are ``inf`` — all a "within k hops" metric needs; on a large
+        graph each search then stops at ``limit`` hops, and ``limit`` 1 (every metric of DESIGN
+        §6) is a look-up in the adjacency, no search at all."""
         a, b = np.broadcast_arrays(np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64))
         if self.n_macro <= self.DENSE_HOPS_MAX:
-            return self.hop_distances[a, b]
-        from scipy.sparse.csgraph import shortest_path
+            d = self.hop_distances[a, b]
+            return d if limit is None else np.where(d <= limit, d, np.inf)
+        if limit is not None and limit <= 1:
+            out = np.full(a.shape, np.inf)
+            if limit >= 1 and a.size:
+                near = np.asarray(self.adjacency[a.ravel(), b.ravel()]).reshape(a.shape) != 0
+                out[near] = 1.0
+            if limit >= 0:
+                out[a == b] = 0.0
+            return out
+        from scipy.sparse.csgraph import dijkstra
 
         targets, where = np.unique(b, return_inverse=True)
         where = where.reshape(b.shape)
         out = np.empty(a.shape, dtype=np.float64)
         for s in range(0, len(targets), 256):
-            block = shortest_path(
-                self.adjacency, directed=False, unweighted=True, indices=targets[s : s + 256]
+            block = dijkstra(
+                self.adjacency,
+                directed=False,
+                unweighted=True,
+                indices=targets[s : s + 256],
+                limit=np.inf if limit is None else limit,
             )
             sel = (where >= s) & (where < s + 256)
             out[sel] = block[where[sel] - s, a[sel]]
