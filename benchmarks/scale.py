@@ -20,6 +20,7 @@ shared mean of NetVLAD-512 descriptors of the default benchmark's maps, measured
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -211,18 +212,10 @@ def retrieval(args) -> dict:
         flat.search(q[j : j + 1], 1)
         single.append((time.perf_counter() - t0) * 1e3)
     del flat
-    faiss.omp_set_num_threads(args.build_threads)
-    cfg = SearchConfig(
-        index="ivfpq", nlist=args.nlist, shortlist=args.shortlist, pca=args.pca, pq=args.pq
-    )
-    t0 = time.perf_counter()
-    index = MapIndex(lm.db, cfg, seed=args.seed)
-    build_s = time.perf_counter() - t0
-    _one_thread()
-    rows = []
-    ivf = index._ivf
-    for nprobe in args.nprobe:
-        ivf.nprobe = nprobe
+
+    def measure(index, **setting) -> dict:
+        """One query at a time, then batched on one and ``--threads`` threads."""
+        _one_thread()
         times, top1 = [], []
         for j in range(len(q)):
             t0 = time.perf_counter()
@@ -237,21 +230,21 @@ def retrieval(args) -> dict:
         index.search_batch(q, 1, threads=args.threads)
         batched_threads = (time.perf_counter() - t0) / len(q) * 1e3
         r1 = float(np.mean(top1 == truth))
-        rows.append(
-            {
-                "nprobe": nprobe,
-                "ms_per_query_mean": statistics.fmean(times),
-                "ms_per_query_median": statistics.median(times),
-                "ms_per_query_batched": batched,
-                f"ms_per_query_batched_{args.threads}_threads": batched_threads,
-                "r@1": r1,
-                "of_exact_r@1": r1 / exact_r1 if exact_r1 else float("nan"),
-                "same_top1_as_exact": float(np.mean(top1 == exact_top)),
-                "speedup_vs_exact_single": statistics.median(single) / statistics.median(times),
-            }
-        )
-        print(json.dumps(rows[-1]), flush=True)
-    return {
+        row = {
+            **setting,
+            "ms_per_query_mean": statistics.fmean(times),
+            "ms_per_query_median": statistics.median(times),
+            "ms_per_query_batched": batched,
+            f"ms_per_query_batched_{args.threads}_threads": batched_threads,
+            "r@1": r1,
+            "of_exact_r@1": r1 / exact_r1 if exact_r1 else float("nan"),
+            "same_top1_as_exact": float(np.mean(top1 == exact_top)),
+            "speedup_vs_exact_single": statistics.median(single) / statistics.median(times),
+        }
+        print(json.dumps(row), flush=True)
+        return row
+
+    out = {
         "micro_nodes": args.micro,
         "dim": args.dim,
         "latent": latent,
@@ -265,9 +258,33 @@ def retrieval(args) -> dict:
             "ms_per_query_single_thread_median": statistics.median(single),
             "ms_per_query_batched_all_threads": batch_ms,
         },
-        "index": {**index.info(), "build_s": build_s, "build_threads": args.build_threads},
-        "ivfpq": rows,
     }
+    # every code read (the default above index_above), by shortlist re-scored exactly
+    if args.pq_shortlists:
+        cfg = SearchConfig(index="pq", shortlist=max(args.pq_shortlists), pq=args.pq)
+        t0 = time.perf_counter()
+        index = MapIndex(lm.db, cfg, seed=args.seed)
+        out["pq_index"] = {**index.info(), "build_s": time.perf_counter() - t0}
+        out["pq"] = []
+        for short in args.pq_shortlists:
+            index.config = dataclasses.replace(cfg, shortlist=short)
+            out["pq"].append(measure(index, shortlist=short))
+        del index
+    # an inverted file of codes, by lists probed
+    if args.nprobe:
+        faiss.omp_set_num_threads(args.build_threads)
+        cfg = SearchConfig(
+            index="ivfpq", nlist=args.nlist, shortlist=args.shortlist, pca=args.pca, pq=args.pq
+        )
+        t0 = time.perf_counter()
+        index = MapIndex(lm.db, cfg, seed=args.seed)
+        build_s = time.perf_counter() - t0
+        out["index"] = {**index.info(), "build_s": build_s, "build_threads": args.build_threads}
+        out["ivfpq"] = []
+        for nprobe in args.nprobe:
+            index._ivf.nprobe = nprobe
+            out["ivfpq"].append(measure(index, nprobe=nprobe))
+    return out
 
 
 def grnn(args) -> dict:
@@ -471,7 +488,8 @@ def main(argv=None) -> int:
     r.add_argument("--threads", type=int, default=2, help="faiss threads of the batched rows")
     r.add_argument("--pca", type=int, default=0)
     r.add_argument("--pq", default="auto")
-    r.add_argument("--nprobe", type=int, nargs="+", default=[128, 512, 1024, 2048])
+    r.add_argument("--nprobe", type=int, nargs="*", default=[128, 512, 1024, 2048])
+    r.add_argument("--pq-shortlists", type=int, nargs="*", default=[64, 256, 1024])
     r.add_argument("--build-threads", type=int, default=2)
     g = sub.add_parser("grnn")
     g.add_argument("--places", type=int, default=10_000)

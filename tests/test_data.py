@@ -1,6 +1,7 @@
 """Native dataset format: loading, lazy images, validation errors."""
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -153,11 +154,20 @@ def test_frame_table_gives_back_every_record(tmp_path):
     assert table[-1] == recs[-1] and table[2:9:3] == recs[2:9:3]
     with pytest.raises(IndexError):
         table[13]
-    a, b = Sequence("s", "e", "test", table), Sequence("s", "e", "test", recs)
-    for name in ("gt_micro", "gt_macro", "frame_index", "times"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
-    assert np.array_equal(a.positions, b.positions, equal_nan=True)
-    assert a.matches == b.matches and a.modalities == b.modalities == {"rgb"}
+    a = Sequence("s", "e", "test", list(recs))  # a list is made a table
+    assert isinstance(a.records, FrameTable) and a.records == recs
+    for name, field in (
+        ("gt_micro", "gt_micro"),
+        ("gt_macro", "gt_macro"),
+        ("frame_index", "index"),
+        ("times", "t"),
+    ):
+        assert np.array_equal(getattr(a, name), [getattr(r, field) for r in recs]), name
+    want = np.array([r.pose[:3] if r.pose else (np.nan,) * 3 for r in recs])
+    assert np.array_equal(a.positions, want, equal_nan=True)
+    assert a.matches == [r.matches for r in recs] and a.modalities == {"rgb"}
+    a.records = [dataclasses.replace(r, pose=r.pose or (0.0,) * 4) for r in recs]
+    assert isinstance(a.records, FrameTable) and a.modalities == {"rgb", "pose"}
     one = FrameTable([recs[0]] * 4)  # one file for every frame (the streaming benchmark's)
     assert one == [recs[0]] * 4
 

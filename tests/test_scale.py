@@ -33,14 +33,18 @@ def test_auto_search_is_exact_on_small_maps_and_approximate_above_the_threshold(
     assert small.info() == {"index": "exact", "micro_nodes": 5000}
     big = MapIndex(db, SearchConfig(index_above=10_000))
     info = big.info()
-    assert big.kind == "ivfpq" and info["nlist"] == auto_nlist(20_000) == 512
-    assert info["nprobe"] == 256 and info["shortlist"] == 256 and info["build_s"] >= 0
-    assert info["codes"] == "PQ16x4fs" and info["pca"] == 0  # 4 dims a code, no PCA
-    # too few points to train the lists: searched exactly whatever was asked
+    assert big.kind == "pq" and info["shortlist"] == 256 and info["build_s"] >= 0
+    assert info["codes"] == "PQ8x4fs"  # every code read, 8 dims a code
+    ivf = MapIndex(db, SearchConfig(index="ivfpq")).info()
+    assert ivf["nlist"] == auto_nlist(20_000) == 512 and ivf["nprobe"] == 256
+    assert ivf["codes"] == "PQ16x4fs" and ivf["pca"] == 0  # 4 dims a code, no PCA
+    # too few points to train the lists or codes: searched exactly whatever was asked
     assert MapIndex(db[:1000], SearchConfig(index="ivfpq", nlist=512)).kind == "exact"
+    assert MapIndex(db[:600], SearchConfig(index="pq")).kind == "exact"
+    assert MapIndex(db[:700], SearchConfig(index="pq")).kind == "pq"
 
 
-@pytest.mark.parametrize("kind", ["ivfpq", "hnsw"])
+@pytest.mark.parametrize("kind", ["pq", "ivfpq", "hnsw"])
 def test_approximate_search_keeps_exact_recall_and_exact_scores(clustered, kind):
     db, q, truth = clustered
     exact = MapIndex(db, SearchConfig(index="exact"))
@@ -55,7 +59,7 @@ def test_approximate_search_keeps_exact_recall_and_exact_scores(clustered, kind)
     assert dense.shape == (len(db),) and np.isneginf(dense).sum() == len(db) - 256
 
 
-@pytest.mark.parametrize("kind", ["exact", "ivfpq"])
+@pytest.mark.parametrize("kind", ["exact", "pq", "ivfpq"])
 def test_batched_search_answers_each_query_as_a_single_search(clustered, kind):
     db, q, _ = clustered
     index = MapIndex(db, SearchConfig(index=kind, nprobe=32))
@@ -82,10 +86,11 @@ def test_calibrated_latent_map_has_the_measured_spectrum_and_shared_mean():
 
 def test_approximate_index_builds_are_deterministic(clustered):
     db, q, _ = clustered
-    a = MapIndex(db, SearchConfig(index="ivfpq"), seed=3)
-    b = MapIndex(db, SearchConfig(index="ivfpq"), seed=3)
-    for j in range(20):
-        assert np.array_equal(a.search(q[j], 20)[0], b.search(q[j], 20)[0])
+    for kind in ("pq", "ivfpq"):
+        a = MapIndex(db, SearchConfig(index=kind), seed=3)
+        b = MapIndex(db, SearchConfig(index=kind), seed=3)
+        for j in range(20):
+            assert np.array_equal(a.search(q[j], 20)[0], b.search(q[j], 20)[0])
 
 
 def test_prediction_from_candidates_ranks_like_from_scores():

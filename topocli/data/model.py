@@ -190,22 +190,26 @@ class FrameTable(SequenceABC):
 @dataclass
 class Sequence:
     """Ordered frames of one trajectory in one environment, with its evaluation-set name.
-    ``records`` is a :class:`FrameTable` when loaded from disk; any list of records works."""
+    ``records``: a :class:`FrameTable` (a list of records given is made one)."""
 
     id: str
     env_id: str
     split: str
-    records: FrameTable | list[FrameRecord]
+    records: FrameTable  # a list of FrameRecord is made a FrameTable
     root: Path | None = None
 
     def __len__(self) -> int:
         return len(self.records)
 
+    def __setattr__(self, name: str, value) -> None:
+        # records given or assigned as a list of FrameRecord become a table
+        if name == "records" and not isinstance(value, FrameTable):
+            value = FrameTable(value)
+        super().__setattr__(name, value)
+
     @property
     def modalities(self) -> frozenset[str]:
-        if isinstance(self.records, FrameTable):
-            return frozenset(m for m in MODALITIES if self.records.has(m))
-        return frozenset(m for m in MODALITIES if all(r.has(m) for r in self.records))
+        return frozenset(m for m in MODALITIES if self.records.has(m))
 
     def frame(self, k: int, modalities: frozenset[str] | set[str] | None = None) -> Frame:
         """Load frame ``k``; only the requested modalities are read (RGB always)."""
@@ -241,44 +245,28 @@ class Sequence:
 
     @property
     def gt_micro(self) -> np.ndarray:
-        if isinstance(self.records, FrameTable):
-            return self.records.gt_micro
-        return np.array([r.gt_micro for r in self.records], dtype=np.int64)
+        return self.records.gt_micro
 
     @property
     def gt_macro(self) -> np.ndarray:
-        if isinstance(self.records, FrameTable):
-            return self.records.gt_macro
-        return np.array([r.gt_macro for r in self.records], dtype=np.int64)
+        return self.records.gt_macro
 
     @property
     def matches(self) -> list[tuple[int, ...] | None]:
-        if isinstance(self.records, FrameTable):
-            return self.records.matches
-        return [r.matches for r in self.records]
+        return self.records.matches
 
     @property
     def frame_index(self) -> np.ndarray:
-        if isinstance(self.records, FrameTable):
-            return self.records.frame_index
-        return np.array([r.index for r in self.records], dtype=np.int64)
+        return self.records.frame_index
 
     @property
     def times(self) -> np.ndarray:
-        if isinstance(self.records, FrameTable):
-            return self.records.times
-        return np.array([r.t for r in self.records], dtype=np.float64)
+        return self.records.times
 
     @property
     def positions(self) -> np.ndarray:
         """N × 3 frame positions (NaN where a frame has no pose)."""
-        if isinstance(self.records, FrameTable):
-            return self.records.positions
-        out = np.full((len(self.records), 3), np.nan)
-        for k, r in enumerate(self.records):
-            if r.pose is not None:
-                out[k] = r.pose[:3]
-        return out
+        return self.records.positions
 
 
 @dataclass

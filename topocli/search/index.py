@@ -3,10 +3,11 @@
 A retrieval backend scores a query descriptor against every micro node of the map. Up to
 ``index_above`` micro nodes that is one exact matrix-vector product (the papers' protocol, and
 what every small map gets); above it, :class:`MapIndex` builds an approximate faiss index on the
-map — an inverted file of fast-scan product codes over a PCA of the descriptors (IVF-PQ, the
-default) or an HNSW graph — searches it for a shortlist and re-scores the shortlist exactly
-against the float descriptors, so the returned similarities are exact and only recall can
-suffer. Which search a row used is stated in its ``results.json`` entry (``search``).
+map — 4-bit fast-scan product codes of every micro node, all read by each query (``pq``, the
+default: at a million descriptors like real NetVLAD ones it keeps exact R@1 where an inverted
+file has to visit half its lists for 0.99), an inverted file of such codes (``ivfpq``), or an
+HNSW graph — searches it for a shortlist and re-scores the shortlist exactly against the float
+descriptors, so the returned similarities are exact and only recall can suffer. Which search a row used is stated in its ``results.json`` entry (``search``).
 
 Builds and searches run on one faiss thread: deterministic (a multi-threaded HNSW insert order
 depends on thread timing; k-means, PCA and the training sample are seeded), and faiss's OpenMP
@@ -23,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-KINDS = ("auto", "exact", "ivfpq", "hnsw")
+KINDS = ("auto", "exact", "pq", "ivfpq", "hnsw")
 SEARCH_FIELDS = frozenset(
     {"index", "index_above", "nlist", "nprobe", "pca", "pq", "shortlist", "hnsw_m", "ef_search"}
 )
@@ -33,7 +34,9 @@ SEARCH_FIELDS = frozenset(
 class SearchConfig:
     """Config fields of every retrieval backend (mixed into its Config)."""
 
-    # auto: exact up to index_above micro nodes, ivfpq above; exact | ivfpq | hnsw: always that
+    # auto: exact up to index_above micro nodes, pq above; exact | pq | ivfpq | hnsw: always that
+    # (pq: every micro node's fast-scan product code read, the shortlist re-scored exactly —
+    # on descriptors like real ones it keeps exact R@1 where an inverted file loses neighbours)
     index: str = "auto"
     index_above: int = 100_000
     nlist: int = 0  # IVF lists; 0: 4·√N rounded to a power of two, 64 … 65 536
@@ -41,7 +44,9 @@ class SearchConfig:
     # descriptors calibrated to real NetVLAD ones (docs/scale.md); fewer trade recall for speed
     nprobe: int = 0
     pca: int = 0  # unit descriptors PCA-reduced to this many dimensions first (0: none)
-    pq: str = "auto"  # faiss code of the lists; auto: PQ<d/4>x4fs (4 dims a 4-bit code), else SQ8
+    # faiss code: auto: 4-bit fast-scan codes of 8 dims each for pq (PQ<d/8>x4fs), 4 for
+    # ivfpq's lists (PQ<d/4>x4fs), SQ8 where d does not split so
+    pq: str = "auto"
     shortlist: int = 256  # approximate candidates re-scored exactly (re-rankers ask for more)
     hnsw_m: int = 32  # HNSW links per node (index=hnsw)
     ef_search: int = 128  # HNSW search depth (index=hnsw)
@@ -82,9 +87,10 @@ class MapIndex:
         n = len(self.db)
         kind = config.index
         if kind == "auto":
-            kind = "ivfpq" if n > config.index_above else "exact"
-        # an index needs enough points to train its lists; tiny maps are searched exactly
-        if kind == "ivfpq" and n < 39 * self._nlist(n):
+            kind = "pq" if n > config.index_above else "exact"
+        # an index needs enough points to train its lists (or codes); tiny maps are searched
+        # exactly
+        if (kind == "ivfpq" and n < 39 * self._nlist(n)) or (kind == "pq" and n < 39 * 16):
             kind = "exact"
         self.kind = kind
         self.build_s = 0.0
@@ -94,8 +100,9 @@ class MapIndex:
             t0 = time.perf_counter()
             # on one thread: faiss's OpenMP threads, once started, kept slowing the networks'
             # threads of every later step (a GRNN window step 31 → 530 ms on 2 cores)
+            build = {"pq": self._build_pq, "ivfpq": self._build_ivf, "hnsw": self._build_hnsw}
             with _one_thread():
-                self._index = self._build_ivf() if kind == "ivfpq" else self._build_hnsw()
+                self._index = build[kind]()
             self.build_s = time.perf_counter() - t0
             self.db = None  # the index holds the float descriptors it re-scores with
 
@@ -117,13 +124,10 @@ class MapIndex:
 
         n, d = self.db.shape
         nlist = self._nlist(n)
-        # unit vectors: L2 ranks as the inner product does and survives a PCA's centring; the
-        # similarity is then 1 - ‖q - x‖² / 2 exactly. Others are searched by inner product.
-        self.unit = bool(np.abs(np.linalg.norm(self.db, axis=1) - 1.0).max() < 1e-3)
+        metric = self._metric()
         pca = self.config.pca if self.unit and 0 < self.config.pca < d else 0
         self.codes = codes = self._codes(pca or d)
         spec = (f"PCA{pca}," if pca else "") + f"IVF{nlist},{codes},RFlat"
-        metric = faiss.METRIC_L2 if self.unit else faiss.METRIC_INNER_PRODUCT
         index = faiss.index_factory(d, spec, metric)
         rng = np.random.default_rng(self.seed)
         index.train(self.db[np.sort(rng.choice(n, size=min(n, 40 * nlist), replace=False))])
@@ -133,12 +137,35 @@ class MapIndex:
         self.nlist, self.pca = nlist, pca
         return index
 
-    def _codes(self, d: int) -> str:
-        """The lists' code: ``pq``, or for ``auto`` 4-bit fast-scan codes of 4 dimensions each
+    def _codes(self, d: int, dims: int = 4) -> str:
+        """The code: ``pq``, or for ``auto`` 4-bit fast-scan codes of ``dims`` dimensions each
         where ``d`` allows (an even number of them), 8-bit scalar codes otherwise."""
         if self.config.pq != "auto":
             return self.config.pq
-        return f"PQ{d // 4}x4fs" if d % 8 == 0 else "SQ8"
+        return f"PQ{d // dims}x4fs" if d % (2 * dims) == 0 else "SQ8"
+
+    def _metric(self):
+        """Unit vectors: L2, which ranks as the inner product does and survives a PCA's
+        centring (the similarity is then 1 - ‖q - x‖² / 2 exactly); others: inner product."""
+        import faiss
+
+        self.unit = bool(np.abs(np.linalg.norm(self.db, axis=1) - 1.0).max() < 1e-3)
+        return faiss.METRIC_L2 if self.unit else faiss.METRIC_INNER_PRODUCT
+
+    def _build_pq(self):
+        """Fast-scan product codes of every micro node (8 dimensions a 4-bit code), all read by
+        each query, and the ``shortlist`` best re-scored exactly against the float descriptors
+        (faiss's RFlat); the codes trained on up to 65,536 micro nodes."""
+        import faiss
+
+        n, d = self.db.shape
+        metric = self._metric()
+        self.codes = self._codes(d, dims=8)
+        index = faiss.index_factory(d, f"{self.codes},RFlat", metric)
+        rng = np.random.default_rng(self.seed)
+        index.train(self.db[np.sort(rng.choice(n, size=min(n, 65_536), replace=False))])
+        index.add(self.db)
+        return index
 
     def _build_hnsw(self):
         import faiss
@@ -161,6 +188,8 @@ class MapIndex:
                 codes=self.codes,
                 shortlist=self.config.shortlist,
             )
+        elif self.kind == "pq":
+            out.update(codes=self.codes, shortlist=self.config.shortlist)
         elif self.kind == "hnsw":
             out.update(m=self.config.hnsw_m, ef_search=self._index.hnsw.efSearch)
         if self.approximate:
@@ -187,7 +216,7 @@ class MapIndex:
         # search and starve the networks' threads (a GRNN window step went from 16 to 500 ms)
         with _one_thread(threads):
             dist, ids = self._index.search(np.ascontiguousarray(q), k)
-        if self.kind == "ivfpq" and self.unit:
+        if self.kind in ("pq", "ivfpq") and self.unit:
             dist = 1.0 - 0.5 * dist  # squared L2 between unit vectors → cosine
         return ids, dist.astype(np.float32, copy=False)
 
