@@ -152,19 +152,17 @@ def do_features(job: FeatureJob) -> int:
 def do_run(job: RunJob, backend=None, data=None, stream: bool = False) -> RunResult:
     """One backend on one environment; ``backend`` and ``data`` given: this process's own.
 
-    ``stream``: the map is prepared now and ``sequences`` is an iterator that steps each
+    The map is prepared now; with ``stream`` ``sequences`` is an iterator that steps each
     sequence as it is asked for — the caller scores and writes one sequence's run and lets it
-    go before the next is made; ``search`` is filled in, or ``error`` set, when it ends."""
-    from topocli.eval.runner import run_environment, run_sequence
+    go before the next is made; ``search`` is filled in, or ``error`` set, when it ends.
+    Without it (a worker's result, which travels whole) every sequence is stepped first."""
+    from topocli.eval.runner import run_sequence
 
     try:
         data = data if data is not None else _dataset(job.dataset)
         b = backend if backend is not None else _worker_backend(job.recipe)
         seqs = [s for s in data.sequences(list(job.sets)) if s.env_id == job.env_id]
         graph = data.environments[job.env_id].graph
-        if not stream:
-            runs, prepare_s, search = run_environment(b, graph, seqs)
-            return RunResult(runs, prepare_s, search)
         t0 = time.perf_counter()
         b.prepare(graph)
         res = RunResult(prepare_s=time.perf_counter() - t0)
@@ -175,11 +173,15 @@ def do_run(job: RunJob, backend=None, data=None, stream: bool = False) -> RunRes
         try:
             for s in seqs:
                 yield run_sequence(b, s)
-            res.search = b.search_info()
+            res.search = b.search_info()  # read after the steps, which it counts
         except Exception as exc:  # noqa: BLE001 - as above, found while stepping
             res.error = failure(exc)
 
     res.sequences = steps()
+    if not stream:
+        res.sequences = list(res.sequences)
+        if res.error is not None:
+            res.sequences = []
     return res
 
 

@@ -143,8 +143,8 @@ class EnvScorer:
     (counts / frames), the per-frame hits in (sequence id, frame) order whatever order the
     sequences came in."""
 
-    def __init__(self, graph: TopoGraph, radius_m: float):
-        self.graph, self.radius_m = graph, radius_m
+    def __init__(self, graph: TopoGraph, radius_m: float, keep_hits: bool = True):
+        self.graph, self.radius_m, self.keep_hits = graph, radius_m, keep_hits
         self.counts: dict[str, int] = {}
         self.sizes = {"frames": 0, "positioned": 0, "with_set": 0}
         self.no_match = 0
@@ -173,12 +173,12 @@ class EnvScorer:
                 self.radius_m,
                 self.counts,
                 self.sizes,
-                hits,
+                hits if self.keep_hits else None,
             )
 
     def result(self, hits: dict | None = None) -> dict[str, float] | None:
         """The metrics (None without frames with ground truth); ``hits`` given: filled with
-        the per-frame 0/1 of :data:`HIT_METRICS`."""
+        the per-frame 0/1 of :data:`HIT_METRICS` (kept unless made with ``keep_hits=False``)."""
         if not self.sizes["frames"]:
             return None
         sizes = self.sizes
@@ -221,7 +221,7 @@ def env_metrics(
     Scored in blocks of :data:`SCORE_BLOCK` frames, a sequence at a time (:class:`EnvScorer`):
     each block gives hit counts and the counts add up, so the rates are exactly those of
     scoring every frame at once (count / frames)."""
-    scorer = EnvScorer(graph, radius_m)
+    scorer = EnvScorer(graph, radius_m, keep_hits=hits is not None)
     for r in runs:
         scorer.add(r)
     return scorer.result(hits)

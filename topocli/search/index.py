@@ -7,7 +7,8 @@ map — 4-bit fast-scan product codes of every micro node, all read by each quer
 default: at a million descriptors like real NetVLAD ones it keeps exact R@1 where an inverted
 file has to visit half its lists for 0.99), an inverted file of such codes (``ivfpq``), or an
 HNSW graph — searches it for a shortlist and re-scores the shortlist exactly against the float
-descriptors, so the returned similarities are exact and only recall can suffer. Which search a row used is stated in its ``results.json`` entry (``search``).
+descriptors, so the returned similarities are exact and only recall can suffer. Which search a
+row used is stated in its ``results.json`` entry (``search``).
 
 Builds and searches run on one faiss thread: deterministic (a multi-threaded HNSW insert order
 depends on thread timing; k-means, PCA and the training sample are seeded), and faiss's OpenMP
@@ -101,7 +102,7 @@ class MapIndex:
             # on one thread: faiss's OpenMP threads, once started, kept slowing the networks'
             # threads of every later step (a GRNN window step 31 → 530 ms on 2 cores)
             build = {"pq": self._build_pq, "ivfpq": self._build_ivf, "hnsw": self._build_hnsw}
-            with _one_thread():
+            with _faiss_threads():
                 self._index = build[kind]()
             self.build_s = time.perf_counter() - t0
             self.db = None  # the index holds the float descriptors it re-scores with
@@ -128,10 +129,7 @@ class MapIndex:
         pca = self.config.pca if self.unit and 0 < self.config.pca < d else 0
         self.codes = codes = self._codes(pca or d)
         spec = (f"PCA{pca}," if pca else "") + f"IVF{nlist},{codes},RFlat"
-        index = faiss.index_factory(d, spec, metric)
-        rng = np.random.default_rng(self.seed)
-        index.train(self.db[np.sort(rng.choice(n, size=min(n, 40 * nlist), replace=False))])
-        index.add(self.db)
+        index = self._fit(faiss.index_factory(d, spec, metric), 40 * nlist)
         self._ivf = faiss.extract_index_ivf(index)
         self._ivf.nprobe = self.nprobe = min(self.config.nprobe or max(1, nlist // 2), nlist)
         self.nlist, self.pca = nlist, pca
@@ -158,12 +156,17 @@ class MapIndex:
         (faiss's RFlat); the codes trained on up to 65,536 micro nodes."""
         import faiss
 
-        n, d = self.db.shape
+        d = self.db.shape[1]
         metric = self._metric()
         self.codes = self._codes(d, dims=8)
-        index = faiss.index_factory(d, f"{self.codes},RFlat", metric)
+        return self._fit(faiss.index_factory(d, f"{self.codes},RFlat", metric), 65_536)
+
+    def _fit(self, index, sample: int):
+        """``index`` trained on ``sample`` micro nodes drawn with the seed, then every micro
+        node added."""
+        n = len(self.db)
         rng = np.random.default_rng(self.seed)
-        index.train(self.db[np.sort(rng.choice(n, size=min(n, 65_536), replace=False))])
+        index.train(self.db[np.sort(rng.choice(n, size=min(n, sample), replace=False))])
         index.add(self.db)
         return index
 
@@ -214,7 +217,7 @@ class MapIndex:
         k = min(max(self.config.shortlist, at_least), self.n)
         # on one thread by default: faiss's OpenMP threads would otherwise spin after each
         # search and starve the networks' threads (a GRNN window step went from 16 to 500 ms)
-        with _one_thread(threads):
+        with _faiss_threads(threads):
             dist, ids = self._index.search(np.ascontiguousarray(q), k)
         if self.kind in ("pq", "ivfpq") and self.unit:
             dist = 1.0 - 0.5 * dist  # squared L2 between unit vectors → cosine
@@ -279,8 +282,8 @@ def _dot(db: np.ndarray, q: np.ndarray) -> np.ndarray:
         return (torch.from_numpy(db) @ torch.from_numpy(q)).numpy()
 
 
-class _one_thread:
-    """faiss on one OpenMP thread (or ``threads``) inside the block (see the module docstring:
+class _faiss_threads:
+    """faiss on ``threads`` OpenMP threads (one by default) inside the block (see the module docstring:
     deterministic builds, and no spinning OpenMP threads beside the networks')."""
 
     def __init__(self, threads: int = 1):
