@@ -3,6 +3,7 @@ in proportion, validation on held-out *scenes*, early stopping, the best epoch k
 schedule recorded, and the decayed rate restored on resume."""
 
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -107,10 +108,9 @@ def test_a_state_saved_before_a_config_field_existed_still_resumes(tiny_dataset,
     part = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=1)))
     part.work_dir = tmp_path / "w"
     part.fit(ds, ["train"])
-    state = tmp_path / "w" / "grnn-train.json"
-    doc = json.loads(state.read_text())
-    del doc["config"]["tc_views"]  # as written by a version without the field
-    state.write_text(json.dumps(doc))
+    doc = _edit_state(
+        tmp_path / "w" / "grnn-train.safetensors", lambda d: d["config"].pop("tc_views")
+    )
     again = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=2)))
     again.work_dir = tmp_path / "w"
     report = again.fit(ds, ["train"])
@@ -122,3 +122,78 @@ def test_a_state_saved_before_a_config_field_existed_still_resumes(tiny_dataset,
     other = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=2, tc_views="place")))
     other.work_dir = tmp_path / "w"
     assert other.fit(ds, ["train"]).history[0]["seconds"] != doc["history"][0]["seconds"]
+
+
+def _edit_state(path, edit) -> dict:
+    """Rewrite a resumable state's record (kept in the safetensors header) through ``edit``."""
+    from safetensors import safe_open
+    from safetensors.numpy import load_file, save_file
+
+    with safe_open(str(path), framework="np") as fh:
+        doc = json.loads(fh.metadata()["topocli_train_state"])
+    edit(doc)
+    save_file(load_file(str(path)), str(path), metadata={"topocli_train_state": json.dumps(doc)})
+    return doc
+
+
+class _Killed(BaseException):
+    pass
+
+
+def test_killed_just_after_an_epochs_state_lands_resumes_to_the_same_weights(
+    tiny_dataset, tmp_path, monkeypatch
+):
+    """The state is one file: the instant after any epoch's rename is a consistent place to
+    stop. (It was weights and record in two files renamed one after the other; a kill between
+    them made the resumed run train that epoch twice, 1e-4 off an uninterrupted run.)"""
+    import topocli.nn.graph_localizer as gl
+
+    ds = load_dataset(tiny_dataset)
+    cfg = dict(SMALL, epochs=5, dropout=0.0)
+    ref = GRNNLocalizer(GRNNConfig(**cfg))
+    ref.fit(ds, ["train"])
+    want = {k: v.clone() for k, v in ref.model.state_dict().items()}
+
+    real, calls = gl.write_with_atomic, []
+
+    def dies_after_third(path, writer, **kw):
+        out = real(path, writer, **kw)
+        calls.append(Path(path).name)
+        if len(calls) == 3:
+            raise _Killed
+        return out
+
+    monkeypatch.setattr(gl, "write_with_atomic", dies_after_third)
+    part = GRNNLocalizer(GRNNConfig(**cfg))
+    part.work_dir = tmp_path / "w"
+    with pytest.raises(_Killed):
+        part.fit(ds, ["train"])
+    monkeypatch.undo()
+    assert sorted(p.name for p in (tmp_path / "w").iterdir()) == ["grnn-train.safetensors"]
+    again = GRNNLocalizer(GRNNConfig(**cfg))
+    again.work_dir = tmp_path / "w"
+    report = again.fit(ds, ["train"])
+    assert [h["epoch"] for h in again.train_info["history"]] == [1, 2, 3, 4, 5]
+    assert len(report.history) == 5
+    got = again.model.state_dict()
+    for k, v in want.items():
+        assert torch.equal(got[k], v), k
+
+
+def test_a_state_without_its_record_is_ignored_not_trusted(tiny_dataset, tmp_path):
+    from safetensors.numpy import load_file, save_file
+
+    ds = load_dataset(tiny_dataset)
+    part = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=1)))
+    part.work_dir = tmp_path / "w"
+    first = part.fit(ds, ["train"]).history[0]["seconds"]
+    state = tmp_path / "w" / "grnn-train.safetensors"
+    save_file(load_file(str(state)), str(state))  # weights without the record (a foreign file)
+    again = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=2)))
+    again.work_dir = tmp_path / "w"
+    hist = again.fit(ds, ["train"]).history
+    assert [h["epoch"] for h in hist] == [1, 2] and hist[0]["seconds"] != first  # from the start
+    state.write_bytes(b"not a safetensors file")
+    fresh = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=1)))
+    fresh.work_dir = tmp_path / "w"
+    assert len(fresh.fit(ds, ["train"]).history) == 1

@@ -40,7 +40,7 @@ from topocli.features.provider import FeatureProvider
 from topocli.graph.model import TopoGraph
 from topocli.nn.graph import GraphBatch
 from topocli.nn.subgraph import SubgraphStepper
-from topocli.storage import write_json_atomic, write_with_atomic
+from topocli.storage import write_with_atomic
 
 
 class GraphModel(Protocol):
@@ -376,17 +376,18 @@ class GraphLocalizer(Localizer):
 
     # Resumable training state (model, optimiser, scheduler, history) in ``self.work_dir``,
     # which ``topocli train`` sets; a state of another configuration or dataset is ignored.
-    def _state_paths(self) -> tuple[Path, Path] | None:
+    # One file: the weights and the record of how far they got (epoch, history, scheduler) are
+    # renamed into place together. They were two files written one after the other; a kill
+    # between the two renames left epoch k+1's weights beside epoch k's record, and the resumed
+    # run trained epoch k+1 twice (a CI failure: weights off by 1e-4 from an uninterrupted run).
+    def _state_path(self) -> Path | None:
         if self.work_dir is None:
             return None
-        return (
-            self.work_dir / f"{self.name}-train.safetensors",
-            self.work_dir / f"{self.name}-train.json",
-        )
+        return self.work_dir / f"{self.name}-train.safetensors"
 
     def _save_state(self, opt, sched, history) -> None:
-        paths = self._state_paths()
-        if paths is None:
+        path = self._state_path()
+        if path is None:
             return
         from safetensors.torch import save_file
 
@@ -400,7 +401,6 @@ class GraphLocalizer(Localizer):
                 tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).contiguous()
         if self._best is not None:
             tensors.update({f"best.{k}": v.contiguous() for k, v in self._best["state"].items()})
-        write_with_atomic(paths[0], lambda tmp: save_file(tensors, str(tmp)))
         doc = {
             "best": None
             if self._best is None
@@ -412,15 +412,21 @@ class GraphLocalizer(Localizer):
             "history": history,
             "scheduler": sched.state_dict(),
         }  # the PCA is not stored: fit() refits it deterministically before resuming
-        write_json_atomic(paths[1], doc)
+        meta = {"topocli_train_state": json.dumps(doc)}
+        write_with_atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
     def _resume(self, opt, sched, history) -> int:
-        paths = self._state_paths()
-        if paths is None or not all(p.is_file() for p in paths):
+        path = self._state_path()
+        if path is None or not path.is_file():
             return 0
+        from safetensors import SafetensorError, safe_open
         from safetensors.torch import load_file
 
-        doc = json.loads(paths[1].read_text())
+        try:
+            with safe_open(str(path), framework="pt") as fh:
+                doc = json.loads((fh.metadata() or {})["topocli_train_state"])
+        except (OSError, ValueError, KeyError, SafetensorError):
+            return 0  # not a state this version wrote (or damaged): start afresh
         # Any configuration but the epoch count must match (a longer run may extend a shorter).
         mine = {**asdict(self.config), "epochs": None}
         theirs = {**doc.get("config", {}), "epochs": None}
@@ -431,7 +437,7 @@ class GraphLocalizer(Localizer):
         same = (theirs, doc.get("seed"), doc.get("data"))
         if same != (mine, self.seed, self._data_key):
             return 0  # another configuration's state: start afresh
-        tensors = load_file(str(paths[0]))
+        tensors = load_file(str(path))
         self.model.load_state_dict(
             {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
         )
