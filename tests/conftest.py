@@ -64,13 +64,14 @@ def make_graph(
     return g
 
 
-def tree_digest(root: Path) -> str:
-    """SHA-256 over every file's relative path and bytes (byte-identical output checks)."""
+def tree_digest(root: Path, skip: tuple[str, ...] = ()) -> str:
+    """SHA-256 over every file's relative path and bytes (byte-identical output checks); files
+    under a directory named in ``skip`` are left out."""
     import hashlib
 
     h = hashlib.sha256()
     for f in sorted(Path(root).rglob("*")):
-        if f.is_file():
+        if f.is_file() and not set(f.relative_to(root).parts[:-1]) & set(skip):
             h.update(str(f.relative_to(root)).encode())
             h.update(f.read_bytes())
     return h.hexdigest()

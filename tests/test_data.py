@@ -113,10 +113,15 @@ def test_bad_number_in_frames_csv(tiny_dataset):
 
 
 def test_same_seed_gives_byte_identical_dataset(tmp_path, tiny_dataset_master):
+    # the dataset's own files: tests before this one may have left a feature cache in the
+    # shared master (it failed when run after tests/test_executors.py)
+    def data(root):
+        return tree_digest(root, skip=(".topocli-cache",))
+
     generate_toy_dataset(tmp_path / "again", "tiny", seed=0)
-    assert tree_digest(tmp_path / "again") == tree_digest(tiny_dataset_master)
+    assert data(tmp_path / "again") == data(tiny_dataset_master)
     generate_toy_dataset(tmp_path / "other", "tiny", seed=1)
-    assert tree_digest(tmp_path / "other") != tree_digest(tiny_dataset_master)
+    assert data(tmp_path / "other") != data(tiny_dataset_master)
 
 
 def _records(n: int, root: Path):
