@@ -283,8 +283,8 @@ def _dot(db: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 class _faiss_threads:
-    """faiss on ``threads`` OpenMP threads (one by default) inside the block (see the module docstring:
-    deterministic builds, and no spinning OpenMP threads beside the networks')."""
+    """faiss on ``threads`` OpenMP threads (one by default) inside the block (see the module
+    docstring: deterministic builds, and no spinning OpenMP threads beside the networks')."""
 
     def __init__(self, threads: int = 1):
         self.threads = threads
