@@ -21,7 +21,7 @@ for b in $TRAINED; do
   d="$RUNS/${b%%:*}"
   [ -f "$d/config.json" ] || $T train --backend "$b" "$DATA" --out "$d" 2>&1 | tee "$d.log"
 done
-$T compare "$DATA" --sets test,test-shift --format md --out "$RUNS/tables" --recall-set test \
+$T compare "$DATA" --set test,test-shift --format md --out "$RUNS/tables" --recall-set test \
   --backends hog,netvlad:kmeans,netvlad@trained,patchnetvlad:5,csmg:global,csmg:semi,csmg \
   --checkpoint csmg="$RUNS/csmg" --checkpoint netvlad@trained="$RUNS/netvlad" \
   $([ "$PNV" = train ] && echo --checkpoint patchnetvlad="$RUNS/patchnetvlad" \

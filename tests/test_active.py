@@ -57,7 +57,8 @@ def test_place_state_is_the_reciprocal_rank_of_each_place():
 def test_active_train_and_eval_cli(tiny_dataset, tmp_path, cli):
     pol = tmp_path / "nbv"
     r = cli("active", "train", tiny_dataset, "--backend", "s2g:knn", "--set", "train",
-            "--config", "step=0.2", "--config", "episodes=200", "--config", "test_episodes=100",
+            "--param", "active.step=0.2", "--param", "active.episodes=200",
+            "--param", "active.test_episodes=100",
             "--out", pol)  # fmt: skip
     assert r.code == 0, r
     doc = json.loads((pol / "policy.json").read_text())

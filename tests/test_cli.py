@@ -24,7 +24,8 @@ def test_simulate_writes_a_loadable_dataset(cli, tmp_path):
     doc = json.loads((tmp_path / "ds" / "dataset.json").read_text())
     assert doc["counts"]["per_set"]["test"]["frames"] == 24
     r = cli("simulate", "--preset", "tiny", "--out", tmp_path / "ds")
-    assert r.code == 2 and "already exists" in r.err
+    assert r.code == 2 and "holds an earlier `topocli simulate` output" in r.err
+    assert "--overwrite" in r.err
 
 
 def test_compare_prints_both_tables_and_report_reproduces_them(cli, tiny_dataset, tmp_path):
@@ -41,11 +42,14 @@ def test_compare_prints_both_tables_and_report_reproduces_them(cli, tiny_dataset
         "md",
     )
     assert r.code == 0, r
-    assert "| Backend | Tr-T MNA | Tr-T OHA |" in r.out
+    # one environment per set: the column says n=1, and a mean has no ± beside it
+    assert "| Backend | Tr-T (n=1) MNA | Tr-T (n=1) OHA |" in r.out
     assert (
-        "| Backend | Test-Shift R@1 | Test-Shift R@5 | Test-Shift R@10 | Test-Shift P@5 "
-        "| Test-Shift P@10 | Test-Shift Recall@1@1m |" in r.out
+        "| Backend | Test-Shift (n=1) hop R@1 | Test-Shift (n=1) hop R@5 | Test-Shift (n=1) hop "
+        "R@10 | Test-Shift (n=1) place R@5 | Test-Shift (n=1) place R@10 | Test-Shift (n=1) "
+        "R@1@1m |" in r.out
     )
+    assert "±" not in r.out.split("**95 %")[0].split("environments**")[1]
     assert (out / "recall.png").read_bytes()[:4] == b"\x89PNG"
     results = json.loads((out / "results.json").read_text())
     assert [b["spec"] for b in results["backends"]] == ["sad", "sad:nonorm"]
@@ -55,7 +59,7 @@ def test_compare_prints_both_tables_and_report_reproduces_them(cli, tiny_dataset
     # The rich table prints the same numbers.
     rich = cli("report", out / "results.json")
     mna = results["backends"][0]["sets"]["test"]["metrics"]["mna"]
-    assert f"{mna['mean']:.2f} ± {mna['std']:.2f}" in rich.out
+    assert f"{mna['mean']:.2f}" in rich.out and f"{mna['mean']:.2f} ± " not in rich.out
     for fmt in ("csv", "latex", "json"):
         assert cli("report", out / "results.json", "--format", fmt).code == 0
     assert (out / "predictions" / "sad-nonorm.csv").is_file()
@@ -83,10 +87,13 @@ def test_report_merges_compare_runs_of_one_dataset(cli, tiny_dataset, tmp_path):
 
 
 def test_localize_writes_predictions_and_prints_metrics(cli, tiny_dataset, tmp_path):
-    pred = tmp_path / "p.csv"
-    r = cli("localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", pred)
+    r = cli("localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", tmp_path / "p")
     assert r.code == 0, r
     assert "MNA" in r.out and "step latency" in r.out
+    pred = tmp_path / "p" / "predictions.csv"
+    res = json.loads((tmp_path / "p" / "results.json").read_text())
+    assert res["schema"] == "topocli.results/1" and res["backends"][0]["spec"] == "sad"
+    assert res["sets"] == ["test"] and res["run"]["argv"][:2] == ["topocli", "localize"]
     rows = list(csv.DictReader(pred.open()))
     assert list(rows[0]) == COLUMNS and len(rows) == 24
     assert all(r["set"] == "test" for r in rows)
@@ -96,10 +103,10 @@ def test_localize_writes_predictions_and_prints_metrics(cli, tiny_dataset, tmp_p
 def test_localize_one_sequence(cli, tiny_dataset, tmp_path):
     seq = next(tiny_dataset.glob("envs/shift-*/sequences/seq-000"))
     r = cli(
-        "localize", "--backend", "sad", tiny_dataset, "--sequence", seq, "--out", tmp_path / "p.csv"
+        "localize", "--backend", "sad", tiny_dataset, "--sequence", seq, "--out", tmp_path / "p"
     )
     assert r.code == 0, r
-    assert len(list(csv.DictReader((tmp_path / "p.csv").open()))) == 48
+    assert len(list(csv.DictReader((tmp_path / "p" / "predictions.csv").open()))) == 48
 
 
 def test_train_training_free_backend_is_a_clear_error(cli, tiny_dataset, tmp_path):
@@ -166,7 +173,7 @@ def test_missing_modality_is_refused_before_work(cli, tiny_dataset, tmp_path):
             "--set",
             "test",
             "--out",
-            tmp_path / "p.csv",
+            tmp_path / "p",
         )
         assert r.code == 2, r
         assert "backend 'needs-depth' needs depth, which dataset" in r.err
@@ -176,15 +183,19 @@ def test_missing_modality_is_refused_before_work(cli, tiny_dataset, tmp_path):
             tiny_dataset,
             "--backends",
             "sad,needs-depth",
-            "--sets",
+            "--set",
             "test",
             "--out",
             tmp_path / "res",
             "--format",
             "md",
         )
-        assert r.code == 0, r
+        # the row stays in the table and the outputs are written, but the exit status says a
+        # requested row failed, and so does the last line
+        assert r.code == 1, r
         assert "| needs-depth | not run: backend 'needs-depth' needs depth" in r.out
+        assert r.err.splitlines()[-1].startswith("error: 1 of 2 rows failed: needs-depth")
+        assert (tmp_path / "res" / "results.json").is_file()
     finally:
         unregister("needs-depth")
 
@@ -217,7 +228,8 @@ def test_ctrl_c_during_compare_leaves_no_results(cli, tiny_dataset, tmp_path):
     before = (out / "results.json").read_bytes()
     register(_Interrupts)
     try:
-        assert cli("compare", tiny_dataset, "--backends", "interrupts", "--out", out).code == 130
+        r = cli("compare", tiny_dataset, "--backends", "interrupts", "--out", out, "--overwrite")
+        assert r.code == 130
     finally:
         unregister("interrupts")
     assert (out / "results.json").read_bytes() == before
@@ -266,12 +278,10 @@ def test_internal_error_is_one_line_exit_1(cli, tiny_dataset, tmp_path):
 
     register(_Broken)
     try:
-        r = cli("localize", "--backend", "broken", tiny_dataset, "--out", tmp_path / "p.csv")
+        r = cli("localize", "--backend", "broken", tiny_dataset, "--out", tmp_path / "p")
         assert r.code == 1 and "\nerror: internal error: RuntimeError: boom\n" in r.err
-        assert "Traceback" not in r.err and not (tmp_path / "p.csv").exists()
-        r = cli(
-            "--debug", "localize", "--backend", "broken", tiny_dataset, "--out", tmp_path / "p.csv"
-        )
+        assert "Traceback" not in r.err and not (tmp_path / "p").exists()
+        r = cli("--debug", "localize", "--backend", "broken", tiny_dataset, "--out", tmp_path / "p")
         assert "Traceback" in r.err
     finally:
         unregister("broken")
@@ -281,12 +291,10 @@ def test_truncated_frame_image_is_named_and_nothing_is_written(cli, tiny_dataset
     img = next(tiny_dataset.glob("envs/test-*/sequences/seq-000/images/00003.png"))
     data = img.read_bytes()
     img.write_bytes(data[: len(data) // 3])
-    r = cli(
-        "localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", tmp_path / "p.csv"
-    )
+    r = cli("localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", tmp_path / "p")
     assert r.code == 2, r
     assert f"error: {img}: " in r.err and "truncated image" in r.err
-    assert not (tmp_path / "p.csv").exists()
+    assert not (tmp_path / "p").exists()
 
 
 def test_report_ablation_table_and_row_selection(cli, tiny_dataset, tmp_path):

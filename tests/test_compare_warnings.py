@@ -10,11 +10,11 @@ def test_checkpoint_trained_on_an_evaluated_set_or_another_dataset_is_flagged(
     cli, tiny_dataset, tmp_path, caplog
 ):
     ck = tmp_path / "ck"
-    r = cli("train", "--backend", "mlf", tiny_dataset, "--sets", "train,tr-a", "--out", ck)
+    r = cli("train", "--backend", "mlf", tiny_dataset, "--train-set", "train,tr-a", "--out", ck)
     assert r.code == 0, r.err
     with caplog.at_level(logging.WARNING, logger="topocli"):
         r = cli(
-            "compare", tiny_dataset, "--backends", "mlf", "--sets", "tr-a,test",
+            "compare", tiny_dataset, "--backends", "mlf", "--set", "tr-a,test",
             "--checkpoint", f"mlf={ck}", "--out", tmp_path / "a",
         )  # fmt: skip
     assert r.code == 0, r.err
@@ -23,7 +23,7 @@ def test_checkpoint_trained_on_an_evaluated_set_or_another_dataset_is_flagged(
     assert "measure training data" in caplog.text
     # evaluating only sets it did not train on: nothing to say
     r = cli(
-        "compare", tiny_dataset, "--backends", "mlf", "--sets", "test",
+        "compare", tiny_dataset, "--backends", "mlf", "--set", "test",
         "--checkpoint", f"mlf={ck}", "--out", tmp_path / "b",
     )  # fmt: skip
     entry = json.loads((tmp_path / "b" / "results.json").read_text())["backends"][0]
@@ -32,7 +32,7 @@ def test_checkpoint_trained_on_an_evaluated_set_or_another_dataset_is_flagged(
     other = tmp_path / "other"
     generate_toy_dataset(other, "tiny", seed=1)
     r = cli(
-        "compare", other, "--backends", "mlf", "--sets", "tr-t",
+        "compare", other, "--backends", "mlf", "--set", "tr-t",
         "--checkpoint", f"mlf={ck}", "--out", tmp_path / "c",
     )  # fmt: skip
     assert r.code == 0, r.err

@@ -220,13 +220,13 @@ def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_datas
     from topocli.data.images import read_rgb
 
     _, _, _, ck = trained_csmg
-    out = tmp_path / "run" / "p.csv"
+    out = tmp_path / "run"
     r = cli(
         "localize", "--backend", "csmg", "--checkpoint", str(ck), str(tiny_dataset),
         "--set", "test", "--explain", "2", "--out", str(out),
     )  # fmt: skip
     assert r.code == 0, r.err
-    pics = sorted((out.parent / "explain").glob("*.png"))
+    pics = sorted((out / "explain").glob("*.png"))
     assert len(pics) == 2
     img = read_rgb(pics[0])
     assert img.shape == (296, 532, 3)
@@ -239,12 +239,12 @@ def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_datas
         "--explain",
         "1",
         "--out",
-        str(tmp_path / "s.csv"),
+        str(tmp_path / "s"),
     )
     assert (
         bad.code == 2 and "draws no explanation pictures" in bad.err and "Traceback" not in bad.err
     )
-    assert not (tmp_path / "s.csv").exists()
+    assert not (tmp_path / "s").exists()
 
 
 def test_bench_reports_csmg_descriptor_throughput_at_its_input_size():

@@ -103,7 +103,7 @@ def test_cli_streams_predictions_and_refuses_bad_executor_settings(cli, tiny_dat
         str(tiny_dataset),
         "--backends",
         "sad",
-        "--sets",
+        "--set",
         "test,test-shift",
         "--executor",
         "process",

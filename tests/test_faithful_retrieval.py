@@ -157,7 +157,7 @@ def test_compare_cli_param_and_results_config(tiny_dataset, cli, tmp_path):
         str(tiny_dataset),
         "--backends",
         "sad,sad+seq",
-        "--sets",
+        "--set",
         "test",
         "--param",
         "sad.width=16",
@@ -175,7 +175,7 @@ def test_compare_cli_param_and_results_config(tiny_dataset, cli, tmp_path):
     assert bad.code == 2 and "BACKEND.KEY=VALUE" in bad.err and "Traceback" not in bad.err
 
 
-def test_config_values_are_type_checked(cli, tiny_dataset):
+def test_config_values_are_type_checked(cli, tiny_dataset, tmp_path):
     for params, msg in [
         ({"sad": {"width": "abc"}}, "width: expected int, got 'abc'"),
         ({"patchnetvlad": {"patch_sizes": [2, "x"]}}, "patch_sizes: expected tuple[int, ...]"),
@@ -186,7 +186,11 @@ def test_config_values_are_type_checked(cli, tiny_dataset):
             create_backend(next(iter(params)), params=params)
     b = create_backend("netvlad", params={"netvlad": {"lr": 1}})
     assert isinstance(b.config.lr, float)
-    r = cli("train", "--backend", "netvlad", str(tiny_dataset), "--out", "x", "--set", "epochs=abc")
+    out = tmp_path / "x"
+    r = cli(
+        "train", "--backend", "netvlad", tiny_dataset, "--out", out, "--param", "netvlad.epochs=abc"
+    )
+    assert not out.exists()
     assert r.code == 2 and "epochs: expected int" in r.err and "Traceback" not in r.err
 
 
@@ -203,7 +207,7 @@ def test_a_labelled_row_compares_one_backend_twice(tiny_dataset, cli, tmp_path):
         str(tiny_dataset),
         "--backends",
         "sad,sad@small",
-        "--sets",
+        "--set",
         "test",
         "--param",
         "sad.width=16",

@@ -247,10 +247,10 @@ def test_flip_difference_is_zero_for_a_mirror_symmetric_image(lite0):
 def test_features_cli(cli, tiny_dataset):
     r = cli("features", "check")
     assert r.code == 0 and "Egyptian cat" in r.out and "espresso" in r.out
-    r = cli("features", "extract", tiny_dataset, "--layers", "block15", "--sets", "test")
+    r = cli("features", "extract", tiny_dataset, "--layers", "block15", "--set", "test")
     assert r.code == 0, r
     assert "0 reused" in r.err
-    r = cli("features", "extract", tiny_dataset, "--layers", "block15", "--sets", "test")
+    r = cli("features", "extract", tiny_dataset, "--layers", "block15", "--set", "test")
     assert "0 computed" in r.err
     r = cli("features", "flipcheck", "--dataset", tiny_dataset, "--limit", "4")
     assert r.code == 0 and "D_rel_norm" in r.out

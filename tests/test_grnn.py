@@ -208,14 +208,14 @@ def test_train_cli_applies_overrides_and_rejects_bad_ones(cli, tiny_dataset, tmp
     out = tmp_path / "ck"
     r = cli(
         "train", "--backend", "grnn:nogc", tiny_dataset, "--out", out,
-        "--set", "epochs=1", "--set", "feature_dim=16", "--set", "hidden=32",
-        "--set", "gc_train=false",
+        "--param", "grnn.epochs=1", "--param", "grnn.feature_dim=16", "--param", "grnn.hidden=32",
+        "--param", "grnn:nogc.gc_train=false",
     )  # fmt: skip
     assert r.code == 0, r.err
     cfg = json.loads((out / "config.json").read_text())["config"]
     assert cfg["epochs"] == 1 and cfg["feature_dim"] == 16 and cfg["rerank"] == "none"
     assert not (tmp_path / ".ck.training").exists()  # the resumable state is gone once saved
-    bad = cli("train", "--backend", "grnn", tiny_dataset, "--out", out, "--set", "nosuch=1")
+    bad = cli("train", "--backend", "grnn", tiny_dataset, "--out", out, "--param", "grnn.nosuch=1")
     assert bad.code != 0 and "nosuch" in bad.err and "Traceback" not in bad.err
 
 

@@ -89,7 +89,7 @@ def test_posed_import_builds_the_graph_and_labels_queries(cli, tmp_path):
     assert meta["map"] == str(map_csv) and meta["params"]["spacing"] == 1.0
     # every backend and the metric suite work on it unchanged
     r = cli(
-        "compare", tmp_path / "ds", "--backends", "sad", "--sets", "test", "--out", tmp_path / "r"
+        "compare", tmp_path / "ds", "--backends", "sad", "--set", "test", "--out", tmp_path / "r"
     )
     assert r.code == 0, r
     assert "| sad |" in cli("report", tmp_path / "r" / "results.json", "--format", "md").out
@@ -117,7 +117,7 @@ def test_occupancy_makes_labels_need_a_line_of_sight():
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda d: (d / "map" / "poses.csv").write_text("t,x,y\n0,0,0\n"), "needs columns x, y, z"),
+        (lambda d: (d / "map" / "poses.csv").write_text("t,x,y\n0,0,0\n"), "pose CSV lacks column(s) z"),
         (lambda d: (d / "map" / "img" / "003.png").unlink(), "image 'img/003.png' does not exist"),
         (
             lambda d: (d / "q1" / "poses.csv").write_text(

@@ -101,8 +101,9 @@ def _weights(ck: Path) -> dict:
 
 
 def test_train_killed_then_rerun_resumes_to_the_same_weights(tiny_dataset_master, tmp_path):
-    args = ["--backend", "grnn:nogc", tiny_dataset_master, "--set", "epochs=8"]
-    args += ["--set", "dropout=0.0", "--set", "gc_train=false", "--set", "feature_dim=16"]
+    args = ["--backend", "grnn:nogc", tiny_dataset_master, "--param", "grnn.epochs=8"]
+    args += ["--param", "grnn.dropout=0.0", "--param", "grnn.gc_train=false"]
+    args += ["--param", "grnn.feature_dim=16"]
     ref = tmp_path / "ref"
     duration = _run("train", *args, "--out", ref)
     for k, delay in enumerate(_kill_points(duration)):

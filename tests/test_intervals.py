@@ -58,7 +58,7 @@ def test_compare_records_intervals_and_report_paired(tiny_dataset, cli, tmp_path
         str(tiny_dataset),
         "--backends",
         "sad,sad:nonorm",
-        "--sets",
+        "--set",
         "test",
         "--out",
         str(out),

@@ -1,5 +1,5 @@
-"""Issue 16, item 3 (a first part): malformed inputs each give exit 2, one line naming the file
-and the problem, no traceback, and no output."""
+"""Malformed inputs each give exit 2, one line naming the file and the problem, no traceback, and
+no output: every file kind against every way it can disagree with itself or the files it names."""
 
 import csv
 import json
@@ -20,6 +20,16 @@ def _graphs(ds):
 
 def _frames(ds):
     return sorted(ds.glob("envs/test-*/sequences/*/frames.csv"))[0]
+
+
+def _test_seq(doc):
+    return next(e for e in doc["environments"] if e["id"].startswith("test"))["sequences"][0]
+
+
+def _share_sequence_path(doc):
+    """A second sequence of the test environment pointing at the first one's folder."""
+    env = next(e for e in doc["environments"] if e["id"].startswith("test"))
+    env["sequences"].append({**env["sequences"][0], "id": "seq-copy"})
 
 
 def _csv_edit(path, edit):
@@ -116,7 +126,7 @@ CASES = {
         lambda ds: _csv_edit(_frames(ds), _set_cell("rgb", "nope.png")),
     ),
     "frames-no-rgb-column": (
-        "lacks columns",
+        "lacks column(s) rgb",
         lambda ds: _csv_edit(_frames(ds), lambda r: r[0].__setitem__(r[0].index("rgb"), "colour")),
     ),
     "frames-gt-micro-past-graph": (
@@ -214,7 +224,58 @@ CASES = {
     ),
     "dataset-empty-file": ("not valid JSON", lambda ds: (ds / "dataset.json").write_text("")),
     "dataset-not-object": ("unsupported schema", lambda ds: (ds / "dataset.json").write_text("[]")),
-    "frames-empty-file": ("lacks columns", lambda ds: _frames(ds).write_text("")),
+    "frames-empty-file": ("no header line", lambda ds: _frames(ds).write_text("")),
+    # the header and the encoding of frames.csv
+    "frames-duplicate-column": (
+        "column 't' appears twice",
+        lambda ds: _csv_edit(_frames(ds), lambda r: r[0].__setitem__(r[0].index("x"), "t")),
+    ),
+    "frames-typo-column": (
+        "unknown column 'gt_mirco' in the header (did you mean gt_micro?)",
+        lambda ds: _csv_edit(
+            _frames(ds), lambda r: r[0].__setitem__(r[0].index("gt_micro"), "gt_mirco")
+        ),
+    ),
+    "frames-not-utf8": (
+        "not UTF-8 text",
+        lambda ds: _frames(ds).write_bytes(_frames(ds).read_bytes() + b"9,\xff\xfe,x\n"),
+    ),
+    "frames-nul-byte": (  # Python's csv reads NUL bytes: the header check names the column
+        "unknown column 'frame\\x00' in the header",
+        lambda ds: _frames(ds).write_bytes(_frames(ds).read_bytes().replace(b",", b"\x00,", 3)),
+    ),
+    # dataset.json against the files it names, and against itself
+    "dataset-nested-deep": (
+        "nested too deeply",
+        lambda ds: (ds / "dataset.json").write_text("[" * 200_000 + "]" * 200_000),
+    ),
+    "dataset-frames-count": (
+        "declares 23 frames, but",
+        lambda ds: _json(ds / "dataset.json", lambda d: _test_seq(d).update(frames=23)),
+    ),
+    "dataset-frames-not-a-count": (
+        "frames must be a frame count",
+        lambda ds: _json(ds / "dataset.json", lambda d: _test_seq(d).update(frames="24")),
+    ),
+    "dataset-set-listed-twice": (
+        "set 'test' is listed twice",
+        lambda ds: _json(ds / "dataset.json", lambda d: d["sets"].append("test")),
+    ),
+    "dataset-sets-differ-in-case": (
+        "differs from set 'test' only in case",
+        lambda ds: _json(
+            ds / "dataset.json",
+            lambda d: d["environments"][-1]["sequences"][0].update(set="TEST"),
+        ),
+    ),
+    "dataset-sequence-path-shared": (
+        "is also sequence",
+        lambda ds: _json(ds / "dataset.json", _share_sequence_path),
+    ),
+    "graph-nested-deep": (
+        "nested too deeply",
+        lambda ds: _graphs(ds)[0].write_text('{"a":' * 200_000 + "1" + "}" * 200_000),
+    ),
     "frames-header-only": (
         "no frames",
         lambda ds: _frames(ds).write_text(_frames(ds).read_text().splitlines()[0] + "\n"),
@@ -279,7 +340,7 @@ def test_malformed_input_is_one_clear_line(name, tiny_dataset, cli, tmp_path):
     needle, mutate = CASES[name]
     mutate(tiny_dataset)
     out = tmp_path / "out"
-    r = cli("compare", str(tiny_dataset), "--backends", "sad", "--sets", "test", "--out", str(out))
+    r = cli("compare", str(tiny_dataset), "--backends", "sad", "--set", "test", "--out", str(out))
     _assert_one_clear_line(r, name, tiny_dataset, needle, out)
 
 
@@ -302,6 +363,10 @@ def _weights_wrong_shape(ck):
 CHECKPOINT_CASES = {
     "ck-config-not-object": ("JSON object", lambda ck: (ck / "config.json").write_text("[1, 2]")),
     "ck-config-not-json": ("not valid JSON", lambda ck: (ck / "config.json").write_text("{")),
+    "ck-config-nested-deep": (
+        "nested too deeply",
+        lambda ck: (ck / "config.json").write_text("[" * 200_000 + "]" * 200_000),
+    ),
     "ck-config-field-list": ("config: expected dict", _cfg(lambda d: d.update(config=[1]))),
     "ck-wrong-backend": ("for backend 'sad'", _cfg(lambda d: d.update(backend="sad"))),
     "ck-no-backend": ("for backend None", _cfg(lambda d: d.pop("backend"))),
@@ -350,7 +415,7 @@ def test_malformed_checkpoint_is_one_clear_line(
     ck = tmp_path / "ck"
     shutil.copytree(trained_checkpoint, ck)
     mutate(ck)
-    out = tmp_path / "pred.csv"
+    out = tmp_path / "pred"
     r = cli(
         "localize",
         "--backend",
@@ -367,7 +432,7 @@ def test_malformed_checkpoint_is_one_clear_line(
 
 
 def test_corpus_size():
-    """The corpus counts distinct malformed inputs (issue 16 asks for 100 in the end)."""
+    """The corpus counts distinct malformed inputs (at least 100)."""
     assert len(corpus()) >= 100
 
 
@@ -424,7 +489,7 @@ IMAGE_CASES = {
 def test_malformed_image_is_one_clear_line(name, tiny_dataset, cli, tmp_path):
     needle, mutate = IMAGE_CASES[name]
     mutate(tiny_dataset)
-    out = tmp_path / "pred.csv"
+    out = tmp_path / "pred"
     r = cli("localize", "--backend", "sad", str(tiny_dataset), "--set", "test", "--out", str(out))
     _assert_one_clear_line(r, name, tiny_dataset, needle, out)
 
@@ -511,9 +576,9 @@ def test_malformed_depth_or_semantics_is_one_clear_line(
     name, tiny_dataset, cli, tmp_path, all_modalities_backend
 ):
     needle, mutate = MODALITY_CASES[name]
-    out = tmp_path / "pred.csv"
+    out = tmp_path / "pred"
     args = ["localize", "--backend", all_modalities_backend, str(tiny_dataset), "--set", "test"]
-    assert cli(*args, "--out", str(tmp_path / "ok.csv")).code == 0  # the probe runs on good data
+    assert cli(*args, "--out", str(tmp_path / "ok")).code == 0  # the probe runs on good data
     mutate(tiny_dataset)
     r = cli(*args, "--out", str(out))
     _assert_one_clear_line(r, name, tiny_dataset, needle, out)
@@ -783,7 +848,7 @@ def _vpr_cases():
         def make(s):
             rp = _csv(s / "rp.csv", ref_rows)
             qp = _csv(s / "qp.csv", "image,x,y\n" + "".join(f"q{k}.png,{k},0\n" for k in range(3)))
-            return ["--ref-positions", rp, "--query-positions", qp, "--radius-m", "1"]
+            return ["--map-positions", rp, "--query-positions", qp, "--radius-m", "1"]
 
         return make
 
@@ -856,7 +921,7 @@ def test_malformed_vpr_import_is_one_clear_line(name, cli, tmp_path):
         _image(src / "query" / f"q{k}.png")
     extra = args_of(src)
     out = tmp_path / "ds"
-    r = cli("import", "vpr", "--ref", src / "ref", "--query", src / "query", "--out", out, *extra)
+    r = cli("import", "vpr", "--map", src / "ref", "--query", src / "query", "--out", out, *extra)
     _assert_one_clear_line(r, name, src, needle, out)
 
 
@@ -942,3 +1007,23 @@ def test_the_loop_fixture_imports_when_intact(cli, tmp_path, symmetric):
             "--min-gap", "2", "--out", tmp_path / "ds")  # fmt: skip
     assert r.code == 0, r.err
     assert "1 queries" in r.err
+
+
+def test_an_oversized_json_file_is_refused_before_it_is_read(cli, tiny_dataset, tmp_path):
+    import topocli.storage as storage
+
+    old, storage.MAX_JSON_BYTES = storage.MAX_JSON_BYTES, 1000  # dataset.json is ~2.6 kB
+    try:
+        out = tmp_path / "out"
+        r = cli("compare", tiny_dataset, "--backends", "sad", "--out", out)
+    finally:
+        storage.MAX_JSON_BYTES = old
+    _assert_one_clear_line(r, "oversized", tiny_dataset / "dataset.json", "larger than", out)
+    assert "TOPOCLI_MAX_JSON_BYTES" in r.err
+
+
+def test_a_results_file_nested_too_deeply_is_one_clear_line(cli, tmp_path):
+    f = tmp_path / "results.json"
+    f.write_text("[" * 200_000 + "]" * 200_000)
+    r = cli("report", f)
+    _assert_one_clear_line(r, "nested", f, "nested too deeply", tmp_path / "none")

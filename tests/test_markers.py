@@ -161,14 +161,18 @@ def test_markers_cli_make_detect_label(cli, tmp_path):
     assert r.code == 0, r.err
     rows = list(csv.DictReader((out / "labels.csv").open()))
     assert [row["label"] for row in rows] == ["", "42", "7"]
-    assert sorted(p.name for p in out.iterdir()) == ["42", "7", "labels.csv", "labels.json"]
-    # Its own output is replaced on a rerun; a user's folder is not.
-    assert cli("markers", "label", walk, "--out", out).code == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [".topocli-manifest.json", "42", "7", "labels.csv", "labels.json"]
+    # Its own output is replaced on a rerun with --overwrite; a user's folder is not.
+    assert cli("markers", "label", walk, "--out", out).code == 2
+    assert cli("markers", "label", walk, "--out", out, "--overwrite").code == 0
     other = tmp_path / "mine"
     other.mkdir()
     (other / "keep.txt").write_text("x")
     r = cli("markers", "label", walk, "--out", other)
-    assert r.code == 2 and "already exists" in r.err and (other / "keep.txt").exists()
+    assert r.code == 2 and "holds keep.txt, which topocli did not write" in r.err
+    r = cli("markers", "label", walk, "--out", other, "--overwrite")
+    assert r.code == 2 and (other / "keep.txt").exists()
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,4 @@
-"""Issue 16, item 1: no command deletes or overwrites what it did not create."""
+"""No command deletes or overwrites what it did not create: output folders and manifests."""
 
 import json
 
@@ -19,9 +19,12 @@ def test_compare_refuses_to_replace_the_dataset_or_foreign_folders(cli, tiny_dat
     mine = tmp_path / "notes"
     mine.mkdir()
     (mine / "thesis.tex").write_text("precious")
-    r = cli("compare", str(tiny_dataset), "--backends", "sad", "--sets", "test", "--out", str(mine))
-    assert r.code == 2 and "already exists" in r.err
-    assert (mine / "thesis.tex").read_text() == "precious"
+    for extra in ([], ["--overwrite"]):  # a foreign file is never removed, --overwrite or not
+        r = cli(
+            "compare", tiny_dataset, "--backends", "sad", "--set", "test", "--out", mine, *extra
+        )
+        assert r.code == 2 and "holds thesis.tex, which topocli did not write" in r.err
+        assert (mine / "thesis.tex").read_text() == "precious"
     other = tmp_path / "otherdata"
     other.mkdir()
     (other / "dataset.json").write_text("{}")
@@ -29,22 +32,64 @@ def test_compare_refuses_to_replace_the_dataset_or_foreign_folders(cli, tiny_dat
     assert r.code == 2 and "holds a dataset.json" in r.err
 
 
-def test_compare_replaces_its_own_earlier_output(cli, tiny_dataset, tmp_path):
+def test_compare_reruns_only_with_overwrite_and_keeps_files_added_later(
+    cli, tiny_dataset, tmp_path
+):
     out = tmp_path / "res"
-    for _ in range(2):
-        r = cli(
-            "compare", str(tiny_dataset), "--backends", "sad", "--sets", "test", "--out", str(out)
-        )
-        assert r.code == 0, r.err
+    args = ("compare", tiny_dataset, "--backends", "sad", "--set", "test", "--out", out)
+    assert cli(*args).code == 0
+    manifest = json.loads((out / ".topocli-manifest.json").read_text())
+    assert manifest["command"] == "compare"
+    assert set(manifest["files"]) == {"results.json", "tables.md", "predictions/sad.csv"}
+    r = cli(*args)  # an earlier output of the same command: refused without --overwrite
+    assert r.code == 2 and "holds an earlier `topocli compare` output" in r.err
+    assert "--overwrite" in r.err
+    r = cli(*args, "--overwrite")
+    assert r.code == 0, r.err
     assert json.loads((out / "results.json").read_text())["schema"] == "topocli.results/1"
+    (out / "my-notes.md").write_text("mine")  # a file the user put beside the results
+    r = cli(*args, "--overwrite")
+    assert r.code == 2 and "holds my-notes.md" in r.err
+    assert (out / "my-notes.md").read_text() == "mine" and (out / "results.json").is_file()
+
+
+def test_a_file_added_during_the_run_is_not_deleted(tiny_dataset, tmp_path):
+    """The folder is checked again just before the new one is renamed in."""
+    import pytest
+
+    from topocli.errors import InputError
+    from topocli.storage import atomic_directory
+
+    out = tmp_path / "o"
+    with atomic_directory(out, command="compare") as tmp:
+        (tmp / "a.txt").write_text("1")
+    with (
+        pytest.raises(InputError, match="holds late.txt"),
+        atomic_directory(out, overwrite=True, command="compare") as tmp,
+    ):
+        (tmp / "a.txt").write_text("2")
+        (out / "late.txt").write_text("user")
+    assert (out / "late.txt").read_text() == "user" and (out / "a.txt").read_text() == "1"
+    assert not list(tmp_path.glob(".o.*")), "temporary folder left behind"
+
+
+def test_a_dataset_feature_cache_counts_as_topoclis_own(cli, tmp_path):
+    ds = tmp_path / "ds"
+    assert cli("simulate", "--preset", "tiny", "--out", ds).code == 0
+    (ds / ".topocli-cache").mkdir()
+    (ds / ".topocli-cache" / "part-00000.json").write_text("{}")
+    assert cli("simulate", "--preset", "tiny", "--out", ds, "--overwrite").code == 0
+    assert not (ds / ".topocli-cache").exists()
 
 
 def test_train_checks_its_out_before_training(cli, tiny_dataset, tmp_path):
     mine = tmp_path / "keep"
     mine.mkdir()
     (mine / "a.txt").write_text("x")
-    r = cli("train", "--backend", "netvlad:kmeans", str(tiny_dataset), "--out", str(mine))
-    assert r.code == 2 and "already exists" in r.err and (mine / "a.txt").exists()
+    for extra in ([], ["--overwrite"]):
+        r = cli("train", "--backend", "netvlad:kmeans", tiny_dataset, "--out", mine, *extra)
+        assert r.code == 2 and "holds a.txt" in r.err and (mine / "a.txt").exists()
+        assert "epoch" not in r.err  # refused before any training
     r = cli(
         "train",
         "--backend",
@@ -57,15 +102,43 @@ def test_train_checks_its_out_before_training(cli, tiny_dataset, tmp_path):
     assert r.code == 2 and (tiny_dataset / "dataset.json").exists()
 
 
-def test_localize_does_not_overwrite_a_foreign_file(cli, tiny_dataset, tmp_path):
+def test_localize_writes_a_folder_and_overwrites_only_its_own(cli, tiny_dataset, tmp_path):
+    out = tmp_path / "loc"
+    args = ("localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", out)
+    assert cli(*args).code == 0
+    assert (out / "predictions.csv").is_file() and (out / "results.json").is_file()
+    assert cli(*args).code == 2  # an earlier localize output: --overwrite to replace it
+    r = cli(*args, "--overwrite")  # checked before the work, replaced after it
+    assert r.code == 0, r.err
+    assert "internal error" not in r.err
     f = tmp_path / "data.csv"
     f.write_text("a,b\n1,2\n")
-    r = cli("localize", "--backend", "sad", str(tiny_dataset), "--set", "test", "--out", str(f))
-    assert r.code == 2 and f.read_text() == "a,b\n1,2\n"
-    p = tmp_path / "pred.csv"
-    for _ in range(2):  # its own output it may replace
-        r = cli("localize", "--backend", "sad", str(tiny_dataset), "--set", "test", "--out", str(p))
-        assert r.code == 0, r.err
+    r = cli("localize", "--backend", "sad", tiny_dataset, "--set", "test", "--out", f)
+    # the old form --out FILE.csv names the folder FILE now (with a deprecation line): the
+    # user's data.csv is left alone
+    assert r.code == 0 and f.read_text() == "a,b\n1,2\n" and "deprecated" in r.err
+    assert (tmp_path / "data" / "predictions.csv").is_file()
+
+
+def test_every_out_is_checked_before_work(cli, tiny_dataset, tmp_path):
+    """Each command refuses a foreign --out folder before reading its inputs (here: inputs
+    that do not exist, so any work would fail with another message)."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "x.txt").write_text("x")
+    missing = tmp_path / "nope"
+    for args in [
+        ["simulate", "--preset", "tiny", "--out", mine],
+        ["import", "loops", "--frames", missing, "--matrix", missing / "m.npy", "--out", mine],
+        ["import", "posed", "--query", missing / "q.csv", "--out", mine],
+        ["export", "posed", tiny_dataset, "--env", "test-000", "--out", mine],
+        ["build-graph", "--trajectory", missing, "--out", mine],
+        ["localize", "--backend", "sad", tiny_dataset, "--out", mine],
+        ["active", "train", tiny_dataset, "--backend", "sad", "--set", "test", "--out", mine],
+    ]:
+        r = cli(*args, "--overwrite")
+        assert r.code == 2 and "holds x.txt, which topocli did not write" in r.err, (args, r.err)
+    assert sorted(p.name for p in mine.iterdir()) == ["x.txt"]
 
 
 def test_outputs_follow_the_umask(tmp_path):

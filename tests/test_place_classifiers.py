@@ -167,7 +167,7 @@ def test_classifiers_run_as_compare_rows(cli, tiny_dataset, tmp_path):
     r = cli(
         "compare",
         tiny_dataset,
-        "--sets",
+        "--set",
         "test",
         "--backends",
         "bovw,transfer",

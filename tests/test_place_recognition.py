@@ -67,11 +67,11 @@ def test_vpr_import_three_ground_truth_forms_agree(cli, tiny_dataset, tmp_path):
     for key, extra in {
         "npy": ["--gt", str(src / "ground_truth_new.npy")],
         "pairs": ["--pairs", str(src / "pairs.csv")],
-        "pos": ["--ref-positions", str(src / "ref.csv"), "--query-positions",
+        "pos": ["--map-positions", str(src / "ref.csv"), "--query-positions",
                 str(src / "query.csv"), "--radius-m", str(radius)],
     }.items():  # fmt: skip
         out = tmp_path / key
-        r = cli("import", "vpr", "--ref", str(src / "ref"), "--query", str(src / "query"),
+        r = cli("import", "vpr", "--map", str(src / "ref"), "--query", str(src / "query"),
                 "--out", str(out), "--group", "4", *extra)  # fmt: skip
         assert r.code == 0, r.err
         assert "1 without a true match" in r.err
@@ -104,15 +104,15 @@ def test_vpr_compare_prints_place_recognition_recall_both_denominators(cli, tiny
     src = tmp_path / "src"
     _, radius = _vpr_folder(tiny_dataset, src)
     out = tmp_path / "vpr"
-    r = cli("import", "vpr", "--ref", str(src / "ref"), "--query", str(src / "query"),
-            "--ref-positions", str(src / "ref.csv"), "--query-positions", str(src / "query.csv"),
+    r = cli("import", "vpr", "--map", str(src / "ref"), "--query", str(src / "query"),
+            "--map-positions", str(src / "ref.csv"), "--query-positions", str(src / "query.csv"),
             "--radius-m", str(radius), "--group", "4", "--out", str(out))  # fmt: skip
     assert r.code == 0, r.err
     res = tmp_path / "res"
     r = cli("compare", str(out), "--backends", "sad,netvlad:kmeans", "--out", str(res),
             "--format", "md", "--plot")  # fmt: skip
     assert r.code == 0, r.err
-    assert "Place-recognition Recall@N" in r.out and "all queries" in r.out
+    assert "Place recognition: VPR R@N" in r.out and "all queries" in r.out
     import json
 
     doc = json.loads((res / "results.json").read_text())
@@ -237,7 +237,7 @@ def test_vpr_import_malformed(cli, tmp_path, case, message):
         _image(src / "ref" / f"img{k}.png")
     for k in range(3):
         _image(src / "query" / f"q{k}.png")
-    args = ["import", "vpr", "--ref", str(src / "ref"), "--query", str(src / "query"),
+    args = ["import", "vpr", "--map", str(src / "ref"), "--query", str(src / "query"),
             "--out", str(tmp_path / "out")]  # fmt: skip
     gt = src / "gt.npy"
     if case == "past-end":
@@ -264,7 +264,7 @@ def test_vpr_import_malformed(cli, tmp_path, case, message):
     elif case == "missing-position":
         (src / "r.csv").write_text("image,x,y\nimg0.png,0,0\nimg1.png,1,0\nimg3.png,3,0\n")
         (src / "q.csv").write_text("image,x,y\n0,0,0\n1,1,0\n2,2,0\n")
-        args += ["--ref-positions", str(src / "r.csv"), "--query-positions", str(src / "q.csv"),
+        args += ["--map-positions", str(src / "r.csv"), "--query-positions", str(src / "q.csv"),
                  "--radius-m", "1"]  # fmt: skip
     elif case == "matrix-shape":
         np.save(gt, np.ones((2, 3)))

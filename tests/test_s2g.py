@@ -282,7 +282,7 @@ def test_compare_with_fusion_adds_fused_rows_and_a_segmenter_replaces_semantics(
     import torch
 
     r = cli("compare", tiny_dataset, "--backends", "s2g:knn,sad", "--fusion", "rrf",
-            "--sets", "test", "--format", "json", "--out", tmp_path / "cmp")  # fmt: skip
+            "--set", "test", "--format", "json", "--out", tmp_path / "cmp")  # fmt: skip
     assert r.code == 0, r
     rows = json.loads((tmp_path / "cmp" / "results.json").read_text())["backends"]
     assert [row["spec"] for row in rows] == ["s2g:knn", "s2g:knn+rrf", "sad", "sad+rrf"]
@@ -296,7 +296,7 @@ def test_compare_with_fusion_adds_fused_rows_and_a_segmenter_replaces_semantics(
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.jit.save(torch.jit.script(Seg()), seg)
     r = cli("localize", "--backend", "s2g:knn", tiny_dataset, "--set", "test",
-            "--segmenter", seg, "--out", tmp_path / "p.csv")  # fmt: skip
+            "--segmenter", seg, "--out", tmp_path / "p")  # fmt: skip
     assert r.code == 0, r
     bad = tmp_path / "bad.pt"
     bad.write_text("not a model")
@@ -368,7 +368,7 @@ def test_rrf_with_odometry_refuses_frames_without_poses(cli, tiny_dataset):
     r = cli(
         "compare",
         tiny_dataset,
-        "--sets",
+        "--set",
         "test",
         "--backends",
         "sad",

@@ -232,7 +232,7 @@ def test_compare_states_how_each_map_was_searched(tiny_dataset, tmp_path, cli):
         "hog.height=32",
         "--param",
         "hog@ann.index=hnsw",
-        "--sets",
+        "--set",
         "test",
         "--out",
         str(out),

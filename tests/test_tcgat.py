@@ -259,7 +259,7 @@ def test_tcgat_refuses_data_without_depth_unless_a_depth_model_gives_it(
     _, _, _, ck = trained_tcgat
     _strip_depth(tiny_dataset)
     r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
-            "--out", tmp_path / "p.csv")  # fmt: skip
+            "--out", tmp_path / "p")  # fmt: skip
     assert r.code == 2 and "backend 'tcgat' needs depth, which dataset" in r.err
     assert len(r.err.strip().splitlines()) <= 2 and "Traceback" not in r.err
     r = cli("train", "--backend", "tcgat", tiny_dataset, "--out", tmp_path / "ck")
@@ -274,19 +274,19 @@ def test_tcgat_refuses_data_without_depth_unless_a_depth_model_gives_it(
         str(model),
     )
     r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
-            "--depth-model", model, "--out", tmp_path / "p.csv")  # fmt: skip
+            "--depth-model", model, "--out", tmp_path / "p")  # fmt: skip
     assert r.code == 0, r
-    assert (tmp_path / "p.csv").is_file()
+    assert (tmp_path / "p" / "predictions.csv").is_file()
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a model")
     r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
-            "--depth-model", bad, "--out", tmp_path / "q.csv")  # fmt: skip
+            "--depth-model", bad, "--out", tmp_path / "q")  # fmt: skip
     assert r.code == 2 and f"{bad}: not a TorchScript depth model" in r.err
     r = cli("localize", "--backend", "tcgat", "--checkpoint", ck, tiny_dataset, "--set", "test",
-            "--depth-model", bad.with_suffix(".pt2"), "--out", tmp_path / "q.csv")  # fmt: skip
+            "--depth-model", bad.with_suffix(".pt2"), "--out", tmp_path / "q")  # fmt: skip
     assert r.code == 2 and "depth model file not found" in r.err
     r = cli("localize", "--backend", "sad", tiny_dataset, "--depth-model", model,
-            "--out", tmp_path / "r.csv")  # fmt: skip
+            "--out", tmp_path / "r")  # fmt: skip
     assert r.code == 2 and "--depth-model: none of sad reads a depth model" in r.err
     # the RGB-only row of Table IV needs no depth at all
     r = cli("train", "--backend", "tcgat:rgb", tiny_dataset, "--out", tmp_path / "rgb",

@@ -9,6 +9,8 @@ maps names to classes.
 from __future__ import annotations
 
 import abc
+import contextlib
+import contextvars
 import dataclasses
 import importlib
 import json
@@ -75,6 +77,31 @@ def lazy_attributes(package: str, module: str) -> Callable[[str], Any]:
 
 
 TOP_K = 20  # predictions keep the top 20: Recall@20 (the RGB-D paper) is computable
+MAX_DEPTH = 100  # --recall-at asks for Recall@N up to N = 100 (VPR-Bench-style reports)
+
+# How many candidates a prediction ranks: TOP_K unless a run asks for more (``compare
+# --recall-at ...,100``); the runner sets it around the steps of such a run.
+_RANK_DEPTH: contextvars.ContextVar[int] = contextvars.ContextVar("rank_depth", default=TOP_K)
+
+
+def rank_depth() -> int:
+    """The number of candidates predictions keep in the current run."""
+    return _RANK_DEPTH.get()
+
+
+@contextlib.contextmanager
+def ranking_depth(k: int | None):
+    """Predictions made in the block keep ``k`` candidates (None: :data:`TOP_K`)."""
+    k = TOP_K if k is None else int(k)
+    if not 1 <= k <= MAX_DEPTH:
+        raise ValueError(f"ranking depth {k} outside 1..{MAX_DEPTH}")
+    token = _RANK_DEPTH.set(k)
+    try:
+        yield k
+    finally:
+        _RANK_DEPTH.reset(token)
+
+
 STAGES = ("extract", "localize", "rerank")
 
 
@@ -92,8 +119,10 @@ def top_order(ids: np.ndarray, scores: np.ndarray, k: int) -> np.ndarray:
     return pos[np.lexsort((ids[pos], neg[pos]))][: max(k, 0)]
 
 
-def rank_scores(scores: np.ndarray, k: int = TOP_K) -> np.ndarray:
-    """Micro ids by descending score; ties go to the lower id (a stable, reproducible order)."""
+def rank_scores(scores: np.ndarray, k: int | None = None) -> np.ndarray:
+    """Micro ids by descending score; ties go to the lower id (a stable, reproducible order);
+    the first ``k`` (default: the run's :func:`rank_depth`)."""
+    k = rank_depth() if k is None else k
     return top_order(np.arange(len(scores)), scores, k).astype(np.int64)
 
 
@@ -102,7 +131,8 @@ class Prediction:
     """A backend's answer for one frame.
 
     ``scores``: float32, one per micro node, higher is better. ``ranking``: micro ids, best
-    first, at least the top 20 (or every node when fewer). ``timings``: seconds per stage.
+    first, at least the run's :func:`rank_depth` (20 unless a run asks for more; every node
+    when fewer). ``timings``: seconds per stage.
     """
 
     scores: np.ndarray
@@ -111,7 +141,7 @@ class Prediction:
 
     @classmethod
     def from_scores(
-        cls, scores: np.ndarray, timings: dict[str, float] | None = None, k: int = TOP_K
+        cls, scores: np.ndarray, timings: dict[str, float] | None = None, k: int | None = None
     ):
         scores = np.asarray(scores, dtype=np.float32)
         return cls(scores=scores, ranking=rank_scores(scores, k), timings=dict(timings or {}))
@@ -123,7 +153,7 @@ class Prediction:
         sims: np.ndarray,
         n: int,
         timings: dict[str, float] | None = None,
-        k: int = TOP_K,
+        k: int | None = None,
     ):
         """From the scores of some micro nodes only (an approximate search's shortlist; the
         others score ``-inf``), ranked without sorting all ``n``; ties go to the lower id."""
@@ -131,6 +161,7 @@ class Prediction:
         sims = np.asarray(sims, dtype=np.float32)
         scores = np.full(n, -np.inf, dtype=np.float32)
         scores[ids] = sims
+        k = rank_depth() if k is None else k
         return cls(scores=scores, ranking=ids[top_order(ids, sims, k)], timings=dict(timings or {}))
 
 
@@ -292,7 +323,7 @@ class Localizer(abc.ABC):
         from topocli.storage import atomic_directory, write_json_atomic
 
         path = Path(path)
-        with atomic_directory(path, overwrite=overwrite) as tmp:
+        with atomic_directory(path, overwrite=overwrite, command="train") as tmp:
             from topocli import __version__
 
             doc = {
@@ -321,10 +352,9 @@ class Localizer(abc.ABC):
         cfile = path / "config.json"
         if not cfile.is_file():
             raise BackendError(f"{cfile}: checkpoint config.json not found")
-        try:
-            doc = json.loads(cfile.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise BackendError(f"{cfile}: not valid JSON ({exc})") from None
+        from topocli.storage import read_json
+
+        doc = read_json(cfile, BackendError, "checkpoint config")
         if not isinstance(doc, dict):
             raise BackendError(f"{cfile}: a checkpoint config must be a JSON object")
         for key, types_ in (("config", dict), ("train", dict), ("metrics", dict), ("seed", int)):
@@ -531,6 +561,101 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
         raise BackendError("empty backend name")
     name, _, variant = base.partition(":")
     return name, (variant or None)
+
+
+def _close(name: str, choices) -> str:
+    import difflib
+
+    choices = sorted(choices)
+    lowered = {c.lower(): c for c in choices}
+    best = lowered.get(name.lower()) or next(
+        iter(difflib.get_close_matches(name, choices, n=1, cutoff=0.5)), None
+    )
+    return f"; did you mean {best}?" if best else ""
+
+
+def validate_spec(spec: str) -> None:
+    """Refuse, before any work, a spec whose backend, variant or wrapper does not exist, with
+    the closest valid name (``netvlad:kmean`` → did you mean netvlad:kmeans?)."""
+    body, _ = split_label(spec)
+    base, *wrappers = body.split("+")
+    for w in wrappers:
+        if w not in WRAPPERS:
+            raise BackendError(
+                f"backend spec {spec!r}: unknown wrapper {w!r} (known: {', '.join(WRAPPERS)})"
+                + _close(w, WRAPPERS)
+            )
+    name, _, variant = base.strip().partition(":")
+    if not name:
+        raise BackendError(f"backend spec {spec!r}: empty backend name")
+    installed = installed_backends()
+    if name not in installed:
+        raise BackendError(
+            f"unknown backend {name!r} (installed: {', '.join(installed) or 'none'})"
+            + _close(name, installed),
+            hint="list them with `topocli backends`",
+        )
+    variants = backend_card(name).variants
+    if variant and variant not in variants:
+        raise BackendError(
+            f"backend {name!r} has no variant {variant!r} (variants: "
+            f"{', '.join(sorted(variants)) or 'none'})"
+            + _close(f"{name}:{variant}", [f"{name}:{v}" for v in variants]),
+            hint="list them with `topocli backends`",
+        )
+
+
+def wrapper_config(name: str) -> type:
+    """The config dataclass of wrapper ``name``."""
+    from topocli.temporal import RRFConfig, SeqConfig
+
+    return {"seq": SeqConfig, "rrf": RRFConfig}[name]
+
+
+def validate_params(
+    params: dict[str, dict[str, Any]],
+    specs: list[str],
+    extra: dict[str, type] | None = None,
+    option: str = "--param",
+    optional: frozenset[str] = frozenset(),
+) -> dict[str, dict[str, Any]]:
+    """Refuse, before any work, an override whose target is neither a backend (name, spec or
+    labelled row) of ``specs``, nor one of their wrappers, nor a target of ``extra`` (name →
+    config dataclass, e.g. ``active``), or whose key is not a field of that target's config;
+    the message names the closest valid target or key. Targets in ``optional`` (the tables of a
+    ``--config`` file, which may serve several runs) that name a real backend or wrapper outside
+    this run are dropped instead. Returns the overrides that apply."""
+    extra = extra or {}
+    targets: dict[str, type] = dict(extra)
+    for spec in specs:
+        base, wrappers = split_wrappers(spec)
+        name, _ = parse_spec(spec)
+        cls = backend_class(name)
+        label = split_label(spec)[1]
+        for t in (name, base) + ((f"{base}@{label}",) if label else ()):
+            targets[t] = cls.Config
+        for w in wrappers:
+            targets[w] = wrapper_config(w)
+    params = dict(params)
+    for target in [t for t in params if t in optional and t not in targets]:
+        if target not in WRAPPERS:  # a file's table for another run: a real backend, no typo
+            validate_spec(target)
+        del params[target]
+    for target, values in params.items():
+        if target not in targets:
+            raise BackendError(
+                f"{option} {target}.…: {target!r} is not a backend or wrapper of this run "
+                f"(targets: {', '.join(sorted(targets))})" + _close(target, targets)
+            )
+        fields = {f.name for f in dataclasses.fields(targets[target])}
+        for key in values:
+            if key not in fields:
+                raise BackendError(
+                    f"{option} {target}.{key}: {target} has no setting {key!r}"
+                    + _close(key, fields),
+                    hint=f"its settings: {', '.join(sorted(fields))}",
+                )
+    return params
 
 
 def overrides_for(spec: str, params: dict[str, dict[str, Any]] | None) -> dict[str, dict]:

@@ -4,23 +4,25 @@ single-view scores, trained on one set's flights and tested on another's (topocl
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import click
 import numpy as np
 
-from topocli.cli.common import PARAM_HELP, parse_overrides, parse_params
-from topocli.cli.console import info, out, progress_bar
+from topocli.cli.common import (
+    CONFIG_FILE_HELP,
+    OVERWRITE_HELP,
+    PARAM_HELP,
+    gather_params,
+    parse_overrides,
+    resolve_sets,
+)
+from topocli.cli.console import deprecated, info, out, progress_bar
 from topocli.data.native import load_dataset
 from topocli.errors import InputError
 from topocli.storage import atomic_directory, json_has_schema, write_json_atomic
 
 SCHEMA = "topocli.policy/1"
-CONFIG_HELP = (
-    "An ActiveConfig field as KEY=VALUE (views, actions, step, gamma, alpha, k, epsilon, "
-    "episodes, test_episodes, rrf_k); repeatable."
-)
 
 
 def _routes(ds, spec, checkpoint, params, seed, sets):
@@ -75,26 +77,39 @@ def active_group() -> None:
 @click.option("--backend", "spec", default="s2g", show_default=True, help="Single-view backend.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None)
 @click.option("--set", "split", default="test", show_default=True, help="Flights to learn on.")
-@click.option("--param", "params", multiple=True, help=PARAM_HELP)
-@click.option("--config", "config", multiple=True, metavar="KEY=VALUE", help=CONFIG_HELP)
+@click.option("--param", "params", multiple=True, help=PARAM_HELP + " The planner: active.KEY.")
+@click.option("--config", "config", multiple=True, metavar="FILE.toml", help=CONFIG_FILE_HELP)
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True)
-@click.option("--overwrite", is_flag=True, help="Replace an existing --out that is a policy.")
+@click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
 def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, overwrite, seed):
     """Learn a next-best-view planner on the flights of --set (one per environment)."""
     from safetensors.numpy import save_file
 
     from topocli.active import ActiveConfig, Environment, train_planner
-    from topocli.backend import config_from_dict
+    from topocli.backend import config_from_dict, validate_params, validate_spec
 
-    cfg = config_from_dict(ActiveConfig, parse_overrides(config, "--config"), "--config")
+    legacy = [c for c in config if "=" in c and not c.lower().endswith(".toml")]
+    files = [Path(c) for c in config if c not in legacy]
+    if len(files) > 1:
+        raise InputError("--config: give one TOML file")
+    params_, from_file = gather_params(params, files[0] if files else None)
+    if legacy:
+        deprecated(
+            "active train --config KEY=VALUE is now --param active.KEY=VALUE (--config names a "
+            "TOML file); the old form goes in the next release"
+        )
+        params_.setdefault("active", {}).update(parse_overrides(tuple(legacy), "--config"))
+    validate_spec(spec)
+    params_ = validate_params(params_, [spec], extra={"active": ActiveConfig}, optional=from_file)
+    cfg = config_from_dict(ActiveConfig, params_.pop("active", {}), "--param active")
     ds = load_dataset(dataset)
+    split = resolve_sets(ds, [split])[0]
     from topocli.storage import check_replaceable
 
     check_replaceable(
-        out_dir, overwrite, reading=(Path(ds.root),), own=is_policy, protect_data=True
+        out_dir, overwrite, reading=(Path(ds.root),), command="active train", protect_data=True
     )
-    params_ = parse_params(params)
     envs = _routes(ds, spec, checkpoint, params_, seed, [split])
     per_env = cfg.episodes
     info(f"active: {per_env} training episodes in each of {len(envs)} environments")
@@ -107,7 +122,7 @@ def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, 
         meta[env_id] = {"anchors": len(q.states), "places": graph.n_macro}
     from topocli.data.native import dataset_fingerprint
 
-    with atomic_directory(out_dir, overwrite, (Path(ds.root),), is_policy, True) as tmp:
+    with atomic_directory(out_dir, overwrite, (Path(ds.root),), "active train", True) as tmp:
         write_json_atomic(
             tmp / "policy.json",
             {
@@ -138,7 +153,9 @@ def load_policy(path: Path) -> tuple[dict, dict]:
     pfile = path / "policy.json"
     if not is_policy(path):
         raise InputError(f"{pfile}: not a topocli policy (run `topocli active train` first)")
-    doc = json.loads(pfile.read_text(encoding="utf-8"))
+    from topocli.storage import read_json
+
+    doc = read_json(pfile, InputError, "policy")
     try:
         arrays = load_file(str(path / "policy.safetensors"))
     except (SafetensorError, OSError) as exc:
@@ -151,16 +168,21 @@ def load_policy(path: Path) -> tuple[dict, dict]:
 @click.option("--policy", "policy_dir", type=click.Path(path_type=Path), required=True)
 @click.option("--set", "split", default="test-night", show_default=True, help="Flights to test on.")
 @click.option("--out", "out_path", type=click.Path(path_type=Path), default=None, help="JSON.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out file.")
 @click.option("--seed", type=int, default=0, show_default=True)
-def active_eval_cmd(dataset, policy_dir, split, out_path, seed):
+def active_eval_cmd(dataset, policy_dir, split, out_path, overwrite, seed):
     """Top-1 accuracy of random actions (VPR) and of the planner (VPR + NBV) on --set."""
     from topocli.active import NNQ, ActiveConfig, Environment, evaluate
     from topocli.backend import config_from_dict
     from topocli.eval.metrics import paired_difference
+    from topocli.storage import check_replaceable_file
 
+    if out_path is not None:
+        check_replaceable_file(out_path, overwrite, (Path(dataset),))
     doc, arrays = load_policy(policy_dir)
     cfg = config_from_dict(ActiveConfig, doc["config"], str(policy_dir / "policy.json"))
     ds = load_dataset(dataset)
+    split = resolve_sets(ds, [split])[0]
     envs = _routes(ds, doc["backend"], doc["checkpoint"], doc["params"], doc["seed"], [split])
     missing = sorted(set(envs) - set(doc["environments"]))
     if missing:

@@ -8,12 +8,23 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from topocli.cli.common import parse_checkpoints, split_list
-from topocli.cli.console import info, out
+from topocli.cli.common import (
+    OVERWRITE_HELP,
+    parse_checkpoints,
+    plot_option,
+    plot_target,
+    split_list,
+)
+from topocli.cli.console import deprecated, info, out, summarise_written, written_files
 from topocli.errors import InputError
 from topocli.eval.bench import bench_backend, plot_bench
 from topocli.eval.compare import checkpoint_for
-from topocli.storage import write_json_atomic
+from topocli.storage import (
+    atomic_directory,
+    check_replaceable,
+    check_replaceable_file,
+    write_json_atomic,
+)
 
 
 @click.command("bench")
@@ -41,15 +52,14 @@ from topocli.storage import write_json_atomic
     "--format", "fmt", type=click.Choice(["rich", "json"]), default="rich", show_default=True
 )
 @click.option(
-    "--out", "out_path", type=click.Path(path_type=Path), default=None, help="Also write JSON here."
-)
-@click.option(
-    "--plot",
-    "plot_path",
+    "--out",
+    "out_path",
     type=click.Path(path_type=Path),
     default=None,
-    help="Latency vs size PNG.",
+    help="Also write bench.json (and with --plot latency.png) into this folder.",
 )
+@plot_option("Also write latency.png (latency against map size) into --out.")
+@click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
 def bench_cmd(
     specs: str,
@@ -60,7 +70,8 @@ def bench_cmd(
     checkpoints: tuple[str, ...],
     fmt: str,
     out_path: Path | None,
-    plot_path: Path | None,
+    plot: str | None,
+    overwrite: bool,
     seed: int,
 ) -> None:
     """Measure prepare and per-stage step latency (median, min, max over repeated runs)."""
@@ -70,6 +81,17 @@ def bench_cmd(
         raise InputError(f"--nodes {nodes!r}: expected comma-separated integers") from None
     if not sizes or min(sizes) < 2:
         raise InputError("--nodes needs sizes of at least 2 macro nodes")
+    out_file = None
+    if out_path is not None and out_path.suffix.lower() == ".json":
+        deprecated(
+            f"bench --out {out_path}: --out names a folder now (bench.json in it); the file "
+            "form goes in the next release"
+        )
+        out_file, out_path = out_path, None
+        check_replaceable_file(out_file, True)
+    elif out_path is not None:
+        check_replaceable(out_path, overwrite, command="bench")
+    plot_path = plot_target(plot, out_path, "latency.png", "bench")
     plain = [v for v in checkpoints if "=" not in v]
     if len(plain) > 1:
         raise InputError("--checkpoint: one DIR for every backend, or BACKEND=DIR for each")
@@ -94,9 +116,16 @@ def bench_cmd(
             )
         )
     doc = results[0] if len(results) == 1 else {"schema": "topocli.bench-set/1", "results": results}
-    if out_path:
-        write_json_atomic(out_path, doc)
-    if plot_path:
+    if out_file:
+        write_json_atomic(out_file, doc)
+    if out_path is not None:
+        with atomic_directory(out_path, overwrite, command="bench") as tmp:
+            write_json_atomic(tmp / "bench.json", doc)
+            if plot_path is not None and plot_path.parent == out_path:
+                plot_bench(results, tmp / plot_path.name)
+            written = written_files(tmp)
+        summarise_written(out_path, written)
+    if plot_path is not None and plot_path.parent != out_path:
         plot_bench(results, plot_path)
     if fmt == "json":
         click.echo(json.dumps(doc, indent=2))

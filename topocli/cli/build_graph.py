@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from topocli.cli.common import OVERWRITE_HELP, plot_option, plot_target
 from topocli.cli.console import info, out
 from topocli.errors import InputError
 from topocli.graph.io import save_graph
@@ -89,14 +90,8 @@ def _band(value: str | None) -> tuple[float, float] | None:
     show_default=True,
     help="Trajectory: metres of travel between places.",
 )
-@click.option(
-    "--plot",
-    "plot_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Also write a top-down PNG.",
-)
-@click.option("--overwrite", is_flag=True, help="Replace an existing graph directory.")
+@plot_option("Also write graph.png (a top-down picture) into --out.")
+@click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 def build_graph_cmd(
     voxels,
     voxel_size,
@@ -110,7 +105,7 @@ def build_graph_cmd(
     max_edge_length,
     coverage_radius,
     spacing,
-    plot_path,
+    plot,
     overwrite,
 ) -> None:
     """Build a topological graph (graph.json + view images) from one of three sources."""
@@ -124,8 +119,10 @@ def build_graph_cmd(
         )
     if grid_cell is not None and trajectory is None:
         raise InputError("--grid partitions a trajectory's extent: give --trajectory FILE too")
+    plot_path = plot_target(plot, out_dir, "graph.png", "build-graph")
     occ = None
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+    reading = tuple(sources)
+    with atomic_directory(out_dir, overwrite, reading, command="build-graph") as tmp:
         if voxels is not None:
             from topocli.data.occupancy import load_occupancy
             from topocli.graph.voxels import VoxelGraphParams, build_voxel_graph, occupancy_from_ply
@@ -172,8 +169,9 @@ def build_graph_cmd(
         graph.meta["input"] = {"path": str(src), "sha256_16": file_fingerprint(src)}
         graph.root = tmp
         save_graph(graph, tmp)
-        if plot_path:
-            plot_graph(graph, plot_path, occupancy=occ)
+        if plot_path is not None:
+            inside = plot_path.parent == out_dir
+            plot_graph(graph, tmp / plot_path.name if inside else plot_path, occupancy=occ)
     kinds = {}
     for m in graph.macro_nodes:
         kinds[m.kind] = kinds.get(m.kind, 0) + 1

@@ -15,6 +15,49 @@ def split_list(value: str | None) -> list[str] | None:
     return items or None
 
 
+def did_you_mean(name: str, choices, cutoff: float = 0.5) -> str:
+    """`` (did you mean X?)`` for the closest of ``choices`` to ``name``, or ``""``."""
+    import difflib
+
+    choices = list(choices)
+    lowered = {c.lower(): c for c in choices}
+    if name.lower() in lowered:
+        return f" (did you mean {lowered[name.lower()]}?)"
+    close = difflib.get_close_matches(name, choices, n=1, cutoff=cutoff)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def resolve_sets(ds: Dataset, names: list[str] | None, option: str = "--set") -> list[str]:
+    """The dataset's sets named by ``names`` (matched case-insensitively: tables print
+    ``Test-Shift``); every set but ``train`` when none is given. An unknown name is a usage
+    error naming the closest set."""
+    if not names:
+        return default_eval_sets(ds)
+    by_lower = {s.lower(): s for s in ds.sets}
+    out = []
+    for n in names:
+        found = n if n in ds.sets else by_lower.get(n.lower())
+        if found is None:
+            raise InputError(
+                f"{option} {n!r}: dataset {ds.root} has no such set{did_you_mean(n, ds.sets)}",
+                hint=f"its sets: {', '.join(ds.sets)}",
+            )
+        if found not in out:
+            out.append(found)
+    return out
+
+
+def join_lists(values: tuple[str, ...] | str | None) -> list[str] | None:
+    """A repeatable, comma-separated option (``--set test --set test-ph`` or
+    ``--set test,test-ph``) as one list, or None when not given."""
+    if values is None:
+        return None
+    if isinstance(values, str):
+        values = (values,)
+    items = [x for v in values for x in (split_list(v) or [])]
+    return items or None
+
+
 def default_eval_sets(ds: Dataset) -> list[str]:
     """Every set but ``train`` in the dataset's order (``train`` only if it is all there is)."""
     names = list(ds.sets)
@@ -67,6 +110,100 @@ def parse_params(items: tuple[str, ...]) -> dict[str, dict]:
         out.setdefault(target, {}).update(parse_overrides((item[len(target) + 1 :],), "--param"))
     return out
 
+
+def load_config_file(path: Path | None) -> dict[str, dict]:
+    """``--config FILE.toml``: one table per target, e.g. ``[netvlad]`` ``clusters = 32``,
+    ``["patchnetvlad:5"]``, ``[seq]``; the same overrides as ``--param TARGET.KEY=VALUE``."""
+    import tomllib
+
+    if path is None:
+        return {}
+    try:
+        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{path}: config file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: unreadable config file ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    out: dict[str, dict] = {}
+    for target, table in doc.items():
+        if not isinstance(table, dict):
+            raise InputError(
+                f"{path}: {target} = {table!r} at the top level; give each setting in the table "
+                f"of its backend or wrapper, e.g. [netvlad] then clusters = 32"
+            )
+        for key, value in table.items():
+            if isinstance(value, dict):
+                raise InputError(
+                    f"{path}: [{target}] {key} is a table; a backend spec with a dot or colon "
+                    f'is quoted, e.g. ["patchnetvlad:5"]'
+                )
+            out.setdefault(target, {})[key] = value
+    return out
+
+
+def gather_params(
+    items: tuple[str, ...], config: Path | None
+) -> tuple[dict[str, dict], frozenset[str]]:
+    """``--config FILE`` then ``--param`` (which wins) as one {target: {key: value}}, and the
+    targets only the file names (a file may hold tables for backends outside this run)."""
+    out = load_config_file(config)
+    from_file = frozenset(out)
+    given = parse_params(items)
+    for target, values in given.items():
+        out.setdefault(target, {}).update(values)
+    return out, from_file - frozenset(given)
+
+
+CONFIG_FILE_HELP = (
+    "A TOML file of overrides, one table per backend or wrapper ([netvlad] clusters = 32); "
+    "the same as --param, which wins where both set a key. Recorded in the outputs."
+)
+
+
+def plot_option(help_text: str):
+    """``--plot``: a flag that writes the picture into the command's output folder (the old
+    ``--plot PATH`` form still works for one release)."""
+    import click
+
+    return click.option(
+        "--plot", "plot", is_flag=False, flag_value="", default=None, metavar="", help=help_text
+    )
+
+
+def plot_target(value: str | None, folder: Path | None, name: str, command: str) -> Path | None:
+    """Where ``--plot`` writes: ``folder/name`` for the flag, the old path form with a
+    deprecation line, None without ``--plot``."""
+    from topocli.cli.console import deprecated
+
+    if value is None:
+        return None
+    if value == "":
+        if folder is None:
+            raise InputError(f"{command} --plot writes into the output folder: give --out DIR")
+        return folder / name
+    deprecated(
+        f"{command} --plot {value}: --plot is a flag now ({name} in the output folder); the "
+        "path form goes in the next release"
+    )
+    return Path(value)
+
+
+SET_HELP = (
+    "Evaluation set(s), comma-separated or repeated (default: every set but train); matched "
+    "case-insensitively."
+)
+RECALL_RADIUS_HELP = "Recall@N@ρ radius in metres (default: the dataset's)."
+OVERWRITE_HELP = (
+    "Replace an earlier output of topocli in --out (only the files its manifest lists; a folder "
+    "holding anything else is refused)."
+)
+
+RECALL_AT_HELP = (
+    "The recall table at these N: hop R@N (within one hop) and Recall@N@ρ (within the recall "
+    "radius), e.g. 1,5,20 as the RGB-D paper."
+)
 
 PARAM_HELP = (
     "Override a config field of a backend (name, name:variant) or wrapper (seq) as "

@@ -55,7 +55,14 @@ _common = _options(
         default=None,
         help="m; farther query frames have no true match (scored both ways; default: none).",
     ),
-    click.option("--radius", type=float, default=1.0, show_default=True, help="Recall@N@ρ (m)."),
+    click.option(
+        "--recall-radius",
+        "radius",
+        type=float,
+        default=1.0,
+        show_default=True,
+        help="Recall@N@ρ radius in metres.",
+    ),
     _SET,
     _OVERWRITE,
 )
@@ -81,6 +88,14 @@ def _query_option(dest: str, help_text: str):
         "--query", dest, type=click.Path(path_type=Path), multiple=True, required=True,
         help=help_text,
     )  # fmt: skip
+
+
+def _check_out(out: Path, overwrite: bool, *inputs: Path | None) -> None:
+    """``--out`` checked before anything is read: never one of the inputs or inside them."""
+    from topocli.storage import check_replaceable
+
+    reading = tuple(Path(p) for p in inputs if p is not None)
+    check_replaceable(out, overwrite, reading, command="import")
 
 
 def _run(layout, walks, map_walk, out_dir, name, graph_dir, occupancy, overwrite, **kw):
@@ -133,6 +148,7 @@ def import_group() -> None:
 @_common
 def posed_cmd(map_csv, query_csvs, out, name, graph_dir, occupancy, overwrite, **kw) -> None:
     """Walks given as pose CSVs: t, x, y, z, yaw (or qx, qy, qz, qw), image[, depth, semantics]."""
+    _check_out(out, overwrite, map_csv and map_csv.parent, *[q.parent for q in query_csvs])
     map_walk = read_posed_walk(map_csv) if map_csv else None
     walks = [read_posed_walk(q) for q in query_csvs]
     _run("posed", walks, map_walk, out, name, graph_dir, occupancy, overwrite, **kw)
@@ -153,6 +169,7 @@ def posed_cmd(map_csv, query_csvs, out, name, graph_dir, occupancy, overwrite, *
 @_common
 def tum_cmd(map_dir, query_dirs, max_dt, out, name, graph_dir, occupancy, overwrite, **kw) -> None:
     """TUM RGB-D folders (rgb.txt, depth.txt, groundtruth.txt; depth 5000 units per metre)."""
+    _check_out(out, overwrite, map_dir, *query_dirs)
     map_walk = read_tum_walk(map_dir, max_dt) if map_dir else None
     walks = [read_tum_walk(q, max_dt) for q in query_dirs]
     _run(
@@ -178,11 +195,13 @@ def _report_pr(rec: dict, out: Path) -> None:
 
 
 @import_group.command("vpr")
-@click.option("--ref", "ref_dir", type=_PATH, required=True, help="Reference image folder.")
+@click.option("--map", "ref_dir", type=_PATH, required=True, help="Reference (map) image folder.")
 @click.option("--query", "query_dir", type=_PATH, required=True, help="Query image folder.")
 @click.option("--gt", type=_PATH, default=None, help="VPR-Bench ground_truth_new.npy or Q×R .npy.")
 @click.option("--pairs", type=_PATH, default=None, help="CSV with columns query,ref.")
-@click.option("--ref-positions", type=_PATH, default=None, help="CSV image,x,y[,z] of --ref.")
+@click.option(
+    "--map-positions", "ref_positions", type=_PATH, default=None, help="CSV image,x,y[,z] of --map."
+)
 @click.option("--query-positions", type=_PATH, default=None, help="CSV image,x,y[,z] of --query.")
 @click.option("--utm-from-names", is_flag=True, help="Positions from @easting@northing@ names.")
 @click.option("--radius-m", type=float, default=None, help="m: positions this close match.")
@@ -194,7 +213,10 @@ def _report_pr(rec: dict, out: Path) -> None:
     help="Also count references within ±N images of a true match.",
 )
 @click.option(
-    "--recall-radius", type=float, default=None, help="Recall@N@ρ (m; default --radius-m)."
+    "--recall-radius",
+    type=float,
+    default=None,
+    help="Recall@N@ρ radius in metres (default --radius-m).",
 )
 @_pr_common
 def vpr_cmd(
@@ -204,8 +226,10 @@ def vpr_cmd(
     """Two traversals (reference + query folders) with per-query true matches."""
     from topocli.data.place_recognition import import_vpr
 
+    _check_out(out, overwrite, ref_dir, query_dir)
+
     if (ref_positions is None) != (query_positions is None):
-        raise click.UsageError("give both --ref-positions and --query-positions")
+        raise click.UsageError("give both --map-positions and --query-positions")
     rec = import_vpr(
         ref_dir,
         query_dir,
@@ -242,6 +266,8 @@ def loops_cmd(frames_dir, matrix, min_gap, out, name, group, query_set, overwrit
     """One traversal with loop closures: first visits become the map, revisits the queries."""
     from topocli.data.place_recognition import import_loops
 
+    _check_out(out, overwrite, frames_dir)
+
     rec = import_loops(
         frames_dir, matrix, out, name or out.name, min_gap, group, query_set, overwrite
     )
@@ -263,6 +289,9 @@ def export_posed_cmd(dataset: Path, env_id: str, out: Path, overwrite: bool) -> 
     and ground-truth columns."""
     from topocli.data.importers import export_posed
     from topocli.data.native import load_dataset
+    from topocli.storage import check_replaceable
+
+    check_replaceable(out, overwrite, (dataset,), command="export")
 
     export_posed(load_dataset(dataset), env_id, out, overwrite)
     info(f"export: {env_id} of {dataset}")

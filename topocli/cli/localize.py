@@ -2,32 +2,52 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
 
-from topocli.backend import Localizer, create_backend, effective_config
+from topocli.backend import (
+    Localizer,
+    create_backend,
+    effective_config,
+    validate_params,
+    validate_spec,
+)
 from topocli.cli.common import (
+    CONFIG_FILE_HELP,
     DEPTH_MODEL_HELP,
     FUSION_HELP,
     GRIDS_HELP,
+    OVERWRITE_HELP,
     PARAM_HELP,
+    RECALL_RADIUS_HELP,
     SEGMENTER_HELP,
-    default_eval_sets,
-    parse_params,
+    SET_HELP,
+    gather_params,
+    join_lists,
+    resolve_sets,
     safe_name,
     with_depth_model,
     with_fusion,
     with_segmenter,
 )
-from topocli.cli.console import info, out, progress_bar
+from topocli.cli.console import (
+    deprecated,
+    info,
+    out,
+    progress_bar,
+    summarise_written,
+    written_files,
+)
 from topocli.data.native import load_dataset
 from topocli.errors import InputError
-from topocli.eval.compare import results_entry
-from topocli.eval.predictions import is_predictions_csv, write_predictions
+from topocli.eval.compare import results_document, results_entry
+from topocli.eval.predictions import write_predictions
 from topocli.eval.report import render_rich, table_accuracy
 from topocli.eval.runner import run_backend
-from topocli.storage import check_replaceable
+from topocli.provenance import run_record
+from topocli.storage import atomic_directory, check_replaceable, write_json_atomic
 
 
 @click.command("localize")
@@ -36,7 +56,7 @@ from topocli.storage import check_replaceable
     "--checkpoint", type=click.Path(path_type=Path), default=None, help="Checkpoint directory."
 )
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--set", "split", default=None, help="Evaluation set (default: every set but train).")
+@click.option("--set", "split", multiple=True, help=SET_HELP)
 @click.option(
     "--sequence",
     "seq_path",
@@ -46,15 +66,15 @@ from topocli.storage import check_replaceable
 )
 @click.option(
     "--out",
-    "out_path",
+    "out_dir",
     type=click.Path(path_type=Path),
     default=None,
-    help="Predictions CSV (default: runs/<dataset>/<backend>/predictions.csv).",
+    help="Output folder: predictions.csv, results.json, pictures (default: "
+    "runs/<dataset>/<backend>).",
 )
-@click.option(
-    "--radius", type=float, default=None, help="Recall@N@ρ radius in metres (default: dataset's)."
-)
+@click.option("--recall-radius", type=float, default=None, help=RECALL_RADIUS_HELP)
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
+@click.option("--config", type=click.Path(path_type=Path), default=None, help=CONFIG_FILE_HELP)
 @click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
 @click.option("--segmenter", type=click.Path(path_type=Path), default=None, help=SEGMENTER_HELP)
 @click.option("--fusion", type=click.Choice(["rrf"]), default=None, help=FUSION_HELP)
@@ -65,21 +85,20 @@ from topocli.storage import check_replaceable
     default=0,
     help="Also write, for N frames with ground truth, a picture of why the backend matched the "
     "frame to its top-1 map view (backends that draw one, e.g. csmg: scene-graph nodes and "
-    "their matches) into explain/ beside the CSV.",
+    "their matches) into explain/ in the output folder.",
 )
-@click.option(
-    "--overwrite", is_flag=True, help="Replace an existing --out that is not a predictions CSV."
-)
+@click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
 def localize_cmd(
     spec: str,
     checkpoint: Path | None,
     dataset: Path,
-    split: str | None,
+    split: tuple[str, ...],
     seq_path: Path | None,
-    out_path: Path | None,
-    radius: float | None,
+    out_dir: Path | None,
+    recall_radius: float | None,
     params: tuple[str, ...],
+    config: Path | None,
     depth_model: Path | None,
     segmenter: Path | None,
     fusion: str | None,
@@ -89,8 +108,13 @@ def localize_cmd(
     seed: int,
 ) -> None:
     """Localize every frame; write predictions and print metrics where ground truth exists."""
+    started = time.time()
     spec = with_fusion(spec, fusion)
-    if split and seq_path:
+    validate_spec(spec)
+    if recall_radius is not None and recall_radius <= 0:
+        raise InputError("--recall-radius must be positive")
+    sets_given = join_lists(split)
+    if sets_given and seq_path:
         raise InputError("give either --set or --sequence, not both")
     ds = load_dataset(dataset)
     if seq_path is not None:
@@ -100,40 +124,52 @@ def localize_cmd(
             raise InputError(f"{seq_path}: not a sequence of dataset {ds.root}")
         sets = [seqs[0].split]
     else:
-        sets = [split] if split else default_eval_sets(ds)
+        sets = resolve_sets(ds, sets_given)
         seqs = ds.sequences(sets)
-    out_path = out_path or Path("runs") / safe_name(ds.name) / safe_name(spec) / "predictions.csv"
-    check_replaceable(out_path, overwrite, reading=(Path(ds.root),), own=is_predictions_csv)
-    params_ = with_segmenter(
-        with_depth_model(parse_params(params), [spec], depth_model), [spec], segmenter
-    )
+    if out_dir is not None and out_dir.suffix.lower() == ".csv":
+        folder = out_dir.with_suffix("")
+        deprecated(
+            f"--out {out_dir}: --out names the output folder now; writing {folder}/predictions.csv"
+        )
+        out_dir = folder
+    out_dir = out_dir or Path("runs") / safe_name(ds.name) / safe_name(spec)
+    reading = (Path(ds.root),)
+    check_replaceable(out_dir, overwrite, reading, command="localize", protect_data=True)
+    params_, from_file = gather_params(params, config)
+    params_ = with_segmenter(with_depth_model(params_, [spec], depth_model), [spec], segmenter)
+    params_ = validate_params(params_, [spec], optional=from_file)
     backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params_)
     if explain and type(backend).explain is Localizer.explain:
         raise InputError(f"--explain: backend {spec!r} draws no explanation pictures")
     total = sum(len(s) for s in seqs)
     info(f"localize: {spec} on {len(seqs)} sequences, {total} frames")
-    with progress_bar(f"localize {spec}", total) as advance:
+    with (
+        atomic_directory(out_dir, overwrite, reading, "localize", protect_data=True) as tmp,
+        progress_bar(f"localize {spec}", total) as advance,
+    ):
         run = run_backend(backend, ds, seqs, spec=spec, on_frame=advance)
-    write_predictions(run.sequences, out_path)
-    info(f"wrote {out_path}")
-    if grids:
-        from topocli.eval.pictures import write_pictures
+        write_predictions(run.sequences, tmp / "predictions.csv")
+        if grids:
+            from topocli.eval.pictures import write_pictures
 
-        links = write_pictures(ds, {spec: run}, out_path.parent, grids, safe_name)[spec]
-        info("wrote " + ", ".join(str(out_path.parent / p) for p in links.values()))
-    if explain:
-        from topocli.eval.pictures import write_explanations
+            write_pictures(ds, {spec: run}, tmp, grids, safe_name)
+        if explain:
+            from topocli.eval.pictures import write_explanations
 
-        written = write_explanations(
-            ds, run, backend, out_path.parent / "explain", explain, safe_name
+            write_explanations(ds, run, backend, tmp / "explain", explain, safe_name)
+        entry = results_entry(
+            spec, ds, run, sets, recall_radius, str(checkpoint) if checkpoint else None, seed
         )
-        info(f"wrote {len(written)} pictures into {out_path.parent / 'explain'}")
-    entry = results_entry(
-        spec, ds, run, sets, radius, str(checkpoint) if checkpoint else None, seed
-    )
-    entry["config"] = effective_config(backend)
+        entry["config"] = effective_config(backend)
+        results = results_document(
+            ds, sets, [entry], recall_radius, None, seed, run_record(started)
+        )
+        results["params"] = params_
+        if config is not None:
+            results["config_file"] = str(config)
+        write_json_atomic(tmp / "results.json", results)
+        written = written_files(tmp)
     if any(v["n_envs"] for v in entry["sets"].values()):
-        results = {"sets": sets, "backends": [entry]}
         for t in render_rich([table_accuracy(results)]):
             out.print(t)
         tot = entry["latency"]["total"]
@@ -142,6 +178,7 @@ def localize_cmd(
         )
     else:
         out.print("no ground truth in these sequences: predictions only")
+    summarise_written(out_dir, written)
 
 
 COMMANDS = [localize_cmd]

@@ -59,16 +59,74 @@ class LazyGroup(click.Group):
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
 )
 @click.version_option(__version__, prog_name="topocli")
-@click.option("--debug", is_flag=True, help="Show tracebacks on errors.")
-def cli(debug: bool) -> None:
+@click.option(
+    "--debug", is_flag=True, help="Show tracebacks on errors (before or after the command)."
+)
+@click.option(
+    "--quiet", "-q", is_flag=True, help="Only tables and errors: no progress or messages."
+)
+def cli(debug: bool, quiet: bool) -> None:
     """topocli: which node of a topological map is the camera at, and which method says so best."""
 
 
+# Options of the whole program, accepted before or after the sub-command.
+GLOBAL_FLAGS = ("--debug", "--quiet", "-q")
+
+# Old spellings that keep working for one release: (command path, old) → new.
+RENAMED = {
+    ("compare", "--sets"): "--set",
+    ("compare", "--radius"): "--recall-radius",
+    ("localize", "--radius"): "--recall-radius",
+    ("train", "--sets"): "--train-set",
+    ("import posed", "--radius"): "--recall-radius",
+    ("import tum", "--radius"): "--recall-radius",
+    ("import vpr", "--ref"): "--map",
+    ("import vpr", "--ref-positions"): "--map-positions",
+}
+
+
+def _command_path(argv: list[str]) -> str:
+    """``import vpr`` for ``import vpr --ref …``: the command and its sub-command."""
+    words = [a for a in argv[:2] if not a.startswith("-")]
+    if words and words[0] in ("import", "export", "active", "graph", "features", "markers"):
+        return " ".join(words[:2])
+    return words[0] if words else ""
+
+
+def normalise_argv(argv: list[str]) -> tuple[list[str], set[str]]:
+    """Global flags moved in front of the sub-command (they may be typed anywhere before a
+    ``--``), and old option spellings replaced by their new ones with a deprecation line."""
+    from topocli.cli.console import deprecated
+
+    end = argv.index("--") if "--" in argv else len(argv)
+    flags = {a for a in argv[:end] if a in GLOBAL_FLAGS}
+    rest = [a for i, a in enumerate(argv) if i >= end or a not in GLOBAL_FLAGS]
+    path = _command_path(rest)
+    end = rest.index("--") if "--" in rest else len(rest)
+    out = []
+    for i, a in enumerate(rest):
+        name, eq, value = a.partition("=")
+        new = RENAMED.get((path, name)) if i < end and name.startswith("--") else None
+        if new:
+            deprecated(f"topocli {path} {name} is now {new}; {name} goes in the next release")
+            a = new + eq + value
+        out.append(a)
+    return sorted(flags) + out, flags
+
+
 def main(argv: list[str] | None = None) -> None:
+    from topocli import provenance
+    from topocli.cli import console
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
+    provenance.ARGV = ["topocli", *argv]
+    argv, flags = normalise_argv(argv)
+    debug = "--debug" in flags
+    console.QUIET = bool(flags & {"--quiet", "-q"})
+    console.reset_clock()
     try:
-        rc = cli.main(args=argv, prog_name="topocli", standalone_mode=False)
+        with console.noise_to_log(), console.topocli_warnings():
+            rc = cli.main(args=argv, prog_name="topocli", standalone_mode=False)
         sys.exit(rc or 0)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)

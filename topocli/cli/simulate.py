@@ -86,7 +86,6 @@ def simulate_cmd(
     """Generate worlds, graphs and flights in the native dataset format."""
     out_dir = out_dir or Path("data") / (preset if world == "indoor" else f"aerial-{preset}")
     t0 = time.perf_counter()
-    styles: list[str] = []
     if world == "aerial":
         from topocli.sim.aerial import AERIAL_PRESETS, generate_aerial_dataset, plan_worlds
 
@@ -102,7 +101,7 @@ def simulate_cmd(
 
             p = replace(p, train_worlds=scenes, test_worlds=max(1, scenes // 4))
         with (
-            atomic_directory(out_dir, overwrite=overwrite) as tmp,
+            atomic_directory(out_dir, overwrite=overwrite, command="simulate") as tmp,
             progress_bar(f"simulate aerial {preset}", len(plan_worlds(p, seed))) as advance,
         ):
             generate_aerial_dataset(
@@ -116,7 +115,7 @@ def simulate_cmd(
         p = TOY_PRESETS[preset]
         total = p.train_worlds + p.tra_worlds + p.test_worlds + 1
         with (
-            atomic_directory(out_dir, overwrite=overwrite) as tmp,
+            atomic_directory(out_dir, overwrite=overwrite, command="simulate") as tmp,
             progress_bar(f"simulate {preset}", total) as advance,
         ):
             from topocli.sim.toy_dataset import generate_toy_dataset
@@ -124,11 +123,12 @@ def simulate_cmd(
             generate_toy_dataset(
                 tmp, preset, seed, image_size, frames_per_scene, progress=lambda done, n: advance()
             )
-        styles = ["A", "B", "C"] if preview else []
+            if preview:
+                _previews(tmp)
     else:
         from topocli.sim.indoor import generate_indoor_dataset, plan_environments, resolve_preset
 
-        with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+        with atomic_directory(out_dir, overwrite=overwrite, command="simulate") as tmp:
             n = len(plan_environments(resolve_preset(preset, scenes, frames_per_scene), seed))
             with progress_bar(f"simulate {preset}", n) as advance:
                 generate_indoor_dataset(
@@ -144,8 +144,6 @@ def simulate_cmd(
                 )
             if preview:
                 _previews(tmp)
-    if styles:
-        _previews(out_dir)
     from topocli.data.native import load_dataset
 
     ds = load_dataset(out_dir)

@@ -3,84 +3,105 @@
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 
 import click
 
-from topocli.backend import create_backend, split_wrappers
-from topocli.cli.common import DEPTH_MODEL_HELP, parse_overrides, split_list, with_depth_model
-from topocli.cli.console import info, out
+from topocli.backend import create_backend, parse_spec, validate_params, validate_spec
+from topocli.cli.common import (
+    CONFIG_FILE_HELP,
+    DEPTH_MODEL_HELP,
+    OVERWRITE_HELP,
+    PARAM_HELP,
+    gather_params,
+    join_lists,
+    parse_overrides,
+    resolve_sets,
+    with_depth_model,
+)
+from topocli.cli.console import deprecated, info, out, stage, summarise_written, written_files
 from topocli.data.native import load_dataset
-from topocli.storage import check_replaceable, json_has_schema
+from topocli.provenance import run_record
+from topocli.storage import check_replaceable
 
 
 @click.command("train")
 @click.option("--backend", "spec", required=True, help="Backend name, optionally name:variant.")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option(
-    "--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Checkpoint directory."
+    "--out", "out_dir", type=click.Path(path_type=Path), required=True, help="Checkpoint folder."
 )
-@click.option("--sets", default="train", show_default=True, help="Comma-separated training sets.")
 @click.option(
-    "--set",
-    "overrides",
+    "--train-set",
+    "train_sets",
     multiple=True,
-    metavar="KEY=VALUE",
-    help="Override a config field (JSON value, e.g. --set epochs=12 --set lr=1e-3); repeatable.",
+    help="Set(s) to train on, comma-separated or repeated (default: train).",
+)
+@click.option("--param", "params", multiple=True, help=PARAM_HELP)
+@click.option("--config", type=click.Path(path_type=Path), default=None, help=CONFIG_FILE_HELP)
+@click.option(
+    "--set", "legacy_overrides", multiple=True, hidden=True, help="Deprecated: --param NAME.KEY=V."
 )
 @click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
-@click.option(
-    "--overwrite",
-    is_flag=True,
-    help="Replace an existing --out that is not a checkpoint (never a dataset).",
-)
+@click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP + " Never a dataset.")
 @click.option("--seed", type=int, default=0, show_default=True)
 def train_cmd(
     spec: str,
     dataset: Path,
     out_dir: Path,
-    sets: str,
-    overrides: tuple[str, ...],
+    train_sets: tuple[str, ...],
+    params: tuple[str, ...],
+    config: Path | None,
+    legacy_overrides: tuple[str, ...],
     depth_model: Path | None,
     overwrite: bool,
     seed: int,
 ) -> None:
     """Train a backend on DATASET and write config.json + weights.safetensors to --out."""
+    validate_spec(spec)
+    name, _ = parse_spec(spec)
+    params_, from_file = gather_params(params, config)
+    if legacy_overrides:
+        deprecated(
+            "train --set KEY=VALUE is now --param "
+            f"{name}.KEY=VALUE (--set names evaluation sets); the old form goes in the next "
+            "release"
+        )
+        params_.setdefault(name, {}).update(parse_overrides(legacy_overrides, "--set"))
+    params_ = with_depth_model(params_, [spec], depth_model)
+    params_ = validate_params(params_, [spec], optional=from_file)
     ds = load_dataset(dataset)
     # before hours of training, not after: --out may be replaced only if it is a checkpoint
-    check_replaceable(
-        out_dir, overwrite, reading=(Path(ds.root),), own=is_checkpoint, protect_data=True
-    )
-    train_sets = split_list(sets) or ["train"]
-    ds.sequences(train_sets)
-    base, _ = split_wrappers(spec)
-    params = with_depth_model({base: parse_overrides(overrides)}, [spec], depth_model)
-    backend = create_backend(spec, seed=seed, params=params)
+    check_replaceable(out_dir, overwrite, (Path(ds.root),), command="train", protect_data=True)
+    sets = resolve_sets(ds, join_lists(train_sets) or ["train"], "--train-set")
+    ds.sequences(sets)
+    backend = create_backend(spec, seed=seed, params=params_)
     if not backend.trainable:
-        backend.fit(ds, train_sets)  # raises the training-free message
+        backend.fit(ds, sets)  # raises the training-free message
     # Resumable training state beside the checkpoint: an interrupted run continues from it.
     backend.work_dir = out_dir.parent / f".{out_dir.name}.training"
-    report = backend.fit(ds, train_sets, progress=lambda msg: info(str(msg)))
+    stage(f"train: {spec} on {', '.join(sets)}")
+    report = backend.fit(ds, sets, progress=lambda msg: info(str(msg)))
     from topocli.data.native import dataset_fingerprint
 
     backend.train_info = {
         **backend.train_info,
         "dataset": ds.name,
         "dataset_fingerprint": dataset_fingerprint(ds.root),
-        "sets": train_sets,
+        "sets": sets,
         "epochs": report.epochs,
         "seconds": report.seconds,  # this run's wall time (a resumed run: since the resume)
+        "params": params_,
+        **({"config_file": str(config)} if config is not None else {}),
+        "argv": run_record(time.time())["argv"],
     }
     backend.save(out_dir, metrics=report.metrics)
     shutil.rmtree(backend.work_dir, ignore_errors=True)
     out.print(
         f"wrote checkpoint {out_dir} ({report.epochs} epochs, {report.seconds:.1f} s in this run)"
     )
-
-
-def is_checkpoint(path: Path) -> bool:
-    """A topocli checkpoint directory (config.json with the checkpoint schema)."""
-    return json_has_schema(path / "config.json", "topocli.checkpoint/1")
+    summarise_written(out_dir, written_files(out_dir))
 
 
 COMMANDS = [train_cmd]

@@ -48,7 +48,7 @@ from topocli.graph.poses import (
     tum_stamps,
 )
 from topocli.graph.trajectory import TrajectoryGraphParams, build_trajectory_graph
-from topocli.storage import atomic_directory
+from topocli.storage import atomic_directory, csv_rows
 
 TUM_DEPTH_PER_M = 5000.0
 GT_COLS = ("gt_micro", "gt_macro")  # optional given ground truth in a pose CSV
@@ -93,19 +93,18 @@ def read_posed_walk(csv_path: Path) -> Walk:
 
 def _labels(csv_path: Path) -> list[tuple[int | None, int | None]] | None:
     """Given ground truth (columns gt_micro, gt_macro; empty = none), or None without them."""
-    with open(csv_path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if not set(GT_COLS) <= set(reader.fieldnames or []):
-            return None
-        out = []
-        for k, row in enumerate(reader):
-            try:
-                pair = tuple(int(row[c]) if row[c] != "" else None for c in GT_COLS)
-            except ValueError:
-                raise InputError(
-                    f"{csv_path}:{k + 2}: gt_micro / gt_macro must be integers"
-                ) from None
-            out.append(pair)
+    from topocli.graph.poses import POSE_COLUMNS
+
+    names, rows = csv_rows(csv_path, (), POSE_COLUMNS, InputError, "pose CSV")
+    if not set(GT_COLS) <= set(names):
+        return None
+    out = []
+    for k, row in enumerate(rows):
+        try:
+            pair = tuple(int(row[c]) if row[c] != "" else None for c in GT_COLS)
+        except ValueError:
+            raise InputError(f"{csv_path}:{k + 2}: gt_micro / gt_macro must be integers") from None
+        out.append(pair)
     return out
 
 
@@ -233,7 +232,9 @@ def export_posed(dataset, env_id: str, out: Path, overwrite: bool = False) -> Pa
             f"{dataset.root}: no environment {env_id!r} (has: {', '.join(dataset.environments)})"
         )
     env = dataset.environments[env_id]
-    with atomic_directory(out, overwrite=overwrite) as tmp:
+    with atomic_directory(
+        out, overwrite=overwrite, reading=(Path(dataset.root),), command="export"
+    ) as tmp:
         shutil.copytree(env.graph_dir, tmp / "graph")
         if env.occupancy_path is not None:
             shutil.copyfile(env.occupancy_path, tmp / "occupancy.npz")
@@ -285,7 +286,7 @@ def import_walks(
         "occupancy": str(occupancy) if occupancy else None,
         "params": {k: v for k, v in asdict(params).items() if k != "extra"} | params.extra,
     }
-    with atomic_directory(out, overwrite=overwrite) as tmp:
+    with atomic_directory(out, overwrite=overwrite, command="import") as tmp:
         writer = DatasetWriter(tmp, name, recall_radius_m=params.recall_radius)
         gdir = writer.env_dir(env) / "graph"
         if graph_dir is not None:

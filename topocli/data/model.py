@@ -300,7 +300,7 @@ class Dataset:
     root: Path
     name: str
     environments: dict[str, Environment]
-    recall_radius_m: float = 1.0
+    recall_radius_m: float | None = 1.0  # None: frames have no positions
     ground_truth: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
     set_order: list[str] = field(default_factory=list)

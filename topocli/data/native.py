@@ -19,14 +19,13 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 from topocli.data.model import NO_GT, Dataset, Environment, FrameRecord, FrameTable, Sequence
 from topocli.errors import DatasetError
-from topocli.storage import write_json_atomic, write_text_atomic
+from topocli.storage import csv_rows, read_json, write_json_atomic, write_text_atomic
 
 DATASET_SCHEMA = "topocli.dataset/1"
 FRAME_COLUMNS = [
@@ -121,47 +120,40 @@ def matches_cell(matches) -> str:
 def read_frames_csv(path: Path, root: Path, check_files: bool = True) -> FrameTable:
     if not path.is_file():
         raise DatasetError(f"{path}: frames.csv not found")
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        missing = {"frame", "t", "rgb"} - set(reader.fieldnames or [])
-        if missing:
-            raise DatasetError(f"{path}: frames.csv lacks columns {sorted(missing)}")
-        records = []
-        for lineno, row in enumerate(reader, start=2):
-            where = f"{path}:{lineno}"
-            if None in row or any(v is None for v in row.values()):  # DictReader's marks
-                n = len(reader.fieldnames or [])
-                raise DatasetError(
-                    f"{where}: expected {n} columns like the header, got another count"
-                )
-            xyz = [_float(row.get(c, ""), where, c) for c in ("x", "y", "z", "yaw")]
-            pose = None if any(v is None for v in xyz) else tuple(xyz)
-            paths: dict[str, Path | None] = {}
-            for mod in ("rgb", "depth", "semantics"):
-                rel = row.get(mod) or ""
-                if not rel:
-                    if mod == "rgb":
-                        raise DatasetError(f"{where}: frame has no rgb image")
-                    paths[mod] = None
-                    continue
-                full = _inside(root, path.parent, rel, where)
-                if check_files and not full.is_file():
-                    raise DatasetError(f"{where}: {mod} file {rel!r} does not exist")
-                paths[mod] = full
-            t = _float(row.get("t", ""), where, "t")
-            records.append(
-                FrameRecord(
-                    index=_int(row.get("frame", ""), where, "frame"),
-                    t=0.0 if t is None else t,
-                    pose=pose,  # type: ignore[arg-type]
-                    rgb=paths["rgb"],  # type: ignore[arg-type]
-                    depth=paths["depth"],
-                    semantics=paths["semantics"],
-                    gt_micro=_int(row.get("gt_micro", ""), where, "gt_micro"),
-                    gt_macro=_int(row.get("gt_macro", ""), where, "gt_macro"),
-                    matches=_matches(row.get(MATCHES_COLUMN) or "", where),
-                )
+    _, rows = csv_rows(
+        path, ("frame", "t", "rgb"), [*FRAME_COLUMNS, MATCHES_COLUMN], DatasetError, "frames.csv"
+    )
+    records = []
+    for lineno, row in enumerate(rows, start=2):
+        where = f"{path}:{lineno}"
+        xyz = [_float(row.get(c, ""), where, c) for c in ("x", "y", "z", "yaw")]
+        pose = None if any(v is None for v in xyz) else tuple(xyz)
+        paths: dict[str, Path | None] = {}
+        for mod in ("rgb", "depth", "semantics"):
+            rel = row.get(mod) or ""
+            if not rel:
+                if mod == "rgb":
+                    raise DatasetError(f"{where}: frame has no rgb image")
+                paths[mod] = None
+                continue
+            full = _inside(root, path.parent, rel, where)
+            if check_files and not full.is_file():
+                raise DatasetError(f"{where}: {mod} file {rel!r} does not exist")
+            paths[mod] = full
+        t = _float(row.get("t", ""), where, "t")
+        records.append(
+            FrameRecord(
+                index=_int(row.get("frame", ""), where, "frame"),
+                t=0.0 if t is None else t,
+                pose=pose,  # type: ignore[arg-type]
+                rgb=paths["rgb"],  # type: ignore[arg-type]
+                depth=paths["depth"],
+                semantics=paths["semantics"],
+                gt_micro=_int(row.get("gt_micro", ""), where, "gt_micro"),
+                gt_macro=_int(row.get("gt_macro", ""), where, "gt_macro"),
+                matches=_matches(row.get(MATCHES_COLUMN) or "", where),
             )
+        )
     if not records:
         raise DatasetError(f"{path}: sequence is empty (no frames)")
     for a, b in zip(records, records[1:], strict=False):
@@ -182,10 +174,7 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
             hint="generate one with `topocli simulate` or convert yours with `topocli import`",
         )
     root = dfile.parent
-    try:
-        doc = json.loads(dfile.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{dfile}: not valid JSON ({exc})") from None
+    doc = read_json(dfile, DatasetError, "dataset.json")
     if not isinstance(doc, dict) or doc.get("schema") != DATASET_SCHEMA:
         got = doc.get("schema") if isinstance(doc, dict) else None
         raise DatasetError(f"{dfile}: unsupported schema {got!r} (expected {DATASET_SCHEMA!r})")
@@ -193,6 +182,17 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
     if not isinstance(envs_doc, list) or not envs_doc:
         raise DatasetError(f"{dfile}: 'environments' must be a non-empty list")
     envs: dict[str, Environment] = {}
+    seq_dirs: dict[Path, str] = {}
+    used_sets: dict[str, str] = {}
+    declared_sets = doc.get("sets")
+    if declared_sets is not None:
+        if not isinstance(declared_sets, list) or not all(
+            isinstance(x, str) and x for x in declared_sets
+        ):
+            raise DatasetError(f"{dfile}: sets must be a list of set names, got {declared_sets!r}")
+        twice = sorted({x for x in declared_sets if declared_sets.count(x) > 1})
+        if twice:
+            raise DatasetError(f"{dfile}: set {twice[0]!r} is listed twice in sets")
     for k, e in enumerate(envs_doc):
         where = f"{dfile}: environments[{k}]"
         if not isinstance(e, dict) or not isinstance(e.get("id"), str):
@@ -222,7 +222,27 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
             if not isinstance(split, str) or not split:
                 raise DatasetError(f"{swhere}: set must be a set name (string), got {split!r}")
             sdir = _inside(root, root, s.get("path", f"envs/{env_id}/sequences/{s['id']}"), swhere)
+            if sdir in seq_dirs:
+                raise DatasetError(
+                    f"{swhere}: path {s.get('path')!r} is also sequence {seq_dirs[sdir]}'s"
+                )
+            seq_dirs[sdir] = f"{env_id}/{s['id']}"
             records = read_frames_csv(sdir / "frames.csv", root, check_files=check_files)
+            declared = s.get("frames")
+            if declared is not None and (
+                not isinstance(declared, int) or isinstance(declared, bool) or declared < 0
+            ):
+                raise DatasetError(f"{swhere}: frames must be a frame count, got {declared!r}")
+            if declared is not None and declared != len(records):
+                raise DatasetError(
+                    f"{swhere}: declares {declared} frames, but {sdir / 'frames.csv'} has "
+                    f"{len(records)}"
+                )
+            other = used_sets.setdefault(split.lower(), split)
+            if other != split:  # sets are typed back case-insensitively: these would clash
+                raise DatasetError(
+                    f"{swhere}: set {split!r} differs from set {other!r} only in case"
+                )
             env.sequences.append(
                 Sequence(
                     id=s["id"],
@@ -234,8 +254,12 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
             )
         envs[env_id] = env
     radius = doc.get("recall_radius_m", 1.0)
-    if not isinstance(radius, int | float) or isinstance(radius, bool) or not radius > 0:
-        raise DatasetError(f"{dfile}: recall_radius_m must be a positive number")
+    if radius is not None and (
+        not isinstance(radius, int | float) or isinstance(radius, bool) or not radius > 0
+    ):
+        raise DatasetError(
+            f"{dfile}: recall_radius_m must be a positive number (or null: no positions)"
+        )
     order = doc.get("sets") or DEFAULT_SET_ORDER
     if not isinstance(order, list) or not all(isinstance(x, str) for x in order):
         raise DatasetError(f"{dfile}: sets must be a list of set names, got {order!r}")
@@ -248,7 +272,7 @@ def load_dataset(path: str | Path, check_files: bool = True) -> Dataset:
         root=root,
         name=str(doc.get("name", root.name)),
         environments=envs,
-        recall_radius_m=float(radius),
+        recall_radius_m=None if radius is None else float(radius),
         ground_truth=dict(doc.get("ground_truth", {})),
         meta=dict(doc.get("meta", {})),
         set_order=[str(s) for s in order],
@@ -320,12 +344,15 @@ class DatasetWriter:
     recognisably incomplete. Use inside :func:`topocli.storage.atomic_directory`.
     """
 
-    def __init__(self, root: str | Path, name: str, recall_radius_m: float = 1.0, **meta: Any):
+    def __init__(
+        self, root: str | Path, name: str, recall_radius_m: float | None = 1.0, **meta: Any
+    ):
         self.root = Path(root)
         self.doc: dict[str, Any] = {
             "schema": DATASET_SCHEMA,
             "name": name,
-            "recall_radius_m": float(recall_radius_m),
+            # null for data without positions: no metric recall to give a radius to
+            "recall_radius_m": None if recall_radius_m is None else float(recall_radius_m),
             "ground_truth": {"policy": "nearest-node", "unmatched": "excluded"},
             "sets": list(DEFAULT_SET_ORDER),
             "meta": dict(meta),

@@ -21,7 +21,7 @@ that admits numpy arrays and nothing else (never a general pickle load).
 
 from __future__ import annotations
 
-import csv
+import logging
 import pickle
 import re
 from dataclasses import dataclass
@@ -36,7 +36,7 @@ from topocli.data.native import DatasetWriter
 from topocli.errors import InputError
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.storage import atomic_directory
+from topocli.storage import atomic_directory, csv_rows
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".tif", ".tiff", ".webp"})
 _UTM = re.compile(r"@(-?\d+(?:\.\d+)?)@(-?\d+(?:\.\d+)?)@")
@@ -151,17 +151,16 @@ def matches_from_pairs(path: Path, queries: list[Path], refs: list[Path]) -> lis
     qname = {p.name: k for k, p in enumerate(queries)}
     rname = {p.name: k for k, p in enumerate(refs)}
     out: list[set[int]] = [set() for _ in queries]
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if not {"query", "ref"} <= set(reader.fieldnames or []):
-            raise InputError(f"{path}: needs a header with columns 'query' and 'ref'")
-        for lineno, row in enumerate(reader, start=2):
-            where = f"{path}:{lineno}"
-            q = qname.get(row["query"])
-            q = q if q is not None else _index(row["query"], len(queries), where, "query")
-            r = rname.get(row["ref"])
-            r = r if r is not None else _index(row["ref"], len(refs), where, "reference")
-            out[q].add(r)
+    names, rows = csv_rows(path, (), ("query", "ref"), InputError, "pairs CSV")
+    if not {"query", "ref"} <= set(names):
+        raise InputError(f"{path}: needs a header with columns 'query' and 'ref'")
+    for lineno, row in enumerate(rows, start=2):
+        where = f"{path}:{lineno}"
+        q = qname.get(row["query"])
+        q = q if q is not None else _index(row["query"], len(queries), where, "query")
+        r = rname.get(row["ref"])
+        r = r if r is not None else _index(row["ref"], len(refs), where, "reference")
+        out[q].add(r)
     return out
 
 
@@ -172,18 +171,17 @@ def positions_from_csv(path: Path, images: list[Path]) -> np.ndarray:
         raise InputError(f"{path}: not found")
     names = {p.name: k for k, p in enumerate(images)}
     pos = np.full((len(images), 3), np.nan)
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if not {"image", "x", "y"} <= set(reader.fieldnames or []):
-            raise InputError(f"{path}: needs a header with columns 'image', 'x', 'y' [, 'z']")
-        for lineno, row in enumerate(reader, start=2):
-            where = f"{path}:{lineno}"
-            k = names.get(row["image"])
-            k = k if k is not None else _index(row["image"], len(images), where, "image")
-            try:
-                pos[k] = [float(row["x"]), float(row["y"]), float(row.get("z") or 0.0)]
-            except ValueError:
-                raise InputError(f"{where}: x, y, z must be numbers") from None
+    cols, rows = csv_rows(path, (), ("image", "x", "y", "z"), InputError, "positions CSV")
+    if not {"image", "x", "y"} <= set(cols):
+        raise InputError(f"{path}: needs a header with columns 'image', 'x', 'y' [, 'z']")
+    for lineno, row in enumerate(rows, start=2):
+        where = f"{path}:{lineno}"
+        k = names.get(row["image"])
+        k = k if k is not None else _index(row["image"], len(images), where, "image")
+        try:
+            pos[k] = [float(row["x"]), float(row["y"]), float(row.get("z") or 0.0)]
+        except ValueError:
+            raise InputError(f"{where}: x, y, z must be numbers") from None
     missing = np.flatnonzero(~np.isfinite(pos).all(axis=1))
     if len(missing):
         raise InputError(
@@ -323,7 +321,7 @@ def write_place_recognition(
     segments: list[int] | None = None,
     extra_edges: list[tuple[int, int]] | None = None,
     query_set: str = "test",
-    recall_radius: float = 1.0,
+    recall_radius: float | None = 1.0,
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """Write the dataset: one environment (the map traversal's graph) and one query sequence."""
@@ -332,7 +330,7 @@ def write_place_recognition(
     env, seq = "env-000", "seq-000"
     no_match = sum(1 for m in query.matches if not m)
     record = {**record, "group": group, "queries": len(query.images), "no_match_queries": no_match}
-    with atomic_directory(out, overwrite=overwrite) as tmp:
+    with atomic_directory(out, overwrite=overwrite, command="import") as tmp:
         writer = DatasetWriter(tmp, name, recall_radius_m=recall_radius)
         gdir = writer.env_dir(env) / "graph"
         graph = route_graph(
@@ -445,11 +443,11 @@ def import_vpr(
     if sum(given) != 1:
         raise InputError(
             "give the ground truth one way: --gt FILE.npy, --pairs FILE.csv, or positions "
-            "(--ref-positions/--query-positions or --utm-from-names) with --radius-m"
+            "(--map-positions/--query-positions or --utm-from-names) with --radius-m"
         )
     if positions is not None and utm_from_names:
         raise InputError(
-            "--utm-from-names and --ref-positions/--query-positions exclude each other"
+            "--utm-from-names and --map-positions/--query-positions exclude each other"
         )
     if tolerance_frames < 0:
         raise InputError("--tolerance-frames must be >= 0")
@@ -500,6 +498,11 @@ def import_vpr(
     )
 
 
+# Fewer revisit queries than this and `import loops` warns: Recall@1 on 30 queries has a 95 %
+# interval about ±0.17 wide at 0.5.
+FEW_QUERIES = 30
+
+
 def import_loops(
     frames_dir: Path,
     matrix: Path,
@@ -525,6 +528,11 @@ def import_loops(
         )
     to_map = {int(f): k for k, f in enumerate(map_idx)}
     q_idx = np.flatnonzero(~is_map)
+    if len(q_idx) < FEW_QUERIES:
+        logging.getLogger("topocli").warning(
+            f"{matrix}: --min-gap {min_gap} leaves {len(q_idx)} revisit queries of "
+            f"{len(frames)} frames; a result on so few is noisy (lower --min-gap for more)"
+        )
     # Each revisit's true matches as map (micro) ids, and the place it revisits.
     on_map = {int(i): {to_map[j] for j in matches[i]} for i in q_idx}
     place = {i: representative(m) for i, m in on_map.items()}
@@ -557,5 +565,6 @@ def import_loops(
         segments=segments,
         extra_edges=extra,
         query_set=query_set,
+        recall_radius=None,  # frames without positions: no metric recall
         overwrite=overwrite,
     )

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from topocli.backend import (
+    TOP_K,
     backend_class,
     check_modalities,
     create_backend,
@@ -152,6 +153,9 @@ def compare(
     params: dict[str, dict] | None = None,
     executor=None,
     on_sequences: Callable[[str, list[SequenceRun]], None] | None = None,
+    on_prepare: Callable[[str, str], None] | None = None,
+    on_prepared: Callable[[str, str], None] | None = None,
+    depth: int = TOP_K,
 ) -> dict:
     """Run every backend; a backend that cannot run on this data becomes a row saying why.
 
@@ -199,9 +203,14 @@ def compare(
             continue
         if on_start:
             on_start(row.spec, n_frames)
-        results = _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params)
+        results = iter(_run_row(row, dataset, env_ids, sets, modalities, ex, seed, params, depth))
         per_env, timings, prepare_s, search, kept = {}, [], {}, {}, []
-        for env_id, res in zip(env_ids, results, strict=True):
+        for env_id in env_ids:
+            if on_prepare:  # the next result prepares its map (this process) or waits for it
+                on_prepare(row.spec, env_id)
+            res = next(results)
+            if on_prepared:
+                on_prepared(row.spec, env_id)
             if res.error is not None:
                 row.error = res.error
                 break
@@ -244,12 +253,40 @@ def compare(
         entry["config"] = effective_config(row.backend)
         entries.append(entry)
         row.backend = None  # its model's memory goes before the next row's
+    return results_document(
+        dataset,
+        sets,
+        entries,
+        radius,
+        recall_set,
+        seed,
+        {
+            "executor": ex.name,
+            "workers": ex.workers,
+            "wall_s": round(time.perf_counter() - started, 3),
+            **peak_rss_mb(),
+        },
+        fingerprint,
+    )
+
+
+def results_document(
+    dataset: Dataset,
+    sets: list[str],
+    entries: list[dict],
+    radius: float | None,
+    recall_set: str | None,
+    seed: int,
+    run: dict,
+    fingerprint: str | None = None,
+) -> dict:
+    """A results.json document (compare's, and localize's with its one row)."""
     return {
         "schema": RESULTS_SCHEMA,
         "dataset": {
             "name": dataset.name,
             "path": str(Path(dataset.root).resolve()),
-            "fingerprint": fingerprint,
+            "fingerprint": fingerprint or dataset_fingerprint(dataset.root),
             "recall_radius_m": radius or dataset.recall_radius_m,
         },
         "sets": list(sets),
@@ -257,12 +294,7 @@ def compare(
         "recall_set": recall_set or ("test-ph" if "test-ph" in sets else sets[-1]),
         "seed": seed,
         "backends": entries,
-        "run": {
-            "executor": ex.name,
-            "workers": ex.workers,
-            "wall_s": round(time.perf_counter() - started, 3),
-            **peak_rss_mb(),
-        },
+        "run": run,
     }
 
 
@@ -376,7 +408,7 @@ def _extract_features(rows, dataset, seqs, ex) -> None:
         pass
 
 
-def _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params):
+def _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params, depth=TOP_K):
     """Each environment's :class:`~topocli.eval.executors.RunResult`, in ``env_ids`` order."""
     check = _check(row, modalities, dataset.root)
     if check is not None:
@@ -384,7 +416,7 @@ def _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params):
     if not ex.parallel:  # this process: the row's own backend, every environment in turn
         return (
             do_run(
-                RunJob(str(dataset.root), None, e, tuple(sets)),
+                RunJob(str(dataset.root), None, e, tuple(sets), depth),
                 backend=row.backend,
                 data=dataset,
                 stream=True,
@@ -392,7 +424,7 @@ def _run_row(row, dataset, env_ids, sets, modalities, ex, seed, params):
             for e in env_ids
         )
     recipe = _recipe(row, seed, params, row.state, row.train_info)
-    return ex.map(RunJob(str(dataset.root), recipe, e, tuple(sets)) for e in env_ids)
+    return ex.map(RunJob(str(dataset.root), recipe, e, tuple(sets), depth) for e in env_ids)
 
 
 def _check(row, modalities, root):

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from topocli.backend import TOP_K, ranking_depth
 from topocli.errors import InputError
 
 EXECUTORS = ("local", "process", "ray")
@@ -71,6 +72,7 @@ class RunJob:
     recipe: BackendRecipe
     env_id: str
     sets: tuple[str, ...]
+    depth: int = TOP_K  # candidates each prediction keeps (compare --recall-at)
 
 
 @dataclass
@@ -172,7 +174,9 @@ def do_run(job: RunJob, backend=None, data=None, stream: bool = False) -> RunRes
     def steps():
         try:
             for s in seqs:
-                yield run_sequence(b, s)
+                with ranking_depth(job.depth):
+                    run = run_sequence(b, s)
+                yield run
             res.search = b.search_info()  # read after the steps, which it counts
         except Exception as exc:  # noqa: BLE001 - as above, found while stepping
             res.error = failure(exc)

@@ -237,3 +237,47 @@ def paired_difference(
         "frames": int(len(pa)),
         "envs": len(a),
     }
+
+
+def precision_recall_points(correct: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The precision–recall curve of accepting a query's top-1 match when its score clears a
+    threshold, swept over every score (VPR-Bench's protocol: scikit-learn's
+    ``precision_recall_curve`` of the top-1 hits against the top-1 scores; recall is over the
+    queries whose top-1 is right). Returns (precision, recall), recall non-increasing and
+    ending at (1, 0); empty arrays without frames, recall 0 throughout without a right one."""
+    correct = np.asarray(correct, dtype=bool)
+    scores = np.asarray(scores, dtype=np.float64)
+    if not len(correct):
+        return np.zeros(0), np.zeros(0)
+    _frames(correct, scores)
+    if not correct.any():
+        return np.array([0.0, 1.0]), np.array([0.0, 0.0])
+    finite = np.isfinite(scores)
+    low = scores[finite].min() - 1.0 if finite.any() else 0.0
+    scores = np.where(finite, scores, low)  # a missing score is the least confident
+    from sklearn.metrics import precision_recall_curve
+
+    precision, recall, _ = precision_recall_curve(correct, scores)
+    return precision, recall
+
+
+def pr_auc(correct: np.ndarray, scores: np.ndarray) -> float:
+    """Area under :func:`precision_recall_points` (trapezoids over recall, scikit-learn's
+    ``auc`` as VPR-Bench); NaN without frames, 0 without a right top-1."""
+    precision, recall = precision_recall_points(correct, scores)
+    if not len(precision):
+        return float("nan")
+    from sklearn.metrics import auc
+
+    return float(auc(recall, precision))
+
+
+def recall_at_full_precision(correct: np.ndarray, scores: np.ndarray) -> float:
+    """The largest recall of :func:`precision_recall_points` at precision 1 (VPR-Bench's
+    RecallAt100Precision): how many right matches a threshold keeps before the first wrong
+    one; NaN without frames."""
+    precision, recall = precision_recall_points(correct, scores)
+    if not len(precision):
+        return float("nan")
+    full = precision >= 1.0
+    return float(recall[full].max()) if full.any() else 0.0

@@ -41,6 +41,20 @@ def _thumb(img: np.ndarray, height: int, colour: tuple[int, int, int] | None) ->
     return t
 
 
+def _captioned(tile: np.ndarray, lines: list[str], colour=(0, 0, 0)) -> np.ndarray:
+    """``tile`` above a white strip holding ``lines`` of small text (OpenCV's Hershey font),
+    each shrunk to fit the tile's width."""
+    font, line_h = cv2.FONT_HERSHEY_SIMPLEX, 14
+    strip = np.full((line_h * len(lines) + 4, tile.shape[1], 3), 255, np.uint8)
+    for j, text in enumerate(lines):
+        scale = 0.36
+        (w, _), _ = cv2.getTextSize(text, font, scale, 1)
+        if w > tile.shape[1] - 4:
+            scale *= (tile.shape[1] - 4) / w
+        cv2.putText(strip, text, (2, line_h * (j + 1) - 2), font, scale, colour, 1, cv2.LINE_AA)
+    return np.concatenate([tile, strip], axis=0)
+
+
 def _records(dataset: Dataset, run: SequenceRun):
     (seq,) = [s for s in dataset.sequences() if s.env_id == run.env_id and s.id == run.seq_id] or [
         None
@@ -62,7 +76,9 @@ def prediction_grid(
     dataset: Dataset, run: BackendRun, out: Path, n_queries: int = 8, k: int = 5, height: int = 120
 ) -> Path | None:
     """A PNG of ``n_queries`` queries (evenly spread over the frames with ground truth) and their
-    top-``k`` map images; None when no frame has ground truth."""
+    top-``k`` map images; each query is captioned with its environment, sequence, frame and set,
+    each map image with its rank, micro node, score and whether it is a hit (green) or a miss
+    (red); None when no frame has ground truth."""
     sel = spread_queries(run, n_queries)
     if not sel:
         return None
@@ -73,11 +89,25 @@ def prediction_grid(
             records[key] = _records(dataset, s)
         g = dataset.environments[s.env_id].graph
         query = _thumb(read_rgb(records[key][int(s.frame[i])].rgb), height, (255, 255, 255))
-        cells = [query, np.full((height, height // 6, 3), 255, np.uint8)]
-        for m in s.ranking[i][:k]:
+        query = _captioned(
+            query,
+            [f"query {s.env_id}/{s.seq_id}", f"frame {int(s.frame[i])} · set {s.split}"],
+        )
+        gap = np.full((query.shape[0], height // 6, 3), 255, np.uint8)
+        cells = [query, gap]
+        for rank, m in enumerate(s.ranking[i][:k], start=1):
+            if m < 0:
+                break
             ok = is_correct(s, i, int(m), g.macro_of)
-            cells.append(_thumb(read_rgb(g.view_path(int(m))), height, GREEN if ok else RED))
-            cells.append(np.full((height, 4, 3), 255, np.uint8))
+            tile = _thumb(read_rgb(g.view_path(int(m))), height, GREEN if ok else RED)
+            score = float(s.scores[i][rank - 1])
+            tile = _captioned(
+                tile,
+                [f"rank {rank} · node {int(m)}", f"score {score:.3g} · {'hit' if ok else 'miss'}"],
+                GREEN if ok else RED,
+            )
+            cells.append(tile)
+            cells.append(np.full((tile.shape[0], 4, 3), 255, np.uint8))
         rows.append(np.concatenate(cells, axis=1))
     width = max(r.shape[1] for r in rows)
     rows = [np.pad(r, ((0, 6), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
@@ -106,7 +136,10 @@ def timeline_plot(run: BackendRun, dataset: Dataset, out: Path, max_sequences: i
         ax.scatter(s.frame[~hit], pred[~hit], s=10, color=np.array(RED) / 255, label="wrong")
         ax.set_ylabel("macro node")
         ax.set_title(
-            f"{run.spec} · {s.env_id}/{s.seq_id} · top-1 correct {hit[known].mean():.2f}",
+            f"{run.spec} · {s.env_id}/{s.seq_id} · "
+            # a hit is a true match where the data gives match sets, else the true place
+            f"{'VPR R@1' if any(m is not None for m in s.matches or []) else 'MNA'} "
+            f"{hit[known].mean():.2f}",
             fontsize=9,
         )
     axes[-1, 0].set_xlabel("frame")

@@ -11,12 +11,18 @@ from topocli.backend import TOP_K
 from topocli.eval.runner import SequenceRun
 from topocli.storage import write_text_atomic
 
-COLUMNS = (
-    ["env", "sequence", "set", "frame", "t"]
-    + [f"rank{k}" for k in range(1, TOP_K + 1)]
-    + [f"score{k}" for k in range(1, TOP_K + 1)]
-    + ["gt_micro", "gt_macro", "step_ms"]
-)
+
+def columns(depth: int = TOP_K) -> list[str]:
+    """The header of a predictions file whose rows keep ``depth`` candidates."""
+    return (
+        ["env", "sequence", "set", "frame", "t"]
+        + [f"rank{k}" for k in range(1, depth + 1)]
+        + [f"score{k}" for k in range(1, depth + 1)]
+        + ["gt_micro", "gt_macro", "step_ms"]
+    )
+
+
+COLUMNS = columns()
 
 
 def predictions_csv(runs: list[SequenceRun], header: bool = True) -> str:
@@ -28,7 +34,7 @@ def predictions_csv(runs: list[SequenceRun], header: bool = True) -> str:
 def _write_rows(fh, runs: list[SequenceRun], header: bool) -> None:
     w = csv.writer(fh, lineterminator="\n")
     if header:
-        w.writerow(COLUMNS)
+        w.writerow(columns(runs[0].ranking.shape[1] if runs else TOP_K))
     for r in runs:
         for k in range(len(r.frame)):
             w.writerow(
@@ -53,12 +59,3 @@ def append_predictions(runs: list[SequenceRun], path: str | Path) -> Path:
     with open(path, "a", encoding="utf-8", newline="") as fh:
         _write_rows(fh, runs, header=new)  # row by row: no copy of an environment's rows
     return path
-
-
-def is_predictions_csv(path: str | Path) -> bool:
-    """A file this module wrote: its first line is the predictions header."""
-    try:
-        with open(path, encoding="utf-8", newline="") as fh:
-            return fh.readline().rstrip("\r\n") == ",".join(COLUMNS)
-    except (OSError, UnicodeDecodeError):
-        return False

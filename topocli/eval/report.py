@@ -50,20 +50,67 @@ class Table:
         return [f"{g} {c}".strip() for g, cols in self.groups for c in cols]
 
 
+def metric_label(key: str, rho: float | None = None) -> str:
+    """The one printed name of a results.json metric key, used by every table and picture:
+    hop recall (``r@N``: a place within one hop of the truth in the top N), place recall
+    (``p@N``: the true place in the top N), metric recall (``recall@N@rho``: a place within ρ
+    metres), place-recognition recall (``vpr@N``: a true match in the top N), and the
+    precision–recall summaries; ``/all`` marks the over-all-queries form."""
+    base, _, over = key.partition("/")
+    fixed = {
+        "mna": "MNA",
+        "oha": "OHA",
+        "micro": "micro-node acc.",
+        "top1": "top-1 acc.",
+        "pr_auc": "PR AUC",
+        "pr_r100p": "R@100%P",
+    }
+    if base in fixed:
+        label = fixed[base]
+    else:
+        kind, _, rest = base.partition("@")
+        n = rest.split("@")[0]
+        label = {
+            "r": f"hop R@{n}",
+            "p": f"place R@{n}",
+            "vpr": f"VPR R@{n}",
+            "recall": f"R@{n}@{rho:g}m" if rho is not None else f"R@{n}@ρ",
+        }.get(kind, key)
+    return label + (" (all queries)" if over else "")
+
+
 def _fmt(cell: Any, digits: int = 2) -> str:
     if cell is None:
         return "—"
     if isinstance(cell, tuple):
         m, s = cell
-        return "—" if math.isnan(m) else f"{m:.{digits}f} ± {s:.{digits}f}"
+        if math.isnan(m):
+            return "—"
+        # one environment has no spread: its mean alone (the column says n = 1)
+        return f"{m:.{digits}f}" if s is None else f"{m:.{digits}f} ± {s:.{digits}f}"
     if isinstance(cell, float):
         return "—" if math.isnan(cell) else f"{cell:.{digits}f}"
     return str(cell)
 
 
-def _metric(res: dict, split: str, name: str) -> tuple[float, float] | None:
-    m = res.get("sets", {}).get(split, {}).get("metrics", {}).get(name)
-    return None if m is None else (m["mean"], m["std"])
+def _metric(res: dict, split: str, name: str) -> tuple[float, float | None] | None:
+    st = res.get("sets", {}).get(split, {})
+    m = st.get("metrics", {}).get(name)
+    if m is None:
+        return None
+    return (m["mean"], None if st.get("n_envs", 0) == 1 else m["std"])
+
+
+def set_label(results: dict, split: str) -> str:
+    """A set's column label with its number of environments (``Test (n=4)``): the ± after a
+    mean is the spread over those environments; with one there is none."""
+    label = SET_LABELS.get(split, split)
+    ns = {
+        b["sets"][split]["n_envs"]
+        for b in results["backends"]
+        if b.get("status") == "ok" and split in b.get("sets", {})
+    }
+    return f"{label} (n={ns.pop()})" if len(ns) == 1 else label
 
 
 def _note(b: dict) -> str | None:
@@ -73,13 +120,13 @@ def _note(b: dict) -> str | None:
 def table_accuracy(results: dict) -> Table:
     """Table I layout: MNA and OHA, mean ± std over the environments of each set."""
     sets = results["sets"]
-    groups = [(SET_LABELS.get(s, s), ["MNA", "OHA"]) for s in sets]
+    groups = [(set_label(results, s), ["MNA", "OHA"]) for s in sets]
     rows = []
     for b in results["backends"]:
         cells = [_metric(b, s, k) for s in sets for k in ("mna", "oha")]
         rows.append((b["spec"], cells, _note(b)))
     return Table(
-        "Macro-node accuracy (MNA) and one-hop accuracy (OHA), mean ± std over environments",
+        "Macro-node accuracy (MNA) and one-hop accuracy (OHA), mean ± std over the n environments",
         "Backend",
         groups,
         rows,
@@ -92,13 +139,14 @@ def table_recall(results: dict, at: tuple[int, ...] | None = None) -> Table:
     those N instead."""
     split = results["recall_set"]
     rho = results["dataset"]["recall_radius_m"]
-    label = SET_LABELS.get(split, split)
+    label = set_label(results, split)
     if at:
-        cols = [f"R@{n}" for n in at] + [f"Recall@{n}@{rho:g}m" for n in at]
         keys = tuple(f"r@{n}" for n in at) + tuple(f"recall@{n}@rho" for n in at)
     else:
-        cols = ["R@1", "R@5", "R@10", "P@5", "P@10", f"Recall@1@{rho:g}m"]
         keys = ("r@1", "r@5", "r@10", "p@5", "p@10", "recall@1@rho")
+    if not _has(results, "recall@1@rho", finite=True):  # no positions: no metric recall
+        keys = tuple(k for k in keys if not k.startswith("recall@"))
+    cols = [metric_label(k, rho) for k in keys]
     groups = [(label, cols), ("Latency per step [ms]", ["median", "p95"])]
     rows = []
     for b in results["backends"]:
@@ -107,7 +155,11 @@ def table_recall(results: dict, at: tuple[int, ...] | None = None) -> Table:
         cells += [total["median"] * 1e3, total["p95"] * 1e3] if total else [None, None]
         rows.append((b["spec"], cells, _note(b)))
     return Table(
-        f"Recall on {label} (mean ± std over environments) and latency", "Backend", groups, rows
+        f"Recall on {SET_LABELS.get(split, split)} (hop R@N: a place within one hop in the top "
+        f"N; place R@N: the true place; R@N@ρ: a place within ρ metres) and latency",
+        "Backend",
+        groups,
+        rows,
     )
 
 
@@ -162,8 +214,8 @@ def render_csv(tables: list[Table]) -> str:
         for name, cells, note in t.rows:
             row = [k + 1, name]
             for c in cells:
-                if isinstance(c, tuple):
-                    row += [f"{c[0]:.6f}", f"{c[1]:.6f}"]
+                if isinstance(c, tuple):  # std empty for one environment
+                    row += [f"{c[0]:.6f}", "" if c[1] is None else f"{c[1]:.6f}"]
                 elif isinstance(c, float):
                     row += [f"{c:.6f}", ""]
                 elif isinstance(c, str):  # a label such as an ablation check mark
@@ -233,28 +285,41 @@ def render_latex(tables: list[Table]) -> str:
     return "\n\n".join(parts) + "\n"
 
 
-def _has(results: dict, name: str) -> bool:
+def _has(results: dict, name: str, finite: bool = False) -> bool:
+    """Whether some row has metric ``name`` (with ``finite``: a value that is not NaN)."""
     return any(
-        name in s.get("metrics", {}) for b in results["backends"] for s in b["sets"].values()
+        name in s.get("metrics", {}) and (not finite or not math.isnan(s["metrics"][name]["mean"]))
+        for b in results["backends"]
+        for s in b["sets"].values()
     )
 
 
-def table_place_recognition(results: dict) -> Table:
-    """Recall@1/5/10 as place-recognition papers report it (a query is right when one of its
-    top N is a true match), next to MNA and OHA; where some queries have no true match, also
-    over all queries (those count as failures), since papers use both denominators."""
+def table_place_recognition(results: dict, at: tuple[int, ...] | None = None) -> Table:
+    """Recall@N as place-recognition papers report it (a query is right when one of its top N
+    is a true match; N = 1, 5, 10 or ``at``), the area under the precision–recall curve and the
+    recall at 100 % precision (VPR-Bench's), next to MNA and OHA; where some queries have no
+    true match, also over all queries (those count as failures), since papers use both
+    denominators."""
     sets = results["sets"]
     both = _has(results, "vpr@1/all")
+    ns = at or (1, 5, 10)
+    vpr = [f"vpr@{n}" for n in ns]
+    pr = [k for k in ("pr_auc", "pr_r100p") if _has(results, k)]
     groups, keys = [], []
     for s in sets:
-        label = SET_LABELS.get(s, s)
-        groups.append((label, ["MNA", "OHA", "R@1", "R@5", "R@10"]))
-        keys += [(s, k) for k in ("mna", "oha", "vpr@1", "vpr@5", "vpr@10")]
+        label = set_label(results, s)
+        names = ["mna", "oha", *vpr, *pr]
+        groups.append((label, [metric_label(k) for k in names]))
+        keys += [(s, k) for k in names]
         if both:
-            groups.append((f"{label}, all queries", ["MNA", "R@1", "R@5", "R@10"]))
-            keys += [(s, f"{k}/all") for k in ("mna", "vpr@1", "vpr@5", "vpr@10")]
+            names = ["mna", *vpr]
+            groups.append((f"{label}, all queries", [metric_label(k) for k in names]))
+            keys += [(s, f"{k}/all") for k in names]
     rows = [(b["spec"], [_metric(b, s, k) for s, k in keys], _note(b)) for b in results["backends"]]
-    title = "Place-recognition Recall@N (a true match in the top N), MNA and OHA"
+    title = (
+        "Place recognition: VPR R@N (a true match in the top N), PR AUC and R@100%P (precision–"
+        "recall of the top-1 match by its score), MNA and OHA"
+    )
     if both:
         title += "; queries with a true match, then all queries (no match = failure)"
     return Table(title, "Backend", groups, rows)
@@ -314,9 +379,9 @@ def table_intervals(results: dict) -> Table:
     the accuracy table, and of place-recognition R@1 where the data has match sets."""
     sets = results["sets"]
     names = [("mna", "MNA"), ("oha", "OHA")] + (
-        [("vpr@1", "R@1")] if _has(results, "vpr@1") else []
+        [("vpr@1", metric_label("vpr@1"))] if _has(results, "vpr@1") else []
     )
-    groups = [(SET_LABELS.get(s, s), [label for _, label in names]) for s in sets]
+    groups = [(set_label(results, s), [label for _, label in names]) for s in sets]
     rows = [
         (b["spec"], [_ci(b, s, k) for s in sets for k, _ in names], _note(b))
         for b in results["backends"]
@@ -333,8 +398,18 @@ def _row(results: dict, spec: str) -> dict:
     for b in results["backends"]:
         if b["spec"] == spec:
             return b
-    known = ", ".join(b["spec"] for b in results["backends"])
-    raise InputError(f"--paired: no row {spec!r} in the results (rows: {known})")
+    specs = [b["spec"] for b in results["backends"]]
+    raise InputError(
+        f"--paired: no row {spec!r} in the results (rows: {', '.join(specs)})"
+        + _did_you_mean(spec, specs)
+    )
+
+
+def _did_you_mean(name: str, choices) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.5)
+    return f"; did you mean {close[0]}?" if close else ""
 
 
 def paired_tests(results: dict, a: str, b: str, seed: int = 0) -> list[dict]:
@@ -371,7 +446,7 @@ def paired_tests(results: dict, a: str, b: str, seed: int = 0) -> list[dict]:
 def table_paired(results: dict, a: str, b: str, seed: int = 0) -> Table:
     rows = []
     for t in paired_tests(results, a, b, seed):
-        label = f"{SET_LABELS.get(t['set'], t['set'])} {t['metric'].upper().replace('VPR@', 'R@')}"
+        label = f"{SET_LABELS.get(t['set'], t['set'])} {metric_label(t['metric'])}"
         rows.append(
             (
                 label,
@@ -418,7 +493,7 @@ def tables_for(
         return [table_ablation(results, switches)]
     tables = [table_accuracy(results), table_recall(results, recall_at)]
     if _has(results, "vpr@1"):
-        tables.append(table_place_recognition(results))
+        tables.append(table_place_recognition(results, recall_at))
     if any(
         "ci95" in m
         for b in results["backends"]
@@ -450,10 +525,9 @@ def load_results(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: results file not found")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    from topocli.storage import read_json
+
+    doc = read_json(path, InputError, "results file")
     if not isinstance(doc, dict) or doc.get("schema") != RESULTS_SCHEMA:
         raise InputError(f"{path}: not a topocli results file (expected schema {RESULTS_SCHEMA!r})")
     for key in ("sets", "backends", "recall_set", "dataset"):
@@ -492,27 +566,58 @@ def select_backends(results: dict, specs: list[str], where: str) -> dict:
     by_spec = {b["spec"]: b for b in results["backends"]}
     missing = [s for s in specs if s not in by_spec]
     if missing:
-        raise InputError(f"{where}: no backend {missing[0]!r} (has: {', '.join(by_spec)})")
+        raise InputError(
+            f"{where}: no backend {missing[0]!r} (has: {', '.join(by_spec)})"
+            + _did_you_mean(missing[0], by_spec)
+        )
     return {**results, "backends": [by_spec[s] for s in specs]}
 
 
+def recall_panels(results: dict, split: str) -> tuple[list, list[tuple[str, str]]]:
+    """The rows (spec, set results) a recall picture draws and its panels (curve key, title):
+    hop R@N always; R@N@ρ, VPR R@N and the precision–recall curve only where some row has
+    them (no empty panel on data without positions or match sets)."""
+    rho = results["dataset"]["recall_radius_m"]
+    rows = [
+        (b["spec"], b["sets"][split])
+        for b in results["backends"]
+        if b["status"] == "ok"
+        and b.get("sets", {}).get(split)
+        and b["sets"][split]["hop_recall_curve"]
+    ]
+
+    def finite(curve) -> bool:
+        return any(v is not None and not math.isnan(v) for v in curve or [])
+
+    label = SET_LABELS.get(split, split)
+    panels = [("hop_recall_curve", f"hop R@N (a place within 1 hop) on {label}")]
+    if any(finite(s.get("metric_recall_curve")) for _, s in rows):
+        panels.append(
+            ("metric_recall_curve", f"R@N@{rho:g}m (a place within {rho:g} m) on {label}")
+        )
+    if any(finite(s.get("vpr_recall_curve")) for _, s in rows):
+        panels.append(("vpr_recall_curve", f"VPR R@N (a true match) on {label}"))
+    if any(s.get("pr_curve") for _, s in rows):
+        panels.append(("pr_curve", f"precision–recall of the top-1 match on {label}"))
+    return rows, panels
+
+
 def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Path:
-    """R@N curves (N = 1 .. the predictions' depth, 20; older results 10) on one set, one line
-    per backend, like Fig. 6 of the MAV paper."""
+    """Recall@N curves (N = 1 .. the predictions' depth) on one set, one line per backend,
+    like Fig. 6 of the MAV paper: hop R@N, R@N@ρ where frames have positions, VPR R@N where
+    they have match sets, and the precision–recall curve of the top-1 match. A panel without
+    data is left out."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     split = split or results["recall_set"]
-    vpr = any(b.get("sets", {}).get(split, {}).get("vpr_recall_curve") for b in results["backends"])
-    fig, axes = plt.subplots(1, 3 if vpr else 2, figsize=(15 if vpr else 10, 4), dpi=110)
-    rho = results["dataset"]["recall_radius_m"]
-    drawn, longest = 0, 1
-    for b in results["backends"]:
-        s = b.get("sets", {}).get(split)
-        if b["status"] != "ok" or not s or not s["hop_recall_curve"]:
-            continue
+    rows, panels = recall_panels(results, split)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), dpi=110, squeeze=False)
+    axes = axes[0]
+    longest = 1
+    for drawn, (spec, s) in enumerate(rows):
         n = list(range(1, len(s["hop_recall_curve"]) + 1))
         longest = max(longest, len(n))
         # Ten colours, then the same colours dashed with other markers: no two lines look alike.
@@ -520,25 +625,39 @@ def plot_recall(results: dict, out: str | Path, split: str | None = None) -> Pat
             "color": f"C{drawn % 10}",
             "linestyle": ("-", "--", ":")[drawn // 10 % 3],
             "marker": ("o", "s", "^")[drawn // 10 % 3],
-            "label": b["spec"],
+            "markersize": 3 if len(n) > 20 else 5,
+            "label": spec,
         }
-        drawn += 1
-        axes[0].plot(n, s["hop_recall_curve"], **style)
-        axes[1].plot(n, s["metric_recall_curve"], **style)
-        if vpr and s.get("vpr_recall_curve"):
-            axes[2].plot(n, s["vpr_recall_curve"], **style)
-    label = SET_LABELS.get(split, split)
-    axes[0].set_title(f"R@N (≤ 1 hop) on {label}")
-    axes[1].set_title(f"Recall@N@{rho:g} m on {label}")
-    if vpr:
-        axes[2].set_title(f"Recall@N (true matches) on {label}")
-    for ax in axes:
+        for ax, (key, _) in zip(axes, panels, strict=True):
+            if key == "pr_curve":
+                c = s.get("pr_curve")
+                if c:
+                    ax.plot(
+                        c["recall"],
+                        c["precision"],
+                        **{**style, "marker": None, "label": f"{spec} (AUC {c['auc']:.2f})"},
+                    )
+            elif s.get(key):
+                ax.plot(n, s[key], **style)
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        if key == "pr_curve":
+            ax.set_xlabel("recall (of the right top-1 matches)")
+            ax.set_ylabel("precision")
+            ax.set_xlim(0, 1.02)
+            ax.set_ylim(0, 1.02)
+            continue
         ax.set_xlabel("N")
         ax.set_ylabel("recall")
         ax.set_ylim(0, 1.02)
-        ax.set_xticks([1, *range(5, longest + 1, 5)] if longest > 10 else range(1, longest + 1))
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if longest > 30:
+            ax.set_xscale("log")
+            ax.set_xticks([t for t in (1, 5, 10, 20, 50, 100) if t <= longest])
+            ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        else:
+            ax.set_xticks([1, *range(5, longest + 1, 5)] if longest > 10 else range(1, longest + 1))
     from topocli.graph.plot import save_png
 
     return save_png(fig, out)

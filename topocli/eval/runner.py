@@ -15,12 +15,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from topocli.backend import TOP_K, Localizer, check_modalities
+from topocli.backend import TOP_K, Localizer, check_modalities, rank_depth
 from topocli.data.model import Dataset, Sequence
 from topocli.eval import metrics as M
 from topocli.graph.model import TopoGraph
 
-RECALL_NS = tuple(range(1, TOP_K + 1))
+RECALL_NS = tuple(range(1, TOP_K + 1))  # the recall curves' N unless a run ranks deeper
+
+
+def recall_ns(depth: int) -> tuple[int, ...]:
+    """N = 1 … ``depth``: the recall curves of a run whose predictions keep ``depth``."""
+    return tuple(range(1, max(depth, TOP_K) + 1))
 
 
 @dataclass
@@ -55,14 +60,15 @@ def run_sequence(
     backend.warm(seq)
     backend.reset()
     n = len(seq)
-    ranking = np.full((n, TOP_K), -1, dtype=np.int32)  # micro ids; 80 bytes a frame
-    scores = np.full((n, TOP_K), np.nan, dtype=np.float32)
+    depth = rank_depth()
+    ranking = np.full((n, depth), -1, dtype=np.int32)  # micro ids; 80 bytes a frame at 20
+    scores = np.full((n, depth), np.nan, dtype=np.float32)
     timings: dict[str, np.ndarray] = {"total": np.zeros(n)}
     for k, frame in enumerate(seq.frames(backend.modalities)):
         t0 = time.perf_counter()
         pred = backend.step(frame)
         timings["total"][k] = time.perf_counter() - t0
-        r = np.asarray(pred.ranking[:TOP_K], dtype=np.int64)
+        r = np.asarray(pred.ranking[:depth], dtype=np.int64)
         ranking[k, : len(r)] = r
         scores[k, : len(r)] = np.asarray(pred.scores, dtype=np.float32)[r]
         for stage, sec in pred.timings.items():
@@ -126,6 +132,9 @@ def run_environment(
     return runs, prepare_s, backend.search_info()
 
 
+# Key of an environment's result that holds its top-1 scores and hits (not a metric).
+PR_POINTS = "_pr_points"
+
 # Hit rates whose per-frame hits results.json keeps (for confidence intervals and paired tests).
 HIT_METRICS = ("mna", "oha", "vpr@1")
 
@@ -148,7 +157,10 @@ class EnvScorer:
         self.counts: dict[str, int] = {}
         self.sizes = {"frames": 0, "positioned": 0, "with_set": 0}
         self.no_match = 0
+        self.ns: tuple[int, ...] = RECALL_NS
         self._hits: list[tuple[str, int, dict[str, list[np.ndarray]]]] = []
+        # the top-1 score and whether the top-1 is right, for the precision–recall curve
+        self._pr: dict[str, list[np.ndarray]] = {}
 
     def add(self, run: SequenceRun) -> None:
         matches = run.matches or [None] * len(run.frame)
@@ -158,6 +170,7 @@ class EnvScorer:
         self._hits.append((run.seq_id, len(self._hits), hits))
         if not keep.any():
             return
+        self.ns = recall_ns(run.ranking.shape[1])
         # graphs with fewer than 20 micro nodes rank them all: the width of the first scored
         # frame (every frame of a run ranks as many)
         width = int((run.ranking[np.flatnonzero(keep)[0]] >= 0).sum())
@@ -174,6 +187,9 @@ class EnvScorer:
                 self.counts,
                 self.sizes,
                 hits if self.keep_hits else None,
+                self.ns,
+                run.scores[b, 0],
+                self._pr,
             )
 
     def result(self, hits: dict | None = None) -> dict[str, float] | None:
@@ -193,8 +209,17 @@ class EnvScorer:
             ]
             out[name] = c / n
         if not sizes["positioned"]:
-            out.update({f"recall@{n}@rho": float("nan") for n in RECALL_NS})
-        out = {k: out[k] for k in _metric_keys(self.graph, bool(sizes["with_set"])) if k in out}
+            out.update({f"recall@{n}@rho": float("nan") for n in self.ns})
+        # precision–recall over the place-recognition hits where frames have match sets,
+        # else over the top-1 place (MNA)
+        kind = "vpr" if sizes["with_set"] else "mna"
+        pr_scores = np.concatenate(self._pr.get(f"{kind}_scores", [np.zeros(0)]))
+        pr_hits = np.concatenate(self._pr.get(f"{kind}_hits", [np.zeros(0, dtype=bool)]))
+        if len(pr_hits):
+            out["pr_auc"] = M.pr_auc(pr_hits, pr_scores)
+            out["pr_r100p"] = M.recall_at_full_precision(pr_hits, pr_scores)
+        keys = _metric_keys(self.graph, bool(sizes["with_set"]), self.ns)
+        out = {k: out[k] for k in keys if k in out}
         if hits is not None:
             ordered = [h for _, _, h in sorted(self._hits, key=lambda x: x[:2])]
             for name in dict.fromkeys(k for h in ordered for k in h):
@@ -206,6 +231,8 @@ class EnvScorer:
                 out[f"{name}/all"] = M.over_all_queries(out[name], scored, self.no_match)
         out["frames"] = float(sizes["frames"])
         out["no_match_frames"] = float(self.no_match)
+        if len(pr_hits):
+            out[PR_POINTS] = (pr_scores, pr_hits, kind)  # pooled over environments for pictures
         return out
 
 
@@ -227,16 +254,16 @@ def env_metrics(
     return scorer.result(hits)
 
 
-def _metric_keys(graph: TopoGraph, with_set: bool) -> list[str]:
+def _metric_keys(graph: TopoGraph, with_set: bool, ns: tuple[int, ...] = RECALL_NS) -> list[str]:
     """The metrics' keys in results.json's order."""
     names = ["mna", "oha", "micro"]
     if all(m.kind == "cell" for m in graph.macro_nodes):
         names.append("top1")
-    names += [f"r@{n}" for n in RECALL_NS] + [f"p@{n}" for n in RECALL_NS]
-    names += [f"recall@{n}@rho" for n in RECALL_NS]
+    names += [f"r@{n}" for n in ns] + [f"p@{n}" for n in ns]
+    names += [f"recall@{n}@rho" for n in ns]
     if with_set:
-        names += [f"vpr@{n}" for n in RECALL_NS]
-    return names
+        names += [f"vpr@{n}" for n in ns]
+    return names + ["pr_auc", "pr_r100p"]
 
 
 def _score_block(
@@ -250,12 +277,18 @@ def _score_block(
     counts: dict[str, int],
     sizes: dict[str, int],
     hits: dict | None,
+    ns: tuple[int, ...] = RECALL_NS,
+    top1_scores: np.ndarray | None = None,
+    pr: dict | None = None,
 ) -> None:
-    """Add one block of frames' hit counts (and per-frame hits) to ``counts`` / ``hits``."""
+    """Add one block of frames' hit counts (and per-frame hits) to ``counts`` / ``hits``, and
+    the top-1 scores with their hits to ``pr``."""
     keep = gt_macro >= 0
     if not keep.any():
         return
     ranking, gt_micro, gt_macro, pos = ranking[keep], gt_micro[keep], gt_macro[keep], pos[keep]
+    if top1_scores is not None:
+        top1_scores = np.asarray(top1_scores)[keep]
     matches = [m for m, k in zip(matches, keep, strict=True) if k]
     n = len(gt_macro)
     ranked_macro = graph.macro_of[ranking]
@@ -270,25 +303,31 @@ def _score_block(
         hits.setdefault("mna", []).append(ranked_macro[:, 0] == gt_macro)
         hits.setdefault("oha", []).append(hops(ranked_macro[:, 0], gt_macro) <= 1)
     add("mna", M.macro_node_accuracy(ranked_macro[:, 0], gt_macro), n)
+    if pr is not None and top1_scores is not None:
+        pr.setdefault("mna_scores", []).append(top1_scores)
+        pr.setdefault("mna_hits", []).append(ranked_macro[:, 0] == gt_macro)
     add("oha", M.one_hop_accuracy(ranked_macro[:, 0], gt_macro, hops), n)
     add("micro", M.micro_accuracy(ranking[:, 0], gt_micro), n)
     if all(m.kind == "cell" for m in graph.macro_nodes):
         add("top1", M.top1_place_accuracy(ranked_macro[:, 0], gt_macro), n)
-    for k, v in M.hop_recall_at_n(ranked_macro, gt_macro, hops, RECALL_NS).items():
+    for k, v in M.hop_recall_at_n(ranked_macro, gt_macro, hops, ns).items():
         add(f"r@{k}", v, n)
-    for k, v in M.place_recall_at_n(ranked_macro, gt_macro, RECALL_NS).items():
+    for k, v in M.place_recall_at_n(ranked_macro, gt_macro, ns).items():
         add(f"p@{k}", v, n)
     positioned = int(np.all(np.isfinite(pos), axis=1).sum())
     if positioned:
-        for k, v in M.metric_recall_at_n(
-            ranked_macro, pos, graph.positions, radius_m, RECALL_NS
-        ).items():
+        for k, v in M.metric_recall_at_n(ranked_macro, pos, graph.positions, radius_m, ns).items():
             add(f"recall@{k}@rho", v, positioned)
     with_set = [k for k, m in enumerate(matches) if m]
     if with_set:
         sets = [matches[k] for k in with_set]
-        for k, v in M.match_recall_at_n(ranking[with_set], sets, RECALL_NS).items():
+        for k, v in M.match_recall_at_n(ranking[with_set], sets, ns).items():
             add(f"vpr@{k}", v, len(with_set))
+        if pr is not None and top1_scores is not None:
+            pr.setdefault("vpr_scores", []).append(top1_scores[with_set])
+            pr.setdefault("vpr_hits", []).append(
+                np.array([int(ranking[k, 0]) in matches[k] for k in with_set], dtype=bool)
+            )
         if hits is not None:
             hits.setdefault("vpr@1", []).append(
                 np.array([int(ranking[k, 0]) in matches[k] for k in with_set], dtype=bool)
@@ -361,10 +400,11 @@ def aggregate(
         done = {e: r[split] for e, r in sorted(per_env.items()) if r.get(split) is not None}
         per_env_m = {e: m for e, (m, _) in done.items()}
         env_hits = {e: h for e, (_, h) in done.items()}
-        counts = ("frames", "no_match_frames")
+        counts = ("frames", "no_match_frames", PR_POINTS)
         names = sorted(
             {k for m in per_env_m.values() for k in m if k not in counts}, key=_metric_order
         )
+        ns = tuple(sorted(int(k[2:]) for k in names if k.startswith("r@") and "/" not in k))
         metrics = {}
         for name in names:
             vals = {e: m[name] for e, m in per_env_m.items() if name in m}
@@ -383,15 +423,40 @@ def aggregate(
             },
             "radius_m": radius,
             "metrics": metrics,
-            "hop_recall_curve": [metrics[f"r@{n}"]["mean"] for n in RECALL_NS] if per_env_m else [],
-            "metric_recall_curve": [metrics[f"recall@{n}@rho"]["mean"] for n in RECALL_NS]
+            "hop_recall_curve": [metrics[f"r@{n}"]["mean"] for n in ns] if per_env_m else [],
+            "metric_recall_curve": [metrics[f"recall@{n}@rho"]["mean"] for n in ns]
             if per_env_m
             else [],
-            "vpr_recall_curve": [metrics[f"vpr@{n}"]["mean"] for n in RECALL_NS]
+            "vpr_recall_curve": [metrics[f"vpr@{n}"]["mean"] for n in ns]
             if "vpr@1" in metrics
             else [],
         }
+        curve = _pooled_pr_curve(per_env_m)
+        if curve is not None:
+            out[split]["pr_curve"] = curve
     return out
+
+
+def _pooled_pr_curve(per_env_m: dict[str, dict]) -> dict | None:
+    """The precision–recall curve of a set's frames pooled over its environments (the
+    pictures'; the tables give the mean over environments), at most 101 points."""
+    parts = [m[PR_POINTS] for m in per_env_m.values() if PR_POINTS in m]
+    if not parts:
+        return None
+    scores = np.concatenate([p[0] for p in parts])
+    hits = np.concatenate([p[1] for p in parts])
+    precision, recall = M.precision_recall_points(hits, scores)
+    if len(precision) > 101:
+        keep = np.unique(np.linspace(0, len(precision) - 1, 101).round().astype(int))
+        precision, recall = precision[keep], recall[keep]
+    return {
+        "over": "vpr@1" if parts[0][2] == "vpr" else "mna",
+        "envs": len(parts),
+        "frames": int(len(hits)),
+        "auc": M.pr_auc(hits, scores),
+        "precision": [round(float(v), 5) for v in precision],
+        "recall": [round(float(v), 5) for v in recall],
+    }
 
 
 def evaluate(
@@ -431,7 +496,7 @@ def latency_of(timings: list[dict[str, np.ndarray]]) -> dict[str, dict[str, floa
 def _metric_order(name: str) -> tuple:
     """mna, oha, micro, top1, r@N, recall@N@rho, vpr@N; each ``/all`` after its plain form."""
     base, _, over = name.partition("/")
-    head = {"mna": 0, "oha": 1, "micro": 2, "top1": 3}
+    head = {"mna": 0, "oha": 1, "micro": 2, "top1": 3, "pr_auc": 8, "pr_r100p": 9}
     if base in head:
         return (head[base], 0, over)
     kind, _, rest = base.partition("@")

@@ -6,13 +6,12 @@ directory and must stay inside it.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from topocli.errors import GraphError
 from topocli.graph.model import VIEW_MODALITIES, Edge, MacroNode, MicroNode, TopoGraph
-from topocli.storage import write_json_atomic
+from topocli.storage import read_json, write_json_atomic
 
 GRAPH_SCHEMA = "topocli.graph/1"
 _VIEW_KEYS = {"rgb": "image", "depth": "depth", "semantics": "semantics"}
@@ -127,10 +126,7 @@ def load_graph(path: str | Path, check_files: bool = True) -> TopoGraph:
         raise GraphError(
             f"{gfile}: graph.json not found", hint="build one with `topocli build-graph`"
         )
-    try:
-        doc = json.loads(gfile.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise GraphError(f"{gfile}: not valid JSON ({exc})") from None
+    doc = read_json(gfile, GraphError, "graph.json")
     return graph_from_dict(doc, gfile.parent, str(gfile), check_files=check_files)
 
 

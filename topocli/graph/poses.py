@@ -11,7 +11,6 @@ Yaw from a quaternion is the heading of the camera's forward axis projected on t
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,40 +68,43 @@ def _image(base: Path, rel: str | None, where: str) -> Path | None:
     return p
 
 
+POSE_COLUMNS = (
+    "t", "timestamp", "x", "y", "z", "yaw", "qx", "qy", "qz", "qw",
+    "image", "rgb", "depth", "semantics", "gt_micro", "gt_macro",
+)  # fmt: skip
+
+
 def read_pose_csv(path: Path) -> list[PoseRecord]:
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        cols = set(reader.fieldnames or [])
-        if not {"x", "y", "z"} <= cols:
-            raise InputError(
-                f"{path}: pose CSV needs columns x, y, z (has: {', '.join(sorted(cols))})"
+    from topocli.storage import csv_rows
+
+    names, rows = csv_rows(path, ("x", "y", "z"), POSE_COLUMNS, InputError, "pose CSV")
+    cols = set(names)
+    has_q = {"qx", "qy", "qz", "qw"} <= cols
+    if "yaw" not in cols and not has_q:
+        raise InputError(f"{path}: pose CSV needs a yaw column or a quaternion qx, qy, qz, qw")
+    out = []
+    for k, row in enumerate(rows):
+        where = f"{path}:{k + 2}"
+        if "yaw" in cols and row.get("yaw", "") != "":
+            yaw = _num(row, "yaw", where)
+        else:
+            q = [_num(row, c, where) for c in ("qx", "qy", "qz", "qw")]
+            if not any(q):
+                raise InputError(f"{where}: zero quaternion (qx = qy = qz = qw = 0)")
+            yaw = quaternion_yaw(*q)
+        t_key = "t" if "t" in cols else ("timestamp" if "timestamp" in cols else None)
+        out.append(
+            PoseRecord(
+                t=_num(row, t_key, where) if t_key else float(k),
+                x=_num(row, "x", where),
+                y=_num(row, "y", where),
+                z=_num(row, "z", where),
+                yaw=yaw,
+                rgb=_image(path.parent, row.get("image") or row.get("rgb"), where),
+                depth=_image(path.parent, row.get("depth"), where),
+                semantics=_image(path.parent, row.get("semantics"), where),
             )
-        has_q = {"qx", "qy", "qz", "qw"} <= cols
-        if "yaw" not in cols and not has_q:
-            raise InputError(f"{path}: pose CSV needs a yaw column or a quaternion qx, qy, qz, qw")
-        out = []
-        for k, row in enumerate(reader):
-            where = f"{path}:{k + 2}"
-            if "yaw" in cols and row.get("yaw", "") != "":
-                yaw = _num(row, "yaw", where)
-            else:
-                q = [_num(row, c, where) for c in ("qx", "qy", "qz", "qw")]
-                if not any(q):
-                    raise InputError(f"{where}: zero quaternion (qx = qy = qz = qw = 0)")
-                yaw = quaternion_yaw(*q)
-            t_key = "t" if "t" in cols else ("timestamp" if "timestamp" in cols else None)
-            out.append(
-                PoseRecord(
-                    t=_num(row, t_key, where) if t_key else float(k),
-                    x=_num(row, "x", where),
-                    y=_num(row, "y", where),
-                    z=_num(row, "z", where),
-                    yaw=yaw,
-                    rgb=_image(path.parent, row.get("image") or row.get("rgb"), where),
-                    depth=_image(path.parent, row.get("depth"), where),
-                    semantics=_image(path.parent, row.get("semantics"), where),
-                )
-            )
+        )
     return out
 
 

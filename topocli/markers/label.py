@@ -137,12 +137,11 @@ def write_labelled_walk(
 ) -> list[LabelledFrame]:
     """Label the walk at ``source`` and write ``out`` (labels.csv + one folder per label)."""
     from topocli.data.images import write_rgb
-    from topocli.storage import atomic_directory, json_has_schema, write_json_atomic
+    from topocli.storage import atomic_directory, write_json_atomic
 
-    def own(path: Path) -> bool:
-        return json_has_schema(path / "labels.json", LABELS_SCHEMA)
-
-    with atomic_directory(out, overwrite=overwrite, reading=(Path(source),), own=own) as tmp:
+    with atomic_directory(
+        out, overwrite=overwrite, reading=(Path(source),), command="markers label"
+    ) as tmp:
 
         def keep(k, name, rgb, path, label):
             if label is None:

@@ -99,7 +99,9 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
     def _setup(self) -> None:
         c = self.config
         self.setup_stage_maps(c.backbone, c.weights, c.stage, c.image_size)
-        self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha)
+        with torch.random.fork_rng(devices=[]):  # seeded: a checkpoint's bytes follow --seed
+            torch.manual_seed(self.seed)
+            self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha)
         self.initialised = False  # clusters (and WPCA) learnt in fit() or loaded
         self.pca_mean: np.ndarray | None = None
         self.pca_proj: np.ndarray | None = None
