@@ -117,7 +117,10 @@ def test_occupancy_makes_labels_need_a_line_of_sight():
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda d: (d / "map" / "poses.csv").write_text("t,x,y\n0,0,0\n"), "pose CSV lacks column(s) z"),
+        (
+            lambda d: (d / "map" / "poses.csv").write_text("t,x,y\n0,0,0\n"),
+            "pose CSV lacks column(s) z",
+        ),
         (lambda d: (d / "map" / "img" / "003.png").unlink(), "image 'img/003.png' does not exist"),
         (
             lambda d: (d / "q1" / "poses.csv").write_text(
