@@ -681,7 +681,7 @@ def _import_cases():
 
     m = lambda src: src / "map" / "poses.csv"  # noqa: E731
     return {
-        "import-posed-empty-csv": ("needs columns", lambda s: m(s).write_text("")),
+        "import-posed-empty-csv": ("no header line", lambda s: m(s).write_text("")),
         "import-posed-header-only": ("no poses", lambda s: m(s).write_text("t,x,y,z,yaw,image\n")),
         "import-posed-no-image-column": (
             "frame has no image",
@@ -699,7 +699,7 @@ def _import_cases():
         ),
         "import-posed-zero-quaternion": ("zero quaternion", _zero_quaternion),
         "import-posed-short-row": (
-            "missing or not a number",
+            "expected 6 columns like the header",
             lambda s: _csv_lines(m(s), lambda L: L.__setitem__(2, "0.1,0.2")),
         ),
         "import-posed-image-escapes": (

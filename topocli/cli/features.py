@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from topocli.cli.common import split_list
+from topocli.cli.common import join_lists, resolve_sets, split_list
 from topocli.cli.console import info, out, progress_bar
 from topocli.errors import InputError
 from topocli.features.backbones import BACKBONES
@@ -62,7 +62,9 @@ def backbone_options(fn):
     default=None,
     help="Square resize (default: as stored).",
 )
-@click.option("--sets", default=None, help="Comma-separated sets (default: all).")
+@click.option(
+    "--set", "sets", multiple=True, help="Set(s), comma-separated or repeated (default: all)."
+)
 @click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True)
 @click.option("--float32", "fp32", is_flag=True, help="Store float32 instead of float16.")
 def extract_cmd(
@@ -71,7 +73,7 @@ def extract_cmd(
     weights: Path | None,
     layers: str,
     image_size: int | None,
-    sets: str | None,
+    sets: tuple[str, ...],
     batch_size: int,
     fp32: bool,
 ) -> None:
@@ -89,7 +91,8 @@ def extract_cmd(
     )
     extractor = FeatureExtractor(spec, batch_size=batch_size)
     cache = FeatureCache(ds.root, extractor, dtype="float32" if fp32 else "float16")
-    paths = dataset_images(ds, split_list(sets))
+    chosen = join_lists(sets)
+    paths = dataset_images(ds, resolve_sets(ds, chosen) if chosen else None)
     t0 = time.perf_counter()
     with progress_bar(f"features {backbone}", len(paths)) as advance:
         keys = cache.ensure(paths, on_image=advance)

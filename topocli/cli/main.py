@@ -78,6 +78,7 @@ RENAMED = {
     ("compare", "--radius"): "--recall-radius",
     ("localize", "--radius"): "--recall-radius",
     ("train", "--sets"): "--train-set",
+    ("features extract", "--sets"): "--set",
     ("import posed", "--radius"): "--recall-radius",
     ("import tum", "--radius"): "--recall-radius",
     ("import vpr", "--ref"): "--map",

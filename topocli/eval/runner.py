@@ -135,6 +135,33 @@ def run_environment(
 # Key of an environment's result that holds its top-1 scores and hits (not a metric).
 PR_POINTS = "_pr_points"
 
+
+@dataclass(frozen=True, eq=False)
+class PRPoints:
+    """An environment's top-1 scores and whether each top-1 is right (``kind``: ``vpr`` over
+    match sets, ``mna`` over places), in a canonical order (by score, then hit), so that two
+    scorings of the same frames in any sequence order compare equal."""
+
+    scores: np.ndarray
+    hits: np.ndarray
+    kind: str
+
+    @classmethod
+    def of(cls, scores: np.ndarray, hits: np.ndarray, kind: str) -> PRPoints:
+        order = np.lexsort((hits, scores))
+        return cls(np.asarray(scores)[order], np.asarray(hits)[order], kind)
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, PRPoints)
+            and self.kind == other.kind
+            and np.array_equal(self.scores, other.scores, equal_nan=True)
+            and np.array_equal(self.hits, other.hits)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
 # Hit rates whose per-frame hits results.json keeps (for confidence intervals and paired tests).
 HIT_METRICS = ("mna", "oha", "vpr@1")
 
@@ -232,7 +259,7 @@ class EnvScorer:
         out["frames"] = float(sizes["frames"])
         out["no_match_frames"] = float(self.no_match)
         if len(pr_hits):
-            out[PR_POINTS] = (pr_scores, pr_hits, kind)  # pooled over environments for pictures
+            out[PR_POINTS] = PRPoints.of(pr_scores, pr_hits, kind)  # pooled for the pictures
         return out
 
 
@@ -443,14 +470,14 @@ def _pooled_pr_curve(per_env_m: dict[str, dict]) -> dict | None:
     parts = [m[PR_POINTS] for m in per_env_m.values() if PR_POINTS in m]
     if not parts:
         return None
-    scores = np.concatenate([p[0] for p in parts])
-    hits = np.concatenate([p[1] for p in parts])
+    scores = np.concatenate([p.scores for p in parts])
+    hits = np.concatenate([p.hits for p in parts])
     precision, recall = M.precision_recall_points(hits, scores)
     if len(precision) > 101:
         keep = np.unique(np.linspace(0, len(precision) - 1, 101).round().astype(int))
         precision, recall = precision[keep], recall[keep]
     return {
-        "over": "vpr@1" if parts[0][2] == "vpr" else "mna",
+        "over": "vpr@1" if parts[0].kind == "vpr" else "mna",
         "envs": len(parts),
         "frames": int(len(hits)),
         "auc": M.pr_auc(hits, scores),
