@@ -251,19 +251,20 @@ def test_bench_reports_every_size(cli, tmp_path):
         "--format",
         "json",
         "--out",
-        tmp_path / "b.json",
+        tmp_path / "b",
         "--plot",
-        tmp_path / "b.png",
     )
     assert r.code == 0, r
-    doc = json.loads((tmp_path / "b.json").read_text())
+    doc = json.loads((tmp_path / "b" / "bench.json").read_text())
     assert [s["macro_nodes"] for s in doc["sizes"]] == [4, 9]
     assert [s["micro_nodes"] for s in doc["sizes"]] == [16, 36]
     for s in doc["sizes"]:
         assert set(s["step_ms"]) == {"extract", "localize", "total"}
         t = s["step_ms"]["total"]
         assert 0 < t["min"] <= t["median"] <= t["max"]
-    assert (tmp_path / "b.png").stat().st_size > 5000
+    assert (tmp_path / "b" / "latency.png").stat().st_size > 5000
+    manifest = json.loads((tmp_path / "b" / ".topocli-manifest.json").read_text())
+    assert manifest["command"] == "bench" and manifest["files"] == ["bench.json", "latency.png"]
 
 
 def test_internal_error_is_one_line_exit_1(cli, tiny_dataset, tmp_path):
