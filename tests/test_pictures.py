@@ -1,4 +1,4 @@
-"""Prediction grids and timelines (issue 14, item 8)."""
+"""Prediction grids and timelines."""
 
 import numpy as np
 
@@ -19,14 +19,14 @@ def test_grid_frames_each_answer_green_or_red_by_the_ground_truth(tiny_dataset, 
     g = ds.environments[s.env_id].graph
     h, w = g.load_view(0).shape[:2]
     qw = round(w * 48 / h)
-    assert grid.shape[0] == 3 * (48 + 6)
+    assert grid.shape[0] == 3 * (48 + 2 * 14 + 4 + 6)  # image, two caption lines, gap
     picks = [(q, i) for q in run.sequences for i in range(len(q.frame)) if q.gt_macro[i] >= 0]
     sel = [picks[j] for j in np.linspace(0, len(picks) - 1, 3).astype(int)]
     greens = 0
     for row, (q, i) in enumerate(sel):
         for c, m in enumerate(q.ranking[i][:4]):
             x = qw + 48 // 6 + c * (qw + 4)
-            pixel = tuple(int(v) for v in grid[row * 54, x + 1])
+            pixel = tuple(int(v) for v in grid[row * 86, x + 1])  # rows 48 + 32 + 6 px
             want = GREEN if is_correct(q, i, int(m), g.macro_of) else RED
             assert pixel == want, (row, c, pixel, want)
             greens += want == GREEN

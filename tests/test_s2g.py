@@ -360,7 +360,8 @@ def test_rrf_with_odometry_refuses_frames_without_poses(cli, tiny_dataset):
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    r = cli("localize", "--backend", "sad+rrf", tiny_dataset, "--set", "test")
+    r = cli("localize", "--backend", "sad+rrf", tiny_dataset, "--set", "test",
+            "--out", tiny_dataset.parent / "loc")  # fmt: skip
     assert r.code == 2 and "needs pose" in r.err and str(tiny_dataset) in r.err
     assert "Traceback" not in r.err and len(r.err.strip().splitlines()) <= 2
     # compare keeps the other rows and marks the fused one failed with the reason.
@@ -377,12 +378,15 @@ def test_rrf_with_odometry_refuses_frames_without_poses(cli, tiny_dataset):
         "--out",
         out,
     )
-    assert r.code == 0, r.err
+    assert r.code == 1 and r.err.splitlines()[-1].startswith("error: 1 of 2 rows failed: sad+rrf")
     rows = {e["spec"]: e for e in json.loads((out / "results.json").read_text())["backends"]}
     assert rows["sad"]["status"] != "error"
     assert rows["sad+rrf"]["status"] == "error" and "needs pose" in rows["sad+rrf"]["error"]
     # Without the motion model (plain rank fusion over time) and without the wrapper it runs.
     for args in (("--param", "rrf.motion=none"), ()):
         backend = "sad+rrf" if args else "sad"
-        r = cli("localize", "--backend", backend, tiny_dataset, "--set", "test", *args)
+        out = tiny_dataset.parent / f"loc-{backend}"
+        r = cli(
+            "localize", "--backend", backend, tiny_dataset, "--set", "test", *args, "--out", out
+        )
         assert r.code == 0, r.err

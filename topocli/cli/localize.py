@@ -9,6 +9,7 @@ import click
 
 from topocli.backend import (
     Localizer,
+    check_modalities,
     create_backend,
     effective_config,
     validate_params,
@@ -141,6 +142,7 @@ def localize_cmd(
     backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params_)
     if explain and type(backend).explain is Localizer.explain:
         raise InputError(f"--explain: backend {spec!r} draws no explanation pictures")
+    check_modalities(backend, ds.modalities(sequences=seqs), f"dataset {ds.root}")
     total = sum(len(s) for s in seqs)
     info(f"localize: {spec} on {len(seqs)} sequences, {total} frames")
     with (
