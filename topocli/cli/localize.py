@@ -36,6 +36,7 @@ from topocli.cli.common import (
 from topocli.cli.console import (
     deprecated,
     info,
+    keep_log,
     out,
     progress_bar,
     summarise_written,
@@ -170,6 +171,7 @@ def localize_cmd(
         if config is not None:
             results["config_file"] = str(config)
         write_json_atomic(tmp / "results.json", results)
+        keep_log(tmp)
         written = written_files(tmp)
     if any(v["n_envs"] for v in entry["sets"].values()):
         for t in render_rich([table_accuracy(results)]):
