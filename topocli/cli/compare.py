@@ -209,7 +209,9 @@ def compare_cmd(
                 f"compare: running {spec} on {', '.join(chosen)} ({n} frames)"
             ),
             on_frame=advance,
-            on_prepare=lambda spec, env_id: advance.describe(f"{spec}: preparing {env_id}"),
+            on_prepare=lambda spec, env_id: advance.describe(
+                f"{spec}: preparing {env_id}", line=True
+            ),
             on_prepared=lambda spec, env_id: (advance(), advance.describe(f"{spec}: {env_id}")),
             keep_runs=runs,
             executor=ex,

@@ -79,10 +79,13 @@ class _Bar:
         if self.prog is not None:
             self.prog.update(self.task, total=self.total)
 
-    def describe(self, what: str) -> None:
-        """Name the step now running (``grnn: preparing env-003``)."""
+    def describe(self, what: str, line: bool = False) -> None:
+        """Name the step now running (``grnn: preparing env-003``); with ``line``, off a
+        terminal, also say it in a plain line (a stage that can take minutes)."""
         if self.prog is not None:
             self.prog.update(self.task, description=f"{self.description} · {what}")
+        elif line:
+            stage(f"{self.description}: {what}")
 
 
 @contextmanager
