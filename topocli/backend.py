@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from topocli.errors import BackendError
+from topocli.errors import BackendError, closest
 
 if TYPE_CHECKING:
     from topocli.data.model import Dataset, Frame, Sequence
@@ -564,13 +564,7 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
 
 
 def _close(name: str, choices) -> str:
-    import difflib
-
-    choices = sorted(choices)
-    lowered = {c.lower(): c for c in choices}
-    best = lowered.get(name.lower()) or next(
-        iter(difflib.get_close_matches(name, choices, n=1, cutoff=0.5)), None
-    )
+    best = closest(name, sorted(choices))
     return f"; did you mean {best}?" if best else ""
 
 

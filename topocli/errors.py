@@ -37,3 +37,17 @@ class DatasetError(InputError):
 
 class BackendError(InputError):
     """An unknown backend, variant, checkpoint, or a backend that cannot run on the given data."""
+
+
+def closest(name: str, choices, cutoff: float = 0.5) -> str | None:
+    """The choice a misspelt ``name`` most likely meant: one equal but for case, else the
+    closest by difflib's ratio at or above ``cutoff``; None when nothing is close. The one
+    suggestion rule of every "did you mean …?" message."""
+    import difflib
+
+    choices = list(choices)
+    lowered = {c.lower(): c for c in choices}
+    if name.lower() in lowered:
+        return lowered[name.lower()]
+    close = difflib.get_close_matches(name, choices, n=1, cutoff=cutoff)
+    return close[0] if close else None

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from topocli.data.model import Dataset
-from topocli.errors import InputError
+from topocli.errors import InputError, closest
 
 
 def split_list(value: str | None) -> list[str] | None:
@@ -17,14 +17,8 @@ def split_list(value: str | None) -> list[str] | None:
 
 def did_you_mean(name: str, choices, cutoff: float = 0.5) -> str:
     """`` (did you mean X?)`` for the closest of ``choices`` to ``name``, or ``""``."""
-    import difflib
-
-    choices = list(choices)
-    lowered = {c.lower(): c for c in choices}
-    if name.lower() in lowered:
-        return f" (did you mean {lowered[name.lower()]}?)"
-    close = difflib.get_close_matches(name, choices, n=1, cutoff=cutoff)
-    return f" (did you mean {close[0]}?)" if close else ""
+    best = closest(name, choices, cutoff)
+    return f" (did you mean {best}?)" if best else ""
 
 
 def resolve_sets(ds: Dataset, names: list[str] | None, option: str = "--set") -> list[str]:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from topocli.errors import InputError
+from topocli.errors import InputError, closest
 
 RESULTS_SCHEMA = "topocli.results/1"
 FORMATS = ("rich", "md", "csv", "latex", "json")
@@ -406,10 +406,8 @@ def _row(results: dict, spec: str) -> dict:
 
 
 def _did_you_mean(name: str, choices) -> str:
-    import difflib
-
-    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.5)
-    return f"; did you mean {close[0]}?" if close else ""
+    best = closest(name, choices)
+    return f"; did you mean {best}?" if best else ""
 
 
 def paired_tests(results: dict, a: str, b: str, seed: int = 0) -> list[dict]:
