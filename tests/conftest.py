@@ -2,79 +2,68 @@
 
 from __future__ import annotations
 
-import math
+import os
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
+from hypothesis import settings
 
 from topocli.cli.main import main
-from topocli.data.images import write_rgb
-from topocli.graph.io import save_graph
-from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
 from topocli.sim.toy_dataset import generate_toy_dataset
+
+# Property tests draw the same examples on every run ("ci", the default): a red test reproduces
+# as it is. TOPOCLI_HYPOTHESIS=explore draws fresh ones (and more) to look for new failures.
+settings.register_profile("ci", derandomize=True, database=None, deadline=None)
+settings.register_profile("explore", max_examples=1000, deadline=None)
+settings.load_profile(os.environ.get("TOPOCLI_HYPOTHESIS", "ci"))
+
+
+def _listing(root: Path) -> list[tuple[str, int]]:
+    return sorted((str(f.relative_to(root)), f.stat().st_size) for f in root.rglob("*"))
 
 
 @pytest.fixture(scope="session")
 def tiny_dataset_master(tmp_path_factory) -> Path:
+    """The tiny dataset, shared read-only by the whole session. A test that writes into it (a
+    feature cache, a result) fails: such a test takes ``tiny_dataset`` or ``tiny_copy``."""
     out = tmp_path_factory.mktemp("tiny") / "ds"
     generate_toy_dataset(out, "tiny", seed=0)
-    return out
+    before = _listing(out)
+    yield out
+    added = sorted(set(_listing(out)) ^ set(before))
+    assert not added, f"a module fixture wrote into the shared tiny dataset: {added[:5]}"
+
+
+@pytest.fixture(autouse=True)
+def _shared_dataset_stays_unchanged(request):
+    if "tiny_dataset_master" not in request.fixturenames:
+        yield
+        return
+    root = request.getfixturevalue("tiny_dataset_master")
+    before = _listing(root)
+    yield
+    changed = sorted(set(_listing(root)) ^ set(before))
+    assert not changed, f"this test wrote into the shared tiny dataset: {changed[:5]}"
+
+
+@pytest.fixture(scope="session")
+def tiny_copy(tiny_dataset_master):
+    """``tiny_copy(folder)``: a private copy of the tiny dataset at ``folder/ds`` (for module
+    fixtures, which cannot take the function-scoped ``tiny_dataset``)."""
+
+    def copy(folder: Path) -> Path:
+        dst = Path(folder) / "ds"
+        shutil.copytree(tiny_dataset_master, dst)
+        return dst
+
+    return copy
 
 
 @pytest.fixture
-def tiny_dataset(tiny_dataset_master, tmp_path) -> Path:
+def tiny_dataset(tiny_copy, tmp_path) -> Path:
     """A private copy of the tiny dataset that a test may modify."""
-    dst = tmp_path / "ds"
-    shutil.copytree(tiny_dataset_master, dst)
-    return dst
-
-
-def make_graph(
-    n_macro: int,
-    edges: list[tuple[int, int]],
-    views: int = 1,
-    positions=None,
-    kinds=None,
-    root: Path | None = None,
-) -> TopoGraph:
-    """A graph built by hand; with ``root`` it gets random view images written there."""
-    rng = np.random.default_rng(0)
-    macros = []
-    for i in range(n_macro):
-        vs = []
-        for k in range(views):
-            mid = i * views + k
-            image = None
-            if root is not None:
-                image = f"images/{mid:03d}.png"
-                (root / "images").mkdir(parents=True, exist_ok=True)
-                write_rgb(root / image, rng.integers(0, 256, (16, 16, 3), dtype=np.uint8))
-            vs.append(MicroNode(id=mid, macro=i, yaw=2 * math.pi * k / views, image=image))
-        pos = positions[i] if positions is not None else (float(i), 0.0, 0.0)
-        macros.append(
-            MacroNode(id=i, position=tuple(pos), kind=(kinds[i] if kinds else "keyframe"), views=vs)
-        )
-    g = TopoGraph(
-        macros, [Edge(a, b, 1.0) for a, b in edges], meta={"environment": "hand"}, root=root
-    )
-    if root is not None:
-        save_graph(g, root)
-    return g
-
-
-def tree_digest(root: Path, skip: tuple[str, ...] = ()) -> str:
-    """SHA-256 over every file's relative path and bytes (byte-identical output checks); files
-    under a directory named in ``skip`` are left out."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for f in sorted(Path(root).rglob("*")):
-        if f.is_file() and not set(f.relative_to(root).parts[:-1]) & set(skip):
-            h.update(str(f.relative_to(root)).encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()
+    return tiny_copy(tmp_path)
 
 
 class CliResult:
@@ -102,63 +91,38 @@ def cli(capsys):
     return run
 
 
-def clear_depth(frames_csv: Path) -> None:
-    """Empty the depth column of a sequence's frames.csv (the sequence then has no depth)."""
-    import csv
+class _Examples:
+    def __init__(self, node):
+        self.node, self.n = node, 0
 
-    rows = list(csv.DictReader(frames_csv.open()))
-    for row in rows:
-        row["depth"] = ""
-    with frames_csv.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    def ran(self) -> None:
+        """One example ran to the end (a rejected one never gets here)."""
+        self.n += 1
+        props = [p for p in self.node.user_properties if p[0] != "hypothesis_examples"]
+        self.node.user_properties[:] = [*props, ("hypothesis_examples", self.n)]
 
 
-def assert_checkpoint_reproduces(loc, ds, path: Path) -> None:
-    """Saving ``loc`` and loading it back gives the same scores on the first test sequence."""
-    loc.save(path)
-    back = type(loc).load(path)
-    seq = ds.sequences(["test"])[0]
-    g = ds.environments[seq.env_id].graph
-    loc.prepare(g)
-    back.prepare(g)
-    a = [p.scores for p in loc.localize(seq)]
-    b = [p.scores for p in back.localize(seq)]
-    assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
-
-
-def assert_history_matters(loc, ds, temporal: bool) -> None:
-    """On the first test sequence: stepping is reproducible after ``reset``, and frame 3's
-    scores depend on frames 0–2 exactly when the backend is ``temporal``."""
-    seq = ds.sequences(["test"])[0]
-    loc.prepare(ds.environments[seq.env_id].graph)
-    frames = list(seq.frames(loc.modalities))
-    first = [loc.step(f).scores for f in frames[:4]]
-    loc.reset()
-    again = [loc.step(f).scores for f in frames[:4]]
-    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
-    loc.reset()
-    alone = loc.step(frames[3]).scores  # frame 3 without its history
-    assert np.allclose(alone, first[3]) != temporal
+@pytest.fixture
+def examples(request):
+    """Counts a property test's Hypothesis examples that ran to the end; the count goes into
+    the test's report and the run's last lines."""
+    return _Examples(request.node)
 
 
 def pytest_terminal_summary(terminalreporter):
-    """The robustness numbers issue 16 asks to see in the test summary."""
-    import importlib
-
-    try:
-        corpus = importlib.import_module("test_malformed_inputs")
-        fuzz = importlib.import_module("test_fuzz")
-    except ImportError:
-        return
-    n = len(corpus.corpus())
-    examples = [  # every property test of test_fuzz, in file order
-        f._hypothesis_internal_use_settings.max_examples
-        for name, f in vars(fuzz).items()
-        if name.startswith("test_") and hasattr(f, "_hypothesis_internal_use_settings")
-    ]
-    terminalreporter.write_line(
-        f"robustness: malformed-input corpus {n} cases; hypothesis examples per property "
-        f"{', '.join(map(str, examples))} ({sum(examples)} in all)"
-    )
+    """How much the robustness tests covered: the malformed-input cases that passed and, per
+    property test, the examples that ran (rejected ones are not counted)."""
+    passed = terminalreporter.stats.get("passed", [])
+    corpus = [r for r in passed if "test_malformed_inputs.py::" in r.nodeid and r.when == "call"]
+    ran = {
+        r.nodeid.split("::")[-1]: v
+        for r in passed
+        for k, v in getattr(r, "user_properties", ())
+        if k == "hypothesis_examples"
+    }
+    if corpus or ran:
+        terminalreporter.write_line(
+            f"robustness: {len(corpus)} malformed-input cases passed; hypothesis examples that "
+            f"ran: {', '.join(f'{k} {v}' for k, v in sorted(ran.items()))} "
+            f"({sum(ran.values())} in all)"
+        )

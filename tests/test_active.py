@@ -76,3 +76,42 @@ def test_active_train_and_eval_cli(tiny_dataset, tmp_path, cli):
     assert r.code == 2 and "not a topocli policy" in r.err
     r = cli("active", "train", tiny_dataset, "--backend", "sad+seq", "--out", tmp_path / "x")
     assert r.code == 2 and "plans from single views" in r.err
+
+
+def test_the_planner_learns_where_to_look_and_beats_random_moves():
+    """A corridor of 40 places 1 m apart whose every fourth place holds a landmark: a view
+    there names its place; any other view names only its place's position between landmarks
+    (all places with the same remainder mod 4 score alike). With one move of 1–4 m before the
+    last view, the move that ends on a landmark localises; random moves find one a quarter of
+    the time. The planner must learn from the state which move that is: from a view 1, 2 or
+    3 m past a landmark, the move of 3, 2 or 1 m to the next one (a view at a landmark is a
+    state of its own for each landmark, learned more slowly)."""
+    from helpers import make_graph
+
+    from topocli.active import ActiveConfig, Environment, Route, evaluate, train_planner
+
+    n = 40
+    g = make_graph(n, [(i, i + 1) for i in range(n - 1)], positions=[(i, 0, 0) for i in range(n)])
+    x = np.arange(0, n - 1, 0.25)
+    gt = np.rint(x).astype(int)
+    scores = np.zeros((len(x), n))
+    for f, p in enumerate(gt):
+        if p % 4 == 0:
+            scores[f, p] = 1.0
+        else:
+            scores[f, np.arange(p % 4, n, 4)] = 1.0
+    poses = np.c_[x, np.zeros_like(x), np.zeros_like(x), np.zeros_like(x)]
+    cfg = ActiveConfig(views=2, actions=4, step=1.0, episodes=1500, test_episodes=400)
+    env = Environment(g, [Route(poses, scores, gt)], cfg)
+    q = train_planner(env, cfg.episodes, np.random.default_rng(0))
+    res = evaluate(
+        env,
+        {"random": lambda s, r: int(r.integers(cfg.actions)), "nbv": lambda s, r: q.act(s, r)},
+        cfg.test_episodes,
+        seed=1,
+    )
+    rng = np.random.default_rng(0)
+    moves = {(int(p % 4), q.act(env.state(0, f), rng) + 1) for f, p in enumerate(gt) if p % 4}
+    assert moves == {(1, 3), (2, 2), (3, 1)}  # every such frame: metres to the next landmark
+    nbv, rnd = res["nbv"]["top1_final"], res["random"]["top1_final"]
+    assert rnd < 0.45 and nbv > rnd + 0.25, (nbv, rnd)  # measured: 0.66 against 0.36

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import tree_digest
+from helpers import tree_digest
 
 from topocli.sim.aerial import (
     AerialPreset,

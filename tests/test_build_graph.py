@@ -8,7 +8,7 @@ from collections import Counter
 import networkx as nx
 import numpy as np
 import pytest
-from conftest import make_graph
+from helpers import make_graph
 from scipy.spatial import cKDTree
 
 from topocli.data.images import write_rgb

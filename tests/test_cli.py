@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import clear_depth
+from helpers import clear_depth
 
 from topocli.backend import Localizer, Prediction, register, unregister
 from topocli.eval.predictions import COLUMNS

@@ -203,12 +203,12 @@ def test_results_record_the_command_line_versions_and_times(cli, tiny_dataset, t
         assert len(run["git_commit"].split("+")[0]) == 40
 
 
-def test_library_noise_goes_to_the_runs_log_file(tiny_dataset_master, tmp_path):
+def test_library_noise_goes_to_the_runs_log_file(tiny_dataset, tmp_path):
     """faiss prints its clustering warnings to the process's stderr from C++; they land in the
     output folder's log.txt, not on the terminal (a subprocess: a real file descriptor 2)."""
     out = tmp_path / "o"
     r = subprocess.run(
-        [sys.executable, "-m", "topocli.cli.main", "compare", str(tiny_dataset_master),
+        [sys.executable, "-m", "topocli.cli.main", "compare", str(tiny_dataset),
          "--backends", "netvlad:kmeans", "--set", "test", "--out", str(out)],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import tree_digest
+from helpers import tree_digest
 
 from topocli.data.images import (
     read_depth,

@@ -39,8 +39,8 @@ def _metrics(doc: dict) -> str:
 
 
 @pytest.fixture(scope="module")
-def local_result(tiny_dataset_master):
-    ds = load_dataset(tiny_dataset_master)
+def local_result(tiny_copy, tmp_path_factory):
+    ds = load_dataset(tiny_copy(tmp_path_factory.mktemp("local")))
     return compare(ds, SPECS, ["test", "test-shift"], params=PARAMS)
 
 
@@ -129,10 +129,10 @@ def test_cli_streams_predictions_and_refuses_bad_executor_settings(cli, tiny_dat
         make_executor("slurm")
 
 
-def test_a_training_that_changes_its_config_is_still_shared_with_its_twin(tiny_dataset_master):
+def test_a_training_that_changes_its_config_is_still_shared_with_its_twin(tiny_dataset):
     # more PCA dimensions than the training maps have images: GRNN's fit shrinks feature_dim,
     # which changes its training key after the fit (it once raised KeyError here)
-    ds = load_dataset(tiny_dataset_master)
+    ds = load_dataset(tiny_dataset)
     params = {
         "grnn": {"feature_dim": 2_000, "hidden": 16, "phi_v_out": 8, "epochs": 1},
         "grnn:nogc": {"gc_train": False},

@@ -1,4 +1,4 @@
-"""Property-based fuzzing (issue 16, item 4): the graph loader returns a valid graph or raises a
+"""Property-based fuzzing: the graph loader returns a valid graph or raises a
 clean TopocliError, never anything else; the metrics stay in [0, 1], R@N is monotone in N, R@1
 equals OHA, and mean ± std over environments ignores their order — end to end through
 ``evaluate`` too, under shuffled runs and renamed environments."""
@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 
 from topocli.errors import TopocliError
@@ -75,12 +75,15 @@ PATHS = [
 ]
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FIXTURE_OK = [HealthCheck.function_scoped_fixture]  # ``examples`` counts across examples
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow, *FIXTURE_OK])
 @given(n=st.integers(1, 4), path=st.sampled_from(PATHS), value=JSON)
-def test_graph_loader_returns_a_graph_or_a_clean_error(n, path, value):
+def test_graph_loader_returns_a_graph_or_a_clean_error(n, path, value, examples):
     doc = _valid_doc(n)
     if path[0] == "edges" and n == 1 and len(path) > 1:
-        return
+        reject()  # a one-node graph has no edge to mutate
     _mutate(doc, path, value)
     doc = json.loads(json.dumps(doc, allow_nan=True))
     try:
@@ -88,8 +91,9 @@ def test_graph_loader_returns_a_graph_or_a_clean_error(n, path, value):
     except TopocliError as exc:
         assert exc.message.startswith("fuzz/graph.json"), exc.message
         assert "\n" not in exc.message
-        return
-    assert g.n_macro >= 1 and g.n_micro == len(g.macro_of)
+    else:
+        assert g.n_macro >= 1 and g.n_micro == len(g.macro_of)
+    examples.ran()
 
 
 @st.composite
@@ -117,9 +121,9 @@ def rankings(draw):
     return ranked, gt, hops
 
 
-@settings(max_examples=300, deadline=None)
-@given(rankings())
-def test_metrics_are_rates_monotone_and_consistent(data):
+@settings(max_examples=300, suppress_health_check=FIXTURE_OK)
+@given(data=rankings())
+def test_metrics_are_rates_monotone_and_consistent(data, examples):
     ranked, gt, hops = data
     mna = M.macro_node_accuracy(ranked[:, 0], gt)
     oha = M.one_hop_accuracy(ranked[:, 0], gt, hops)
@@ -129,17 +133,19 @@ def test_metrics_are_rates_monotone_and_consistent(data):
     vals = [rn[n] for n in range(1, 11)]
     assert all(a <= b for a, b in zip(vals, vals[1:], strict=False))
     assert rn[1] == oha
+    examples.ran()
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.lists(st.floats(0, 1), min_size=1, max_size=8), st.randoms())
-def test_mean_std_ignores_environment_order(values, rnd):
+@settings(max_examples=200, suppress_health_check=FIXTURE_OK)
+@given(values=st.lists(st.floats(0, 1), min_size=1, max_size=8), rnd=st.randoms())
+def test_mean_std_ignores_environment_order(values, rnd, examples):
     per_env = {f"e{k}": v for k, v in enumerate(values)}
     keys = list(per_env)
     rnd.shuffle(keys)
     shuffled = {k: per_env[k] for k in keys}
     a, b = M.mean_std(per_env), M.mean_std(shuffled)
     assert np.isclose(a[0], b[0]) and np.isclose(a[1], b[1])
+    examples.ran()
 
 
 def _fake_runs(n_envs: int, seed: int, graph):
@@ -174,16 +180,16 @@ def _fake_runs(n_envs: int, seed: int, graph):
     return runs
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, suppress_health_check=FIXTURE_OK)
 @given(n_envs=st.integers(1, 5), seed=st.integers(0, 2**16), rnd=st.randoms())
-def test_evaluation_ignores_the_order_and_names_of_environments(n_envs, seed, rnd):
+def test_evaluation_ignores_the_order_and_names_of_environments(n_envs, seed, rnd, examples):
     """End to end (``evaluate``): shuffling the runs changes nothing; renaming the
     environments by a permutation moves the per-environment values with their names and keeps
     every mean and std."""
     import dataclasses
     from types import SimpleNamespace
 
-    from conftest import make_graph
+    from helpers import make_graph
 
     from topocli.eval.runner import BackendRun, evaluate
 
@@ -209,6 +215,7 @@ def test_evaluation_ignores_the_order_and_names_of_environments(n_envs, seed, rn
         assert np.isclose(o["mean"], m["mean"]) and np.isclose(o["std"], m["std"]), name
         assert {rename[e]: v for e, v in m["per_env"].items()} == o["per_env"], name
         assert 0 <= m["mean"] <= 1 or not name.startswith(("mna", "oha", "r@", "vpr@")), name
+    examples.ran()
 
 
 # -- the dataset loader: dataset.json fields and frames.csv cells --------------------------
@@ -261,9 +268,9 @@ def _load_or_clean_error(root):
     assert ds.environments and all(len(s) > 0 for s in ds.sequences())
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=150, suppress_health_check=list(HealthCheck))
 @given(path=st.sampled_from(DATASET_PATHS), value=JSON)
-def test_dataset_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, path, value):
+def test_dataset_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, path, value, examples):
     dfile = fuzz_dataset / "dataset.json"
     original = dfile.read_text()
     try:
@@ -271,16 +278,17 @@ def test_dataset_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, path, v
         try:
             _mutate(doc, path, value)
         except (KeyError, IndexError, TypeError):
-            return
+            reject()  # the path does not exist in this document
         dfile.write_text(json.dumps(doc, allow_nan=True))
         _load_or_clean_error(fuzz_dataset)
+        examples.ran()
     finally:
         dfile.write_text(original)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=150, suppress_health_check=list(HealthCheck))
 @given(row=st.integers(1, 3), col=st.integers(0, 12), value=CELL)
-def test_frames_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, row, col, value):
+def test_frames_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, row, col, value, examples):
     import csv
     import io
 
@@ -289,11 +297,12 @@ def test_frames_loader_returns_a_dataset_or_a_clean_error(fuzz_dataset, row, col
     try:
         rows = list(csv.reader(io.StringIO(original)))
         if col >= len(rows[0]) or row >= len(rows):
-            return
+            reject()  # no such cell in this frames.csv
         rows[row][col] = value
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(rows)
         fcsv.write_text(buf.getvalue())
         _load_or_clean_error(fuzz_dataset)
+        examples.ran()
     finally:
         fcsv.write_text(original)

@@ -6,7 +6,7 @@ import xml.etree.ElementTree as ET
 import networkx as nx
 import numpy as np
 import pytest
-from conftest import make_graph
+from helpers import make_graph
 
 from topocli.errors import GraphError
 from topocli.graph.export import export_graph, to_node_link

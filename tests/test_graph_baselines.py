@@ -1,12 +1,22 @@
 """GOLN and ST-GLN: their graph layers (topocli.nn.gn, topocli.nn.recurrent), the networks and
-the localizers; the toy overfit of all three graph localizers (GRNN too)."""
+the localizers; the toy overfit of all three graph localizers (GRNN too).
+
+The layers and networks are checked against references computed by hand or in numpy from
+weights set in the test (never from the modules' own submodules). Paper: S. Felicioni,
+B. M. Rizzo, C. Tortorici, G. Costante, "Vision-based Topological Localization for MAVs" (the
+MAV paper), §IV-B, which runs GOLN (Felicioni et al., ICAR 2021) and ST-GLN (Niwa et al.,
+IROS 2022) as baselines.
+
+Hand graph A: places 0 - 1 - 2 in a row 1 m apart, two views each (yaw 0 and π), micro node
+2·i + j; graph B: places 0 - 1, one view each (rows 6-7 after A in a batch).
+"""
 
 import math
 
 import numpy as np
 import pytest
 import torch
-from conftest import assert_checkpoint_reproduces, assert_history_matters, make_graph
+from helpers import assert_checkpoint_reproduces, assert_history_matters, make_graph
 from scipy import sparse
 from topocli_goln import GOLN, GOLNConfig, GOLNLocalizer
 from topocli_grnn import GRNNConfig, GRNNLocalizer
@@ -15,7 +25,7 @@ from topocli_stgln import STGLN, STGLNConfig, STGLNLocalizer
 from topocli.data.native import load_dataset
 from topocli.eval.runner import evaluate, run_backend
 from topocli.graph.model import MacroNode, MicroNode, TopoGraph
-from topocli.nn.gn import EdgeSet, GNBlock, edge_geometry
+from topocli.nn.gn import EdgeSet, edge_geometry
 from topocli.nn.graph import (
     GraphBatch,
     _to_torch,
@@ -35,17 +45,106 @@ def _ring():
     return make_graph(6, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 0), (1, 4)], views=4)
 
 
+def _graphs():
+    return make_graph(3, [(0, 1), (1, 2)], views=2), make_graph(2, [(0, 1)], views=1)
+
+
+# GOLN's and ST-GLN's micro graph, by hand: the views of a place are connected, and a view to the
+# same-heading view of each adjacent place.
+ADJ_A = np.array(
+    [
+        [0, 1, 1, 0, 0, 0],
+        [1, 0, 0, 1, 0, 0],
+        [1, 0, 0, 1, 1, 0],
+        [0, 1, 1, 0, 0, 1],
+        [0, 0, 1, 0, 0, 1],
+        [0, 0, 0, 1, 1, 0],
+    ],
+    dtype=float,
+)
+R6 = 1 / math.sqrt(6)
+# L̃ = 2L/λ_max − I with L = I − D^{-1/2} A D^{-1/2}, λ_max = 2: L̃ = −D^{-1/2} A D^{-1/2};
+# degrees 2, 2, 3, 3, 2, 2: −1/2 between two degree-2 views, −1/√6 across, −1/3 for 2-3
+LAP_A = -np.array(
+    [
+        [0, 1 / 2, R6, 0, 0, 0],
+        [1 / 2, 0, 0, R6, 0, 0],
+        [R6, 0, 0, 1 / 3, R6, 0],
+        [0, R6, 1 / 3, 0, 0, R6],
+        [0, 0, R6, 0, 0, 1 / 2],
+        [0, 0, 0, R6, 1 / 2, 0],
+    ]
+)
+LAP_B = -np.array([[0.0, 1], [1, 0]])
+SEG_AB = np.array([0] * 6 + [1] * 2)
+# directed edges (receiver, sender) of [A, B] in receiver order
+EDGES_AB = [(0, 1), (0, 2), (1, 0), (1, 3), (2, 0), (2, 3), (2, 4), (3, 1), (3, 2), (3, 5)]
+EDGES_AB += [(4, 2), (4, 5), (5, 3), (5, 4), (6, 7), (7, 6)]
+
+
+def _block_diag(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.zeros((len(a) + len(b),) * 2)
+    out[: len(a), : len(a)], out[len(a) :, len(a) :] = a, b
+    return out
+
+
+def _t(a) -> torch.Tensor:
+    return torch.tensor(np.asarray(a, dtype=np.float32))
+
+
+def _csr(a: np.ndarray) -> torch.Tensor:
+    return _to_torch(sparse.csr_matrix(a))
+
+
+def _set_linear(lin, w, b=None) -> None:
+    with torch.no_grad():
+        lin.weight.copy_(_t(w))
+        if b is not None:
+            lin.bias.copy_(_t(b))
+
+
+def _half_ints(rng, *shape) -> np.ndarray:
+    return rng.integers(-2, 3, shape) / 2
+
+
+def _mlp_params(rng, d_in, hidden, d_out):
+    return (
+        _half_ints(rng, hidden, d_in),
+        _half_ints(rng, hidden),
+        _half_ints(rng, d_out, hidden),
+        _half_ints(rng, d_out),
+    )
+
+
+def _set_mlp(mlp, p) -> None:
+    """Linear → ReLU → Dropout → Linear (the MAV paper's Φ, §III-C2)."""
+    _set_linear(mlp[0], p[0], p[1])
+    _set_linear(mlp[3], p[2], p[3])
+
+
+def _np_mlp(x, p) -> np.ndarray:
+    return np.maximum(x @ p[0].T + p[1], 0) @ p[2].T + p[3]
+
+
+def _np_log_softmax(logits: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    out = np.empty_like(logits)
+    for g in np.unique(seg):
+        v = logits[seg == g]
+        out[seg == g] = v - v.max() - np.log(np.exp(v - v.max()).sum())
+    return out
+
+
+def _sigmoid(x):
+    return 1 / (1 + np.exp(-x))
+
+
 def test_micro_adjacency_and_scaled_laplacian():
-    g = make_graph(3, [(0, 1), (1, 2)], views=2)  # views yaw 0 and pi
-    a = micro_adjacency_scipy(g).toarray()
-    # micro 0 (macro 0, yaw 0): the other view of its place and the yaw-0 view of macro 1
-    assert a[0].tolist() == [0, 1, 1, 0, 0, 0]
-    assert a[2].tolist() == [1, 0, 0, 1, 1, 0]  # macro 1 yaw 0: macro 0 and 2 yaw 0 views
-    assert np.array_equal(a, a.T) and np.all(np.diag(a) == 0)
+    """The micro graph and Chebyshev's rescaled Laplacian of graph A, written out by hand."""
+    g = _graphs()[0]
+    assert micro_adjacency_scipy(g).toarray() == pytest.approx(ADJ_A)
     lap = scaled_laplacian_scipy(g).toarray()
-    d = a.sum(axis=1)
-    assert np.allclose(lap, -a / np.sqrt(np.outer(d, d)))
-    assert np.linalg.eigvalsh(lap).min() >= -1 - 1e-6  # spectrum of L - I lies in [-1, 1]
+    assert lap == pytest.approx(LAP_A, abs=1e-6)
+    assert np.linalg.eigvalsh(lap).min() >= -1 - 1e-6  # spectrum of L − I lies in [−1, 1]
 
 
 def _batch(graphs, ops):
@@ -53,67 +152,237 @@ def _batch(graphs, ops):
 
 
 def test_chebyshev_convolution_matches_the_polynomials():
-    torch.manual_seed(0)
-    g = _ring()
-    lap = scaled_laplacian_scipy(g).toarray()
-    conv = ChebConv(5, 3, k=3)
-    x = torch.randn(g.n_micro, 5)
-    got = conv(x, _to_torch(sparse.csr_matrix(lap))).detach().numpy()
-    t = [np.eye(len(lap)), lap, 2 * lap @ lap - np.eye(len(lap))]
-    want = sum(
-        tk @ x.numpy() @ lin.weight.detach().numpy().T for tk, lin in zip(t, conv.lins, strict=True)
-    )
-    assert np.allclose(got, want + conv.bias.detach().numpy(), atol=1e-5)
+    """Defferrard et al.: y = Σ_k T_k(L̃) x W_k + b, T_0 = I, T_1 = L̃, T_2 = 2L̃² − I. With
+    W_k = c_k·I for c = (1, 2, 3): y = x + 2 L̃x + 3(2L̃²x − x) + b = −2x + 2L̃x + 6L̃²x + b.
+    Hand check on node 0 of graph A with x = e_0 (first coordinate 1 on node 0 only): L̃x has
+    −1/2 on node 1 and −1/√6 on node 2, L̃²x on node 0 is 1/4 + 1/6 = 5/12, so y[0] =
+    −2 + 6·5/12 + b = 0.5 + b."""
+    conv = ChebConv(2, 2, k=3)
+    for c, lin in zip((1, 2, 3), conv.lins, strict=True):
+        _set_linear(lin, c * np.eye(2))
+    with torch.no_grad():
+        conv.bias.copy_(_t([0.25, -1.0]))
+    x = np.zeros((6, 2))
+    x[0, 0] = 1
+    x[:, 1] = [1, -2, 0, 3, 1, -1]
+    with torch.no_grad():
+        got = conv(_t(x), _csr(LAP_A)).numpy()
+    want = -2 * x + 2 * LAP_A @ x + 6 * LAP_A @ LAP_A @ x + [0.25, -1.0]
+    assert got == pytest.approx(want, abs=1e-5)
+    assert got[0, 0] == pytest.approx(0.5 + 0.25, abs=1e-6)
+
+
+def _np_cheb(x, lap, ws, b=None):
+    t = [x, lap @ x]
+    for _ in range(2, len(ws)):
+        t.append(2 * lap @ t[-1] - t[-2])
+    y = sum(tk @ w.T for tk, w in zip(t, ws, strict=True))
+    return y if b is None else y + b
+
+
+def _np_gclstm(gx, state, lap, wh, peep, hidden):
+    """Seo et al.'s GCLSTM (ICONIP 2018, model 2) from the input's gate pre-activations."""
+    h, c = state if state is not None else (np.zeros((len(gx), hidden)),) * 2
+    g = gx + _np_cheb(h, lap, wh)
+    gi, gf, gc, go = (g[:, k * hidden : (k + 1) * hidden] for k in range(4))
+    i = _sigmoid(gi + peep[0] * c)
+    f = _sigmoid(gf + peep[1] * c)
+    c1 = f * c + i * np.tanh(gc)
+    o = _sigmoid(go + peep[2] * c1)
+    return o * np.tanh(c1), c1
+
+
+def _set_gclstm(cell, wx, bx, wh, peep) -> None:
+    for lin, w in zip(cell.conv_x.lins, wx, strict=True):
+        _set_linear(lin, w)
+    for lin, w in zip(cell.conv_h.lins, wh, strict=True):
+        _set_linear(lin, w)
+    with torch.no_grad():
+        cell.conv_x.bias.copy_(_t(bx))
+        cell.peep.copy_(_t(peep))
 
 
 def test_gconvlstm_follows_seo_et_al():
-    torch.manual_seed(1)
-    g = _ring()
-    lap = _to_torch(scaled_laplacian_scipy(g))
-    cell = GConvLSTM(5, 4, k=2)
-    x = torch.randn(g.n_micro, 5)
-    h0, c0 = torch.randn(g.n_micro, 4), torch.randn(g.n_micro, 4)
+    """ST-GLN's GCLSTM (Seo et al.): i = σ(W_xi∗x + W_hi∗h + w_ci⊙c + b_i), f likewise with
+    w_cf, c' = f⊙c + i⊙tanh(W_xc∗x + W_hc∗h + b_c), o = σ(W_xo∗x + W_ho∗h + w_co⊙c' + b_o),
+    h' = o⊙tanh(c'), ∗ the Chebyshev convolution of order K = 2 on graph A's L̃ (hand matrix).
+    Weights are multiples of ½ set here; the reference is numpy. The zero state of a new
+    sequence gives i⊙tanh(·) for c'. By hand for a check: with every weight and peephole 0 and
+    b = (0, 0, 1, 0) per gate, c' = σ(0)·tanh(1) = 0.3808, h' = σ(0)·tanh(0.3808) = 0.1817."""
+    rng = np.random.default_rng(11)
+    cell = GConvLSTM(2, 2, k=2)
+    wx = [_half_ints(rng, 8, 2) for _ in range(2)]
+    wh = [_half_ints(rng, 8, 2) for _ in range(2)]
+    bx, peep = _half_ints(rng, 8), _half_ints(rng, 3, 2)
+    _set_gclstm(cell, wx, bx, wh, peep)
+    x = _half_ints(rng, 6, 2)
+    h0, c0 = _half_ints(rng, 6, 2), _half_ints(rng, 6, 2)
+    lap = _csr(LAP_A)
+    gx = _np_cheb(x, LAP_A, wx, bx)
     with torch.no_grad():
-        h, c = cell(x, lap, (h0, c0))
-        gx, gh = cell.conv_x(x, lap), cell.conv_h(h0, lap)
-        i, f, cc, o = (gx + gh).split(4, dim=1)
-        i = torch.sigmoid(i + cell.peep[0] * c0)
-        f = torch.sigmoid(f + cell.peep[1] * c0)
-        c_want = f * c0 + i * torch.tanh(cc)
-        o = torch.sigmoid(o + cell.peep[2] * c_want)
-        assert torch.allclose(c, c_want, atol=1e-6)
-        assert torch.allclose(h, o * torch.tanh(c_want), atol=1e-6)
-        # the zero state of a new sequence is the all-zero (h, c)
-        zeros = torch.zeros(g.n_micro, 4)
-        assert torch.allclose(cell(x, lap)[0], cell(x, lap, (zeros, zeros))[0], atol=1e-6)
+        h, c = cell(_t(x), lap, (_t(h0), _t(c0)))
+        h_new, c_new = cell(_t(x), lap)
+    h_ref, c_ref = _np_gclstm(gx, (h0, c0), LAP_A, wh, peep, 2)
+    assert c.numpy() == pytest.approx(c_ref, abs=1e-5)
+    assert h.numpy() == pytest.approx(h_ref, abs=1e-5)
+    h_ref, c_ref = _np_gclstm(gx, None, LAP_A, wh, peep, 2)
+    assert c_new.numpy() == pytest.approx(c_ref, abs=1e-5)
+    assert h_new.numpy() == pytest.approx(h_ref, abs=1e-5)
+    zero = [np.zeros((8, 2))] * 2
+    _set_gclstm(cell, zero, np.repeat([0.0, 0, 1, 0], 2), zero, np.zeros((3, 2)))
+    with torch.no_grad():
+        h, c = cell(_t(x), lap, (_t(np.zeros((6, 2))), _t(np.zeros((6, 2)))))
+    assert c.numpy() == pytest.approx(np.full((6, 2), 0.5 * math.tanh(1)), abs=1e-6)
+    assert h.numpy() == pytest.approx(np.full((6, 2), 0.5 * math.tanh(0.5 * math.tanh(1))))
 
 
-def test_graph_network_block_equals_the_concatenated_form():
-    torch.manual_seed(2)
-    g1, g2 = _ring(), make_graph(3, [(0, 1), (1, 2)], views=4)
-    batch = _batch([g1, g2], ("adj",))
+def test_stgln_step_is_the_gclstm_on_node_frame_and_product_inputs():
+    """ST-GLN as run here: per micro node the GCLSTM input [x_i; u; x_i ⊙ u], the hidden state
+    through a linear layer to one logit, softmax over each graph; the state (h, c) carried from
+    frame to frame. Reference in numpy (weights set here, hand L̃ of graphs A and B), two
+    frames, for the batched network and the precomputed single-graph step."""
+    rng = np.random.default_rng(12)
+    d, hid = 2, 2
+    model = STGLN(d, hidden=hid, k=2, dropout=0.0).eval()
+    wx = [_half_ints(rng, 4 * hid, 3 * d) for _ in range(2)]
+    wh = [_half_ints(rng, 4 * hid, hid) for _ in range(2)]
+    bx, peep = _half_ints(rng, 4 * hid), _half_ints(rng, 3, hid)
+    _set_gclstm(model.lstm, wx, bx, wh, peep)
+    wo, bo = _half_ints(rng, 1, hid), _half_ints(rng, 1)
+    _set_linear(model.out, wo, bo)
+    x = _half_ints(rng, 8, d)
+    frames = [_half_ints(rng, 2, d), _half_ints(rng, 2, d)]
+    lap = _block_diag(LAP_A, LAP_B)
+    batch = _batch(list(_graphs()), ("cheb",))
+
+    def reference(x, u, state, lap, seg):
+        ub = u[seg]
+        gx = _np_cheb(np.hstack([x, ub, x * ub]), lap, wx, bx)
+        h, c = _np_gclstm(gx, state, lap, wh, peep, hid)
+        return _np_log_softmax((h @ wo.T + bo)[:, 0], seg), (h, c)
+
+    ref_state = state = None
+    for u in frames:
+        lp_ref, ref_state = reference(x, u, ref_state, lap, SEG_AB)
+        with torch.no_grad():
+            lp, state = model(_t(x), _t(u), batch, state)
+        assert lp.numpy() == pytest.approx(lp_ref, abs=1e-5)
+        assert state[1].numpy() == pytest.approx(ref_state[1], abs=1e-5)
+    prepared = model.prepare(_t(x[:6]), _batch([_graphs()[0]], ("cheb",)))
+    ref_state = state = None
+    for u in frames:
+        lp_ref, ref_state = reference(x[:6], u[:1], ref_state, LAP_A, SEG_AB[:6])
+        lp, state = prepared.step(_t(u[:1]), state)
+        assert lp.numpy() == pytest.approx(lp_ref, abs=1e-5)
+
+
+def _np_edge_geometry(pos, yaw, edges):
+    """GOLN's edge attributes (topocli.nn.gn.edge_geometry's definition) in numpy."""
+    out = []
+    for r, s in edges:
+        d = pos[s] - pos[r]
+        c, sn = math.cos(yaw[r]), math.sin(yaw[r])
+        dy = yaw[s] - yaw[r]
+        same = float(np.hypot(d[0], d[1]) < 1e-6)
+        row = [d[0] * c + d[1] * sn, -d[0] * sn + d[1] * c, d[2], np.linalg.norm(d)]
+        out.append(row + [math.cos(dy), math.sin(dy), same])
+    return np.array(out)
+
+
+def test_edge_geometry_by_hand():
+    """GOLN's edge attributes: the sender's place in the receiver view's frame (forward, left,
+    up), the distance, cos / sin of the heading difference (sender − receiver), 1 for two
+    views of one place. Places (0, 0, 0) and (2, 1, 1), views at yaw 0, π/2, π, 3π/2 (micro
+    4·i + j). Into view 0 from place 1's view 0: (2, 1, 1, √6, 1, 0, 0); into place 0's view 1
+    (facing +y) from place 1's view 1: forward 1, left −2: (1, −2, 1, √6, 1, 0, 0); into place
+    1's view 2 (facing −x) from place 0's view 2: (2, 1, −1, √6, 1, 0, 0); between views 0 and 1
+    of place 0: (0, 0, 0, 0, 0, +1, 1) into view 0 and (0, 0, 0, 0, 0, −1, 1) into view 1."""
+    g = make_graph(2, [(0, 1)], views=4, positions=[(0, 0, 0), (2, 1, 1)])
+    batch = _batch([g], ("adj",))
     edges = EdgeSet.of(batch)
-    blk = GNBlock(6, 10, dropout=0.0).eval()
-    v, e, u = torch.randn(batch.n_nodes, 6), torch.randn(len(edges.recv), 6), torch.randn(2, 6)
+    pairs = list(zip(edges.recv.tolist(), edges.send.tolist(), strict=True))
+    assert len(pairs) == 2 * 4 * 3 + 2 * 4  # views of a place all linked; one per heading across
+    geo = edge_geometry(batch, edges).numpy()
+    r6 = math.sqrt(6)
+    want = {
+        (0, 4): [2, 1, 1, r6, 1, 0, 0],
+        (1, 5): [1, -2, 1, r6, 1, 0, 0],
+        (6, 2): [2, 1, -1, r6, 1, 0, 0],
+        (0, 1): [0, 0, 0, 0, 0, 1, 1],
+        (1, 0): [0, 0, 0, 0, 0, -1, 1],
+    }
+    for pair, row in want.items():
+        assert geo[pairs.index(pair)] == pytest.approx(row, abs=1e-5), pair
+    assert geo[:, 6].sum() == 24
+
+
+def _np_gn_block(p, v, e, u, edges, seg):
+    """Battaglia et al. 2018, Alg. 1 (mean aggregators) with a residual on each output."""
+    r = np.array([k[0] for k in edges])
+    s = np.array([k[1] for k in edges])
+    e1 = _np_mlp(np.hstack([e, v[r], v[s], u[seg[r]]]), p["e"])
+    agg = np.stack([e1[r == i].mean(0) if (r == i).any() else 0 * e1[0] for i in range(len(v))])
+    v1 = _np_mlp(np.hstack([agg, v, u[seg]]), p["v"])
+    g = [np.hstack([e1[seg[r] == k].mean(0), v1[seg == k].mean(0)]) for k in range(len(u))]
+    u1 = _np_mlp(np.hstack([np.stack(g), u]), p["u"])
+    return v + v1, e + e1, u + u1
+
+
+def test_goln_network_is_encode_gn_blocks_decode_against_numpy():
+    """GOLN (the ``goln:gn`` network): encoders (one MLP each) of the node features, the edge
+    geometry and the frame's features, two graph-network blocks (Battaglia et al., Alg. 1:
+    e' = φ^e([e; v_r; v_s; u]), v' = φ^v([mean of e' into v; v; u]), u' = φ^u([ē'; v̄'; u]),
+    each with a residual), a node decoder to one logit, softmax over each graph. Weights are
+    multiples of ½ set here; geometry and every block are recomputed in numpy on [A, B]."""
+    rng = np.random.default_rng(13)
+    d, lat, hid = 2, 2, 3
+    model = GOLN(d, latent=lat, hidden=hid, blocks=2, dropout=0.0).eval()
+    p = {
+        "enc_v": _mlp_params(rng, d, hid, lat),
+        "enc_e": _mlp_params(rng, 7, hid, lat),
+        "enc_u": _mlp_params(rng, d, hid, lat),
+        "dec": _mlp_params(rng, lat, hid, 1),
+    }
+    blocks = [
+        {
+            "e": _mlp_params(rng, 4 * lat, hid, lat),
+            "v": _mlp_params(rng, 3 * lat, hid, lat),
+            "u": _mlp_params(rng, 3 * lat, hid, lat),
+        }
+        for _ in range(2)
+    ]
+    for name in ("enc_v", "enc_e", "enc_u", "dec"):
+        _set_mlp(getattr(model, name), p[name])
+    for blk, bp in zip(model.blocks, blocks, strict=True):
+        _set_mlp(blk.phi_e, bp["e"])
+        _set_mlp(blk.phi_v, bp["v"])
+        _set_mlp(blk.phi_u, bp["u"])
+    batch = _batch(list(_graphs()), ("adj",))
+    edges = EdgeSet.of(batch)
+    assert list(zip(edges.recv.tolist(), edges.send.tolist(), strict=True)) == EDGES_AB
+    pos = np.array([[i // 2, 0, 0] for i in range(6)] + [[0, 0, 0], [1, 0, 0]], dtype=float)
+    yaw = np.array([0, math.pi] * 3 + [0, 0])
+    x, u = _half_ints(rng, 8, d), _half_ints(rng, 2, d)
+    v = _np_mlp(x, p["enc_v"])
+    e = _np_mlp(_np_edge_geometry(pos, yaw, EDGES_AB), p["enc_e"])
+    g = _np_mlp(u, p["enc_u"])
+    for bp in blocks:
+        v, e, g = _np_gn_block(bp, v, e, g, EDGES_AB, SEG_AB)
+    want = _np_log_softmax(_np_mlp(v, p["dec"])[:, 0], SEG_AB)
     with torch.no_grad():
-        v1, e1, u1 = blk(v, e, u, batch, edges)
-        r, s = edges.recv, edges.send
-        ue = u[batch.segment[r]]
-        e_want = e + blk.phi_e(torch.cat([e, v[r], v[s], ue], dim=1))
-        delta = e_want - e
-        agg = torch.zeros_like(v).index_add_(0, r, delta)
-        agg = agg / torch.bincount(r, minlength=len(v)).clamp(min=1)[:, None]
-        v_want = v + blk.phi_v(torch.cat([agg, v, u[batch.segment]], dim=1))
-        means = [
-            torch.cat(
-                [delta[batch.segment[r] == k].mean(0), (v_want - v)[batch.segment == k].mean(0)]
-            )
-            for k in range(2)
-        ]
-        u_want = u + blk.phi_u(torch.cat([torch.stack(means), u], dim=1))
-    assert torch.allclose(e1, e_want, atol=1e-5)
-    assert torch.allclose(v1, v_want, atol=1e-5)
-    assert torch.allclose(u1, u_want, atol=1e-5)
+        got, state = model(_t(x), _t(u), batch)
+    assert state is None
+    assert got.numpy() == pytest.approx(want, abs=1e-4)
+    assert np.ptp(want) > 0.1  # the scores differ: not a degenerate check
+    prepared = model.prepare(_t(x[:6]), _batch([_graphs()[0]], ("adj",)))
+    v = _np_mlp(x[:6], p["enc_v"])
+    e = _np_mlp(_np_edge_geometry(pos[:6], yaw[:6], EDGES_AB[:14]), p["enc_e"])
+    g = _np_mlp(u[:1], p["enc_u"])
+    for bp in blocks:
+        v, e, g = _np_gn_block(bp, v, e, g, EDGES_AB[:14], SEG_AB[:6])
+    got, _ = prepared.step(_t(u[:1]), None)
+    want = _np_log_softmax(_np_mlp(v, p["dec"])[:, 0], SEG_AB[:6])
+    assert got.numpy() == pytest.approx(want, abs=1e-4)
 
 
 def _moved(graph: TopoGraph, angle: float, shift) -> TopoGraph:
@@ -188,19 +457,6 @@ def test_networks_are_per_graph_and_permutation_equivariant(make, ops):
         b2, _ = model(x[:24][perm], u[:1], _permuted(single, perm), t1)
     assert torch.allclose(a1[perm], b1, atol=1e-5)
     assert torch.allclose(a2[perm], b2, atol=1e-5)  # the recurrent state too
-
-
-def test_stgln_split_input_convolution_equals_the_concatenation():
-    torch.manual_seed(4)
-    model = STGLN(16, hidden=8, k=3, dropout=0.0).eval()
-    g1, g2 = _ring(), make_graph(3, [(0, 1), (1, 2)], views=4)
-    batch = _batch([g1, g2], ("cheb",))
-    x, u = torch.randn(batch.n_nodes, 16), torch.randn(2, 16)
-    with torch.no_grad():
-        ub = u[batch.segment]
-        want = model.lstm.conv_x(torch.cat([x, ub, x * ub], dim=1), batch.cheb_op)
-        got = model.input_gates(u, batch, model.precompute(x, batch))
-    assert torch.allclose(got, want, atol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -287,26 +543,67 @@ def test_checkpoint_round_trip(tiny_dataset, tmp_path, loc):
     assert_checkpoint_reproduces(loc, ds, tmp_path / "ckpt")
 
 
-def test_goln_default_is_the_papers_goln_row_grnn_without_mlf_tc_gc(tiny_dataset):
-    """The MAV paper's GOLN row equals its Table II row without MLF, TC and GC; `goln` is that
-    network, so trained alike it predicts exactly what `grnn:base` predicts."""
+# Alg. 2 of the MAV paper: micro node (i, j) averages itself and every view of each adjacent place
+NEIGH_AB = {0: (0, 2, 3), 1: (1, 2, 3), 2: (2, 0, 1, 4, 5), 3: (3, 0, 1, 4, 5), 4: (4, 2, 3)}
+NEIGH_AB.update({5: (5, 2, 3), 6: (6, 7), 7: (7, 6)})
+
+
+def _np_grnn_spatial(p, x, u, seg):
+    """The MAV paper's Alg. 1-3 in numpy: X' = NodeModel(X, u), u' = GlobalModel(X', u),
+    X'' = NodeModel(X', u'); NodeModel = Φ^{v,u}([X; mean over self and N_i of Φ^v; u])."""
+    mean = np.zeros((len(x), len(x)))
+    for a in range(len(x)):
+        mean[a, list(NEIGH_AB[a])] = 1 / len(NEIGH_AB[a])
+
+    def node_model(x, u, pv, pvu):
+        return _np_mlp(np.hstack([x, mean @ _np_mlp(x, pv), u[seg]]), pvu)
+
+    x1 = node_model(x, u, p["v1"], p["vu1"])
+    u1 = _np_mlp(np.hstack([u, np.stack([x1[seg == g].mean(0) for g in range(len(u))])]), p["u"])
+    return node_model(x1, u1, p["v2"], p["vu2"])
+
+
+def test_goln_default_is_the_papers_goln_row_the_spatial_network_without_tc():
+    """The MAV paper's Table I GOLN row equals, value for value, its Table II row without MLF,
+    TC and GC (MNA / OHA 0.64 / 0.84, 0.49 / 0.72, 0.38 / 0.62, 0.43 / 0.72 on Tr-T, Tr-A,
+    Test, Test-Ph): the default ``goln`` is that network. Last-block features pooled 4 × 4,
+    the spatial module of Alg. 1-3 with §III-C2's sizes (hidden 512, Φ^v → 256), Eq. (3) read
+    on Z = X'' (no temporal module: no GCN, no ReLU, no state), no re-ranking. Reference in
+    numpy with weights set here (sparse multiples of ½), on graph A."""
     from topocli.backend import create_backend
 
-    ds = load_dataset(tiny_dataset)
-    goln = create_backend("goln", params={"goln": {"feature_dim": 16, "epochs": 2}})
-    base = create_backend("grnn:base", params={"grnn": {"feature_dim": 16, "epochs": 2}})
-    assert goln.feature_spec().layers == ("last",) == base.feature_spec().layers
-    assert not goln.model.temporal
-    assert {k: v.shape for k, v in goln.model.state_dict().items()} == {
-        k: v.shape for k, v in base.model.state_dict().items()
-    }
-    goln.fit(ds, ["train"])
-    base.fit(ds, ["train"])
-    seq = ds.sequences(["test"])[0]
-    g = ds.environments[seq.env_id].graph
-    goln.prepare(g)
-    base.prepare(g)
-    for a, b in zip(goln.localize(seq), base.localize(seq), strict=True):
-        assert np.allclose(a.scores, b.scores, atol=1e-6)
+    loc = GOLNLocalizer(GOLNConfig(feature_dim=2))
+    spec = loc.feature_spec()
+    assert spec.layers == ("last",) and spec.pool == 4 and not loc.card.temporal
+    model = loc.model.eval()
+    rng = np.random.default_rng(14)
+
+    def mlp(d_in, d_out):  # sparse: a hidden unit reads ~3 inputs, an output ~16 hidden units
+        w1, b1, w2, b2 = _mlp_params(rng, d_in, 512, d_out)
+        w1 = w1 * (rng.random(w1.shape) < 3 / d_in) if d_in > 4 else w1
+        return w1, b1, w2 * (rng.random(w2.shape) < 16 / 512), b2
+
+    p = {"v1": mlp(2, 256), "vu1": mlp(260, 2), "u": mlp(4, 2), "v2": mlp(2, 256)}
+    p["vu2"] = mlp(260, 2)
+    for k, node in (("1", model.node1), ("2", model.node2)):
+        _set_mlp(node.phi_v, p["v" + k])
+        _set_mlp(node.phi_vu, p["vu" + k])
+    _set_mlp(model.glob.phi_u, p["u"])
+    wo, bo = np.array([[1.0, -1.0]]), np.array([0.5])
+    _set_linear(model.out, wo, bo)
+    ga = _graphs()[0]
+    x, frames = 4 * _half_ints(rng, 6, 2), [_half_ints(rng, 1, 2), _half_ints(rng, 1, 2)]
+    prepared = model.prepare(_t(x), _batch([ga], loc.graph_ops))
+    state = None
+    for u in frames:
+        x2 = _np_grnn_spatial(p, x, u, SEG_AB[:6])
+        want = _np_log_softmax((x2 @ wo.T + bo)[:, 0], SEG_AB[:6])
+        lp, state = prepared.step(_t(u), state)
+        assert state.numpy() == pytest.approx(x2, abs=1e-4)  # Z = X'', negatives kept
+        assert lp.numpy() == pytest.approx(want, abs=1e-4)
+        with torch.no_grad():
+            lp_net, _ = model(_t(x), _t(u), _batch([ga], loc.graph_ops), None)
+        assert lp_net.numpy() == pytest.approx(want, abs=1e-4)
+    assert (x2 < 0).any() and np.ptp(want) > 0.1
     gn = create_backend("goln:gn")
     assert gn.feature_spec().layers == ("mlf",) and isinstance(gn.model, GOLN)

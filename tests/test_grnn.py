@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import assert_checkpoint_reproduces, assert_history_matters, make_graph
+from helpers import SMALL_GRNN, assert_checkpoint_reproduces, assert_history_matters, make_graph
 from scipy import sparse
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 
@@ -13,7 +13,7 @@ from topocli.eval.compare import compare
 from topocli.nn.graph import GraphBatch, _to_torch, gcn_operator_scipy, neighbourhood_mean_scipy
 from topocli.nn.grnn import GRNN, PreparedGraph
 
-SMALL = dict(feature_dim=16, hidden=32, phi_v_out=8, rerank="none", gc_train=False, dropout=0.0)
+SMALL = SMALL_GRNN
 
 
 def test_graph_operators_follow_the_paper():
@@ -174,6 +174,7 @@ class _Counting(Localizer):
 
 
 def test_compare_trains_variants_that_share_weights_once(tiny_dataset):
+    _Counting.fits = 0  # counted by this test alone, whichever test used the class before
     register(_Counting)
     try:
         ds = load_dataset(tiny_dataset)

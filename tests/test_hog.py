@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from conftest import make_graph
+from helpers import make_graph
 from skimage.feature import hog
 from topocli_hog import HogConfig, HogLocalizer, hog_descriptor
 

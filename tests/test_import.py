@@ -1,12 +1,9 @@
 """`topocli import posed|tum` and `topocli export posed`: fixture folders made here, malformed
 ones included, and the round trip of a simulator environment."""
 
-import hashlib
-import math
-
-import cv2
 import numpy as np
 import pytest
+from helpers import corridor, posed_folder, tree_digest, tum_folder
 
 from topocli.data.labels import label_pose
 from topocli.data.native import load_dataset
@@ -14,57 +11,20 @@ from topocli.data.occupancy import Occupancy
 from topocli.eval.runner import evaluate, run_backend
 from topocli.graph.io import load_graph
 
-RNG = np.random.default_rng(0)
-
-
-def _image(path, value=None):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img = RNG.integers(0, 256, (24, 24, 3), dtype=np.uint8) if value is None else value
-    cv2.imwrite(str(path), img)
-    return path
-
-
-def _posed_folder(root, name, poses, depth=False):
-    """A walk: ``root/name/poses.csv`` + images; poses = [(x, y, yaw), ...] at z = 1."""
-    d = root / name
-    lines = ["t,x,y,z,yaw,image" + (",depth" if depth else "")]
-    for k, (x, y, yaw) in enumerate(poses):
-        _image(d / "img" / f"{k:03d}.png")
-        row = f"{k * 0.1},{x},{y},1.0,{yaw},img/{k:03d}.png"
-        if depth:
-            _image(d / "dep" / f"{k:03d}.png", np.full((24, 24), 1500, np.uint16))
-            row += f",dep/{k:03d}.png"
-        lines.append(row)
-    (d / "poses.csv").write_text("\n".join(lines) + "\n")
-    return d / "poses.csv"
-
-
-def _digest(folder):
-    h = hashlib.sha256()
-    for f in sorted(folder.rglob("*")):
-        if f.is_file():
-            h.update(str(f.relative_to(folder)).encode() + f.read_bytes())
-    return h.hexdigest()
-
-
-def _corridor(n=30, step=0.25, y=0.0, yaws=(0.0, math.pi / 2, math.pi, -math.pi / 2)):
-    """Along x, turning on the spot through four headings at every pose."""
-    return [(k * step, y, yaws[k % len(yaws)]) for k in range(n)]
-
 
 def test_posed_import_builds_the_graph_and_labels_queries(cli, tmp_path):
     src = tmp_path / "src"
-    map_csv = _posed_folder(src, "map", _corridor(), depth=True)
+    map_csv = posed_folder(src, "map", corridor(), depth=True)
     query = [(0.1 + 0.5 * k, 0.2, 0.05) for k in range(12)] + [(30.0, 0.0, 0.0)]  # last one far
-    q_csv = _posed_folder(src, "q1", query)
-    before = _digest(src)
+    q_csv = posed_folder(src, "q1", query)
+    before = tree_digest(src)
     r = cli(
         "import", "posed", "--map", map_csv, "--query", q_csv, "--out", tmp_path / "ds",
         "--max-distance", "2.0",
     )  # fmt: skip
     assert r.code == 0, r
     assert "13 frames (1 without ground truth)" in r.err
-    assert _digest(src) == before  # the source folder is never modified
+    assert tree_digest(src) == before  # the source folder is never modified
     ds = load_dataset(tmp_path / "ds")
     env = ds.environments["env-000"]
     g = env.graph
@@ -102,7 +62,7 @@ def test_posed_import_builds_the_graph_and_labels_queries(cli, tmp_path):
 
 
 def test_occupancy_makes_labels_need_a_line_of_sight():
-    from conftest import make_graph
+    from helpers import make_graph
 
     g = make_graph(2, [(0, 1)], views=1, positions=[(0.0, 0.0, 1.0), (2.0, 0.0, 1.0)])
     occ = np.zeros((20, 20, 40), bool)  # z, y, x in 0.1 m voxels from (-1, -1, 0)
@@ -132,8 +92,8 @@ def test_occupancy_makes_labels_need_a_line_of_sight():
 )
 def test_malformed_posed_folders_are_one_line_errors(cli, tmp_path, edit, message):
     src = tmp_path / "src"
-    map_csv = _posed_folder(src, "map", _corridor())
-    q_csv = _posed_folder(src, "q1", [(0.1, 0.2, 0.0), (0.6, 0.2, 0.0)])
+    map_csv = posed_folder(src, "map", corridor())
+    q_csv = posed_folder(src, "q1", [(0.1, 0.2, 0.0), (0.6, 0.2, 0.0)])
     edit(src)
     r = cli("import", "posed", "--map", map_csv, "--query", q_csv, "--out", tmp_path / "ds")
     assert r.code == 2, r
@@ -143,8 +103,8 @@ def test_malformed_posed_folders_are_one_line_errors(cli, tmp_path, edit, messag
 
 def test_map_and_graph_are_exclusive_and_given_labels_need_a_graph(cli, tmp_path):
     src = tmp_path / "src"
-    map_csv = _posed_folder(src, "map", _corridor())
-    q_csv = _posed_folder(src, "q1", [(0.1, 0.2, 0.0)])
+    map_csv = posed_folder(src, "map", corridor())
+    q_csv = posed_folder(src, "q1", [(0.1, 0.2, 0.0)])
     r = cli("import", "posed", "--query", q_csv, "--out", tmp_path / "ds")
     assert r.code == 2 and "either a map walk (--map) or an existing graph (--graph)" in r.err
     q_csv.write_text("t,x,y,z,yaw,image,gt_micro,gt_macro\n0,0.1,0.2,1,0,img/000.png,0,0\n")
@@ -152,30 +112,9 @@ def test_map_and_graph_are_exclusive_and_given_labels_need_a_graph(cli, tmp_path
     assert r.code == 2 and "give it with --graph" in r.err
 
 
-def _tum_folder(root, n=20, offset=0.0, drop_gt_after=None):
-    root.mkdir(parents=True)
-    rgb, depth, gt = ["# rgb"], ["# depth"], ["# groundtruth"]
-    for k in range(n):
-        t = 100.0 + k / 30.0
-        _image(root / "rgb" / f"{t:.6f}.png")
-        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
-        _image(root / "depth" / f"{t:.6f}.png", np.full((24, 24), 5000, np.uint16))  # 1 m
-        depth.append(f"{t + 0.004:.6f} depth/{t:.6f}.png")
-    for k in range(int(n / 30.0 * 100) + 2):  # poses at 100 Hz
-        t = 100.0 + k / 100.0
-        if drop_gt_after is not None and t > drop_gt_after:
-            break
-        x = offset + 0.3 * (t - 100.0) * 30  # 0.3 m per image
-        # camera looking along +x: optical axis z → world x (rotation about y by +90°)
-        gt.append(f"{t:.4f} {x:.4f} 0.0 1.0 0.0 0.7071068 0.0 0.7071068")
-    for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
-        (root / name).write_text("\n".join(lines) + "\n")
-    return root
-
-
 def test_tum_import_associates_timestamps_and_converts_depth(cli, tmp_path):
-    m = _tum_folder(tmp_path / "map", n=24)
-    q = _tum_folder(tmp_path / "q", n=20, offset=0.1, drop_gt_after=100.5)
+    m = tum_folder(tmp_path / "map", n=24)
+    q = tum_folder(tmp_path / "q", n=20, offset=0.1, drop_gt_after=100.5)
     r = cli("import", "tum", "--map", m, "--query", q, "--out", tmp_path / "ds", "--views", "1")
     assert r.code == 0, r
     assert "4 dropped" in r.err
@@ -191,7 +130,7 @@ def test_tum_import_associates_timestamps_and_converts_depth(cli, tmp_path):
 
 
 def test_tum_without_any_matching_pose_is_refused(cli, tmp_path):
-    q = _tum_folder(tmp_path / "q", n=5)
+    q = tum_folder(tmp_path / "q", n=5)
     (q / "groundtruth.txt").write_text("1.0 0 0 0 0 0 0 1\n2.0 1 0 0 0 0 0 1\n")
     r = cli("import", "tum", "--graph", tmp_path / "nope", "--query", q, "--out", tmp_path / "ds")
     assert r.code == 2 and "no rgb.txt image has a groundtruth.txt pose within 0.02 s" in r.err

@@ -1,8 +1,12 @@
-"""kill -9 at random points (issue 16, item 5): a re-run finishes, and its final outputs equal
-an uninterrupted run's (byte-identical where the output holds no timings); nothing partial is
-ever visible as complete."""
+"""kill -9 in the middle of writing: a re-run finishes, and its final outputs equal an
+uninterrupted run's (byte-identical where the output holds no timings); nothing partial is ever
+visible as complete. Each kill waits until a half-written state exists (a staging folder with
+files in it, a feature shard, a training state), lets the command go on for a random part of
+what is left, and checks that the command was still running and the half-written state was
+still there when the kill landed."""
 
 import json
+import os
 import random
 import shutil
 import signal
@@ -13,47 +17,59 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import tree_digest
+from helpers import tree_digest
 
 TOPOCLI = str(Path(sys.executable).with_name("topocli"))
 RNG = random.Random(16)  # the kill points are random, and the same on every run
 
 
-def _run(*args) -> float:
+def _run(*args, env=None) -> float:
     t0 = time.perf_counter()
-    r = subprocess.run([TOPOCLI, *map(str, args)], capture_output=True, text=True)
+    r = subprocess.run([TOPOCLI, *map(str, args)], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     return time.perf_counter() - t0
 
 
-def _killed(delay: float, *args) -> bool:
-    """Start ``topocli ARGS``, SIGKILL it after ``delay`` s; False when it finished first."""
+def _kill_mid_write(duration: float, partial, *args, env=None) -> None:
+    """Start ``topocli ARGS``; once ``partial()`` holds (a half-written state exists), wait a
+    random part of the rest of an uninterrupted run's ``duration``, then SIGKILL it. Fails
+    unless the kill landed while the command was running and the state was half-written."""
     p = subprocess.Popen(
-        [TOPOCLI, *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [TOPOCLI, *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
     )
+    t0 = time.perf_counter()
     try:
-        p.wait(timeout=delay)
-        return False
-    except subprocess.TimeoutExpired:
+        while not partial():
+            assert p.poll() is None, "the command ended before it had written anything"
+            assert time.perf_counter() - t0 < 10 * duration + 60, "no half-written state"
+            time.sleep(0.005)
+        left = max(duration - (time.perf_counter() - t0), 0.0)
+        time.sleep(RNG.uniform(0.0, 0.3) * left)
+        assert p.poll() is None, "the command ended before the kill"
         p.send_signal(signal.SIGKILL)
         p.wait()
-        return True
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert partial(), "the half-written state was gone when the kill landed"
 
 
-def _kill_points(duration: float, n: int = 2) -> list[float]:
-    return [RNG.uniform(0.15, 0.9) * duration for _ in range(n)]
+def _staging(out: Path, inside: str = "**/*") -> bool:
+    """The command's staging folder beside ``out`` holds a file matching ``inside``."""
+    return any(f.is_file() for d in out.parent.glob(f".{out.name}.*.tmp") for f in d.glob(inside))
 
 
 def test_simulate_killed_then_rerun_is_byte_identical(tmp_path):
     ref = tmp_path / "ref"
     duration = _run("simulate", "--preset", "toy", "--out", ref)
-    for k, delay in enumerate(_kill_points(duration)):
+    for k in range(2):
         out = tmp_path / f"run{k}"
-        _killed(delay, "simulate", "--preset", "toy", "--out", out)
-        # the dataset appears whole or not at all
-        assert not out.exists() or tree_digest(out) == tree_digest(ref)
-        if not out.exists():
-            _run("simulate", "--preset", "toy", "--out", out)
+        _kill_mid_write(
+            duration, lambda out=out: _staging(out), "simulate", "--preset", "toy", "--out", out
+        )
+        assert not out.exists()  # the dataset appears whole or not at all
+        _run("simulate", "--preset", "toy", "--out", out)
         assert tree_digest(out) == tree_digest(ref)
 
 
@@ -80,13 +96,22 @@ def _cached_features(ds: Path) -> tuple[np.ndarray, int]:
 def test_features_extract_killed_then_rerun_reads_whole_features(toy_master, tmp_path):
     ref = tmp_path / "ref"
     shutil.copytree(toy_master, ref)
-    duration = _run("features", "extract", ref, "--layers", "block15")
+    small = {**os.environ, "TOPOCLI_CACHE_SHARD": "200"}  # seven shards of the toy world
+    duration = _run("features", "extract", ref, "--layers", "block15", env=small)
     want, computed = _cached_features(ref)
     assert computed == 0
-    for k, delay in enumerate(_kill_points(duration)):
+    n = len(want)
+    for k in range(2):
         ds = tmp_path / f"run{k}"
         shutil.copytree(toy_master, ds)
-        _killed(delay, "features", "extract", ds, "--layers", "block15")
+        shards = ds / ".topocli-cache" / "features"
+        some_shard = lambda shards=shards: any(shards.glob("*/part-*.json"))  # noqa: E731
+        _kill_mid_write(
+            duration, some_shard, "features", "extract", ds, "--layers", "block15", env=small
+        )
+        # some shards are whole, the rest was never trusted: the re-run computes only those
+        done = sum(len(json.loads(f.read_text())) for f in shards.glob("*/part-*.json"))
+        assert 0 < done < n
         _run("features", "extract", ds, "--layers", "block15")
         got, computed = _cached_features(ds)
         assert computed == 0  # the re-run completed the cache
@@ -100,18 +125,19 @@ def _weights(ck: Path) -> dict:
     return load_file(str(ck / "weights.safetensors"))
 
 
-def test_train_killed_then_rerun_resumes_to_the_same_weights(tiny_dataset_master, tmp_path):
-    args = ["--backend", "grnn:nogc", tiny_dataset_master, "--param", "grnn.epochs=8"]
+def test_train_killed_then_rerun_resumes_to_the_same_weights(tiny_dataset, tmp_path):
+    args = ["--backend", "grnn:nogc", tiny_dataset, "--param", "grnn.epochs=8"]
     args += ["--param", "grnn.dropout=0.0", "--param", "grnn.gc_train=false"]
     args += ["--param", "grnn.feature_dim=16"]
     ref = tmp_path / "ref"
     duration = _run("train", *args, "--out", ref)
-    for k, delay in enumerate(_kill_points(duration)):
+    for k in range(2):
         out = tmp_path / f"run{k}"
-        _killed(delay, "train", *args, "--out", out)
-        assert not out.exists() or (out / "config.json").is_file()
-        if not out.exists():
-            _run("train", *args, "--out", out)
+        state = tmp_path / f".run{k}.training" / "grnn-train.safetensors"
+        _kill_mid_write(duration, state.is_file, "train", *args, "--out", out)
+        assert not out.exists()
+        assert 1 <= _state_epoch(state) < 8  # the re-run resumes part-way
+        _run("train", *args, "--out", out)
         a, b = _weights(ref), _weights(out)
         assert a.keys() == b.keys()
         for key in a:
@@ -120,21 +146,30 @@ def test_train_killed_then_rerun_resumes_to_the_same_weights(tiny_dataset_master
         assert hist == json.loads((ref / "config.json").read_text())["metrics"]
 
 
+def _state_epoch(path: Path) -> int:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="np") as fh:
+        return json.loads(fh.metadata()["topocli_train_state"])["epoch"]
+
+
 def _metrics(results: Path) -> dict:
     doc = json.loads(results.read_text())
     return {e["spec"]: {s: v["metrics"] for s, v in e["sets"].items()} for e in doc["backends"]}
 
 
-def test_compare_killed_then_rerun_gives_the_same_table(tiny_dataset_master, tmp_path):
-    args = ["compare", tiny_dataset_master, "--backends", "sad,mlf:map"]
+def test_compare_killed_then_rerun_gives_the_same_table(tiny_dataset, tmp_path):
+    args = ["compare", tiny_dataset, "--backends", "sad,mlf:map"]
     ref = tmp_path / "ref"
     duration = _run(*args, "--out", ref)
-    for k, delay in enumerate(_kill_points(duration)):
+    for k in range(2):
         out = tmp_path / f"run{k}"
-        _killed(delay, *args, "--out", out)
-        assert not out.exists() or (out / "results.json").is_file()
-        if not out.exists():
-            _run(*args, "--out", out)
+        # killed once the first row's predictions are being written
+        _kill_mid_write(
+            duration, lambda out=out: _staging(out, "predictions/*.csv"), *args, "--out", out
+        )
+        assert not out.exists()
+        _run(*args, "--out", out)
         assert _metrics(out / "results.json") == _metrics(ref / "results.json")
         # every prediction identical; only the step timings differ
         for csv_ref in sorted((ref / "predictions").glob("*.csv")):

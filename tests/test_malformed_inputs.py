@@ -394,12 +394,13 @@ CHECKPOINT_CASES = {
 
 
 @pytest.fixture(scope="module")
-def trained_checkpoint(tiny_dataset_master, tmp_path_factory):
+def trained_checkpoint(tiny_copy, tmp_path_factory):
     from topocli.cli.main import main
 
     out = tmp_path_factory.mktemp("ck") / "netvlad"
     try:
-        main(["train", "--backend", "netvlad:kmeans", str(tiny_dataset_master), "--out", str(out)])
+        ds = tiny_copy(out.parent)
+        main(["train", "--backend", "netvlad:kmeans", str(ds), "--out", str(out)])
     except SystemExit as exc:
         assert exc.code in (0, None)
     return out
@@ -730,7 +731,8 @@ IMPORT_CASES = _import_cases()
 
 @pytest.mark.parametrize("name", sorted(IMPORT_CASES))
 def test_malformed_import_is_one_clear_line(name, cli, tmp_path):
-    from test_import import _corridor, _posed_folder
+    from helpers import corridor as _corridor
+    from helpers import posed_folder as _posed_folder
 
     needle, mutate = IMPORT_CASES[name]
     src = tmp_path / "src"
@@ -812,7 +814,7 @@ TUM_CASES = _tum_cases()
 
 @pytest.mark.parametrize("name", sorted(TUM_CASES))
 def test_malformed_tum_is_one_clear_line(name, cli, tmp_path):
-    from test_import import _tum_folder
+    from helpers import tum_folder as _tum_folder
 
     needle, mutate = TUM_CASES[name]
     src = tmp_path / "src"
@@ -911,7 +913,7 @@ VPR_CASES = _vpr_cases()
 
 @pytest.mark.parametrize("name", sorted(VPR_CASES))
 def test_malformed_vpr_import_is_one_clear_line(name, cli, tmp_path):
-    from test_import import _image
+    from helpers import write_image as _image
 
     needle, args_of = VPR_CASES[name]
     src = tmp_path / "src"
@@ -977,7 +979,7 @@ def _loop_folder(src, symmetric=True):
     """Six frames ``src/f`` and ``src/m.npy`` where frame 5 revisits frame 1 (as one triangle
     of the matrix or both): a good input, which the loop cases then break."""
     import numpy as np
-    from test_import import _image
+    from helpers import write_image as _image
 
     for k in range(6):
         _image(src / "f" / f"f{k}.png")

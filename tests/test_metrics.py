@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import make_graph
+from helpers import make_graph
 
 from topocli.backend import rank_scores
 from topocli.eval import metrics as M

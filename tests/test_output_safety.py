@@ -2,7 +2,7 @@
 
 import json
 
-from conftest import tree_digest
+from helpers import tree_digest
 
 
 def test_compare_refuses_to_replace_the_dataset_or_foreign_folders(cli, tiny_dataset, tmp_path):

@@ -15,7 +15,12 @@ from topocli.data.images import write_rgb
 from topocli.data.model import Frame
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.localizers.place_classifier import lightness_copies, random_crops
+from topocli.localizers.place_classifier import (
+    PlaceClassifier,
+    PlaceClassifierConfig,
+    lightness_copies,
+    random_crops,
+)
 
 
 def rgb_map(root, n_places=4, views=4, size=64, seed=0) -> TopoGraph:
@@ -70,11 +75,135 @@ def test_lightness_copies_scale_the_value_channel_and_clip():
     assert all(abs(int(cv2.cvtColor(c, cv2.COLOR_RGB2HSV)[0, 0, 0]) - int(h0)) <= 2 for c in copies)
 
 
-def test_random_crops_keep_the_size_and_change_the_view():
-    img = np.arange(48 * 48 * 3, dtype=np.uint8).reshape(48, 48, 3)
-    crops = random_crops(img, 4, 0.7, np.random.default_rng(0))
-    assert all(c.shape == img.shape and c.dtype == np.uint8 for c in crops)
-    assert any(not np.array_equal(c, img) for c in crops)
+def test_random_crops_are_windows_of_the_image_resized_back():
+    """A crop is a window of side share in [min_scale, 1] anywhere inside the image, resized
+    back to the image's size. Cropping a label image whose pixel holds its own index (nearest
+    neighbour) reveals each window; the RGB crops drawn with the same seed are those windows
+    resized bilinearly."""
+    h, w = 40, 48
+    ids = np.arange(h * w, dtype=np.int32).reshape(h, w)
+    label_crops = random_crops(ids, 6, 0.7, np.random.default_rng(0), nearest=True)
+    rgb = np.random.default_rng(1).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    rgb_crops = random_crops(rgb, 6, 0.7, np.random.default_rng(0))
+    sizes = set()
+    for lab, crop in zip(label_crops, rgb_crops, strict=True):
+        assert lab.shape == (h, w) and crop.shape == rgb.shape and crop.dtype == np.uint8
+        y0, x0 = divmod(int(lab[0, 0]), w)
+        y1, x1 = divmod(int(lab[-1, -1]), w)
+        ch, cw = y1 - y0 + 1, x1 - x0 + 1
+        assert 0.7 * h - 1 <= ch <= h and 0.7 * w - 1 <= cw <= w
+        assert abs(ch / h - cw / w) < 0.05  # one side share for both sides
+        window = ids[y0 : y0 + ch, x0 : x0 + cw]
+        assert set(np.unique(lab)) <= set(window.ravel().tolist())  # nothing from outside
+        want = cv2.resize(rgb[y0 : y0 + ch, x0 : x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
+        assert np.array_equal(crop, want)
+        sizes.add((ch, cw))
+    assert len(sizes) > 1  # the share is drawn per crop
+
+
+def test_augmentation_is_crops_then_lightness_copies_of_each_with_its_label():
+    """§5.1.1 and the base class: every training image, ``augment`` random crops of it, and
+    with ``hsv`` the four lightness copies of each of those, all with the image's label."""
+    from topocli.localizers.place_classifier import PlaceClassifierConfig, augmented
+
+    imgs = [np.full((8, 8, 3), v, np.uint8) for v in (60, 120)]
+    imgs[1][:4] = 10  # not flat, so crops differ from the image
+    out, labels = augmented(
+        imgs, [3, 1], PlaceClassifierConfig(augment=2, hsv=True), np.random.default_rng(0)
+    )
+    assert len(out) == 2 * (1 + 2) * 5 and labels.tolist() == [3] * 15 + [1] * 15
+    assert np.array_equal(out[0], imgs[0]) and np.array_equal(out[15], imgs[1])
+    base = out[15:18]  # the image and its two crops
+    copies = [c for im in base for c in lightness_copies(im)]
+    assert all(np.array_equal(a, b) for a, b in zip(out[18:30], copies, strict=True))
+    plain, _ = augmented(imgs, [3, 1], PlaceClassifierConfig(augment=2), np.random.default_rng(0))
+    assert len(plain) == 6 and all(
+        np.array_equal(a, b) for a, b in zip(plain[3:], base, strict=True)
+    )
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny networks train faster on one thread than on two contending ones."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("spec", ["bovw", "transfer"])
+def test_classifier_heads_learn_a_tiny_separable_problem(spec, one_thread):
+    """The thesis's trained layers (BoVW's leaky-ReLU network, the transfer head) on encoded
+    inputs: four classes around 3·e_k in R^4 are told apart, held-out points included."""
+    params = {"bovw": {"hidden": [8], "lr": 0.05, "epochs": 40}}
+    params["transfer"] = {"hidden": 8, "lr": 0.05, "epochs": 40}
+    loc = create_backend(spec, params={spec: params[spec]})
+    rng = np.random.default_rng(0)
+    y = np.repeat(np.arange(4), 10)
+    x = (3 * np.eye(4)[y] + 0.3 * rng.normal(size=(40, 4))).astype(np.float32)
+    loc._fit_classes(x, y.astype(np.int64), 4)
+    assert (loc.log_probs(x).argmax(1) == y).all()
+    held = (3 * np.eye(4) + 0.3 * rng.normal(size=(4, 4))).astype(np.float32)
+    assert loc.log_probs(held).argmax(1).tolist() == [0, 1, 2, 3]
+    assert np.allclose(np.exp(loc.log_probs(held)).sum(1), 1.0, atol=1e-5)  # a softmax
+
+
+class _ViewCoder(PlaceClassifier):
+    """A stand-in classifier with a chosen encoder: ``mirror-blind`` reads the view's id from
+    its (left-right symmetric) red level, as a flip-invariant network would see it;
+    ``mirror-only`` sees the side of the green band and nothing else."""
+
+    name = "flip-test"
+    Config = PlaceClassifierConfig
+
+    def __init__(self, encoder, config):
+        super().__init__(config)
+        self.encoder = encoder
+
+    def encode(self, images):
+        if self.encoder == "mirror-blind":
+            ids = [int(round(img[..., 0].mean() / 10)) for img in images]
+            return np.eye(16, dtype=np.float32)[ids] * 4
+        side = [img[:, : img.shape[1] // 2, 1].mean() - img[:, img.shape[1] // 2 :, 1].mean()
+                for img in images]  # fmt: skip
+        return np.array(side, np.float32)[:, None] / 64
+
+    def make_net(self, d_in, n_classes):
+        return torch.nn.Linear(d_in, n_classes)
+
+
+def _banded_map(root) -> TopoGraph:
+    """4 places × 4 views, 16 × 16: view k's red level is 10 k, a green band on its left."""
+    (root / "images").mkdir(parents=True)
+    macros = []
+    for i in range(4):
+        vs = []
+        for k in range(4):
+            img = np.zeros((16, 16, 3), np.uint8)
+            img[..., 0] = 10 * (4 * i + k)
+            img[:, :4, 1] = 255
+            rel = f"images/{i}_{k}.png"
+            write_rgb(root / rel, img)
+            vs.append(MicroNode(id=4 * i + k, macro=i, yaw=k * math.pi / 2, image=rel))
+        macros.append(MacroNode(id=i, position=(float(i), 0.0, 0.0), kind="keyframe", views=vs))
+    g = TopoGraph(macros, [Edge(i, i + 1, 1.0) for i in range(3)], root=root)
+    save_graph(g, root)
+    return g
+
+
+def test_flip_experiment_counts_correct_tricked_and_missed_as_the_thesis(tmp_path, one_thread):
+    """§5.5.2: training = every original image in its class plus half of the mirrored copies
+    as a new class "flipped"; test = the other half of the mirrored copies; Correct = called
+    flipped, Tricked = called the class of the image it was mirrored from, Missed = anything
+    else. A flip-invariant encoder is tricked every time (the thesis's Inception network:
+    97.43 %); an encoder that sees only the mirroring is always correct."""
+    g = _banded_map(tmp_path)
+    cfg = PlaceClassifierConfig(augment=0, epochs=100, lr=0.05, batch=32)
+    blind = _ViewCoder("mirror-blind", cfg).flip_experiment(g)
+    assert (blind["test_images"], blind["train_images"], blind["classes"]) == (8, 24, 5)
+    assert (blind["correct"], blind["tricked"], blind["missed"]) == (0.0, 1.0, 0.0)
+    only = _ViewCoder("mirror-only", cfg).flip_experiment(g)
+    assert (only["correct"], only["tricked"], only["missed"]) == (1.0, 0.0, 0.0)
 
 
 def test_dense_sift_takes_a_fixed_grid_of_cells():
@@ -184,4 +313,11 @@ def test_classifiers_run_as_compare_rows(cli, tiny_dataset, tmp_path):
     import json
 
     rows = {e["spec"]: e for e in json.loads((out / "results.json").read_text())["backends"]}
-    assert all(rows[s]["status"] != "error" for s in ("bovw", "transfer")), rows
+    for spec in ("bovw", "transfer"):
+        row = rows[spec]
+        assert row["status"] == "ok" and row["error"] is None, row
+        test = row["sets"]["test"]
+        assert test["n_frames"] > 0 and 0.0 <= test["metrics"]["mna"]["mean"] <= 1.0
+        pred = (out / "predictions" / f"{spec}.csv").read_text().splitlines()
+        assert len(pred) == 1 + test["n_frames"]  # a ranking for every test frame
+    assert rows["bovw"]["sets"]["test"]["n_frames"] == rows["transfer"]["sets"]["test"]["n_frames"]

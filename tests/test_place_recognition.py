@@ -2,13 +2,13 @@
 (VPR-Bench .npy through the restricted unpickler, pairs CSV, positions + radius), the
 place-recognition Recall@N with both denominators, and malformed inputs."""
 
-import pickle
 import shutil
 
 import numpy as np
 import pytest
+from helpers import tree_digest as _digest
+from helpers import write_image as _image
 
-from tests.test_import import _digest, _image
 from topocli.data.native import load_dataset
 from topocli.data.place_recognition import load_npy, split_loop_closures
 from topocli.errors import InputError
@@ -136,7 +136,8 @@ def test_match_recall_by_hand():
 
 
 def test_env_metrics_all_queries_counts_no_match_frames_as_failures():
-    from tests.conftest import make_graph
+    from helpers import make_graph
+
     from topocli.eval.runner import SequenceRun
 
     g = make_graph(3, edges=[(0, 1), (1, 2)], views=2)
@@ -202,7 +203,10 @@ class _Evil:
         return (print, ("pwned",))
 
 
-def test_npy_loader_refuses_anything_but_numpy(tmp_path):
+def test_npy_loader_refuses_anything_but_numpy(tmp_path, capsys):
+    """np.save pickles object arrays, so an .npy ground truth can carry code: the loader must
+    refuse it before the payload runs (nothing printed), while numpy's own loader with
+    ``allow_pickle=True`` would run it (the file really is dangerous)."""
     rows = np.empty((1, 2), dtype=object)
     rows[0] = [0, [1, 2]]
     np.save(tmp_path / "ok.npy", rows, allow_pickle=True)
@@ -210,12 +214,15 @@ def test_npy_loader_refuses_anything_but_numpy(tmp_path):
     bad = np.empty((1, 2), dtype=object)
     bad[0] = [0, _Evil()]
     np.save(tmp_path / "evil.npy", bad, allow_pickle=True)
+    capsys.readouterr()
+    np.load(tmp_path / "evil.npy", allow_pickle=True)  # the unrestricted loader runs it
+    assert capsys.readouterr().out == "pwned\n"
     with pytest.raises(InputError, match="refusing to load builtins.print"):
         load_npy(tmp_path / "evil.npy")
+    assert "pwned" not in capsys.readouterr().out  # refused before the payload ran
     (tmp_path / "junk.npy").write_bytes(b"\x93NUMPY junk")
     with pytest.raises(InputError, match="junk.npy: not a readable .npy"):
         load_npy(tmp_path / "junk.npy")
-    assert pickle  # imported for the reader's benefit: np.save pickles object arrays
 
 
 @pytest.mark.parametrize(

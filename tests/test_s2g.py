@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import make_graph
+from helpers import make_graph
 
 from topocli.backend import Localizer, Prediction, create_backend
 from topocli.data.images import write_semantics

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import make_graph
+from helpers import make_graph
 
 from topocli.backend import Prediction
 from topocli.data.native import load_dataset

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import assert_history_matters, make_graph
+from helpers import assert_history_matters, make_graph
 
 from topocli.backend import Localizer, Prediction, create_backend
 from topocli.data.model import Frame
@@ -31,14 +31,36 @@ def diagonal_with_a_distractor() -> np.ndarray:
     return d
 
 
+def enhance_by_loops(row: np.ndarray, window: int) -> np.ndarray:
+    """SeqSLAM's Eq. (3) written out, independently of ``contrast_enhance``: (D_i − mean) /
+    sample std over references i − window // 2 … i + window // 2, clipped at the ends."""
+    if window == 0:
+        return np.asarray(row, dtype=np.float64)
+    half = window // 2
+    out = np.empty(len(row))
+    for i in range(len(row)):
+        w = np.asarray(row[max(0, i - half) : i + half + 1], dtype=np.float64)
+        out[i] = (row[i] - w.mean()) / max(w.std(ddof=1), 1e-12)
+    return out
+
+
+def velocities_by_hand(cfg: SeqConfig) -> list[float]:
+    """v_min, v_min + Δ, …, v_max (Δ = (v_max − v_min) / (n − 1)), negated copies too with
+    ``reverse``, written out rather than taken from ``cfg.velocities()``."""
+    n = cfg.n_velocities
+    v = [cfg.v_min + k * (cfg.v_max - cfg.v_min) / max(n - 1, 1) for k in range(n)]
+    return v + [-x for x in v] if cfg.reverse else v
+
+
 def brute_force(d: np.ndarray, cfg: SeqConfig) -> np.ndarray:
-    """The sequence score of every reference at the last row of ``d``, by explicit loops."""
+    """The sequence score of every reference at the last row of ``d``, by explicit loops (no
+    call into the code under test)."""
     t, n = d.shape[0] - 1, d.shape[1]
-    enhanced = [contrast_enhance(row, cfg.window) for row in d]
+    enhanced = [enhance_by_loops(row, cfg.window) for row in d]
     out = np.empty(n)
     for i in range(n):
         best = math.inf
-        for v in cfg.velocities():
+        for v in velocities_by_hand(cfg):
             total = 0.0
             for m in range(min(t + 1, cfg.length)):
                 back = int(math.copysign(math.floor(abs(v) * m + 0.5), v))

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import assert_checkpoint_reproduces, assert_history_matters, clear_depth
+from helpers import assert_checkpoint_reproduces, assert_history_matters, clear_depth
 from torch.nn import functional as F
 
 from topocli.nn.tcgat import DeformableCrossAttention, NoiseFilter, SharedFusionBlock, tc_gat

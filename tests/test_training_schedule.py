@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from test_grnn import SMALL
+from helpers import SMALL_GRNN as SMALL
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 
 from topocli.data.native import load_dataset

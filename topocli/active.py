@@ -158,10 +158,13 @@ class Environment:
         (pose, rr), past = views[-1], views[-2::-1]
         return fuse_views(self.motion, pose, rr, past)
 
-    def true_rank(self, belief: np.ndarray, place: int) -> int:
-        """1-based rank of ``place`` among the places by their best micro node's belief."""
+    def true_rank(self, belief: np.ndarray, place: int) -> float:
+        """1-based rank of ``place`` among the places by their best micro node's belief; places
+        tied with it share the mean of their ranks (the rank expected when the tie is broken at
+        random), so a belief that cannot tell the true place from others earns less."""
         best = best_per_place(belief, self.macro_of, self.graph.n_macro)
-        return int((best > best[place]).sum()) + 1
+        tied = int((best == best[place]).sum())
+        return int((best > best[place]).sum()) + (tied + 1) / 2
 
     def episode(self, policy, rng: np.random.Generator, start: tuple[int, int]):
         """(frames visited, states, actions) of one episode from ``start`` = (route, frame)."""

@@ -18,7 +18,7 @@ message-passing blocks, mean aggregators, dropout 0.2, and the training of §III
 
 That graph network is the variant ``goln:gn``. The default ``goln`` is **the row as the MAV
 paper reports it**: its Table I GOLN row equals, digit for digit, its own Table II row without
-MLF, TC and GC (Tr-T 0.64 / 0.88, Tr-A 0.56 / 0.79, Test 0.46 / 0.67, Test-Ph 0.34 / 0.59), i.e.
+MLF, TC and GC (Tr-T 0.64 / 0.84, Tr-A 0.49 / 0.72, Test 0.38 / 0.62, Test-Ph 0.43 / 0.72), i.e.
 the paper's GOLN is its GRNN spatial network (Alg. 1–3) on last-block features, per frame, with
 no re-ranking — ``network = "paper"`` builds exactly that (the GRNN network of
 ``topocli.nn.grnn`` with ``temporal=False``), so that the comparison's GOLN row means what

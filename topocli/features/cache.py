@@ -25,7 +25,14 @@ from topocli.features.extract import FeatureExtractor
 from topocli.storage import write_json_atomic, write_with_atomic
 
 CACHE_DIR = ".topocli-cache/features"
-SHARD = 2048
+SHARD = 2048  # images per shard; TOPOCLI_CACHE_SHARD sets another (an interruption loses one)
+
+
+def shard_size() -> int:
+    try:
+        return max(int(os.environ.get("TOPOCLI_CACHE_SHARD", SHARD)), 1)
+    except ValueError:
+        return SHARD
 
 
 def image_fingerprint(path: Path) -> str:
@@ -154,8 +161,9 @@ class FeatureCache:
         missing = [k for r, k in first.items() if index.get(r, (0, 0, ""))[2] != fps[k]]
         if on_image:
             on_image(len(paths) - len(missing))
-        for start in range(0, len(missing), SHARD):
-            chunk = missing[start : start + SHARD]
+        size = shard_size()
+        for start in range(0, len(missing), size):
+            chunk = missing[start : start + size]
             feats = self.extractor.extract(
                 [paths[k] for k in chunk], on_batch=on_image, dtype=self.dtype
             )

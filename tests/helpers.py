@@ -1,0 +1,159 @@
+"""Plain helpers shared by the test modules (fixtures live in conftest.py). Test modules import
+from here, never from one another."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from topocli.data.images import write_rgb
+from topocli.graph.io import save_graph
+from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
+
+# A GRNN small enough to train in a second on the tiny dataset.
+SMALL_GRNN = dict(
+    feature_dim=16, hidden=32, phi_v_out=8, rerank="none", gc_train=False, dropout=0.0
+)
+
+
+def write_image(path: Path, value: np.ndarray | None = None) -> Path:
+    """Write ``value`` (default: a random 24 x 24 colour image) to ``path``. The random pixels
+    depend on the file's name and folder only, not on which test ran before."""
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if value is None:
+        rng = np.random.default_rng(zlib.crc32("/".join(path.parts[-3:]).encode()))
+        value = rng.integers(0, 256, (24, 24, 3), dtype=np.uint8)
+    cv2.imwrite(str(path), value)
+    return path
+
+
+def make_graph(
+    n_macro: int,
+    edges: list[tuple[int, int]],
+    views: int = 1,
+    positions=None,
+    kinds=None,
+    root: Path | None = None,
+) -> TopoGraph:
+    """A graph built by hand; with ``root`` it gets random view images written there."""
+    rng = np.random.default_rng(0)
+    macros = []
+    for i in range(n_macro):
+        vs = []
+        for k in range(views):
+            mid = i * views + k
+            image = None
+            if root is not None:
+                image = f"images/{mid:03d}.png"
+                (root / "images").mkdir(parents=True, exist_ok=True)
+                write_rgb(root / image, rng.integers(0, 256, (16, 16, 3), dtype=np.uint8))
+            vs.append(MicroNode(id=mid, macro=i, yaw=2 * math.pi * k / views, image=image))
+        pos = positions[i] if positions is not None else (float(i), 0.0, 0.0)
+        macros.append(
+            MacroNode(id=i, position=tuple(pos), kind=(kinds[i] if kinds else "keyframe"), views=vs)
+        )
+    g = TopoGraph(
+        macros, [Edge(a, b, 1.0) for a, b in edges], meta={"environment": "hand"}, root=root
+    )
+    if root is not None:
+        save_graph(g, root)
+    return g
+
+
+def tree_digest(root: Path, skip: tuple[str, ...] = ()) -> str:
+    """SHA-256 over every file's relative path and bytes (byte-identical output checks); files
+    under a directory named in ``skip`` are left out."""
+    h = hashlib.sha256()
+    for f in sorted(Path(root).rglob("*")):
+        if f.is_file() and not set(f.relative_to(root).parts[:-1]) & set(skip):
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def clear_depth(frames_csv: Path) -> None:
+    """Empty the depth column of a sequence's frames.csv (the sequence then has no depth)."""
+    rows = list(csv.DictReader(frames_csv.open()))
+    for row in rows:
+        row["depth"] = ""
+    with frames_csv.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def assert_checkpoint_reproduces(loc, ds, path: Path) -> None:
+    """Saving ``loc`` and loading it back gives the same scores on the first test sequence."""
+    loc.save(path)
+    back = type(loc).load(path)
+    seq = ds.sequences(["test"])[0]
+    g = ds.environments[seq.env_id].graph
+    loc.prepare(g)
+    back.prepare(g)
+    a = [p.scores for p in loc.localize(seq)]
+    b = [p.scores for p in back.localize(seq)]
+    assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
+
+
+def assert_history_matters(loc, ds, temporal: bool) -> None:
+    """On the first test sequence: stepping is reproducible after ``reset``, and frame 3's
+    scores depend on frames 0–2 exactly when the backend is ``temporal``."""
+    seq = ds.sequences(["test"])[0]
+    loc.prepare(ds.environments[seq.env_id].graph)
+    frames = list(seq.frames(loc.modalities))
+    first = [loc.step(f).scores for f in frames[:4]]
+    loc.reset()
+    again = [loc.step(f).scores for f in frames[:4]]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    loc.reset()
+    alone = loc.step(frames[3]).scores  # frame 3 without its history
+    assert np.allclose(alone, first[3]) != temporal
+
+
+def posed_folder(root, name, poses, depth=False):
+    """A walk: ``root/name/poses.csv`` + images; poses = [(x, y, yaw), ...] at z = 1."""
+    d = root / name
+    lines = ["t,x,y,z,yaw,image" + (",depth" if depth else "")]
+    for k, (x, y, yaw) in enumerate(poses):
+        write_image(d / "img" / f"{k:03d}.png")
+        row = f"{k * 0.1},{x},{y},1.0,{yaw},img/{k:03d}.png"
+        if depth:
+            write_image(d / "dep" / f"{k:03d}.png", np.full((24, 24), 1500, np.uint16))
+            row += f",dep/{k:03d}.png"
+        lines.append(row)
+    (d / "poses.csv").write_text("\n".join(lines) + "\n")
+    return d / "poses.csv"
+
+
+def corridor(n=30, step=0.25, y=0.0, yaws=(0.0, math.pi / 2, math.pi, -math.pi / 2)):
+    """Along x, turning on the spot through four headings at every pose."""
+    return [(k * step, y, yaws[k % len(yaws)]) for k in range(n)]
+
+
+def tum_folder(root, n=20, offset=0.0, drop_gt_after=None):
+    root.mkdir(parents=True)
+    rgb, depth, gt = ["# rgb"], ["# depth"], ["# groundtruth"]
+    for k in range(n):
+        t = 100.0 + k / 30.0
+        write_image(root / "rgb" / f"{t:.6f}.png")
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        write_image(root / "depth" / f"{t:.6f}.png", np.full((24, 24), 5000, np.uint16))  # 1 m
+        depth.append(f"{t + 0.004:.6f} depth/{t:.6f}.png")
+    for k in range(int(n / 30.0 * 100) + 2):  # poses at 100 Hz
+        t = 100.0 + k / 100.0
+        if drop_gt_after is not None and t > drop_gt_after:
+            break
+        x = offset + 0.3 * (t - 100.0) * 30  # 0.3 m per image
+        # camera looking along +x: optical axis z → world x (rotation about y by +90°)
+        gt.append(f"{t:.4f} {x:.4f} 0.0 1.0 0.0 0.7071068 0.0 0.7071068")
+    for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
+        (root / name).write_text("\n".join(lines) + "\n")
+    return root
