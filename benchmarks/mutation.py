@@ -26,7 +26,12 @@ BLOCKS = ["tests/test_paper_blocks.py", "tests/test_paper_blocks_grnn.py",
 
 # group: (modules to mutate, as globs over the scratch copy; tests that exercise them)
 GROUPS: dict[str, tuple[list[str], list[str]]] = {
-    "metrics": (["topocli/eval/metrics.py"], ["tests/test_metrics.py", "tests/test_fuzz.py"]),
+    # the property tests of test_fuzz.py are left out: a surviving mutant would run their
+    # 1,140 examples (minutes each)
+    "metrics": (
+        ["topocli/eval/metrics.py"],
+        ["tests/test_metrics.py", "tests/test_place_recognition.py"],
+    ),
     "rerank": (["topocli/rerank/*"], ["tests/test_rerank.py", *BLOCKS]),
     "temporal": (["topocli/temporal/*"], ["tests/test_seqslam.py", "tests/test_s2g.py", *BLOCKS]),
     "features": (
@@ -62,10 +67,11 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
 STATUS = {1: "killed", 3: "killed", 0: "survived", 36: "timeout", 24: "timeout", -24: "timeout"}
 
 
-def scratch(group: str) -> Path:
-    """A copy of the package with the plugins at its top level and mutmut's settings."""
+def scratch(group: str, tests_from: str | None = None) -> Path:
+    """A copy of the package with the plugins at its top level and mutmut's settings; with
+    ``tests_from``, the tests of that git revision (the score before a change of the tests)."""
     only, tests = GROUPS[group]
-    d = WORK / group
+    d = WORK / (group if tests_from is None else f"{group}@{tests_from}")
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)
@@ -74,7 +80,13 @@ def scratch(group: str) -> Path:
     plugins = sorted(p.name for p in (ROOT / "plugins").iterdir() if p.is_dir())
     for name in plugins:
         shutil.copytree(ROOT / "plugins" / name, d / name, ignore=ignore)
-    shutil.copytree(ROOT / "tests", d / "tests", ignore=ignore)
+    if tests_from is None:
+        shutil.copytree(ROOT / "tests", d / "tests", ignore=ignore)
+    else:
+        archive = subprocess.run(
+            ["git", "archive", tests_from, "tests"], cwd=ROOT, capture_output=True, check=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", str(d)], input=archive, check=True)
     tests = [t for t in tests if (d / t).is_file()]
     settings = {
         "source_paths": ["topocli", *plugins],
@@ -120,18 +132,19 @@ def main() -> None:
         "--groups", default=",".join(GROUPS), help="comma-separated: " + ", ".join(GROUPS)
     )
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--tests-from", help="score the tests of this git revision instead")
     args = ap.parse_args()
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     all_scores: dict[str, Counter] = {}
     for group in args.groups.split(","):
-        d = scratch(group)
+        d = scratch(group, args.tests_from)
         env = {**os.environ, "TOPOCLI_HYPOTHESIS": "ci"}
         subprocess.run([mutmut, "run", "--max-children", str(args.jobs)], cwd=d, env=env)
         all_scores.update(scores(d))
         survivors = subprocess.run([mutmut, "results"], cwd=d, capture_output=True, text=True)
-        (WORK / f"{group}-survivors.txt").write_text(survivors.stdout)
+        (d.parent / f"{d.name}-survivors.txt").write_text(survivors.stdout)
     text = table(all_scores)
-    (WORK / "scores.md").write_text(text)
+    (WORK / f"scores{'@' + args.tests_from if args.tests_from else ''}.md").write_text(text)
     print(text)
 
 

@@ -10,6 +10,11 @@ from topocli.nn.csmg import CSMGEncoder, CSMGNet, cosine_triplet_loss, count_flo
 from topocli.nn.nonlocal_block import NonLocalBlock
 
 
+def _conv1x1(conv) -> tuple[np.ndarray, np.ndarray]:
+    """A 1 × 1 convolution's (out × in) matrix and bias, as numpy."""
+    return conv.weight.detach().numpy()[:, :, 0, 0], conv.bias.detach().numpy()
+
+
 def test_nonlocal_block_keeps_the_shape_and_starts_as_the_identity():
     torch.manual_seed(0)
     block = NonLocalBlock(16).eval()
@@ -21,33 +26,47 @@ def test_nonlocal_block_keeps_the_shape_and_starts_as_the_identity():
     assert torch.allclose(a.sum(-1), torch.ones(2, 63))
     with torch.no_grad():
         block.w_z[1].weight.fill_(1.0)
-    z = block(x)
-    assert z.shape == x.shape and not torch.allclose(z, x)
-    # by hand: z = BN(W_z y) + x with y = softmax(θ(x)ᵀ φ(x̂)) g(x̂)
-    xh = F.max_pool2d(x, 2, ceil_mode=True)
-    q = block.theta(x).flatten(2).transpose(1, 2)
-    k = block.phi(xh).flatten(2)
-    v = block.g(xh).flatten(2).transpose(1, 2)
-    y = (torch.softmax(q @ k, -1) @ v).transpose(1, 2).reshape(2, 8, 7, 9)
-    assert torch.allclose(z, block.w_z(y) + x, atol=1e-5)
+        z = block(x).numpy()
+    # Eq. (1) with numpy on the block's own (random) weights: z = BN(W_z y) + x,
+    # y = softmax(θ(x)ᵀ φ(x̂)) g(x̂), x̂ the 2 × 2 max pool (ceil mode: a 7 × 9 map → 4 × 5)
+    xn = x.numpy()
+    padded = np.pad(xn, ((0, 0), (0, 0), (0, 1), (0, 1)), constant_values=-np.inf)
+    xh = padded.reshape(2, 16, 4, 2, 5, 2).max(axis=(3, 5)).reshape(2, 16, 20)
+    (wt, bt), (wp, bp), (wg, bg), (wz, bz) = (
+        _conv1x1(c) for c in (block.theta, block.phi, block.g, block.w_z[0])
+    )
+    eps = block.w_z[1].eps
+    for b in range(2):
+        feats = xn[b].reshape(16, 63)
+        logits = (wt @ feats + bt[:, None]).T @ (wp @ xh[b] + bp[:, None])  # 63 × 20
+        att = np.exp(logits - logits.max(axis=1, keepdims=True))
+        att /= att.sum(axis=1, keepdims=True)
+        y = att @ (wg @ xh[b] + bg[:, None]).T  # 63 × 8
+        want = (wz @ y.T + bz[:, None]) / np.sqrt(1.0 + eps) + feats  # BN: mean 0, var 1
+        assert z[b].reshape(16, 63) == pytest.approx(want, abs=1e-4)
+    assert not np.allclose(z, xn)
 
 
-def _explicit_nodes(enc: CSMGEncoder, x: torch.Tensor) -> torch.Tensor:
-    """Eq. (4)-(5) with the B × D × K × N tensor the paper builds: X*(k, i) = S(k, i) ⊙ x_i."""
-    feats = F.normalize(x.flatten(2), dim=1)  # B × D × N
-    s = F.relu(torch.einsum("kd,bdn->bkn", enc.centroids, feats))
+def _explicit_nodes(enc: CSMGEncoder, x: torch.Tensor) -> np.ndarray:
+    """Eq. (4)-(5) with numpy and the B × D × K × N tensor the paper builds: X*(k, i) =
+    ReLU(c_kᵀ x_i) ⊙ x_i on the L2-normalised features, d_k = Σ_i X*(k, i); B × K × D."""
+    xn = x.numpy().reshape(x.shape[0], x.shape[1], -1)  # B × D × N
+    feats = xn / np.linalg.norm(xn, axis=1, keepdims=True)
+    c = enc.centroids.detach().numpy()  # K × D
+    s = np.maximum(np.einsum("kd,bdn->bkn", c, feats), 0.0)
     xstar = s[:, None, :, :] * feats[:, :, None, :]  # B × D × K × N
-    return xstar.sum(dim=3).transpose(1, 2)  # B × K × D
+    return xstar.sum(axis=3).transpose(0, 2, 1)
 
 
 def test_csmg_nodes_are_eq_4_and_5_and_dissimilar_features_are_masked_out():
     torch.manual_seed(1)
     enc = CSMGEncoder(clusters=3, dim=8)
     x = torch.randn(2, 8, 5, 6)
-    g = enc(x)
+    with torch.no_grad():
+        g = enc(x)
     explicit = _explicit_nodes(enc, x)
     for b in range(2):
-        assert torch.allclose(g.phi[b], explicit[b, g.order[b]], atol=1e-5)
+        assert g.phi[b].numpy() == pytest.approx(explicit[b, g.order[b].numpy()], abs=1e-5)
     # a feature anti-aligned with every centroid adds nothing to any node
     c = F.normalize(torch.randn(1, 8), dim=1)
     enc1 = CSMGEncoder(clusters=1, dim=8)
@@ -112,6 +131,41 @@ def test_cosine_triplet_loss_matches_a_hand_computation():
     assert half.item() == pytest.approx(0.5 * got + 0.5 * other, abs=1e-6)
 
 
+@pytest.fixture
+def one_thread():
+    """Tiny trainings run on one thread (two threads on two busy cores are ~20× slower)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_a_few_adam_steps_on_a_tiny_batch_lower_the_eq_10_loss(one_thread):
+    """Eq. (10) trains the network: four 4 × 4 maps, each with a noisy copy as its positive and
+    the other three as negatives; 15 Adam steps at 1e-2 at least halve β L_Ω + (1 − β) L_f."""
+    torch.manual_seed(0)
+    net = CSMGNet(4, dim=8, clusters=2, kernel=1, pool=1)
+    anchors = torch.randn(4, 4, 4, 4)
+    positives = anchors + 0.1 * torch.randn(4, 4, 4, 4)
+    others = torch.tensor([[j for j in range(4) if j != i] for i in range(4)])
+
+    def loss() -> torch.Tensor:
+        omega, g = net(torch.cat([anchors, positives]))
+        triple = lambda d: (d[:4], d[4:, None], d[:4][others])  # noqa: E731
+        return csmg_loss(triple(omega), triple(g.f), beta=0.5, margin=0.1)
+
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    first = loss()
+    for _ in range(15):
+        opt.zero_grad()
+        value = loss()
+        value.backward()
+        opt.step()
+    with torch.no_grad():
+        last = loss().item()
+    assert first.item() > 0.1 and last < 0.5 * first.item()
+
+
 def test_model_size_and_flops_match_table_iii():
     """Table III (K = 4, VGG16): 8.9 M parameters and 15.0 G multiply-adds in all, 1.3 M and
     1.03 G without the backbone (conv1-conv4 of VGG16 at 224²)."""
@@ -158,7 +212,10 @@ def test_csmg_trains_deterministically_and_its_checkpoint_predicts_the_same(trai
 
     ds, b, report, out = trained_csmg
     losses = [h["loss"] for h in report.history]
-    assert len(losses) == 2 and all(np.isfinite(losses)) and losses[0] > 0
+    # Eq. (9) on unit descriptors: each of the M hinges lies in [0, 2 + α + 1], and hard negatives
+    # of an untrained network keep some inside the margin
+    bound = b.config.negatives * (3.0 + b.config.margin)
+    assert len(losses) == 2 and all(0.0 < x < bound for x in losses), losses
     again = create_backend("csmg", params={"csmg": FAST}, seed=0)
     assert [h["loss"] for h in again.fit(ds).history] == losses  # seeded
     assert b.train_info["schedule"]["paper"].startswith("Adam 1e-3")

@@ -321,7 +321,11 @@ def test_fused_row_uses_only_odometry_not_positions(tiny_dataset):
     seq.records = shifted
     moved = run_backend(create_backend("sad+rrf"), ds, [seq]).sequences[0].ranking
     assert np.array_equal(base, moved)
-    assert math.isfinite(float(base[0][0]))
+    # every frame's top choice is a micro node of the map, and the odometry did move the
+    # hypotheses (without it the rankings differ), so the invariance above is not vacuous
+    assert ((base[:, 0] >= 0) & (base[:, 0] < ds.env_of(seq).graph.n_micro)).all()
+    still = create_backend("sad+rrf", params={"rrf": {"motion": "none"}})
+    assert not np.array_equal(base, run_backend(still, ds, [seq]).sequences[0].ranking)
 
 
 def test_motion_model_carries_the_true_state_back_to_the_true_node(tiny_dataset_master):

@@ -19,16 +19,20 @@ def test_noise_filter_weights_lie_in_0_1_and_scale_the_depth_features():
     w = nfm.weights(fd)
     assert w.shape == (2, 1, 9, 11) and (w > 0).all() and (w < 1).all()
     assert torch.allclose(nfm(fd), w * fd)
-    # Eq. (1) by hand: the convolution sees [max − min; mean − min] along the channels
-    x = torch.cat(
-        [
-            fd.amax(1, keepdim=True) - fd.amin(1, keepdim=True),
-            fd.mean(1, keepdim=True) - fd.amin(1, keepdim=True),
-        ],
-        1,
-    )
-    assert torch.allclose(w, torch.sigmoid(nfm.conv(x)))
     assert nfm.conv.kernel_size == (7, 7)
+    # Eq. (1) by hand, with a 7 × 7 kernel whose centre taps alone are set: 1 on
+    # max − min, −2 on mean − min, bias 0.5. Channels (3, −1, 1) at one pixel: max − min = 4,
+    # mean − min = 2, σ(4 − 4 + 0.5) = 0.6225; channels (0, 0, 6): σ(6 − 4 + 0.5) = 0.9241.
+    with torch.no_grad():
+        nfm.conv.weight.zero_()
+        nfm.conv.weight[0, 0, 3, 3] = 1.0
+        nfm.conv.weight[0, 1, 3, 3] = -2.0
+        nfm.conv.bias.fill_(0.5)
+        x = torch.tensor([[3.0, 0.0], [-1.0, 0.0], [1.0, 6.0]]).reshape(1, 3, 1, 2)
+        got = nfm(x).numpy()[0, :, 0]
+    s1, s2 = 1 / (1 + math.exp(-0.5)), 1 / (1 + math.exp(-2.5))
+    assert s1 == pytest.approx(0.6225, abs=1e-4) and s2 == pytest.approx(0.9241, abs=1e-4)
+    assert got == pytest.approx(np.array([[3 * s1, 0.0], [-s1, 0.0], [s1, 6 * s2]]), abs=1e-6)
 
 
 def test_deformable_sampling_at_zero_offsets_is_plain_grid_sampling():
@@ -86,8 +90,14 @@ def test_tc_gat_is_the_identity_at_theta_zero_and_time_uniform_gat_for_equal_gap
     v = torch.randn(5, 8)
     t = torch.tensor([0.0, 1.0, 2.5, 3.0, 7.0])
     assert torch.equal(tc_gat(v, t, theta=0.0), v)
+    # equal time gaps leave the plain GAT of Eq. (6) without 1 / t_ij, written here with numpy
+    vn = v.numpy().astype(np.float64)
+    w = np.exp(-((vn[:, None] - vn[None]) ** 2).sum(-1) / 20.0) * (1 - np.eye(5))
+    gat = 0.2 * vn + 0.8 * (w / w.sum(1, keepdims=True)) @ vn
     equal = torch.ones(5, 5) - torch.eye(5)
-    assert torch.allclose(tc_gat(v, None, gaps=equal), tc_gat(v, t, use_time=False), atol=1e-6)
+    assert tc_gat(v, None, gaps=equal).numpy() == pytest.approx(gat, abs=1e-5)
+    assert tc_gat(v, t, use_time=False).numpy() == pytest.approx(gat, abs=1e-5)
+    assert not np.allclose(tc_gat(v, t).numpy(), gat, atol=1e-3)  # unequal gaps do count
     # by hand, three nodes: α_0k ∝ exp(−e_0k² / η) / t_0k over k = 1, 2
     v3, t3 = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]]), torch.tensor([0.0, 1.0, 3.0])
     w1 = math.exp(-1.0 / 20) / (1 / 4)
@@ -103,6 +113,54 @@ def test_tc_gat_is_the_identity_at_theta_zero_and_time_uniform_gat_for_equal_gap
         0, 0
     ] == pytest.approx(0.0)
     assert torch.equal(tc_gat(v[:1], t[:1]), v[:1])
+
+
+def test_triplet_ranking_loss_matches_a_hand_computation():
+    """NetVLAD's ranking loss, which TC-GAT trains with: Σ_j l(min_i d(q, p_i) + m − d(q, n_j)),
+    d the squared L2 distance, l(x) = max(x, 0), averaged over the batch; m = 0.1. Query (0, 0),
+    positives (1, 0), (0, 2): d = 1; negatives (1, 1), (3, 0): l(1.1 − 2) + l(1.1 − 9) = 0,
+    negative (0.5, 0.5): l(1.1 − 0.5) = 0.6. Second query (1, 1), positive (1, 1): 0;
+    negatives (1, 1.2), (4, 4), (9, 9): l(0.1 − 0.04) = 0.06, 0, 0. Mean (0.6 + 0.06) / 2 =
+    0.33."""
+    from topocli.nn.netvlad import triplet_ranking_loss
+
+    q = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    pos = torch.tensor([[[1.0, 0.0], [0.0, 2.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    negs = torch.tensor([[[1.0, 1.0], [3.0, 0.0], [0.5, 0.5]], [[1.0, 1.2], [4.0, 4.0], [9, 9]]])
+    assert triplet_ranking_loss(q, pos, negs, 0.1).item() == pytest.approx(0.33, abs=1e-6)
+
+
+def test_a_few_adam_steps_on_a_tiny_batch_lower_the_fusion_training_loss():
+    """The shared fusion block and NetVLAD trained with the ranking loss on four tiny RGB / depth
+    pairs (positives: the same depth, RGB with unit noise; negatives: the other pairs): 15 Adam
+    steps at 1e-2 at least halve the loss."""
+    from topocli.nn.netvlad import NetVLAD, triplet_ranking_loss
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # two threads on two busy cores are ~20× slower here
+    try:
+        torch.manual_seed(0)
+        block = SharedFusionBlock((4,), (4,), (1,), dim=8, heads=2, ratio=2)
+        vlad = NetVLAD(2, 4, alpha=1.0)
+        rgb, depth = torch.randn(4, 4, 2, 2), torch.randn(4, 4, 2, 2)
+        rgb_p = rgb + torch.randn(4, 4, 2, 2)  # the positive: the same depth, noisy RGB
+        others = torch.tensor([[j for j in range(4) if j != i] for i in range(4)])
+
+        def loss() -> torch.Tensor:
+            d = vlad(block(0, torch.cat([rgb, rgb_p]), torch.cat([depth, depth])))
+            return triplet_ranking_loss(d[:4], d[4:, None], d[:4][others], 0.1)
+
+        opt = torch.optim.Adam([*block.parameters(), *vlad.parameters()], lr=1e-2)
+        first = loss().item()
+        for _ in range(15):
+            opt.zero_grad()
+            loss().backward()
+            opt.step()
+        with torch.no_grad():
+            last = loss().item()
+    finally:
+        torch.set_num_threads(n)
+    assert first > 0.1 and last < 0.5 * first, (first, last)
 
 
 # -- the dual-branch network and the backend ------------------------------------------------
@@ -201,7 +259,10 @@ def test_tcgat_trains_deterministically_and_its_checkpoint_predicts_the_same(tra
 
     ds, b, report, out = trained_tcgat
     losses = [h["loss"] for h in report.history]
-    assert len(losses) == 2 and all(np.isfinite(losses)) and report.history[0]["triplets"] > 0
+    # NetVLAD's ranking loss on unit descriptors: each of the M hinges lies in [0, 4 + margin]
+    bound = b.config.negatives * (4.0 + b.config.margin)
+    assert len(losses) == 2 and all(0.0 < x < bound for x in losses), losses
+    assert report.history[0]["triplets"] > 0
     again = create_backend("tcgat", params={"tcgat": FAST}, seed=0)
     assert [h["loss"] for h in again.fit(ds).history] == losses  # seeded
     info = b.train_info
@@ -226,9 +287,11 @@ def test_tc_gat_refines_each_query_over_the_frames_before_it(trained_tcgat):
     frames = list(seq.frames(b.modalities))[:4]
     b.reset()
     got = [b.step(f).scores for f in frames][-1]
-    v = torch.from_numpy(b.describe_frames(frames[1:4]))
-    t = torch.tensor([f.t for f in frames[1:4]], dtype=torch.float64)
-    q = tc_gat(v, t, theta=0.8, eta=20.0)[-1].numpy()
+    v = b.describe_frames(frames[1:4]).astype(np.float64)
+    t = np.array([f.t for f in frames[1:4]], dtype=np.float64)
+    gap = np.abs(t[-1] - t[:-1])  # the last node's time gaps to the two frames before it
+    w = np.exp(-((v[:-1] - v[-1]) ** 2).sum(-1) / 20.0) / (gap / gap.sum())
+    q = 0.2 * v[-1] + 0.8 * (w / w.sum()) @ v[:-1]
     assert np.allclose(got, b.db @ q, atol=1e-5)
 
 
