@@ -66,6 +66,18 @@ def tiny_dataset(tiny_copy, tmp_path) -> Path:
     return tiny_copy(tmp_path)
 
 
+@pytest.fixture
+def one_thread():
+    """Torch on one thread for the test (tiny trainings on two busy cores run ~20x slower on
+    two threads), restored after."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 class CliResult:
     def __init__(self, code: int, out: str, err: str):
         self.code, self.out, self.err = code, out, err
@@ -120,9 +132,12 @@ def pytest_terminal_summary(terminalreporter):
         for k, v in getattr(r, "user_properties", ())
         if k == "hypothesis_examples"
     }
-    if corpus or ran:
-        terminalreporter.write_line(
-            f"robustness: {len(corpus)} malformed-input cases passed; hypothesis examples that "
-            f"ran: {', '.join(f'{k} {v}' for k, v in sorted(ran.items()))} "
-            f"({sum(ran.values())} in all)"
-        )
+    seed = getattr(terminalreporter.config.option, "randomly_seed", None)
+    if seed is not None and terminalreporter.config.pluginmanager.hasplugin("randomly"):
+        terminalreporter.write_line(f"random order: rerun it with --randomly-seed={seed}")
+    parts = [f"{len(corpus)} malformed-input cases passed"] if corpus else []
+    if ran:
+        listed = ", ".join(f"{k} {v}" for k, v in sorted(ran.items()))
+        parts.append(f"hypothesis examples that ran: {listed} ({sum(ran.values())} in all)")
+    if parts:
+        terminalreporter.write_line("robustness: " + "; ".join(parts))

@@ -157,3 +157,12 @@ def tum_folder(root, n=20, offset=0.0, drop_gt_after=None):
     for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
         (root / name).write_text("\n".join(lines) + "\n")
     return root
+
+
+def log_softmax_per_graph(logits: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """log-softmax of ``logits`` within each graph of a batch (``seg``: each row's graph)."""
+    out = np.empty_like(logits)
+    for g in np.unique(seg):
+        v = logits[seg == g]
+        out[seg == g] = v - v.max() - np.log(np.exp(v - v.max()).sum())
+    return out

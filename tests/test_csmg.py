@@ -131,15 +131,6 @@ def test_cosine_triplet_loss_matches_a_hand_computation():
     assert half.item() == pytest.approx(0.5 * got + 0.5 * other, abs=1e-6)
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny trainings run on one thread (two threads on two busy cores are ~20× slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_a_few_adam_steps_on_a_tiny_batch_lower_the_eq_10_loss(one_thread):
     """Eq. (10) trains the network: four 4 × 4 maps, each with a noisy copy as its positive and
     the other three as negatives; 15 Adam steps at 1e-2 at least halve β L_Ω + (1 − β) L_f."""

@@ -16,7 +16,12 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import assert_checkpoint_reproduces, assert_history_matters, make_graph
+from helpers import (
+    assert_checkpoint_reproduces,
+    assert_history_matters,
+    log_softmax_per_graph,
+    make_graph,
+)
 from scipy import sparse
 from topocli_goln import GOLN, GOLNConfig, GOLNLocalizer
 from topocli_grnn import GRNNConfig, GRNNLocalizer
@@ -124,14 +129,6 @@ def _set_mlp(mlp, p) -> None:
 
 def _np_mlp(x, p) -> np.ndarray:
     return np.maximum(x @ p[0].T + p[1], 0) @ p[2].T + p[3]
-
-
-def _np_log_softmax(logits: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    out = np.empty_like(logits)
-    for g in np.unique(seg):
-        v = logits[seg == g]
-        out[seg == g] = v - v.max() - np.log(np.exp(v - v.max()).sum())
-    return out
 
 
 def _sigmoid(x):
@@ -259,7 +256,7 @@ def test_stgln_step_is_the_gclstm_on_node_frame_and_product_inputs():
         ub = u[seg]
         gx = _np_cheb(np.hstack([x, ub, x * ub]), lap, wx, bx)
         h, c = _np_gclstm(gx, state, lap, wh, peep, hid)
-        return _np_log_softmax((h @ wo.T + bo)[:, 0], seg), (h, c)
+        return log_softmax_per_graph((h @ wo.T + bo)[:, 0], seg), (h, c)
 
     ref_state = state = None
     for u in frames:
@@ -368,7 +365,7 @@ def test_goln_network_is_encode_gn_blocks_decode_against_numpy():
     g = _np_mlp(u, p["enc_u"])
     for bp in blocks:
         v, e, g = _np_gn_block(bp, v, e, g, EDGES_AB, SEG_AB)
-    want = _np_log_softmax(_np_mlp(v, p["dec"])[:, 0], SEG_AB)
+    want = log_softmax_per_graph(_np_mlp(v, p["dec"])[:, 0], SEG_AB)
     with torch.no_grad():
         got, state = model(_t(x), _t(u), batch)
     assert state is None
@@ -381,7 +378,7 @@ def test_goln_network_is_encode_gn_blocks_decode_against_numpy():
     for bp in blocks:
         v, e, g = _np_gn_block(bp, v, e, g, EDGES_AB[:14], SEG_AB[:6])
     got, _ = prepared.step(_t(u[:1]), None)
-    want = _np_log_softmax(_np_mlp(v, p["dec"])[:, 0], SEG_AB[:6])
+    want = log_softmax_per_graph(_np_mlp(v, p["dec"])[:, 0], SEG_AB[:6])
     assert got.numpy() == pytest.approx(want, abs=1e-4)
 
 
@@ -597,7 +594,7 @@ def test_goln_default_is_the_papers_goln_row_the_spatial_network_without_tc():
     state = None
     for u in frames:
         x2 = _np_grnn_spatial(p, x, u, SEG_AB[:6])
-        want = _np_log_softmax((x2 @ wo.T + bo)[:, 0], SEG_AB[:6])
+        want = log_softmax_per_graph((x2 @ wo.T + bo)[:, 0], SEG_AB[:6])
         lp, state = prepared.step(_t(u), state)
         assert state.numpy() == pytest.approx(x2, abs=1e-4)  # Z = X'', negatives kept
         assert lp.numpy() == pytest.approx(want, abs=1e-4)

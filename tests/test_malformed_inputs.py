@@ -158,14 +158,14 @@ CASES = {
         ),
     ),
     "graph-image-missing": (
-        "",
+        "views[0].image file 'images/nope.png' does not exist",
         lambda ds: _json(
             _graphs(ds)[0],
             lambda d: d["macro_nodes"][0]["views"][0].update(image="images/nope.png"),
         ),
     ),
     "graph-image-escapes": (
-        "",
+        "views[0].image '../../../x.png' escapes the graph directory",
         lambda ds: _json(
             _graphs(ds)[0], lambda d: d["macro_nodes"][0]["views"][0].update(image="../../../x.png")
         ),

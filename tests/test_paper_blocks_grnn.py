@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import sklearn.decomposition  # noqa: F401 - loaded here, not in a test: the PCA imports it lazily
 import torch
-from helpers import make_graph
+from helpers import log_softmax_per_graph, make_graph
 from torch import nn
 
 from topocli.nn.graph import GraphBatch
@@ -92,14 +92,6 @@ def _relu_copy(d_in: int, hidden: int) -> tuple:
     w1 = np.zeros((hidden, d_in))
     w1[:d_in, :d_in] = np.eye(d_in)
     return w1, np.zeros(hidden), w1.T.copy(), np.zeros(d_in)
-
-
-def _log_softmax_per_graph(logits: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    out = np.empty_like(logits)
-    for g in np.unique(seg):
-        v = logits[seg == g]
-        out[seg == g] = v - v.max() - np.log(np.exp(v - v.max()).sum())
-    return out
 
 
 X_A = np.array([[1, -2], [3, 0], [-1, 2], [2, 2], [0, -4], [4, 1]], dtype=float)
@@ -239,7 +231,7 @@ def _grnn_reference(p, x, u, z_prev, mean, ahat, seg):
     gcn = (ahat @ z_prev if z_prev is not None else 0 * x2) @ w.T + b
     z = np.maximum(x2 + gcn, 0)  # Eq. (2)
     logits = (z @ p["out"][0].T + p["out"][1])[:, 0]  # Eq. (3): W Z + b, softmax over nodes
-    return _log_softmax_per_graph(logits, seg), z
+    return log_softmax_per_graph(logits, seg), z
 
 
 def _load_grnn(model, p) -> None:

@@ -122,15 +122,6 @@ def test_augmentation_is_crops_then_lightness_copies_of_each_with_its_label():
     )
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny networks train faster on one thread than on two contending ones."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.mark.parametrize("spec", ["bovw", "transfer"])
 def test_classifier_heads_learn_a_tiny_separable_problem(spec, one_thread):
     """The thesis's trained layers (BoVW's leaky-ReLU network, the transfer head) on encoded
