@@ -324,7 +324,7 @@ def test_report_ablation_table_and_row_selection(cli, tiny_dataset, tmp_path):
     [
         (["--help"], "Compare backends"),
         (["--version"], "version"),
-        # every installed backend with its variants, from the plugins' cards (issue 16)
+        # every installed backend with its variants, from the plugins' cards
         (["backends"], "kmeans-pca512"),
     ],
 )

@@ -1,4 +1,4 @@
-"""`compare` says when a checkpoint's training data overlaps what it evaluates (issue 16 item 7)."""
+"""`compare` says when a checkpoint's training data overlaps what it evaluates."""
 
 import json
 import logging

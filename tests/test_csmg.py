@@ -1,4 +1,5 @@
-"""CSMG's blocks (001_ede4e435f9d75307.txt): the non-local block, the cluster-similarity-masking
+"""CSMG's blocks ("A Scene Graph Encoding and Matching Network for UAV Visual Localization"):
+the non-local block, the cluster-similarity-masking
 encoder and its node sorting, the cosine triplet loss, and the model size of Table III."""
 
 import numpy as np
@@ -296,7 +297,7 @@ def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_datas
 
 
 def test_bench_reports_csmg_descriptor_throughput_at_its_input_size():
-    """``topocli bench`` gives the images a second through backbone and head (issue 17's
+    """``topocli bench`` gives the images a second through backbone and head (the
     throughput figure) at CSMG's own 224² input, and the head's FLOPs per step."""
     from topocli.eval.bench import bench_backend
 

@@ -1,4 +1,4 @@
-"""compare's executors (issue 21): the same metrics whether jobs run in this process, in worker
+"""compare's executors: the same metrics whether jobs run in this process, in worker
 processes or on a local Ray instance; streamed predictions; bad executor settings refused."""
 
 import importlib.util

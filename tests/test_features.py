@@ -138,7 +138,7 @@ def test_extractor_runs_batches_in_order_and_restores_threads(tmp_path, lite0):
 
 def test_images_of_several_sizes_pool_alike_and_stage_maps_refuse(tmp_path, lite0):
     """MLF vectors of a batch mixing sizes equal each image's own; stage maps of two sizes are
-    a clear error naming the odd image (issue 16: it was an internal error)."""
+    a clear error naming the odd image (it was an internal error)."""
     from topocli.data.images import write_rgb
     from topocli.errors import DatasetError
 

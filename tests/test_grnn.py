@@ -1,4 +1,5 @@
-"""GRNN (000_e5fb82e85a2544a6.txt §III): modules, precomputed inference, training, checkpoints."""
+"""GRNN (Felicioni et al., "Vision-based Topological Localization for MAVs", §III): modules,
+precomputed inference, training, checkpoints."""
 
 import numpy as np
 import pytest

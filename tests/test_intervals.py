@@ -1,4 +1,4 @@
-"""Confidence intervals and paired tests (issue 15, item 4)."""
+"""Confidence intervals and paired tests."""
 
 import numpy as np
 import pytest

@@ -174,7 +174,7 @@ CASES = {
         "macro_nodes",
         lambda ds: _json(_graphs(ds)[0], lambda d: d.update(macro_nodes={})),
     ),
-    # issue 16 corpus, second part
+    # the corpus, second part
     "dataset-radius-string": (
         "recall_radius_m",
         lambda ds: _json(ds / "dataset.json", lambda d: d.update(recall_radius_m="far")),

@@ -1,4 +1,4 @@
-"""Large maps (issue 21): approximate descriptor search, hop counts without the M × M matrix,
+"""Large maps: approximate descriptor search, hop counts without the M × M matrix,
 k-hop subgraph windows for the graph localizers."""
 
 import dataclasses

@@ -1,4 +1,5 @@
-"""The TC-GAT paper's blocks (002_cfd69b13c0f1f8ed.txt): the noise filter module, deformable
+"""The TC-GAT paper's blocks ("Enhancing Visual Place Recognition with Multi-modal Features and
+Time-constrained Graph Attention Aggregation"): the noise filter module, deformable
 cross-attention, the shared fusion block and time-constrained graph attention."""
 
 import math

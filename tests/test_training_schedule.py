@@ -1,4 +1,4 @@
-"""The graph localizers' training schedule (issue 15): the paper's optimiser with decay steps
+"""The graph localizers' training schedule: the paper's optimiser with decay steps
 in proportion, validation on held-out *scenes*, early stopping, the best epoch kept, the
 schedule recorded, and the decayed rate restored on resume."""
 
