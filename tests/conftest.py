@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from helpers import one_torch_thread
 from hypothesis import settings
 
 from topocli.cli.main import main
@@ -19,8 +20,13 @@ settings.register_profile("explore", max_examples=1000, deadline=None)
 settings.load_profile(os.environ.get("TOPOCLI_HYPOTHESIS", "ci"))
 
 
-def _listing(root: Path) -> list[tuple[str, int]]:
-    return sorted((str(f.relative_to(root)), f.stat().st_size) for f in root.rglob("*"))
+def _listing(root: Path) -> set[tuple[str, int]]:
+    return {(str(f.relative_to(root)), f.stat().st_size) for f in root.rglob("*")}
+
+
+def _assert_unchanged(root: Path, before: set, who: str) -> None:
+    changed = sorted(_listing(root) ^ before)
+    assert not changed, f"{who} wrote into the shared tiny dataset: {changed[:5]}"
 
 
 @pytest.fixture(scope="session")
@@ -31,8 +37,7 @@ def tiny_dataset_master(tmp_path_factory) -> Path:
     generate_toy_dataset(out, "tiny", seed=0)
     before = _listing(out)
     yield out
-    added = sorted(set(_listing(out)) ^ set(before))
-    assert not added, f"a module fixture wrote into the shared tiny dataset: {added[:5]}"
+    _assert_unchanged(out, before, "a module fixture")
 
 
 @pytest.fixture(autouse=True)
@@ -43,8 +48,7 @@ def _shared_dataset_stays_unchanged(request):
     root = request.getfixturevalue("tiny_dataset_master")
     before = _listing(root)
     yield
-    changed = sorted(set(_listing(root)) ^ set(before))
-    assert not changed, f"this test wrote into the shared tiny dataset: {changed[:5]}"
+    _assert_unchanged(root, before, "this test")
 
 
 @pytest.fixture(scope="session")
@@ -68,14 +72,9 @@ def tiny_dataset(tiny_copy, tmp_path) -> Path:
 
 @pytest.fixture
 def one_thread():
-    """Torch on one thread for the test (tiny trainings on two busy cores run ~20x slower on
-    two threads), restored after."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    """Torch on one thread for the test (``helpers.one_torch_thread``)."""
+    with one_torch_thread():
+        yield
 
 
 class CliResult:

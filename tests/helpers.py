@@ -7,6 +7,7 @@ import csv
 import hashlib
 import math
 import zlib
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -166,3 +167,18 @@ def log_softmax_per_graph(logits: np.ndarray, seg: np.ndarray) -> np.ndarray:
         v = logits[seg == g]
         out[seg == g] = v - v.max() - np.log(np.exp(v - v.max()).sum())
     return out
+
+
+@contextmanager
+def one_torch_thread():
+    """Torch on one thread inside the block, restored after: tiny trainings on two busy cores
+    run ~20x slower on two threads, and one thread adds a training's floats in one order
+    whatever the machine's core count."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

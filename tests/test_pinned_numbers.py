@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 
 import pytest
+from helpers import one_torch_thread
 
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare
@@ -57,15 +58,9 @@ def _numbers(doc: dict) -> dict:
 def numbers(tiny_copy, tmp_path_factory):
     """One thread: a learned row's training then adds its floats in one order whatever the
     machine's core count (with two threads GRNN's R@5 on test-shift moved by four frames)."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         ds = load_dataset(tiny_copy(tmp_path_factory.mktemp("pinned")))
         return _numbers(compare(ds, SPECS, SETS, params=PARAMS, seed=0))
-    finally:
-        torch.set_num_threads(threads)
 
 
 def test_every_deterministic_backend_gives_its_pinned_numbers(numbers):

@@ -131,36 +131,31 @@ def test_triplet_ranking_loss_matches_a_hand_computation():
     assert triplet_ranking_loss(q, pos, negs, 0.1).item() == pytest.approx(0.33, abs=1e-6)
 
 
-def test_a_few_adam_steps_on_a_tiny_batch_lower_the_fusion_training_loss():
+def test_a_few_adam_steps_on_a_tiny_batch_lower_the_fusion_training_loss(one_thread):
     """The shared fusion block and NetVLAD trained with the ranking loss on four tiny RGB / depth
     pairs (positives: the same depth, RGB with unit noise; negatives: the other pairs): 15 Adam
     steps at 1e-2 at least halve the loss."""
     from topocli.nn.netvlad import NetVLAD, triplet_ranking_loss
 
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # two threads on two busy cores are ~20× slower here
-    try:
-        torch.manual_seed(0)
-        block = SharedFusionBlock((4,), (4,), (1,), dim=8, heads=2, ratio=2)
-        vlad = NetVLAD(2, 4, alpha=1.0)
-        rgb, depth = torch.randn(4, 4, 2, 2), torch.randn(4, 4, 2, 2)
-        rgb_p = rgb + torch.randn(4, 4, 2, 2)  # the positive: the same depth, noisy RGB
-        others = torch.tensor([[j for j in range(4) if j != i] for i in range(4)])
+    torch.manual_seed(0)
+    block = SharedFusionBlock((4,), (4,), (1,), dim=8, heads=2, ratio=2)
+    vlad = NetVLAD(2, 4, alpha=1.0)
+    rgb, depth = torch.randn(4, 4, 2, 2), torch.randn(4, 4, 2, 2)
+    rgb_p = rgb + torch.randn(4, 4, 2, 2)  # the positive: the same depth, noisy RGB
+    others = torch.tensor([[j for j in range(4) if j != i] for i in range(4)])
 
-        def loss() -> torch.Tensor:
-            d = vlad(block(0, torch.cat([rgb, rgb_p]), torch.cat([depth, depth])))
-            return triplet_ranking_loss(d[:4], d[4:, None], d[:4][others], 0.1)
+    def loss() -> torch.Tensor:
+        d = vlad(block(0, torch.cat([rgb, rgb_p]), torch.cat([depth, depth])))
+        return triplet_ranking_loss(d[:4], d[4:, None], d[:4][others], 0.1)
 
-        opt = torch.optim.Adam([*block.parameters(), *vlad.parameters()], lr=1e-2)
-        first = loss().item()
-        for _ in range(15):
-            opt.zero_grad()
-            loss().backward()
-            opt.step()
-        with torch.no_grad():
-            last = loss().item()
-    finally:
-        torch.set_num_threads(n)
+    opt = torch.optim.Adam([*block.parameters(), *vlad.parameters()], lr=1e-2)
+    first = loss().item()
+    for _ in range(15):
+        opt.zero_grad()
+        loss().backward()
+        opt.step()
+    with torch.no_grad():
+        last = loss().item()
     assert first > 0.1 and last < 0.5 * first, (first, last)
 
 
