@@ -30,9 +30,12 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     # 1,140 examples (minutes each)
     "metrics": (
         ["topocli/eval/metrics.py"],
-        ["tests/test_metrics.py", "tests/test_place_recognition.py"],
+        ["tests/test_metrics.py", "tests/test_intervals.py", "tests/test_place_recognition.py"],
     ),
-    "rerank": (["topocli/rerank/*"], ["tests/test_rerank.py", *BLOCKS]),
+    "rerank": (
+        ["topocli/rerank/*"],
+        ["tests/test_rerank.py", "tests/test_faithful_retrieval.py", "tests/test_grnn.py", *BLOCKS],
+    ),
     "temporal": (["topocli/temporal/*"], ["tests/test_seqslam.py", "tests/test_s2g.py", *BLOCKS]),
     "features": (
         ["topocli/features/*"],
@@ -138,7 +141,13 @@ def main() -> None:
     all_scores: dict[str, Counter] = {}
     for group in args.groups.split(","):
         d = scratch(group, args.tests_from)
-        env = {**os.environ, "TOPOCLI_HYPOTHESIS": "ci"}
+        # one thread per child: two children on two cores, no oversubscription
+        env = {
+            **os.environ,
+            "TOPOCLI_HYPOTHESIS": "ci",
+            "OMP_NUM_THREADS": "1",
+            "MKL_NUM_THREADS": "1",
+        }
         subprocess.run([mutmut, "run", "--max-children", str(args.jobs)], cwd=d, env=env)
         all_scores.update(scores(d))
         survivors = subprocess.run([mutmut, "results"], cwd=d, capture_output=True, text=True)

@@ -244,24 +244,6 @@ def test_prediction_grids_are_labelled(cli, tiny_dataset, tmp_path):
 
 
 # -- the place-recognition outputs of the field --------------------------------------------------
-def test_pr_auc_and_recall_at_full_precision_by_hand():
-    from topocli.eval import metrics as M
-
-    # top-1 right/wrong by descending score: P/R = 1/⅓, ½/⅓, ⅔/⅔, ¾/1, ⅗/1
-    right, score = [1, 0, 1, 1, 0], [0.9, 0.8, 0.7, 0.6, 0.5]
-    # trapezoids over recall: ⅓·1 + ⅓·(½+⅔)/2 + ⅓·(⅔+¾)/2 = 0.763 888…
-    assert M.pr_auc(right, score) == pytest.approx(
-        1 / 3 + (1 / 2 + 2 / 3) / 6 + (2 / 3 + 3 / 4) / 6
-    )
-    assert M.recall_at_full_precision(right, score) == pytest.approx(1 / 3)
-    assert M.recall_at_full_precision([0, 1], [0.9, 0.1]) == 0.0  # the best-scored is wrong
-    assert M.pr_auc([1, 1], [0.2, 0.1]) == 1.0
-    assert M.pr_auc([0, 0], [0.2, 0.1]) == 0.0
-    assert np.isnan(M.pr_auc([], []))
-    # a missing score is the least confident: ranked after every real one
-    assert M.recall_at_full_precision([1, 0, 1], [np.nan, 0.5, 0.9]) == pytest.approx(0.5)
-
-
 def test_recall_at_up_to_100_keeps_as_many_candidates(cli, tiny_dataset, tmp_path):
     r = cli("compare", tiny_dataset, "--backends", "sad", "--set", "test",
             "--recall-at", "1,5,10,20,50,100", "--format", "md", "--out", tmp_path / "o")  # fmt: skip

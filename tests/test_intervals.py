@@ -44,6 +44,52 @@ def test_a_clearly_better_row_gets_a_small_p_and_an_interval_above_zero():
     assert t["ci_low"] > 0 and t["p_bootstrap"] < 0.01 and t["p_mcnemar"] < 1e-10
 
 
+def test_two_level_bootstrap_draws_environments_then_frames_by_hand():
+    """Exact laws of tiny cases. Two environments, all right and all wrong: only the draw of
+    environments varies, the mean is 1, ½ or 0 with probabilities ¼, ½, ¼. One environment
+    [1, 0]: only frames vary, the same law. One environment [1, 0, 0, 0]: the mean of four
+    frames drawn with replacement is Binomial(4, ¼) / 4, so 0 with probability (¾)⁴."""
+    reps = 8000
+    tol = 4 * np.sqrt(0.25 * 0.75 / reps)  # four standard errors of a frequency near ¼
+    for per_env in ([np.ones(3), np.zeros(3)], [np.array([1.0, 0.0])]):
+        stats = M.two_level_bootstrap(per_env, reps, seed=0)
+        assert set(np.unique(stats)) <= {0.0, 0.5, 1.0}
+        assert abs((stats == 1).mean() - 0.25) < tol and abs((stats == 0).mean() - 0.25) < tol
+    stats = M.two_level_bootstrap([np.array([1.0, 0.0, 0.0, 0.0])], reps, seed=0)
+    assert abs((stats == 0).mean() - 0.75**4) < tol
+    assert abs(stats.mean() - 0.25) < 0.01  # the bootstrap is centred on the observed rate
+    assert np.array_equal(stats, M.two_level_bootstrap([np.array([1.0, 0, 0, 0])], reps, seed=0))
+
+
+def test_intervals_are_the_2_5_and_97_5_percentiles_of_the_draws():
+    rng = np.random.default_rng(5)
+    hits = [rng.random(30) < p for p in (0.2, 0.5, 0.9)]
+    stats = M.two_level_bootstrap([h.astype(float) for h in hits], 700, seed=3)
+    assert M.bootstrap_mean_ci(hits, reps=700, seed=3) == tuple(np.quantile(stats, [0.025, 0.975]))
+    assert M.bootstrap_mean_ci(hits) == M.bootstrap_mean_ci(hits, seed=0)  # seed 0 by default
+    other = [~h for h in hits]
+    d = [a.astype(float) - b for a, b in zip(hits, other, strict=True)]
+    stats = M.two_level_bootstrap(d, 700, seed=3)
+    t = M.paired_difference(hits, other, reps=700, seed=3)
+    assert (t["ci_low"], t["ci_high"]) == tuple(np.quantile(stats, [0.025, 0.975]))
+    assert t["p_bootstrap"] == min(1.0, 2 * min((stats <= 0).mean(), (stats >= 0).mean()))
+    assert M.paired_difference(hits, other) == M.paired_difference(hits, other, seed=0)
+    assert M.paired_difference(hits, other, reps=300) == M.paired_difference(hits, other, reps=300)
+
+
+def test_bootstrap_p_value_counts_draws_at_zero_on_both_sides():
+    """A right on [1, 0], B on neither: the paired difference is [1, 0], whose bootstrap mean
+    is 0 with probability ¼ (both frames drawn are the second), so the two-sided p-value is
+    2 · ¼ = ½; B against A, mirrored, the same. Identical rows give p = 1, never more."""
+    a, b = np.array([True, False]), np.array([False, False])
+    for x, y in ((a, b), (b, a)):
+        t = M.paired_difference([x], [y], reps=8000, seed=0)
+        assert abs(t["p_bootstrap"] - 0.5) < 0.04
+    assert M.paired_difference([a], [a], reps=100)["p_bootstrap"] == 1.0
+    with pytest.raises(ValueError, match=r"^paired rows must cover the same frames$"):
+        M.paired_difference([a], [a[:1]])
+
+
 def test_hits_pack_round_trip():
     h = np.array([True, False, False, True])
     assert pack_hits(h) == "1001" and np.array_equal(unpack_hits("1001"), h)

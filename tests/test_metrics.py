@@ -1,4 +1,4 @@
-"""Metric definitions of DESIGN §6 on hand-built graphs; every expectation worked out here."""
+"""Metric definitions on hand-built graphs; every expectation worked out here."""
 
 import math
 
@@ -84,6 +84,10 @@ def test_mean_std_is_population_std():
     assert mean == pytest.approx(0.5)
     assert std == pytest.approx(math.sqrt(((0.0) ** 2 + 0.5**2 + 0.5**2) / 3))
     assert M.mean_std([0.7]) == (pytest.approx(0.7), 0.0)
+    # a missing value (NaN, or None as JSON's null reads back) is left out, not counted as 0
+    assert M.mean_std({"a": 0.5, "b": None, "c": float("nan")}) == (0.5, 0.0)
+    for nothing in ([], [float("nan")], {"a": None}):
+        assert all(math.isnan(v) for v in M.mean_std(nothing))
 
 
 def test_latency_summary():
@@ -91,6 +95,10 @@ def test_latency_summary():
     assert s["median"] == pytest.approx(0.03)
     assert s["p95"] == pytest.approx(0.04 + 0.8 * (1.0 - 0.04))
     assert s["n"] == 5
+    assert M.latency_summary([0.25]) == {"median": 0.25, "p95": 0.25, "n": 1}
+    empty = M.latency_summary([])
+    assert set(empty) == {"median", "p95", "n"} and empty["n"] == 0
+    assert math.isnan(empty["median"]) and math.isnan(empty["p95"])
 
 
 def test_metric_inputs_are_checked():
@@ -98,6 +106,124 @@ def test_metric_inputs_are_checked():
         M.macro_node_accuracy(np.array([1, 2]), np.array([1]))
     with pytest.raises(AssertionError):
         M.macro_node_accuracy(np.array([]), np.array([]))
+
+
+def _per_frame_metrics():
+    """Every per-frame metric as f(first, second) over two per-frame arrays of equal length."""
+    hops = make_graph(3, [(0, 1), (1, 2)]).hop_distances
+    pos = np.zeros((3, 3))
+    return {
+        "mna": lambda a, b: M.macro_node_accuracy(a, b),
+        "oha": lambda a, b: M.one_hop_accuracy(a, b, hops),
+        "micro": lambda a, b: M.micro_accuracy(a, b),
+        "top1 place": lambda a, b: M.top1_place_accuracy(a, b),
+        "hop R@N": lambda a, b: M.hop_recall_at_n(a[:, None], b, hops, [1]),
+        "place R@N": lambda a, b: M.place_recall_at_n(a[:, None], b, [1]),
+        "metric R@N": lambda a, b: M.metric_recall_at_n(
+            a[:, None], np.zeros((len(b), 3)), pos, 1.0, [1]
+        ),
+        "match R@N": lambda a, b: M.match_recall_at_n(a[:, None], [(0,)] * len(b), [1]),
+        "PR": lambda a, b: M.precision_recall_points(a > 0, b.astype(float)),
+    }
+
+
+@pytest.mark.parametrize("name", list(_per_frame_metrics()))
+def test_every_metric_refuses_arrays_of_unequal_length_either_way_round(name):
+    """One length-1 array beside a length-3 one would broadcast silently: each metric checks
+    both of its per-frame inputs, whichever is the short one."""
+    f = _per_frame_metrics()[name]
+    one, three = np.array([1]), np.array([1, 0, 2])
+    assert 0 <= np.mean(list(np.atleast_1d(_values(f(three, three))))) <= 1
+    for a, b in ((one, three), (three, one)):
+        with pytest.raises(AssertionError, match=r"^per-frame arrays must have equal length$"):
+            f(a, b)
+
+
+def _values(out):
+    if isinstance(out, dict):
+        return list(out.values())
+    if isinstance(out, tuple):
+        return np.concatenate(out)
+    return out
+
+
+def test_metrics_without_frames_and_malformed_inputs_say_what_is_wrong():
+    with pytest.raises(AssertionError, match=r"^metrics need at least one frame$"):
+        M.macro_node_accuracy([], [])
+    with pytest.raises(AssertionError, match=r"^hops must be M x M$"):  # a 2 x 3 'matrix'
+        M.one_hop_accuracy(np.array([0]), np.array([1]), np.zeros((2, 3)))
+    with pytest.raises(AssertionError):  # one rank per frame must still be a K x L matrix
+        M.hop_recall_at_n(np.array([0, 1]), np.array([0, 1]), np.zeros((2, 2)), [1])
+    with pytest.raises(AssertionError, match=r"^frames without a true match are not scored here$"):
+        M.match_recall_at_n(np.array([[0], [1]]), [(0,), ()], [1])
+    with pytest.raises(AssertionError):
+        M.metric_recall_at_n(np.array([[0]]), np.zeros((1, 3)), np.zeros((1, 3)), 0.0, [1])
+
+
+def test_recall_with_a_single_rank_is_the_top_1_metric():
+    """K x 1 rankings are allowed: R@1 is then OHA, place R@1 the MNA."""
+    hops = make_graph(3, [(0, 1), (1, 2)]).hop_distances
+    pred, gt = np.array([0, 2, 2]), np.array([0, 0, 1])
+    assert M.hop_recall_at_n(pred[:, None], gt, hops, [1, 5]) == {
+        1: pytest.approx(2 / 3),
+        5: pytest.approx(2 / 3),
+    }
+    assert M.place_recall_at_n(pred[:, None], gt, [1]) == {1: pytest.approx(1 / 3)}
+
+
+def test_metric_recall_counts_a_match_at_exactly_the_radius_and_nan_without_positions():
+    macro = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    frames = np.array([[1.0, 0.0, 0.0], [5.0, 0.0, 0.0]])  # 1 m from node 0; 5 m from both
+    ranked = np.array([[0, 1], [0, 1]])
+    assert M.metric_recall_at_n(ranked, frames, macro, 1.0, [1, 2]) == {1: 0.5, 2: 0.5}
+    assert M.metric_recall_at_n(ranked, frames, macro, 5.0, [1]) == {1: 1.0}
+    lost = np.full((2, 3), np.nan)
+    out = M.metric_recall_at_n(ranked, lost, macro, 1.0, [1, 2])
+    assert set(out) == {1, 2} and all(math.isnan(v) for v in out.values())
+
+
+def test_over_all_queries_re_expresses_a_fraction_over_every_frame_with_a_truth():
+    assert M.over_all_queries(0.5, 3, 1) == pytest.approx(0.375)
+    assert M.over_all_queries(0.5, 1, 0) == 0.5  # one scored frame and nothing else
+    assert M.over_all_queries(1.0, 0, 2) == 0.0
+    assert math.isnan(M.over_all_queries(0.5, 0, 0))
+
+
+def test_top1_place_accuracy_by_hand():
+    assert M.top1_place_accuracy([0, 1, 2], [0, 1, 0]) == pytest.approx(2 / 3)
+    assert M.micro_accuracy([4, 1, 2, 2], [4, 0, 2, 1]) == pytest.approx(1 / 2)
+
+
+def test_pr_auc_and_recall_at_full_precision_by_hand():
+    # top-1 right/wrong by descending score: P/R = 1/⅓, ½/⅓, ⅔/⅔, ¾/1, ⅗/1
+    right, score = [1, 0, 1, 1, 0], [0.9, 0.8, 0.7, 0.6, 0.5]
+    # trapezoids over recall: ⅓·1 + ⅓·(½+⅔)/2 + ⅓·(⅔+¾)/2 = 0.763 888…
+    assert M.pr_auc(right, score) == pytest.approx(
+        1 / 3 + (1 / 2 + 2 / 3) / 6 + (2 / 3 + 3 / 4) / 6
+    )
+    assert M.recall_at_full_precision(right, score) == pytest.approx(1 / 3)
+    assert M.recall_at_full_precision([0, 1], [0.9, 0.1]) == 0.0  # the best-scored is wrong
+    assert M.pr_auc([1, 1], [0.2, 0.1]) == 1.0
+    assert M.pr_auc([0, 0], [0.2, 0.1]) == 0.0
+    assert math.isnan(M.pr_auc([], [])) and math.isnan(M.recall_at_full_precision([], []))
+    # a missing score (NaN, or None) is the least confident: ranked after every real one, also
+    # when the scores are negative (a negated distance)
+    for missing in (np.nan, None):
+        assert M.recall_at_full_precision([1, 0, 1], [missing, 0.5, 0.9]) == pytest.approx(0.5)
+        assert M.recall_at_full_precision([1, 0, 1], [missing, -3.0, -1.0]) == pytest.approx(0.5)
+    # with no score at all every threshold accepts all or nothing: precision 2/3 at recall 1
+    assert M.recall_at_full_precision([1, 0, 1], [np.nan] * 3) == 0.0
+    assert M.pr_auc([1, 0, 1], [np.nan] * 3) == pytest.approx((1 + 2 / 3) / 2)
+
+
+def test_precision_recall_points_edge_cases_by_hand():
+    p, r = M.precision_recall_points([], [])
+    assert p.shape == r.shape == (0,)
+    p, r = M.precision_recall_points([0, 0, 0], [0.3, 0.2, 0.1])  # nothing right
+    assert p.tolist() == [0.0, 1.0] and r.tolist() == [0.0, 0.0]
+    # by score: wrong, right. Accept both: P ½, R 1; the wrong one only: P 0, R 0; none: (1, 0)
+    p, r = M.precision_recall_points([0, 1], [0.9, 0.1])
+    assert p.tolist() == [0.5, 0.0, 1.0] and r.tolist() == [1.0, 0.0, 0.0]
 
 
 def test_env_metrics_maps_micro_to_macro_and_skips_frames_without_gt():

@@ -169,16 +169,25 @@ BOOTSTRAP_REPS = 2000
 
 def two_level_bootstrap(per_env: list[np.ndarray], reps: int, seed: int) -> np.ndarray:
     """``reps`` draws of the mean over environments of per-environment means, each draw
-    resampling the environments with replacement, then the frames inside each drawn one."""
+    resampling the environments with replacement, then the frames inside each drawn one.
+
+    Vectorised by environment: all ``reps`` draws of environments first, then, for each
+    environment, the frames of every draw that picked it in one array (blocks of about a
+    million indices; larger ones measured slower), so the work is a few numpy calls per
+    environment rather than ``reps`` times the number of environments (benchmarks/bootstrap.py)."""
     rng = np.random.default_rng(seed)
-    sizes = [len(x) for x in per_env]
-    stats = np.empty(reps)
-    for r in range(reps):
-        envs = rng.integers(0, len(sizes), size=len(sizes))
-        stats[r] = np.mean(
-            [per_env[e][rng.integers(0, sizes[e], size=sizes[e])].mean() for e in envs]
-        )
-    return stats
+    n = len(per_env)
+    envs = rng.integers(0, n, size=(reps, n))
+    stats = np.zeros(reps)
+    for e, values in enumerate(per_env):
+        rows = np.nonzero(envs == e)[0]  # one entry per time a draw picked e
+        size = len(values)
+        step = max(1, 1_000_000 // max(size, 1))
+        for start in range(0, len(rows), step):
+            chunk = rows[start : start + step]
+            idx = rng.integers(0, size, size=(len(chunk), size))
+            stats += np.bincount(chunk, values[idx].mean(axis=1), minlength=reps)
+    return stats / n
 
 
 def bootstrap_mean_ci(
