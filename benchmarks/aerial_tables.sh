@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Tables V-VI of the CSMG paper (001_ede4e435f9d75307.txt) on the aerial world: R@1 / R@5 of
-# csmg, its ablations (Fig. 11: csmg:global, csmg:semi), NetVLAD (trained and k-means) and
-# Patch-NetVLAD-5, drone views against top-down tiles, on unseen worlds (test) and under the
-# season and light change (test-shift). Trainings are skipped when their checkpoint exists.
+# Tables V-VI of the CSMG paper ("A Scene Graph Encoding and Matching Network for UAV Visual
+# Localization") on the aerial world: R@1 / R@5 of csmg, its ablations (Fig. 11: csmg:global,
+# csmg:semi), NetVLAD (trained and k-means) and Patch-NetVLAD-5, drone views against top-down tiles,
+# on unseen worlds (test) and under the season and light change (test-shift). Trainings are skipped
+# when their checkpoint exists.
 #
 #   bash benchmarks/aerial_tables.sh [DATA=data/aerial-default] [RUNS=runs/aerial]
 #

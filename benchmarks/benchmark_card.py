@@ -1,6 +1,7 @@
 """Print the benchmark card of a simulated dataset (docs/benchmark.md): per evaluation set the
 scenes, flights, frames and micro / macro nodes per scene (mean ± std), beside the MAV paper's
-numbers (000_e5fb82e85a2544a6.txt §IV-A), and the scene styles and texture families used.
+numbers (Felicioni et al., "Vision-based Topological Localization for MAVs" §IV-A), and the scene
+styles and texture families used.
 
     python benchmarks/benchmark_card.py data/default
 """

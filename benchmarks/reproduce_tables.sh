@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Table I and Table II of the MAV paper (000_e5fb82e85a2544a6.txt) on the default benchmark:
-# every training, then one comparison, with 95 % intervals and the paired tests of issue 15.
-# Each training is resumable (re-run this script after an interruption: finished checkpoints
-# are kept, an unfinished training continues from its last epoch). On 2 cores: about 100 min
-# per graph-localizer training (20 epochs × ~300 s), so plan on a day for all of them.
+# Table I and Table II of the MAV paper (Felicioni et al., "Vision-based Topological Localization
+# for MAVs") on the default benchmark: every training, then one comparison, with 95 % intervals and
+# the paired tests of issue 15. Each training is resumable (re-run this script after an
+# interruption: finished checkpoints are kept, an unfinished training continues from its last
+# epoch). On 2 cores: about 100 min per graph-localizer training (20 epochs × ~300 s), so plan on a
+# day for all of them.
 #
 #   bash benchmarks/reproduce_tables.sh [DATA=data/default] [RUNS=runs/tables]
 set -euo pipefail

@@ -1,8 +1,9 @@
-"""Scene-graph statistics of a dataset's frames, the seed's §4.4 figures (004_fbef92ff8774d780.txt:
-7.2 nodes per graph with region merging, 19.8 without; 8 bits a node; 57.8 + 12.5 bits per graph;
-0.16 ms per localisation with RM, 0.82 ms without): nodes, node and edge bits per graph (one
-byte a node code, the upper triangle of the adjacency for the edges), and the milliseconds to
-build one graph, with and without region merging.
+"""Scene-graph statistics of a dataset's frames, beside the §4.4 figures of Yoshida et al.,
+"Classification and Embedding of Semantic Scene Graphs for Active Cross-Domain Self-Localization"
+(7.2 nodes per graph with region merging, 19.8 without; 8 bits a node; 57.8 + 12.5 bits per graph;
+0.16 ms per localisation with RM, 0.82 ms without): nodes, node and edge bits per graph (one byte a
+node code, the upper triangle of the adjacency for the edges), and the milliseconds to build one
+graph, with and without region merging.
 
     python benchmarks/s2g_stats.py data/default --sets test-night,test-season
 """

@@ -1,8 +1,9 @@
-"""The indoor-navigation thesis's own protocol for its place classifiers (003_c733fd39a2eeff5e.txt
-§5.1–5.4, §6.2): the frames of recorded walks, each labelled with its place, split at random
-into 80 % training, 10 % validation and 10 % test — consecutive video frames on both sides of
-the split — and the HSV lightness copies added to training. The thesis: BoVW 88.5 %, Inception V3
-transfer 100 %, its geometric CNN 98.7 % test accuracy.
+"""The protocol of the indoor visual-navigation thesis (visual markers; BoVW, transfer-learned and
+pooling-free CNNs for scene recognition) for its own place classifiers (§5.1–5.4, §6.2): the frames
+of recorded walks, each labelled with its place, split at random into 80 % training, 10 % validation
+and 10 % test — consecutive video frames on both sides of the split — and the HSV lightness copies
+added to training. The thesis: BoVW 88.5 %, Inception V3 transfer 100 %, its geometric CNN 98.7 %
+test accuracy.
 
 ``--split blocks`` holds out whole runs of consecutive frames instead (every fifth block of
 ``--block`` frames), so that no test frame has a training frame next to it: the thesis's §5.5

@@ -247,7 +247,7 @@ def test_trajectory_views_one_per_heading_bin():
 
 def test_region_graph_is_the_thesis_map(tmp_path):
     """8 nodes a region by default, and each odometry connection names the node of each region
-    facing the other (its starting node, 003 §2.4); the graph round-trips through graph.json."""
+    facing the other (its starting node, thesis §2.4); the graph round-trips through graph.json."""
     from topocli.graph.io import save_graph
 
     poses = []

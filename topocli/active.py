@@ -1,5 +1,6 @@
-"""Active localisation: next-best-view planning by nearest-neighbour Q-learning, as in
-004_fbef92ff8774d780.txt §3.3 (Yoshida et al.), over any single-view backend.
+"""Active localisation: next-best-view planning by nearest-neighbour Q-learning, as in §3.3 of
+Yoshida et al., "Classification and Embedding of Semantic Scene Graphs for Active Cross-Domain
+Self-Localization", over any single-view backend.
 
 An episode is ``views`` = 4 perception–plan–action steps along a route (a flight of the
 dataset): at each viewpoint the backend's scores of the view become the state — the

@@ -1,11 +1,11 @@
-"""``bovw``: the bag-of-visual-words place classifier of the indoor-navigation thesis
-(003_c733fd39a2eeff5e.txt §5.2): dense SIFT — descriptors of 16 × 16-pixel cells on a fixed grid
-of key points 8 pixels apart, no detector (§5.2.2) — a k-means vocabulary of N words fitted on
-the map's training images (faiss), each image encoded by its linear distances to the N words
-(§5.2.2: "an histogram of linear distances to those N cluster points": per word, the mean
-distance of the image's descriptors to it, standardised over the training images), and a fully
-connected network with one or two hidden layers and leaky ReLU (§5.2.3), softmax over the
-places. Fitted in ``prepare`` (topocli.localizers.place_classifier).
+"""``bovw``: the bag-of-visual-words place classifier (§5.2) of the indoor visual-navigation thesis
+(visual markers; BoVW, transfer-learned and pooling-free CNNs for scene recognition): dense SIFT —
+descriptors of 16 × 16-pixel cells on a fixed grid of key points 8 pixels apart, no detector
+(§5.2.2) — a k-means vocabulary of N words fitted on the map's training images (faiss), each image
+encoded by its linear distances to the N words (§5.2.2: "an histogram of linear distances to those N
+cluster points": per word, the mean distance of the image's descriptors to it, standardised over the
+training images), and a fully connected network with one or two hidden layers and leaky ReLU
+(§5.2.3), softmax over the places. Fitted in ``prepare`` (topocli.localizers.place_classifier).
 
 Variants: Table 5.1's configurations — ``bovw`` (1,000 words, hidden 1,000 and 1,000),
 ``bovw:b`` (1,000; 1,000 and 500), ``bovw:c`` (1,200; 1,500 and 1,000) — ``bovw:h1`` (one

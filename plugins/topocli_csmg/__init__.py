@@ -1,5 +1,6 @@
-"""``csmg``: the scene-graph encoding and matching network of 001_ede4e435f9d75307.txt
-(CSMG: cluster similarity masking graph), a UAV cross-view retrieval method.
+"""``csmg``: the scene-graph encoding and matching network of "A Scene Graph Encoding and Matching
+Network for UAV Visual Localization" (CSMG: cluster similarity masking graph), a UAV cross-view
+retrieval method.
 
 A frozen backbone's stage map (VGG16 conv4 when VGG16 weights are given, the default
 backbone's stride-16 stage otherwise; 224² input as Table II) feeds the global-descriptor

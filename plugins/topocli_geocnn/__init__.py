@@ -1,7 +1,7 @@
-"""``geocnn``: the pooling-free geometric CNN of the indoor-navigation thesis
-(003_c733fd39a2eeff5e.txt ch. 6): a place classifier trained from scratch on each map, whose
-strided convolutions keep where things are in the image (no pooling, no factorised
-convolutions), so that a flipped view is a different scene (§6.2.2).
+"""``geocnn``: the pooling-free geometric CNN (ch. 6) of the indoor visual-navigation thesis (visual
+markers; BoVW, transfer-learned and pooling-free CNNs for scene recognition): a place classifier
+trained from scratch on each map, whose strided convolutions keep where things are in the image (no
+pooling, no factorised convolutions), so that a flipped view is a different scene (§6.2.2).
 
 Architecture (§6.2.1's table, every size and weight count reproduced): 300 × 300 × 3 input;
 convolutions 7×7×48 stride 3, 9×9×32 stride 2, 11×11×24, 22×22×16 (no padding), each with ReLU

@@ -1,5 +1,6 @@
-"""``goln``: a GOLN-like graph-network localizer, as the MAV paper (000_e5fb82e85a2544a6.txt,
-§IV-B) adapted GOLN (Felicioni et al., ICAR 2021) for its comparison.
+"""``goln``: a GOLN-like graph-network localizer, as the MAV paper (Felicioni et al., "Vision-based
+Topological Localization for MAVs", §IV-B) adapted GOLN (Felicioni et al., ICAR 2021) for its
+comparison.
 
 GOLN localizes with a graph network in the style of Battaglia et al. 2018 (edge, node and global
 blocks) over a map graph; the MAV paper drops GOLN's object-based map ("we do not assume the

@@ -1,4 +1,5 @@
-"""``grnn``: the graph recurrent topological localizer of 000_e5fb82e85a2544a6.txt (the MAV paper).
+"""``grnn``: the graph recurrent topological localizer of Felicioni et al., "Vision-based
+Topological Localization for MAVs" (the MAV paper).
 
 Per frame: multi-level features of the image (PCA to 512) enter a graph network over the
 topological map (spatial correlation, Alg. 1–3), a GCN carries a graph state across frames

@@ -1,5 +1,6 @@
 """``netvlad``: NetVLAD place recognition (Arandjelović et al., CVPR 2016) over the micro-node
-images of the graph, as the baseline of 000_e5fb82e85a2544a6.txt §IV-B.
+images of the graph, as the baseline of Felicioni et al., "Vision-based Topological Localization for
+MAVs" §IV-B.
 
 Local descriptors are a backbone stage's feature map (default EfficientNet-Lite0 ``block10``,
 112-d at output stride 16, images scaled to a 640-pixel long side with their aspect ratio kept:

@@ -1,6 +1,7 @@
 """``patchnetvlad``: Patch-NetVLAD (Hausler et al., CVPR 2021) as the MAV paper's strongest
-baseline (000_e5fb82e85a2544a6.txt §IV-B): NetVLAD retrieval, then the candidates re-ranked by
-geometric consistency of multi-scale patch-level NetVLAD descriptors (``topocli.rerank``).
+baseline (Felicioni et al., "Vision-based Topological Localization for MAVs" §IV-B): NetVLAD
+retrieval, then the candidates re-ranked by geometric consistency of multi-scale patch-level NetVLAD
+descriptors (``topocli.rerank``).
 
 Variants as in §IV-B: ``patchnetvlad`` re-ranks every node image, ``patchnetvlad:5`` the NetVLAD
 top-5, ``patchnetvlad:s`` re-ranks every node image with rapid spatial scoring (no RANSAC);

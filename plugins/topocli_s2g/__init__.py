@@ -1,6 +1,5 @@
-"""``s2g``: semantic scene graphs classified into places, after 004_fbef92ff8774d780.txt (Yoshida
-et al., "Classification and Embedding of Semantic Scene Graphs for Active Cross-Domain
-Self-Localization").
+"""``s2g``: semantic scene graphs classified into places, after Yoshida et al., "Classification
+and Embedding of Semantic Scene Graphs for Active Cross-Domain Self-Localization".
 
 Each image becomes a semantic scene graph (:mod:`topocli.features.scene_graph`: the seed's seven
 categories, connected regions as nodes, adjacency as edges, region merging, the 189-valued

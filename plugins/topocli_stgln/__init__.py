@@ -1,7 +1,8 @@
-"""``stgln``: an ST-GLN-like localizer (Niwa et al., IROS 2022), as the MAV paper
-(000_e5fb82e85a2544a6.txt, §IV-B) ran it: a graph-convolutional LSTM — the structured sequence
-model of Seo et al. (ICONIP 2018), LSTM gates computed by Chebyshev graph convolutions — that
-carries a state over the frames of a sequence and gives, per frame, the closest node of the graph.
+"""``stgln``: an ST-GLN-like localizer (Niwa et al., IROS 2022), as the MAV paper (Felicioni et al.,
+"Vision-based Topological Localization for MAVs", §IV-B) ran it: a graph-convolutional LSTM — the
+structured sequence model of Seo et al. (ICONIP 2018), LSTM gates computed by Chebyshev graph
+convolutions — that carries a state over the frames of a sequence and gives, per frame, the closest
+node of the graph.
 
 Per frame k and micro node i the GCLSTM's input is [x_i; u_k; x_i ⊙ u_k]: the node's image
 features, the frame's, and their product (the MAV paper does not say how ST-GLN combines the

@@ -1,6 +1,7 @@
-"""``tcgat``: the RGB-D place-recognition method of 002_cfd69b13c0f1f8ed.txt — dual-branch
-feature extraction, the noise filter (NFM) and shared fusion (SFFM) modules, NetVLAD, and
-time-constrained graph attention (TC-GAT) over the recent query descriptors.
+"""``tcgat``: the RGB-D place-recognition method of "Enhancing Visual Place Recognition with
+Multi-modal Features and Time-constrained Graph Attention Aggregation" — dual-branch feature
+extraction, the noise filter (NFM) and shared fusion (SFFM) modules, NetVLAD, and time-constrained
+graph attention (TC-GAT) over the recent query descriptors.
 
 The RGB branch is a frozen pretrained backbone cut at four levels (VGG16 conv2-conv5_3 when
 VGG16 weights are given; EfficientNet-Lite0's stages of the same output strides otherwise); the

@@ -1,8 +1,9 @@
-"""``transfer``: the transfer-learning place classifier of the indoor-navigation thesis
-(003_c733fd39a2eeff5e.txt §5.3.3): a pretrained CNN frozen up to its last convolution, then one
-fully connected hidden layer of 250 ReLU units and a softmax over the places, trained on each
-map in ``prepare`` (topocli.localizers.place_classifier: views, random crops, and with
-``transfer:hsv`` the thesis's lightness copies).
+"""``transfer``: the transfer-learning place classifier (§5.3.3) of the indoor visual-navigation
+thesis (visual markers; BoVW, transfer-learned and pooling-free CNNs for scene recognition): a
+pretrained CNN frozen up to its last convolution, then one fully connected hidden layer of 250 ReLU
+units and a softmax over the places, trained on each map in ``prepare``
+(topocli.localizers.place_classifier: views, random crops, and with ``transfer:hsv`` the thesis's
+lightness copies).
 
 The thesis uses Inception V3 (2,048 pooled features); topocli ships EfficientNet-Lite0's
 ImageNet weights (1,280 pooled features of its last convolution, the ``head`` stage), and

@@ -2,8 +2,9 @@
 
 For each graph size a toy world with that many macro nodes (4 views each) is generated, the
 backend's ``prepare`` is timed, then ``step`` is timed over ``frames`` preloaded frames, ``repeats``
-times (Fig. 4 of 000_e5fb82e85a2544a6.txt used nine runs per size). Each run's value is its
-median step; the report gives the median, min and max of those per stage.
+times (Fig. 4 of Felicioni et al., "Vision-based Topological Localization for MAVs" used nine runs
+per size). Each run's value is its median step; the report gives the median, min and max of those
+per stage.
 """
 
 from __future__ import annotations

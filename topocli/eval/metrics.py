@@ -4,14 +4,18 @@ For frame k with ground-truth micro node g (macro G) and a ranking r1, r2, … o
 ``macro(r)`` the macro node of micro node r and ``hop(a, b)`` the hop distance on the macro graph
 (unreachable = inf):
 
-- MNA, macro-node accuracy: macro(r1) = G                      (000_e5fb82e85a2544a6.txt §IV-C)
+- MNA, macro-node accuracy: macro(r1) = G                      (the MAV paper, §IV-C)
 - OHA, one-hop accuracy: hop(macro(r1), G) <= 1                (§IV-C)
 - R@N, hop recall: some n <= N has hop(macro(rn), G) <= 1; R@1 = OHA   (§IV-C)
 - Recall@N@ρ, metric recall: some n <= N has a macro position within ρ metres of the frame
 - place-recognition Recall@N (datasets that give every true match M_k, e.g. VPR benchmarks):
   some n <= N has rn in M_k                                    (Arandjelović et al., NetVLAD §5)
 - micro accuracy: r1 = g
-- top-1 place accuracy (class-style datasets, 004_fbef92ff8774d780.txt): predicted place = true place
+- top-1 place accuracy (class-style datasets, as in Yoshida et al.): predicted place = true place
+
+The MAV paper is Felicioni et al., "Vision-based Topological Localization for MAVs"; Yoshida et al.
+is "Classification and Embedding of Semantic Scene Graphs for Active Cross-Domain Self-Localization"
+(docs/references.md lists both).
 
 Each function takes arrays for the frames of one environment and returns a fraction in [0, 1];
 :func:`mean_std` then aggregates per-environment values as the papers do (population std).

@@ -2,8 +2,9 @@
 
 ``results.json`` (schema ``topocli.results/1``) holds everything needed to re-render: per backend
 and set the per-environment metrics, their mean ± std, the R@N curves, and latency per stage.
-Tables are laid out like Table I of 000_e5fb82e85a2544a6.txt (rows = backends, column groups =
-sets, MNA and OHA as mean ± std), plus a second table with R@1/5/10, Recall@1@ρ and latency.
+Tables are laid out like Table I of Felicioni et al., "Vision-based Topological Localization for
+MAVs" (rows = backends, column groups = sets, MNA and OHA as mean ± std), plus a second table with
+R@1/5/10, Recall@1@ρ and latency.
 """
 
 from __future__ import annotations

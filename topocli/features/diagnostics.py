@@ -1,5 +1,6 @@
 """Diagnostics: ImageNet top-5 (are the weights and preprocessing right?) and the geometric
-invariance ("flip") test of 003_c733fd39a2eeff5e.txt §5.5.1."""
+invariance ("flip") test (§5.5.1) of the indoor visual-navigation thesis (visual markers; BoVW,
+transfer-learned and pooling-free CNNs for scene recognition)."""
 
 from __future__ import annotations
 

@@ -1,10 +1,10 @@
 """Feature extraction: multi-level features (MLF) and stage feature maps, batched and fast.
 
-MLF, exactly as §III-B1 / §III-C2 of 000_e5fb82e85a2544a6.txt: every block's output (the stem
-and each residual / MBConv block — 17 for ResNet-50 and for EfficientNet-Lite0) is average-pooled
-to 4 × 4, flattened, and concatenated (242,688 values for ResNet-50 at any input size); PCA to
-512 follows (:mod:`topocli.features.pca`). Stage maps are the raw outputs of named stages (e.g.
-``block15`` or ``conv5_3`` for NetVLAD).
+MLF, exactly as §III-B1 / §III-C2 of Felicioni et al., "Vision-based Topological Localization for
+MAVs": every block's output (the stem and each residual / MBConv block — 17 for ResNet-50 and for
+EfficientNet-Lite0) is average-pooled to 4 × 4, flattened, and concatenated (242,688 values for
+ResNet-50 at any input size); PCA to 512 follows (:mod:`topocli.features.pca`). Stage maps are the
+raw outputs of named stages (e.g. ``block15`` or ``conv5_3`` for NetVLAD).
 
 Speed: batch norm folded into the convolutions, batches under ``torch.inference_mode``,
 channels-last memory; on two cores two batches run side by side on one thread each, decoding

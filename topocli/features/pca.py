@@ -1,6 +1,6 @@
-"""PCA projection of features (§III-C2 of 000_e5fb82e85a2544a6.txt: MLF reduced to 512
-dimensions, fitted only on the node features of training graphs), stored as plain arrays so that
-a backend saves it inside its safetensors checkpoint."""
+"""PCA projection of features (§III-C2 of Felicioni et al., "Vision-based Topological Localization
+for MAVs": MLF reduced to 512 dimensions, fitted only on the node features of training graphs),
+stored as plain arrays so that a backend saves it inside its safetensors checkpoint."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""Semantic scene graphs (S2G) with bearing-range-semantic node codes, as in
-004_fbef92ff8774d780.txt §3.1 (Yoshida et al., "Classification and Embedding of Semantic Scene
-Graphs for Active Cross-Domain Self-Localization").
+"""Semantic scene graphs (S2G) with bearing-range-semantic node codes, as in §3.1 of
+Yoshida et al., "Classification and Embedding of Semantic Scene Graphs for Active Cross-Domain
+Self-Localization".
 
 From a per-pixel class image:
 

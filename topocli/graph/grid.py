@@ -1,7 +1,8 @@
-"""Grid place classes (004_fbef92ff8774d780.txt, after Kim et al. 2019): the trajectory's x-y
-extent is cut into square cells of ``cell`` metres, each visited cell becomes a macro node (kind
-``cell``) at the cell centre (height: the mean of its frames), and 4-adjacent visited cells are
-joined by ``adjacent`` edges of length ``cell``.
+"""Grid place classes (Yoshida et al., "Classification and Embedding of Semantic Scene Graphs for
+Active Cross-Domain Self-Localization", after Kim et al. 2019): the trajectory's x-y extent is cut
+into square cells of ``cell`` metres, each visited cell becomes a macro node (kind ``cell``) at the
+cell centre (height: the mean of its frames), and 4-adjacent visited cells are joined by
+``adjacent`` edges of length ``cell``.
 """
 
 from __future__ import annotations

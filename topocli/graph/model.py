@@ -57,7 +57,7 @@ class Edge:
     length: float
     kind: str = "free-line"
     # Optional: the micro node of each end that faces the other (source's, target's) — the
-    # thesis's "starting node" of a region-graph connection (003 §2.4), so a planner knows
+    # thesis's "starting node" of a region-graph connection (§2.4), so a planner knows
     # which way to turn before it leaves.
     views: tuple[int, int] | None = None
 

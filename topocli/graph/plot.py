@@ -1,6 +1,6 @@
-"""Top-down plot of a topological graph: nodes coloured by kind (Fig. 2 of
-000_e5fb82e85a2544a6.txt: end light blue, corner green, branch red), edges, node ids, and an
-optional occupancy underlay.
+"""Top-down plot of a topological graph: nodes coloured by kind (Fig. 2 of Felicioni et al.,
+"Vision-based Topological Localization for MAVs": end light blue, corner green, branch red), edges,
+node ids, and an optional occupancy underlay.
 """
 
 from __future__ import annotations

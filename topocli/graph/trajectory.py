@@ -1,8 +1,9 @@
-"""Region graphs from a posed walk, in the spirit of the region graph map of
-003_c733fd39a2eeff5e.txt §2.3–2.4: a place (kind ``region``) every ``spacing`` metres of travel,
-revisits within ``merge_radius`` of an earlier place merged into it (loop closure), views chosen
-from the frames nearest each place in each heading bin (8 bins in the thesis), and ``odometry``
-edges between consecutive places with the distance travelled between them.
+"""Region graphs from a posed walk, in the spirit of the region graph map (§2.3–2.4) of the indoor
+visual-navigation thesis (visual markers; BoVW, transfer-learned and pooling-free CNNs for scene
+recognition): a place (kind ``region``) every ``spacing`` metres of travel, revisits within
+``merge_radius`` of an earlier place merged into it (loop closure), views chosen from the frames
+nearest each place in each heading bin (8 bins in the thesis), and ``odometry`` edges between
+consecutive places with the distance travelled between them.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""Topological graphs from 3D voxel maps, after §III-A of 000_e5fb82e85a2544a6.txt (following
-Oleynikova et al., "Sparse 3D topological graphs for MAV planning", IROS 2018).
+"""Topological graphs from 3D voxel maps, after §III-A of Felicioni et al., "Vision-based
+Topological Localization for MAVs" (following Oleynikova et al., "Sparse 3D Topological Graphs for
+Micro-Aerial Vehicle Planning", IROS 2018).
 
 Pipeline (each stage timed in ``graph.build_timings``, seconds; kept out of ``meta`` so that the
 same input always gives a byte-identical graph.json):

@@ -1,4 +1,5 @@
-"""The thesis's visual markers (003_c733fd39a2eeff5e.txt ch. 3): one definition of the marker
+"""The visual markers (ch. 3) of the indoor visual-navigation thesis (visual markers; BoVW,
+transfer-learned and pooling-free CNNs for scene recognition): one definition of the marker
 (:mod:`.pattern`), shared by the simulator that pastes it and the detector that reads it
 (:mod:`.detect`), and the "lazy teacher" that labels a recorded walk by the last marker seen
 (:mod:`.label`)."""

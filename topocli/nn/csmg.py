@@ -1,4 +1,5 @@
-"""The scene-graph encoding and matching network of 001_ede4e435f9d75307.txt (CSMG, §III).
+"""The scene-graph encoding and matching network of "A Scene Graph Encoding and Matching Network for
+UAV Visual Localization" (CSMG, §III).
 
 A frozen backbone's stage map (VGG16 conv4 without its pooling, 28 × 28 × 512 at 224²; or the
 default backbone's stride-16 stage) feeds two heads:

@@ -1,5 +1,6 @@
-"""The GRNN network of 000_e5fb82e85a2544a6.txt §III-B: spatial correlation (Alg. 1–3),
-temporal correlation (Eq. 2) and node prediction (Eq. 3), over block-diagonal graph batches.
+"""The GRNN network of Felicioni et al., "Vision-based Topological Localization for MAVs" §III-B:
+spatial correlation (Alg. 1–3), temporal correlation (Eq. 2) and node prediction (Eq. 3), over
+block-diagonal graph batches.
 
 Sizes follow §III-C2: every Φ is Linear → ReLU → Dropout(0.2) → Linear with a 512-unit hidden
 layer; Φ^v outputs ``phi_v_out`` (the paper says 256 in §III-B2 and 128 in §III-C2; we take

@@ -1,5 +1,5 @@
-"""NetVLAD pooling (Arandjelović et al., CVPR 2016; restated as Eq. (2) of
-001_ede4e435f9d75307.txt):
+"""NetVLAD pooling (Arandjelović et al., CVPR 2016; restated as Eq. (2) of the CSMG paper, "A Scene
+Graph Encoding and Matching Network for UAV Visual Localization"):
 
     V(j, k) = Σ_i ᾱ_k(x_i) (x_i(j) − c_k(j)),   ᾱ_k(x_i) = softmax_k(w_kᵀ x_i + b_k)
 

@@ -1,5 +1,5 @@
-"""The non-local block of Wang et al. (CVPR 2018), as 001_ede4e435f9d75307.txt (CSMG) Eq. (1)
-writes it:
+"""The non-local block of Wang et al. (CVPR 2018), as Eq. (1) of the CSMG paper ("A Scene Graph
+Encoding and Matching Network for UAV Visual Localization") writes it:
 
     z_i = W_z y_i + x_i,   y = softmax(xᵀ W_θ W_φ x̂) g(x̂),   x̂ = maxpool(x)
 

@@ -1,5 +1,6 @@
-"""The building blocks of the RGB-D place-recognition method of 002_cfd69b13c0f1f8ed.txt
-(dual-branch fusion and time-constrained graph attention, "TC-GAT").
+"""The building blocks of the RGB-D place-recognition method of "Enhancing Visual Place Recognition
+with Multi-modal Features and Time-constrained Graph Attention Aggregation" (dual-branch fusion and
+time-constrained graph attention, "TC-GAT").
 
 - :class:`NoiseFilter` — the noise filter module, Eq. (1): channel max, min and mean of the
   depth features, [max − min; mean − min], a 7 × 7 convolution, a sigmoid, multiplied into F_D.

@@ -1,4 +1,5 @@
-"""GRNN's re-ranking module (000_e5fb82e85a2544a6.txt §III-B5) as a component the localizer owns.
+"""GRNN's re-ranking module (Felicioni et al., "Vision-based Topological Localization for MAVs"
+§III-B5) as a component the localizer owns.
 
 "We extract patches at multiple scales and compute VLAD descriptors on the images of the top-5
 candidate micro nodes and on the current observation ... The consistency scores are then

@@ -2,15 +2,15 @@
 and country land — a road grid, town blocks of buildings of several heights, parks with trees,
 crop fields, water, parking lots with cars — rendered with pybullet's TinyRenderer.
 
-The topological map is a grid of square reference **tiles** seen straight from above (the
-"satellite map" of 001_ede4e435f9d75307.txt: one macro node per tile, 4-neighbour edges, one
-micro node per tile or one per heading). The top-down views come from a camera 4 km up with a
-field of view that just covers the tile — TinyRenderer does not render orthographic
-projections, and at that distance a 30 m building's parallax is under a pixel. Drone **queries**
-are oblique views (pitch 30–60° below the horizon, altitudes 40–90 m, any heading) along
-spiral flights around a point (University-1652's drone views) and straight passes (ALTO's),
-each labelled with the tile under the camera's view centre (the optical axis meets the
-ground there); a view centre outside the map is unlabelled.
+The topological map is a grid of square reference **tiles** seen straight from above (the "satellite
+map" of the CSMG paper, "A Scene Graph Encoding and Matching Network for UAV Visual Localization":
+one macro node per tile, 4-neighbour edges, one micro node per tile or one per heading). The
+top-down views come from a camera 4 km up with a field of view that just covers the tile —
+TinyRenderer does not render orthographic projections, and at that distance a 30 m building's
+parallax is under a pixel. Drone **queries** are oblique views (pitch 30–60° below the horizon,
+altitudes 40–90 m, any heading) along spiral flights around a point (University-1652's drone views)
+and straight passes (ALTO's), each labelled with the tile under the camera's view centre (the
+optical axis meets the ground there); a view centre outside the map is unlabelled.
 
 Sets: ``train`` (flights over the training worlds), ``tr-t`` (new flights over them), ``test``
 (flights over unseen worlds), ``test-shift`` (the same unseen worlds flown in autumn under a

@@ -1,6 +1,7 @@
-"""MAV flights through a voxel map (000_e5fb82e85a2544a6.txt §III-C1): a random start and goal in
-free 3D space, a collision-free shortest path between them (retrying when none exists), smoothed,
-sampled at a fixed step, yaw following the motion with noise, height varying inside the free band.
+"""MAV flights through a voxel map (Felicioni et al., "Vision-based Topological Localization for
+MAVs" §III-C1): a random start and goal in free 3D space, a collision-free shortest path between
+them (retrying when none exists), smoothed, sampled at a fixed step, yaw following the motion with
+noise, height varying inside the free band.
 
 The path search runs on a 2× coarser grid of voxels with at least ``clearance`` metres to the
 nearest obstacle, with edge costs that grow near walls (step × (1 + wall_weight / clearance)), so

@@ -1,5 +1,6 @@
 """``topocli simulate`` presets built on pybullet: procedural indoor scenes, skeleton graphs with
-rendered micro views, MAV flights, and the evaluation sets of 000_e5fb82e85a2544a6.txt §IV-A.
+rendered micro views, MAV flights, and the evaluation sets of §IV-A of Felicioni et al.,
+"Vision-based Topological Localization for MAVs".
 
 Every environment is generated from its own seed (spawned from ``--seed`` by its index), in a
 worker process with its own pybullet client, so the output is byte-identical for a seed whatever
@@ -36,8 +37,8 @@ from topocli.sim.scene import (
 )
 from topocli.storage import write_json_atomic
 
-# Merge radius and edge length give the paper's graph density (70 ± 10 micro nodes a scene,
-# 000_e5fb82e85a2544a6.txt §IV-A) on the footprints of topocli.sim.scene.STYLES.
+# Merge radius and edge length give the MAV paper's graph density (70 ± 10 micro nodes a scene,
+# §IV-A) on the footprints of topocli.sim.scene.STYLES.
 GRAPH_PARAMS = VoxelGraphParams(
     clearance=0.35, merge_radius=1.8, max_edge_length=5.0, coverage_radius=2.0
 )

@@ -1,4 +1,5 @@
-"""Procedural indoor scenes for the pybullet simulator (000_e5fb82e85a2544a6.txt §III-C1).
+"""Procedural indoor scenes for the pybullet simulator (Felicioni et al., "Vision-based Topological
+Localization for MAVs" §III-C1).
 
 A scene is generated as plain data first (:class:`SceneSpec`: rooms, doors, furniture parts,
 pictures, markers, textures, light), from which both the occupancy voxels and the pybullet bodies
@@ -90,7 +91,7 @@ class SceneStyle:
 
 
 # Footprints are sized so that the skeleton graphs (GRAPH_PARAMS of topocli.sim.indoor) have
-# about the 70 ± 10 micro nodes per scene of 000_e5fb82e85a2544a6.txt §IV-A (measured in
+# about the 70 ± 10 micro nodes per scene of the MAV paper, §IV-A (measured in
 # docs/benchmark.md); the test-ph style P is one small scene (the paper's Test-Ph: 48).
 STYLES = {
     "A": SceneStyle(name="A", footprint_m=(10.0, 12.5)),

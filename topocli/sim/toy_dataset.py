@@ -1,9 +1,10 @@
 """Writes toy-world datasets in the native format: the ``toy`` preset of ``topocli simulate``,
 and single-environment graphs of any size for ``topocli bench``.
 
-Evaluation sets follow 000_e5fb82e85a2544a6.txt §IV-A with appearance styles: style A for
-``train``, ``tr-t`` (same worlds, new flights) and ``tr-a`` (new worlds); style B for ``test``;
-style C (dim, warm light, noisier sensor) for ``test-shift``, one larger world.
+Evaluation sets follow §IV-A of Felicioni et al., "Vision-based Topological Localization for MAVs",
+with appearance styles: style A for ``train``, ``tr-t`` (same worlds, new flights) and ``tr-a`` (new
+worlds); style B for ``test``; style C (dim, warm light, noisier sensor) for ``test-shift``, one
+larger world.
 """
 
 from __future__ import annotations

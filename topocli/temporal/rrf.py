@@ -1,5 +1,6 @@
-"""The multi-view Bayes filter of 004_fbef92ff8774d780.txt §3.2 as a wrapper for any backend
-(``name+rrf``, or ``--fusion rrf`` on ``localize`` and ``compare``).
+"""The multi-view Bayes filter of Yoshida et al., "Classification and Embedding of Semantic Scene
+Graphs for Active Cross-Domain Self-Localization" §3.2, as a wrapper for any backend (``name+rrf``,
+or ``--fusion rrf`` on ``localize`` and ``compare``).
 
 The seed fuses each new view into a belief over places with a Bayes filter whose motion model is
 noise-free (a forward move along the route shifts the belief exactly, no marginalisation) and
