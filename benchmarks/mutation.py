@@ -36,7 +36,10 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
         ["topocli/rerank/*"],
         ["tests/test_rerank.py", "tests/test_faithful_retrieval.py", "tests/test_grnn.py", *BLOCKS],
     ),
-    "temporal": (["topocli/temporal/*"], ["tests/test_seqslam.py", "tests/test_s2g.py", *BLOCKS]),
+    "temporal": (
+        ["topocli/temporal/*"],
+        ["tests/test_seqslam.py", "tests/test_s2g.py", "tests/test_faithful_retrieval.py", *BLOCKS],
+    ),
     "features": (
         ["topocli/features/*"],
         ["tests/test_features.py", "tests/test_mlf.py", "tests/test_netvlad.py"],
