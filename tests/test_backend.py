@@ -159,8 +159,9 @@ def test_a_backend_without_a_card_is_described_from_its_class():
 
 
 def test_no_plugin_imports_another_plugin():
-    """DESIGN §3: a plugin imports topocli's public API only; blocks two backends share live
-    in topocli/ (the GRNN network that goln's paper row reuses is topocli.nn.grnn)."""
+    """docs/architecture.md, 'Plugins': a plugin imports topocli's public API only; blocks two
+    backends share live in topocli/ (the GRNN network that goln's paper row reuses is
+    topocli.nn.grnn)."""
     import ast
     from pathlib import Path
 

@@ -1,7 +1,7 @@
 """topocli: vision-based topological localization toolkit.
 
 Public API for backends and users: the graph model, the data model, the Localizer interface and
-the metric suite. Plugins import only from here and from the modules named in docs/backends.md.
+the metric suite. Plugins import only from here and from the modules named in docs/writing-a-backend.md.
 """
 
 from topocli.backend import FitReport, Localizer, Prediction

@@ -1,4 +1,5 @@
-"""The Localizer interface, Prediction, and the entry-point registry (DESIGN §5).
+"""The Localizer interface, Prediction, and the entry-point registry (docs/architecture.md,
+'The backend interface').
 
 A backend is one :class:`Localizer` subclass with a ``Config`` dataclass; it registers under
 the entry-point group ``topocli.backends``. Variants of a method (``patchnetvlad:5``,
@@ -520,7 +521,7 @@ def backend_card(name: str) -> BackendCard:
 
 
 # Wrappers that turn any backend's per-frame scores into something else, addressed as a suffix
-# of the backend spec (``netvlad:kmeans+seq``; DESIGN §10).
+# of the backend spec (``netvlad:kmeans+seq``; docs/architecture.md, 'Backend specs').
 WRAPPERS = ("seq", "rrf")
 
 

@@ -1,4 +1,4 @@
-"""Errors with a one-line message and an optional hint (DESIGN §7).
+"""Errors with a one-line message and an optional hint (docs/architecture.md, 'Errors').
 
 The CLI prints ``error: <message>`` (and ``hint: <hint>``) to stderr and exits with
 ``exit_code``: 2 for bad input, 1 for an internal failure.

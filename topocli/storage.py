@@ -1,7 +1,7 @@
 """Atomic output: every file or directory is written under a temporary name, then renamed.
 
 A reader never sees a half-written graph, dataset, checkpoint or results file, even when the
-writer is interrupted (DESIGN §7).
+writer is interrupted (docs/architecture.md, 'Storage').
 """
 
 from __future__ import annotations

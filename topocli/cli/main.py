@@ -1,4 +1,4 @@
-"""Entry point: the click group and the error policy of DESIGN §7.
+"""Entry point: the click group and the error policy (docs/architecture.md, 'Errors').
 
 Bad input prints one ``error: …`` line (and a ``hint: …``) on stderr and exits 2; an internal
 failure exits 1; Ctrl-C exits 130. ``--debug`` shows the traceback instead.

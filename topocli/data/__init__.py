@@ -1,4 +1,4 @@
-"""Frames, sequences, environments and datasets (DESIGN §4), with the native on-disk format."""
+"""Frames, sequences, environments and datasets, with the native on-disk format."""
 
 from topocli.data.model import Dataset, Environment, Frame, FrameRecord, Sequence
 from topocli.data.native import DATASET_SCHEMA, DatasetWriter, load_dataset

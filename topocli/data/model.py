@@ -1,4 +1,4 @@
-"""The data model of DESIGN §4: Frame, Sequence, Environment, Dataset.
+"""The data model (docs/architecture.md, 'Datasets'): Frame, Sequence, Environment, Dataset.
 
 Images load lazily: a Sequence holds what frames.csv says about its frames — a :class:`FrameTable`
 of columns, about 90 bytes a frame, each frame's :class:`FrameRecord` made when asked for — and
@@ -60,7 +60,7 @@ class FrameRecord:
     gt_micro: int = NO_GT
     gt_macro: int = NO_GT
     # Every true match (micro ids) where a dataset gives a set, as place-recognition benchmarks
-    # do: None = not given, () = known to have no true match (DESIGN §6 "report both").
+    # do: None = not given, () = known to have no true match (docs/metrics.md: both denominators).
     matches: tuple[int, ...] | None = None
 
     def has(self, modality: str) -> bool:

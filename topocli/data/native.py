@@ -1,4 +1,4 @@
-"""The native dataset format (DESIGN §4).
+"""The native dataset format (docs/dataset-format.md).
 
 ::
 

@@ -15,8 +15,8 @@ consecutive ones (metres where positions are known, else frames). Each query kee
 match as a set (``gt_matches`` in frames.csv) for place-recognition Recall@N, plus a single
 ``gt_micro``/``gt_macro`` (the match closest to the query, or the middle one) for MNA and OHA.
 Queries without any true match are kept and marked, so that both denominators peers use can be
-reported (DESIGN §6). ``.npy`` files holding Python objects are read by a restricted unpickler
-that admits numpy arrays and nothing else (never a general pickle load).
+reported (docs/metrics.md). ``.npy`` files holding Python objects are read by a restricted
+unpickler that admits numpy arrays and nothing else (never a general pickle load).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The metric suite of DESIGN §6, as pure numpy functions.
+"""The metric suite (docs/metrics.md), as pure numpy functions.
 
 For frame k with ground-truth micro node g (macro G) and a ranking r1, r2, … of micro ids, with
 ``macro(r)`` the macro node of micro node r and ``hop(a, b)`` the hop distance on the macro graph

@@ -3,7 +3,7 @@
 The runner embeds each environment's graph once (``prepare``), then feeds every sequence of
 that environment frame by frame (``reset`` + ``step``), keeping the top-20 of each prediction
 and per-stage timings. :func:`evaluate` turns the runs into per-environment metrics and their
-mean ± std per evaluation set (DESIGN §6).
+mean ± std per evaluation set (docs/metrics.md).
 """
 
 from __future__ import annotations
@@ -319,7 +319,7 @@ def _score_block(
     matches = [m for m, k in zip(matches, keep, strict=True) if k]
     n = len(gt_macro)
     ranked_macro = graph.macro_of[ranking]
-    # every hop metric asks whether a place is within one hop (DESIGN §6): on a large graph
+    # every hop metric asks whether a place is within one hop (docs/metrics.md): on a large graph
     # that is a look-up in the adjacency, not a search per true place
     hops = functools.partial(graph.hops_between, limit=1)
 

@@ -1,5 +1,6 @@
-"""The on-disk feature cache (DESIGN §7): backbone outputs computed once per (dataset, backbone,
-weights, layers, image size) and reused by every backend and every ``compare`` run.
+"""The on-disk feature cache (docs/architecture.md, 'The feature cache'): backbone outputs
+computed once per (dataset, backbone, weights, layers, image size) and reused by every backend
+and every ``compare`` run.
 
 Layout under the dataset: ``.topocli-cache/features/<key>/`` with ``spec.json`` and shards
 ``part-NNNNN.safetensors`` + ``part-NNNNN.json`` (the image paths, relative to the dataset, and

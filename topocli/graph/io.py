@@ -1,4 +1,4 @@
-"""graph.json reading and writing with full validation (DESIGN §3).
+"""graph.json reading and writing with full validation (docs/graph-format.md).
 
 A graph on disk is a directory holding ``graph.json``; every view path is relative to that
 directory and must stay inside it.

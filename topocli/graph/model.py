@@ -1,5 +1,5 @@
-"""The topological graph of DESIGN §3: macro nodes (places) holding micro nodes (views), and
-undirected edges between macro nodes.
+"""The topological graph (docs/graph-format.md): macro nodes (places) holding micro nodes
+(views), and undirected edges between macro nodes.
 
 Micro ids are global and contiguous (0..N-1) so that a backend's score vector indexes them
 directly; ``graph.macro_of[micro]`` maps a micro node back to its macro node.
@@ -193,8 +193,8 @@ class TopoGraph:
         number of pairs (compare scores a block of frames at a time: runner.SCORE_BLOCK).
 
         ``limit``: counts above it are ``inf`` — all a "within k hops" metric needs; on a large
-        graph each search then stops at ``limit`` hops, and ``limit`` 1 (every metric of DESIGN
-        §6) is a look-up in the adjacency, no search at all."""
+        graph each search then stops at ``limit`` hops, and ``limit`` 1 (every hop metric of
+        docs/metrics.md) is a look-up in the adjacency, no search at all."""
         a, b = np.broadcast_arrays(np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64))
         if self.n_macro <= self.DENSE_HOPS_MAX:
             d = self.hop_distances[a, b]

@@ -1,9 +1,10 @@
-"""The base of the place classifiers (DESIGN §10): a classifier that learns the places of one
-environment, fitted in ``prepare`` on the map it is given — each node view, random crops of it
-(a step forward or a small turn) and, with ``hsv``, the indoor-navigation thesis's lightness
-copies (§5.1.1: the HSV value channel × 0.2, 0.4, 1.4 and 1.6, clipped) — and then one
-classification per frame. The map's places (macro nodes; ``classes="micro"``: each view its own
-class) are the classes; a micro node scores its class's log-probability.
+"""The base of the place classifiers (docs/architecture.md, 'Place classifiers'): a classifier
+that learns the places of one environment, fitted in ``prepare`` on the map it is given — each
+node view, random crops of it (a step forward or a small turn) and, with ``hsv``, the
+indoor-navigation thesis's lightness copies (§5.1.1: the HSV value channel × 0.2, 0.4, 1.4 and
+1.6, clipped) — and then one classification per frame. The map's places (macro nodes;
+``classes="micro"``: each view its own class) are the classes; a micro node scores its class's
+log-probability.
 
 A subclass says how images become the classifier's input (:meth:`fit_encode`, :meth:`encode`,
 :meth:`batch`) and what the network is (:meth:`make_net`); the training loop (Adam,

@@ -8,8 +8,9 @@ layer; Φ^v outputs ``phi_v_out`` (the paper says 256 in §III-B2 and 128 in §I
 up); Φ^{v,u} and Φ^u output 512; the temporal GCN is one 512 → 512 layer. The two Node Model
 calls of Alg. 1 have their own weights (Battaglia-style blocks are not shared).
 
-Shared by two backends (DESIGN §3: such blocks live in ``topocli/nn``, not in a plugin):
-``grnn`` and ``goln``, whose paper row is this network without MLF, TC and GC.
+Shared by two backends (docs/architecture.md, 'Shared blocks': such blocks live in
+``topocli/nn``, not in a plugin): ``grnn`` and ``goln``, whose paper row is this network
+without MLF, TC and GC.
 """
 
 from __future__ import annotations

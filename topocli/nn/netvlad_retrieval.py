@@ -1,5 +1,5 @@
 """NetVLAD retrieval as a Localizer base, shared by the ``netvlad`` and ``patchnetvlad`` backends
-(DESIGN §2: building blocks two backends use live once in ``topocli/nn``).
+(docs/architecture.md, 'Shared blocks': code two backends use lives once under ``topocli/``).
 
 Local descriptors are a backbone stage's feature map, read from the shared feature cache; the
 NetVLAD layer is initialised by k-means on local descriptors of the map images and, when

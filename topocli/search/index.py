@@ -1,4 +1,4 @@
-"""Nearest-neighbour search over a map's micro-node descriptors (DESIGN §5, large maps).
+"""Nearest-neighbour search over a map's micro-node descriptors (large maps: docs/scale.md).
 
 A retrieval backend scores a query descriptor against every micro node of the map. Up to
 ``index_above`` micro nodes that is one exact matrix-vector product (the papers' protocol, and

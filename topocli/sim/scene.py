@@ -23,7 +23,7 @@ import numpy as np
 from topocli.data.occupancy import Occupancy
 from topocli.sim.maze import spanning_tree_with_loops
 
-# Semantic classes (DESIGN / issue 4); 0 = nothing (beyond the far plane).
+# Semantic classes (issue 4); 0 = nothing (beyond the far plane).
 CLASSES = {
     "none": 0,
     "wall": 1,

@@ -7,8 +7,8 @@ distance. A pinhole camera at height z renders RGB, depth (metres along the ray)
 classes (wall, floor, ceiling, picture) column by column, vectorised with numpy.
 
 It is small and fast on purpose: it drives tests, latency benchmarks on graphs of any size and
-the toy demo. Its graphs follow DESIGN §3: one macro node per lattice place, four micro views
-at yaw 0°, 90°, 180°, 270°, ``free-line`` edges along corridors.
+the toy demo. Its graphs (docs/graph-format.md) have one macro node per lattice place, four
+micro views at yaw 0°, 90°, 180°, 270°, and ``free-line`` edges along corridors.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ RES = 0.1  # occupancy resolution in metres
 
 @dataclass
 class ToyStyle:
-    """Appearance parameters of a family of toy worlds (the styles of DESIGN §4 sets)."""
+    """Appearance parameters of a family of toy worlds (the styles of the evaluation sets)."""
 
     name: str = "A"
     hue_range: tuple[float, float] = (0.0, 1.0)  # wall hue family (0..1)

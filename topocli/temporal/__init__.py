@@ -1,5 +1,5 @@
-"""Temporal wrappers that work for any backend (DESIGN §10): they take a Localizer's per-frame
-scores and use only frames up to the current one."""
+"""Temporal wrappers that work for any backend (docs/architecture.md, 'Temporal wrappers'):
+they take a Localizer's per-frame scores and use only frames up to the current one."""
 
 from topocli.temporal.rrf import RRFConfig, RRFLocalizer, reciprocal_ranks, rrf
 from topocli.temporal.seqslam import (

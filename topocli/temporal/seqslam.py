@@ -1,6 +1,6 @@
 """Sequence matching in the manner of SeqSLAM (Milford & Wyeth, "SeqSLAM: Visual route-based
 navigation for sunny summer days and stormy winter nights", ICRA 2012), as a streaming wrapper
-over any backend's per-frame scores (DESIGN §10).
+over any backend's per-frame scores (docs/architecture.md, 'Temporal wrappers').
 
 Per frame, the backend's scores become a difference vector over the references (the micro nodes,
 in id order), contrast-enhanced over a local window of references (Eq. (3) of the paper). The

@@ -1,7 +1,7 @@
-"""The frame of every temporal wrapper (DESIGN §10): a Localizer around another one that does
-all the image work, training, weights and checkpoints, and re-scores its per-frame predictions
-using only frames up to the current one. Subclasses implement :meth:`fuse` (and, for state that
-a new map or sequence must clear, :meth:`clear`)."""
+"""The frame of every temporal wrapper (docs/architecture.md, 'Temporal wrappers'): a Localizer
+around another one that does all the image work, training, weights and checkpoints, and
+re-scores its per-frame predictions using only frames up to the current one. Subclasses
+implement :meth:`fuse` (and, for state that a new map or sequence must clear, :meth:`clear`)."""
 
 from __future__ import annotations
 
