@@ -38,7 +38,13 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     ),
     "temporal": (
         ["topocli/temporal/*"],
-        ["tests/test_seqslam.py", "tests/test_s2g.py", "tests/test_faithful_retrieval.py", *BLOCKS],
+        [
+            "tests/test_temporal_contracts.py",
+            "tests/test_seqslam.py",
+            "tests/test_s2g.py",
+            "tests/test_faithful_retrieval.py",
+            *BLOCKS,
+        ],
     ),
     "features": (
         ["topocli/features/*"],

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Table I and Table II of the MAV paper (Felicioni et al., "Vision-based Topological Localization
 # for MAVs") on the default benchmark: every training, then one comparison, with 95 % intervals and
-# the paired tests of issue 15. Each training is resumable (re-run this script after an
+# paired tests. Each training is resumable (re-run this script after an
 # interruption: finished checkpoints are kept, an unfinished training continues from its last
 # epoch). On 2 cores: about 100 min per graph-localizer training (20 epochs × ~300 s), so plan on a
 # day for all of them.
@@ -32,7 +32,7 @@ train goln goln
 # the same way, which tests/test_graph_baselines.py shows predicts exactly what grnn:base does
 train grnn:mlf grnn-mlf $G
 train grnn:tc grnn-tc $G
-# issue 15's model-fidelity hypotheses
+# model-fidelity hypotheses (not the paper's model)
 train grnn:l2 grnn-l2 $G
 train grnn:place grnn-place $G
 train grnn:xu grnn-xu $G

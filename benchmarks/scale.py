@@ -1,4 +1,4 @@
-"""Scale benchmark (issue 21): descriptor search over a million micro nodes, GRNN's step on a
+"""Scale benchmark: descriptor search over a million micro nodes, GRNN's step on a
 10 000-place graph with and without the k-hop window, and ``compare`` on 1 vs 2 workers.
 
     .venv/bin/python benchmarks/scale.py retrieval --micro 1000000 --out runs/scale-retrieval.json
@@ -94,7 +94,7 @@ def _ann_difficulty(x: np.ndarray, q: np.ndarray, truth: np.ndarray, lists: int)
     """How much an inverted file and an HNSW graph must search for exact search's answers on
     one set: exact R@1 (micro node), then by share of ``lists`` probed (0: auto_nlist) and by
     HNSW efSearch, the share of queries whose approximate top-1 is exact's top-1 and the
-    approximate R@1 over exact R@1 — the target's measure (issue 21), which counts only the
+    approximate R@1 over exact R@1 — the target's measure (docs/scale.md), which counts only the
     queries exact search gets right."""
     import faiss
 

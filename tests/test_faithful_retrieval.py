@@ -1,4 +1,4 @@
-"""Issue 14: feature maps at their designed size, per-map fitting, re-ranking that can flip a
+"""Feature maps at their designed size, per-map fitting, re-ranking that can flip a
 wrong NetVLAD top-1, rank fusion, and --param overrides."""
 
 import numpy as np

@@ -5,7 +5,7 @@ The MAV paper's features (Felicioni et al., "Vision-based Topological Localizati
 by a PCA to 512 dimensions fitted on the training graphs' node images (§III-C2). GRNN, GOLN and
 ST-GLN consume exactly these vectors (``x`` for micro nodes, ``u`` for the frame); this backend
 ranks the micro nodes by the cosine of ``u`` and ``x``. It is the cheapest test of what the networks
-add (issue 15): if a learned graph localizer does not beat this row on unseen scenes, its network
+add: if a learned graph localizer does not beat this row on unseen scenes, its network
 adds nothing there.
 
 Variants: ``mlf:map`` fits the PCA on each map's own node images instead (training-free, as

@@ -119,7 +119,7 @@ def gcn_place_operator_scipy(graph: TopoGraph) -> sparse.csr_matrix:
     """N × N lift of Â in which the views of a place share their state: entry ((i, a), (z, b))
     = Â[i, z] / |views of z| for *every* view b of z (z = i included), so each view receives
     the mean state of every view of itself and of each adjacent place. The alternative reading
-    of the paper's Z ∈ R^{M×4×512} (issue 15) to :func:`gcn_operator_scipy`'s, where state
+    of the paper's Z ∈ R^{M×4×512} to :func:`gcn_operator_scipy`'s, where state
     moves only between views of the same heading."""
     a_hat = _gcn_macro(graph)
     members = _macro_members(graph)

@@ -62,7 +62,7 @@ class GraphTrainingConfig:
     image_size: int | None = None  # None: the images' own size
     feature_dim: int = 512  # PCA output
     # "none": the paper's features (neither normalised before nor after the PCA); "l2": each
-    # feature vector L2-normalised before the PCA and again after it (issue 15's hypothesis)
+    # feature vector L2-normalised before the PCA and again after it (a hypothesis, not the paper's)
     feature_norm: str = "none"
     # The paper's optimiser (§III-C2: Adam, lr 1e-4, ×0.7 every 20 of 80 epochs) with the
     # epoch count scaled to the budget and the decay steps in proportion (every epochs / 4).

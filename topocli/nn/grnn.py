@@ -25,7 +25,7 @@ from topocli.nn.graph import MLP, GraphBatch
 class NodeModel(nn.Module):
     """Alg. 2: X' = Φ^{v,u}([X; mean over self and neighbour macro nodes of Φ^v(X); ρ^{u→v}(u)]).
 
-    ``product``: the input also carries X ⊙ u (issue 15's experiment ``grnn:xu``: the network is
+    ``product``: the input also carries X ⊙ u (the experiment ``grnn:xu``: the network is
     handed the per-dimension agreement of node and frame instead of having to learn it from
     the concatenation). Not in the paper."""
 

@@ -82,8 +82,8 @@ INDOOR_PRESETS: dict[str, IndoorPreset] = {
     ),
     # default with domain-randomised training scenes (style R) for train, tr-t and tr-a; the
     # seeds are drawn in the same order, so every test set (test, test-ph, test-night,
-    # test-season, test-shift) is the very same as default's: issue 15's experiment on
-    # training diversity
+    # test-season, test-shift) is the very same as default's: the experiment on training
+    # diversity
     "paper": IndoorPreset(
         image_size=512,
         train_scenes=400,
@@ -102,7 +102,7 @@ INDOOR_PRESETS: dict[str, IndoorPreset] = {
 
 # default with domain-randomised training scenes (style R) for train, tr-t and tr-a; the seeds
 # are drawn in the same order, so every test set (test, test-ph, test-night, test-season,
-# test-shift) is the very same as default's: issue 15's experiment on training diversity
+# test-shift) is the very same as default's: the experiment on training diversity
 INDOOR_PRESETS["diverse"] = replace(INDOOR_PRESETS["default"], train_style="R")
 
 

@@ -1,4 +1,4 @@
-"""Synthetic building-scale data for the scale benchmarks (benchmarks/scale.py, issue 21).
+"""Synthetic building-scale data for the scale benchmarks (benchmarks/scale.py).
 
 Rendering a million views is out of reach on a laptop, and search and message passing do not
 need pixels: they need descriptors with the structure of a place-recognition map, and graphs

@@ -23,7 +23,7 @@ import numpy as np
 from topocli.data.occupancy import Occupancy
 from topocli.sim.maze import spanning_tree_with_loops
 
-# Semantic classes (issue 4); 0 = nothing (beyond the far plane).
+# Semantic classes; 0 = nothing (beyond the far plane).
 CLASSES = {
     "none": 0,
     "wall": 1,
@@ -212,8 +212,8 @@ def draw_style(style: SceneStyle, rng: np.random.Generator) -> SceneStyle:
     )
 
 
-# Condition changes (issue 15): the map's views are rendered in the scene as generated, flights
-# of a condition set in the scene changed as below (condition_variant).
+# Condition changes: the map's views are rendered in the scene as generated, flights of a
+# condition set in the scene changed as below (condition_variant).
 CONDITIONS = ("night", "season")
 
 

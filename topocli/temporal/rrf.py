@@ -130,11 +130,11 @@ class MotionModel:
         yaw.append(np.tile(turn, len(cells)))
         self.pos = np.concatenate(pos)
         self.yaw = np.concatenate(yaw)
-        self._build_lookup(graph)
+        self._build_lookup()
         self.state_micro = self._micro_at(self.pos, self.yaw)
         self.n_micro = graph.n_micro
 
-    def _build_lookup(self, graph: TopoGraph) -> None:
+    def _build_lookup(self) -> None:
         """Rasters for :meth:`_micro_at`: the nearest place of every ``cell`` × ``cell`` square
         over the map (−1 farther than ``radius``; at most ~4 M cells, 0.1 m on maps up to
         200 m across) and, per place and heading bin (``HEADING_BINS`` = 5° each), its view
