@@ -156,7 +156,8 @@ def test_state_grid_by_hand():
     assert np.allclose(np.unique(mm.yaw[g.n_micro :]), 2 * np.pi * np.arange(8) / 8)
     # a cell exactly 0.75 m from a place (x = -0.75 on a 0.25-m grid) is a state too
     fine = MotionModel(g, resolution=0.25, headings=3)
-    assert (-0.75, 0.0) in cells_of(fine) and (-1.0, 0.0) not in cells_of(fine)
+    assert {(-0.75, 0.0), (2.75, 0.0)} <= cells_of(fine)  # both ends of the grid
+    assert (-1.0, 0.0) not in cells_of(fine)
     assert np.allclose(np.unique(fine.yaw[g.n_micro :]), 2 * np.pi * np.arange(3) / 3)
     assert max(np.hypot(*(np.array(c) - (min(2, max(0, round(c[0]))), 0))) for c in
                cells_of(fine)) == pytest.approx(0.75)  # fmt: skip
@@ -190,7 +191,8 @@ def test_lookup_takes_the_nearest_place_and_the_nearest_heading():
     assert at(0.0, 0.0, 80 * RAD)[0] == 1 and at(0.0, 0.0, 170 * RAD)[0] == 2
     assert at(0.0, 0.0, -100 * RAD)[0] == 3
     assert at(-2.5, 0.0, 0.0)[0] == 0  # 2.5 m behind place 0, inside the 3-m radius
-    assert at(-3.5, 0.0, 0.0)[0] == -1  # beyond it
+    assert at(-3.5, 0.0, 0.0)[0] == -1  # beyond it, off the raster
+    assert at(-2.5, -2.5, 0.0)[0] == -1  # beyond it in the raster's corner
 
 
 def test_lookup_without_a_radius_covers_the_places_and_one_metre_around():
@@ -249,7 +251,8 @@ def test_views_without_a_pose_are_fused_where_they_are():
     expect = mm.marginal(now[here] + a[here] + moved + c[here])
     got = fuse_views(mm, pose, now, [(None, a), (then, b), (None, c)])
     assert got == pytest.approx(expect, rel=1e-12)
-    assert fuse_views(None, None, now, []).tolist() == now.tolist()
+    alone = fuse_views(None, None, now, [])
+    assert alone.dtype == np.float64 and alone.tolist() == now.tolist()
     assert fuse_views(mm, None, now, [(then, a)]) == pytest.approx(now + a)
 
 
