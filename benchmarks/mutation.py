@@ -48,7 +48,14 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     ),
     "features": (
         ["topocli/features/*"],
-        ["tests/test_features.py", "tests/test_mlf.py", "tests/test_netvlad.py"],
+        [
+            "tests/test_features.py",
+            "tests/test_mlf.py",
+            "tests/test_netvlad.py",
+            "tests/test_faithful_retrieval.py",
+            "tests/test_s2g.py",
+            *BLOCKS,
+        ],
     ),
     "nn": (
         ["topocli/nn/*"],

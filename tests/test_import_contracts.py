@@ -1,0 +1,58 @@
+"""The import contracts of pyproject.toml (``lint-imports``): kept by the code as it is, and
+broken, with a message naming the import, as soon as a lower layer imports a higher one."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+LINT = Path(sys.executable).with_name("lint-imports")
+
+pytestmark = pytest.mark.skipif(not LINT.exists(), reason=f"{LINT} not installed")
+
+
+def _lint(tree: Path) -> subprocess.CompletedProcess:
+    env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": f"{tree}:{tree / 'plugins'}"}
+    return subprocess.run(
+        [str(LINT), "--config", str(tree / "pyproject.toml"), "--no-cache"],
+        cwd=tree, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    """A copy of the packages and the contracts, to change without touching the checkout."""
+    dst = tmp_path_factory.mktemp("tree")
+    ignore = shutil.ignore_patterns("__pycache__", "*.egg-info")
+    shutil.copytree(ROOT / "topocli", dst / "topocli", ignore=ignore)
+    shutil.copytree(ROOT / "plugins", dst / "plugins", ignore=ignore)
+    shutil.copy(ROOT / "pyproject.toml", dst / "pyproject.toml")
+    return dst
+
+
+def test_the_code_keeps_every_contract(tree):
+    r = _lint(tree)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Contracts: 3 kept, 0 broken." in r.stdout
+
+
+def test_an_upward_import_breaks_the_layers_contract(tree):
+    model = tree / "topocli" / "graph" / "model.py"
+    text = model.read_text()
+    model.write_text(text + "\nfrom topocli.eval import metrics  # noqa: E402\n")
+    plugin = tree / "plugins" / "topocli_sad" / "__init__.py"
+    plugin_text = plugin.read_text()
+    plugin.write_text(plugin_text + "\nimport topocli_hog  # noqa: E402\n")
+    try:
+        r = _lint(tree)
+    finally:
+        model.write_text(text)
+        plugin.write_text(plugin_text)
+    assert r.returncode == 1
+    assert "Contracts: 1 kept, 2 broken." in r.stdout
+    assert "topocli.graph is not allowed to import topocli.eval:" in r.stdout
+    assert "- topocli.graph.model -> topocli.eval.metrics" in r.stdout
+    assert "topocli_sad is not allowed to import topocli_hog:" in r.stdout
