@@ -479,7 +479,8 @@ class GraphLocalizer(Localizer):
         prefix = f"{self.name}."
         self.model.load_state_dict(
             {
-                k.removeprefix(prefix): torch.as_tensor(v)
+                # a copy: a checkpoint's arrays are read-only, which torch warns about
+                k.removeprefix(prefix): torch.tensor(v)
                 for k, v in state.items()
                 if k.startswith(prefix)
             }
