@@ -104,7 +104,7 @@ def test_descriptors_and_topologies():
     assert (x[0] == histogram(sg, "brs")).all() and x.sum() == 6
 
 
-def test_cityscapes_table_is_the_seeds():
+def test_cityscapes_table_is_the_papers():
     lut = category_lookup("cityscapes")
     cats = ["sky", "tree", "building", "pole", "road", "sign", "other"]
     assert [cats[c] for c in lut[[0, 1, 2, 3, 5, 6, 7, 8, 9, 10, 13]]] == [

@@ -7,12 +7,12 @@ dataset): at each viewpoint the backend's scores of the view become the state �
 class-specific reciprocal-rank vector over the map's places (1 / rank of each place, a place
 scoring as its best view) — and, except at the last viewpoint, the planner picks an action, a
 forward move of 1 … ``actions`` times ``step`` metres along the route (the seed: 1–10 m). The
-views seen so far are fused by the seed's Bayes filter (:func:`topocli.temporal.rrf.fuse_views`:
+views seen so far are fused by the S2G paper's Bayes filter (:func:`topocli.temporal.rrf.fuse_views`:
 noise-free odometry motion, reciprocal rank fusion); the reward, given at the final viewpoint,
 is the reciprocal rank of the true place in that belief.
 
 The planner is Q-learning with nearest neighbours (Shah & Xie, "Q-learning with Nearest
-Neighbors", NeurIPS 2018, with the seed's k = 4, γ = 0.9, α = 0.1): Q-values are kept at anchor
+Neighbors", NeurIPS 2018, with the S2G paper's k = 4, γ = 0.9, α = 0.1): Q-values are kept at anchor
 states — every state met in training (a state is a function of its frame, so one anchor per
 frame) — and Q(s, ·) is the mean over the k anchors nearest to s (L2); an update moves the
 action's value at those k anchors by α towards the target (the reward after the last action,
@@ -23,7 +23,7 @@ metres further along the route (frames are 0.14 m apart on the default benchmark
 the route's end stays at its last frame). Rendering the same pose again would give the same
 image, so this is the simulator's view after the action, without re-rendering it.
 
-Training and test use different domains, as the seed's seasons: e.g. the planner learns on the
+Training and test use different domains, as the S2G paper's seasons: e.g. the planner learns on the
 day flights of the test scenes (``test``) and is tested on their night flights
 (``test-night``); the classifier is fitted on the map in either case.
 """
@@ -45,8 +45,8 @@ class ActiveConfig:
     gamma: float = 0.9
     alpha: float = 0.1
     k: int = 4  # NNQL's neighbourhood
-    epsilon: float = 0.1  # ε-greedy exploration in training (not stated by the seed)
-    episodes: int = 10_000  # training episodes per environment (the seed's, in its one campus)
+    epsilon: float = 0.1  # ε-greedy exploration in training (not stated by the S2G paper)
+    episodes: int = 10_000  # training episodes per environment (the S2G paper's, in its one campus)
     test_episodes: int = 1_000  # test episodes per environment
     rrf_k: float = 60.0  # the filter's reciprocal-rank constant (Cormack et al.)
 
@@ -206,7 +206,7 @@ def train_planner(env: Environment, episodes: int, rng: np.random.Generator) -> 
 
 def evaluate(env: Environment, policies: dict, episodes: int, seed: int) -> dict[str, dict]:
     """Top-1 accuracy at every viewpoint of ``episodes`` episodes per policy (the same start
-    frames for every policy), from the latest filter output, as the seed's §4.3."""
+    frames for every policy), from the latest filter output, as the S2G paper's §4.3."""
     starts = env.starts(episodes, np.random.default_rng(seed))
     out = {}
     for name, policy in policies.items():

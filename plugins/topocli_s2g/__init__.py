@@ -1,15 +1,15 @@
 """``s2g``: semantic scene graphs classified into places, after Yoshida et al., "Classification
 and Embedding of Semantic Scene Graphs for Active Cross-Domain Self-Localization".
 
-Each image becomes a semantic scene graph (:mod:`topocli.features.scene_graph`: the seed's seven
+Each image becomes a semantic scene graph (:mod:`topocli.features.scene_graph`: the S2G paper's seven
 categories, connected regions as nodes, adjacency as edges, region merging, the 189-valued
-bearing-range-semantic code per node). The places are the map's macro nodes (the seed's grid
+bearing-range-semantic code per node). The places are the map's macro nodes (the S2G paper's grid
 cells; a map from ``build-graph --grid`` gives exactly those). In ``prepare`` the classifier fits
 on the map it is given — its node views and random crops of them (the viewpoint variety of the
-seed's training traversal) — so map and queries can come from different domains, the seed's
+S2G paper's training traversal) — so map and queries can come from different domains, the S2G paper's
 cross-season setting (our test-night and test-season sets).
 
-- ``s2g`` — the seed's GCN (§3.2): sum message passing over each node and its neighbours, one
+- ``s2g`` — the S2G paper's GCN (§3.2): sum message passing over each node and its neighbours, one
   fully connected layer + ReLU per layer, mean readout, a fully connected layer and softmax over
   the places;
 - ``s2g:knn`` — kNN on the image's 189-d histogram of node codes (§4.2);
@@ -18,7 +18,7 @@ cross-season setting (our test-night and test-season sets).
   nodes, Table 2), ``s2g:image`` (one node for the whole image, Table 2's "BRS image"),
   ``s2g:norm`` (without region merging, Table 1's w/o RM).
 
-The seed's multi-view Bayes filter with reciprocal rank fusion is the ``+rrf`` wrapper
+The S2G paper's multi-view Bayes filter with reciprocal rank fusion is the ``+rrf`` wrapper
 (``--fusion rrf``), which applies to every backend.
 """
 

@@ -37,13 +37,13 @@ RGB_ONLY = frozenset({"rgb"})
 
 @dataclass
 class S2GConfig:
-    method: str = "gcn"  # gcn (the seed's classifier) or the §4.2 baselines knn, nbnn
+    method: str = "gcn"  # gcn (the S2G paper's classifier) or the §4.2 baselines knn, nbnn
     descriptor: str = "brs"  # brs (189-d 1-hot), s (7-d semantic), b-r-s (19-d 3-hot)
     topology: str = "regions"  # regions (the scene graph) or image (one node, Table 2)
     merge: bool = True  # RM: drop regions below 1,000 px of a 616 × 808 image (scaled)
     categories: str = "indoor"  # class table: indoor (topocli's simulator) or cityscapes
     segmenter: str | None = None  # a local segmentation model (RGB → classes) instead of the data's
-    # The training set of each map: its node views and random crops of them (the seed trains on a
+    # The training set of each map: its node views and random crops of them (the S2G paper trains on a
     # whole traversal; a crop of a side share in [crop_scale, 1], resized back, is a step forward
     # or a small turn). Not stated by the seed: the layer count and width, the optimiser, k.
     augment: int = 15  # crops per node view
@@ -76,7 +76,7 @@ def crop_views(labels: np.ndarray, n: int, min_scale: float, rng: np.random.Gene
 
 
 class S2GNet(nn.Module):
-    """The seed's GCN (§3.2): per layer, each node sums its own and its neighbours' features
+    """The S2G paper's GCN (§3.2): per layer, each node sums its own and its neighbours' features
     (a self-loop, as DGL's GCN examples add) and passes the sum through one fully connected
     layer and a ReLU; the node features are averaged (mean readout) and a fully connected layer
     gives the place logits (the softmax is the loss's)."""

@@ -4,21 +4,21 @@ Self-Localization".
 
 From a per-pixel class image:
 
-1. the classes are re-categorised into the seed's seven categories (``sky``, ``tree``,
-   ``building``, ``pole``, ``road``, ``sign``, ``other``) by a table: the seed's own from the
+1. the classes are re-categorised into the S2G paper's seven categories (``sky``, ``tree``,
+   ``building``, ``pole``, ``road``, ``sign``, ``other``) by a table: the S2G paper's own from the
    Cityscapes labels (:data:`CITYSCAPES_TABLE`, for a user's segmenter trained on Cityscapes) or
    the indoor analogue for topocli's simulator classes (:data:`INDOOR_TABLE`);
-2. connected regions of one category (4-connected, ``skimage.measure.label``: the seed's
-   flood fill) become the nodes; regions below ``min_area`` (the seed's 100 px of a 616 × 808
+2. connected regions of one category (4-connected, ``skimage.measure.label``: the S2G paper's
+   flood fill) become the nodes; regions below ``min_area`` (the S2G paper's 100 px of a 616 × 808
    image, scaled to the image's area) are dropped, and with region merging (RM) those below
-   ``merge_area`` (the seed's 1,000 px, scaled) are too — the seed "removes" them, so their
+   ``merge_area`` (the S2G paper's 1,000 px, scaled) are too — the S2G paper "removes" them, so their
    pixels belong to no node;
 3. two nodes share an edge when their regions touch (4-neighbouring pixels);
 4. each node gets a bearing cell (its centroid on a 3 × 3 grid over the image), a range bin from
    its area ("short" above 150 K px, "medium" 50 K–150 K, "long" below, scaled from 616 × 808)
    and its category; together the 7 × 3 × 9 = 189-valued BRS code (one byte a node).
 
-Node features (:func:`node_features`): ``brs`` — the 189-d one-hot of the code (the seed's
+Node features (:func:`node_features`): ``brs`` — the 189-d one-hot of the code (the S2G paper's
 descriptor), ``s`` — the 7-d category one-hot (Table 1's "S"), ``b-r-s`` — the 9 + 3 + 7 = 19-d
 3-hot concatenation (Table 2's "B-R-S regions"). ``image`` topology (Table 2's "BRS image") is a
 one-node graph whose feature is the histogram of the regions' features.
@@ -36,9 +36,9 @@ N_RANGES = 3  # short (large area), medium, long (small area)
 GRID = 3  # bearing: a GRID × GRID grid of cells over the image
 N_BEARINGS = GRID * GRID
 N_CODES = N_CATEGORIES * N_RANGES * N_BEARINGS  # 189
-SEED_PIXELS = 616 * 808  # the image size the seed's pixel thresholds are given for
+PAPER_PIXELS = 616 * 808  # the image size the S2G paper's pixel thresholds are given for
 
-# The seed's table (§3.1): Cityscapes train ids 0..18 → categories.
+# The S2G paper's table (§3.1): Cityscapes train ids 0..18 → categories.
 CITYSCAPES_LABELS = (
     "road", "sidewalk", "building", "wall", "fence", "pole", "traffic light", "traffic sign",
     "vegetation", "terrain", "sky", "person", "rider", "car", "truck", "bus", "train",
@@ -55,7 +55,7 @@ CITYSCAPES_TABLE = {
     "traffic sign": "sign",
 }  # every other label: "other"
 
-# topocli's simulator classes (topocli.sim.scene.CLASSES) → the seed's categories, by role: the
+# topocli's simulator classes (topocli.sim.scene.CLASSES) → the S2G paper's categories, by role: the
 # open space above (ceiling, beyond the far plane) for the sky, plants for trees, walls for
 # buildings, lamps for poles, the floor for the road, doors and pictures (the distinctive,
 # sign-like landmarks) for signs, furniture and objects for the others.
@@ -94,13 +94,13 @@ def category_lookup(table: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SceneGraphConfig:
-    """Thresholds as fractions of the image's area, the seed's pixel counts at 616 × 808."""
+    """Thresholds as fractions of the image's area, the S2G paper's pixel counts at 616 × 808."""
 
-    min_area: float = 100 / SEED_PIXELS  # regions below: not characterising the scene, dropped
+    min_area: float = 100 / PAPER_PIXELS  # regions below: not characterising the scene, dropped
     merge: bool = True  # RM: also drop regions below merge_area
-    merge_area: float = 1000 / SEED_PIXELS
-    short_area: float = 150_000 / SEED_PIXELS  # above: "short distance" (range bin 0)
-    medium_area: float = 50_000 / SEED_PIXELS  # above: "medium" (1); below: "long" (2)
+    merge_area: float = 1000 / PAPER_PIXELS
+    short_area: float = 150_000 / PAPER_PIXELS  # above: "short distance" (range bin 0)
+    medium_area: float = 50_000 / PAPER_PIXELS  # above: "medium" (1); below: "long" (2)
 
     def __post_init__(self) -> None:
         if not 0 <= self.min_area < 1 or not 0 <= self.merge_area < 1:
@@ -131,7 +131,7 @@ class SceneGraph:
 
     def bits(self) -> tuple[int, int]:
         """(node bits, edge bits) to store the graph: one byte per node code (189 < 256, the
-        seed's "8-bit per node"), and the upper triangle of the adjacency matrix for the edges."""
+        S2G paper's "8-bit per node"), and the upper triangle of the adjacency matrix for the edges."""
         n = self.n_nodes
         return 8 * n, n * (n - 1) // 2
 
@@ -229,5 +229,5 @@ def graph_arrays(
 
 
 def histogram(graph: SceneGraph, descriptor: str = "brs") -> np.ndarray:
-    """The image's histogram of node features (the seed's kNN descriptor: 189-d for ``brs``)."""
+    """The image's histogram of node features (the S2G paper's kNN descriptor: 189-d for ``brs``)."""
     return node_features(graph, descriptor).sum(axis=0)

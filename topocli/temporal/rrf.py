@@ -2,20 +2,20 @@
 Graphs for Active Cross-Domain Self-Localization" §3.2, as a wrapper for any backend (``name+rrf``,
 or ``--fusion rrf`` on ``localize`` and ``compare``).
 
-The seed fuses each new view into a belief over places with a Bayes filter whose motion model is
+The S2G paper fuses each new view into a belief over places with a Bayes filter whose motion model is
 noise-free (a forward move along the route shifts the belief exactly, no marginalisation) and
 whose Bayes-rule update is replaced by reciprocal rank fusion (Cormack, Clarke & Büttcher,
 "Reciprocal rank fusion outperforms Condorcet and individual rank learning methods", SIGIR 2009:
 ``RRF(d) = Σ_r 1 / (k + r(d))``, k = 60). Its belief lives on a finer grid than the classifier's
 places and is marginalised to places to read it.
 
-Here the belief lives on a grid finer than the places, as the seed's: states every
+Here the belief lives on a grid finer than the places, as the S2G paper's: states every
 ``resolution`` metres near the places at ``headings`` headings, plus the micro nodes themselves;
 each state reads out as the micro node it sees (the nearest place's view with the nearest
 heading), and the belief is marginalised to the micro nodes, which every backend scores, by
 taking each one's best state (a classifier's place scores reach all the views of a place alike).
 For the current frame t and each of the last ``length`` − 1 viewpoints τ kept (each at least
-``spacing`` metres of travel from the previous one, the seed's episodes of n = 4 views after
+``spacing`` metres of travel from the previous one, the S2G paper's episodes of n = 4 views after
 moves of 1–10 m), the noise-free motion model carries every state s back to where it implies
 the camera was at τ: s's position plus the odometry displacement from t to τ expressed in s's
 heading, s's heading turned by the odometry's change of yaw, and π_τ(s) the micro node seen
@@ -48,8 +48,10 @@ HEADING_BINS = 72  # 5° bins of the motion model's heading lookup
 @dataclass
 class RRFConfig:
     k: float = 60.0  # Cormack et al.'s constant
-    length: int = 4  # viewpoints fused, the current one included (the seed's n = 4)
-    spacing: float = 1.0  # metres of travel between fused viewpoints (the seed's 1 m step); 0: all
+    length: int = 4  # viewpoints fused, the current one included (the S2G paper's n = 4)
+    spacing: float = (
+        1.0  # metres of travel between fused viewpoints (the S2G paper's 1 m step); 0: all
+    )
     motion: str = "odometry"  # "odometry": noise-free motion from frame poses; "none": stay put
     radius: float | None = None  # farthest implied position from a place; None: 1.5 × median edge
     resolution: float = 0.5  # metres between the filter's grid states (finer than the places)
@@ -84,13 +86,13 @@ def rrf(rank_lists: list[np.ndarray], k: float = 60.0) -> np.ndarray:
 
 
 class MotionModel:
-    """Noise-free motion over a fine state space (the seed's Bayes-filter grid, finer than the
+    """Noise-free motion over a fine state space (the S2G paper's Bayes-filter grid, finer than the
     places): states are cells of ``resolution`` metres within ``radius`` of a place, each at
     ``headings`` headings, plus every micro node itself (its place's position and its heading).
     Each state reads out as one micro node — the nearest place's view with the nearest heading
     — and :meth:`implied` carries every state back by a relative pose to the micro node the
     camera would have seen from there; :meth:`marginal` reads a state vector out per micro node
-    (the best state of each, the seed's marginalisation to the classifier's places)."""
+    (the best state of each, the S2G paper's marginalisation to the classifier's places)."""
 
     def __init__(
         self,
@@ -219,7 +221,7 @@ def fuse_views(
 
 
 class RRFLocalizer(ScoreWrapper):
-    """Any Localizer with the seed's multi-view Bayes filter (noise-free motion, RRF update)."""
+    """Any Localizer with the S2G paper's multi-view Bayes filter (noise-free motion, RRF update)."""
 
     name = "rrf"
     Config = RRFConfig
