@@ -29,14 +29,20 @@ class PCAProjection:
         from sklearn.decomposition import PCA
 
         x = np.asarray(x, dtype=np.float32)
-        k = min(dim, x.shape[0], x.shape[1])
-        if k < dim:
+        n, d = x.shape
+        if d < dim:
             raise InputError(
-                f"PCA to {dim} dimensions needs at least {dim} training samples, got {x.shape[0]}",
-                hint="use more training graphs or a smaller --pca-dim",
+                f"PCA to {dim} dimensions: the features have only {d}",
+                hint=f"ask for at most {d} (--param BACKEND.feature_dim or BACKEND.pca_dim)",
             )
-        solver = "randomized" if min(x.shape) > 2 * k else "full"
-        pca = PCA(n_components=k, svd_solver=solver, random_state=seed).fit(x)
+        if n < dim:
+            raise InputError(
+                f"PCA to {dim} dimensions needs at least {dim} training samples, got {n}",
+                hint="use more training graphs, or fewer dimensions (--param BACKEND.feature_dim"
+                " or BACKEND.pca_dim)",
+            )
+        solver = "randomized" if min(n, d) > 2 * dim else "full"
+        pca = PCA(n_components=dim, svd_solver=solver, random_state=seed).fit(x)
         return cls(
             pca.mean_.astype(np.float32),
             pca.components_.astype(np.float32),
