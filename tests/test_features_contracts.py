@@ -106,3 +106,34 @@ def test_center_crop_is_resize_to_256_then_the_central_224_by_hand():
     tall = rng.integers(0, 256, (400, 300, 3), dtype=np.uint8)
     big = cv2.resize(tall, (256, 341), interpolation=cv2.INTER_AREA)
     assert np.array_equal(center_crop(tall), big[58 : 58 + 224, 16 : 16 + 224])
+
+
+def test_stage_maps_of_a_warmed_sequence_come_from_the_warm_up_and_equal_live_ones(
+    tiny_dataset, monkeypatch
+):
+    """After ``warm(seq)`` a frame of that sequence is read from the warm-up (no extraction),
+    one 1 × D row, equal to what live extraction gives (to the cache's float16); a frame without a path is extracted."""
+    from dataclasses import replace
+
+    from topocli.data.native import load_dataset
+    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+
+    ds = load_dataset(tiny_dataset)
+    seq = ds.sequences(["test"])[0]
+    d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8))
+    d.use_images_of(seq.records[0].rgb)
+    frames = list(seq.frames())[:3]
+    live = [d.provider.for_frame(f.rgb, None) for f in frames]
+    d.warm(seq)
+    calls = []
+    real = d.provider.for_frame
+    monkeypatch.setattr(
+        d.provider, "for_frame", lambda rgb, path: calls.append(path) or real(rgb, path)
+    )
+    for f, want in zip(frames, live, strict=True):
+        got = d.query_map(f)
+        # the warm-up reads the feature cache, which stores float16
+        assert got.shape == (1, want.shape[1]) and np.allclose(got, want, rtol=1e-3, atol=1e-2)
+    assert calls == []
+    bare = replace(frames[1], path=None)
+    assert np.allclose(d.query_map(bare), live[1], atol=1e-5) and calls == [None]
