@@ -8,10 +8,12 @@ import hashlib
 import math
 import zlib
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from topocli.backend import Localizer, Prediction
 from topocli.data.images import write_rgb
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
@@ -182,3 +184,45 @@ def one_torch_thread():
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@dataclass
+class ReplayConfig:
+    size: int = 1
+
+
+class Replay(Localizer):
+    """A backend that replays given score rows, one per step, and records what a wrapper hands
+    it (fit, load, save, warm)."""
+
+    name = "stub"
+    Config = ReplayConfig
+    trainable = True
+
+    def __init__(self, rows, timings=None, **kw):
+        super().__init__(**kw)
+        self.rows, self.t, self.calls, self.step_timings = list(rows), 0, [], timings or {}
+        self.variant = "fast"
+
+    def prepare(self, graph):
+        self.t = 0
+
+    def step(self, frame):
+        s = self.rows[self.t]
+        self.t += 1
+        return Prediction.from_scores(np.asarray(s, np.float32), dict(self.step_timings))
+
+    def fit(self, data, sets=("train",), progress=None):
+        self.calls.append(("fit", data, sets, progress, self.work_dir))
+        self.train_info = {"epochs": 3}
+        return "report"
+
+    def load_state_dict(self, state):
+        self.calls.append(("load", state))
+
+    def save(self, path, metrics=None, overwrite=True):
+        self.calls.append(("save", path, metrics, overwrite))
+        return path
+
+    def warm(self, seq):
+        self.calls.append(("warm", seq))

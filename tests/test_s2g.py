@@ -8,9 +8,9 @@ import warnings
 
 import numpy as np
 import pytest
-from helpers import make_graph
+from helpers import Replay, make_graph
 
-from topocli.backend import Localizer, Prediction, create_backend
+from topocli.backend import create_backend
 from topocli.data.images import write_semantics
 from topocli.data.model import Frame
 from topocli.features.scene_graph import (
@@ -148,25 +148,6 @@ def test_motion_model_moves_hypotheses_by_the_odometry_in_their_own_heading():
     assert then == pytest.approx((-2.0, 0.0, 0.0))
 
 
-class Fixed(Localizer):
-    """Replays given score vectors, one per step."""
-
-    name = "fixed"
-
-    def __init__(self, rows):
-        super().__init__()
-        self.rows = list(rows)
-        self.t = 0
-
-    def prepare(self, graph):
-        self.t = 0
-
-    def step(self, frame):
-        s = self.rows[self.t]
-        self.t += 1
-        return Prediction.from_scores(np.asarray(s, dtype=np.float32))
-
-
 def test_rrf_wrapper_fuses_the_last_views_moved_by_the_odometry():
     g = line_graph()
     n = g.n_micro
@@ -174,7 +155,7 @@ def test_rrf_wrapper_fuses_the_last_views_moved_by_the_odometry():
     rows = rng.normal(size=(3, n))
     # Every frame faces +x and moves 1 m forward: places 1, 2, 3; micro 4 · place faces +x.
     poses = [(1.0 + t, 0.0, 0.0, 0.0) for t in range(3)]
-    wrap = RRFLocalizer(Fixed(rows), RRFConfig(length=3, spacing=0.5, resolution=100.0))
+    wrap = RRFLocalizer(Replay(rows), RRFConfig(length=3, spacing=0.5, resolution=100.0))
     wrap.prepare(g)
     wrap.reset()
     out = [
@@ -185,13 +166,13 @@ def test_rrf_wrapper_fuses_the_last_views_moved_by_the_odometry():
     # Hypothesis "place 3 facing +x" (micro 12) was at place 2 (micro 8), then place 1 (micro 4)
     assert out[2].scores[12] == pytest.approx(rr[2][12] + rr[1][8] + rr[0][4], rel=1e-6)
     # Without motion, the same micro node's ranks are summed
-    still = RRFLocalizer(Fixed(rows), RRFConfig(length=3, spacing=0.0, motion="none"))
+    still = RRFLocalizer(Replay(rows), RRFConfig(length=3, spacing=0.0, motion="none"))
     still.prepare(g)
     still.reset()
     last = [still.step(Frame(rgb=np.zeros((1, 1, 3), np.uint8), pose=p)) for p in poses][-1]
     assert last.scores == pytest.approx(rrf(list(rows), 60).astype(np.float32), rel=1e-6)
     # length 1 is the backend's own ranking
-    one = RRFLocalizer(Fixed(rows), RRFConfig(length=1))
+    one = RRFLocalizer(Replay(rows), RRFConfig(length=1))
     one.prepare(g)
     assert one.step(Frame(rgb=np.zeros((1, 1, 3), np.uint8), pose=poses[0])).ranking[0] == int(
         np.argmax(rows[0])
@@ -201,7 +182,7 @@ def test_rrf_wrapper_fuses_the_last_views_moved_by_the_odometry():
 def test_rrf_wrapper_keeps_views_at_least_spacing_metres_apart():
     g = line_graph()
     rows = np.random.default_rng(1).normal(size=(5, g.n_micro))
-    wrap = RRFLocalizer(Fixed(rows), RRFConfig(length=4, spacing=1.0))
+    wrap = RRFLocalizer(Replay(rows), RRFConfig(length=4, spacing=1.0))
     wrap.prepare(g)
     for t in range(5):  # 0.4 m steps: views kept at 0, 1.2 (three steps), and the current one
         wrap.step(Frame(rgb=np.zeros((1, 1, 3), np.uint8), pose=(0.4 * t, 0.0, 0.0, 0.0)))

@@ -4,12 +4,11 @@ state grid, its raster lookups and odometry, the fusion of views without a pose,
 wrapper hands to the backend inside it."""
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from helpers import Replay
 
-from topocli.backend import Localizer, Prediction
 from topocli.data.model import Frame
 from topocli.errors import BackendError
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
@@ -263,49 +262,8 @@ def test_reciprocal_rank_fusion_uses_k_60_by_default():
 
 
 # -- the wrappers around a backend --------------------------------------------------------------
-@dataclass
-class StubConfig:
-    size: int = 1
-
-
-class Stub(Localizer):
-    """Replays score rows and records what the wrapper hands it."""
-
-    name = "stub"
-    Config = StubConfig
-    trainable = True
-
-    def __init__(self, rows, timings=None, **kw):
-        super().__init__(**kw)
-        self.rows, self.t, self.calls, self.step_timings = list(rows), 0, [], timings or {}
-        self.variant = "fast"
-
-    def prepare(self, graph):
-        self.t = 0
-
-    def step(self, frame):
-        s = self.rows[self.t]
-        self.t += 1
-        return Prediction.from_scores(np.asarray(s, np.float32), dict(self.step_timings))
-
-    def fit(self, data, sets=("train",), progress=None):
-        self.calls.append(("fit", data, sets, progress, self.work_dir))
-        self.train_info = {"epochs": 3}
-        return "report"
-
-    def load_state_dict(self, state):
-        self.calls.append(("load", state))
-
-    def save(self, path, metrics=None, overwrite=True):
-        self.calls.append(("save", path, metrics, overwrite))
-        return path
-
-    def warm(self, seq):
-        self.calls.append(("warm", seq))
-
-
 def test_a_wrapper_hands_everything_to_its_backend():
-    inner = Stub([[0.0]], device="cuda:1", seed=7)
+    inner = Replay([[0.0]], device="cuda:1", seed=7)
     w = SequenceLocalizer(inner)
     assert (w.device, w.seed, w.trainable, w.variant) == ("cuda:1", 7, True, "fast")
     assert w.name == "stub+seq"
@@ -330,10 +288,10 @@ def test_a_wrapper_hands_everything_to_its_backend():
 
 def test_a_wrapper_adds_its_time_to_the_backends_localize_time():
     frame = Frame(rgb=np.zeros((1, 1, 3), np.uint8))
-    bare = SequenceLocalizer(Stub([[0.0, 1.0]], timings={"extract": 0.25}))
+    bare = SequenceLocalizer(Replay([[0.0, 1.0]], timings={"extract": 0.25}))
     t = bare.step(frame).timings
     assert t["extract"] == 0.25 and 0 < t["localize"] < 0.5  # its own time only
-    timed = SequenceLocalizer(Stub([[0.0, 1.0]], timings={"localize": 2.0}))
+    timed = SequenceLocalizer(Replay([[0.0, 1.0]], timings={"localize": 2.0}))
     assert 2.0 < timed.step(frame).timings["localize"] < 2.5
 
 
@@ -348,26 +306,28 @@ def test_the_filter_fuses_at_most_length_views():
     rows = np.random.default_rng(2).normal(size=(3, g.n_micro))
     rr = [reciprocal_ranks(r, 60) for r in rows]
     poses = [(0.0, 0.0, 0.0, 0.0)] * 3
-    two = _run(RRFLocalizer(Stub(rows), RRFConfig(length=2, spacing=0.0, motion="none")), g, poses)
+    two = _run(
+        RRFLocalizer(Replay(rows), RRFConfig(length=2, spacing=0.0, motion="none")), g, poses
+    )
     assert two[2] == pytest.approx((rr[2] + rr[1]).astype(np.float32), rel=1e-6)
-    one = _run(RRFLocalizer(Stub(rows), RRFConfig(length=1, motion="none")), g, poses)
+    one = _run(RRFLocalizer(Replay(rows), RRFConfig(length=1, motion="none")), g, poses)
     assert one[2] == pytest.approx(rr[2].astype(np.float32), rel=1e-6)
     moving = [(float(i), 0.0, 0.0, 0.0) for i in range(3)]  # one view kept: travel is counted
-    assert len(_run(RRFLocalizer(Stub(rows), RRFConfig(length=1)), g, moving)) == 3
+    assert len(_run(RRFLocalizer(Replay(rows), RRFConfig(length=1)), g, moving)) == 3
 
 
 def test_a_view_is_kept_once_the_camera_has_moved_spacing_metres():
     g = graph_at([(float(i), 0.0) for i in range(5)], views=1,
                  edges=[(i, i + 1, 1.0) for i in range(4)])  # fmt: skip
     rows = np.random.default_rng(3).normal(size=(4, g.n_micro))
-    wrap = RRFLocalizer(Stub(rows), RRFConfig(length=4, spacing=1.0))
+    wrap = RRFLocalizer(Replay(rows), RRFConfig(length=4, spacing=1.0))
     _run(wrap, g, [(float(i), 0.0, 0.0, 0.0) for i in range(4)])  # exactly 1 m steps
     assert [p[0] for p, _ in wrap._views] == [3.0, 2.0, 1.0]
 
 
 def test_the_filter_builds_its_motion_model_from_its_settings():
     g = line3()
-    wrap = RRFLocalizer(Stub([[0.0] * g.n_micro]), RRFConfig(radius=2.5, resolution=0.25,
+    wrap = RRFLocalizer(Replay([[0.0] * g.n_micro]), RRFConfig(radius=2.5, resolution=0.25,
                                                                headings=4))  # fmt: skip
     wrap.prepare(g)
     mm = wrap.motion
