@@ -50,6 +50,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
         ["topocli/features/*"],
         [
             "tests/test_features.py",
+            "tests/test_features_contracts.py",
             "tests/test_mlf.py",
             "tests/test_netvlad.py",
             "tests/test_faithful_retrieval.py",
@@ -65,6 +66,11 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_csmg.py",
             "tests/test_tcgat.py",
             "tests/test_netvlad.py",
+            "tests/test_netvlad_backend.py",
+            "tests/test_faithful_retrieval.py",
+            "tests/test_training_schedule.py",
+            "tests/test_scale.py",
+            "tests/test_s2g.py",
             *BLOCKS,
         ],
     ),  # fmt: skip
@@ -78,6 +84,11 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_place_classifiers.py",
             "tests/test_netvlad_backend.py",
             "tests/test_faithful_retrieval.py",
+            "tests/test_graph_baselines.py",
+            "tests/test_grnn.py",
+            "tests/test_csmg.py",
+            "tests/test_tcgat.py",
+            "tests/test_rerank.py",
             *BLOCKS,
         ],
     ),  # fmt: skip
