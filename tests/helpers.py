@@ -226,3 +226,29 @@ class Replay(Localizer):
 
     def warm(self, seq):
         self.calls.append(("warm", seq))
+
+
+def seeded_state_dict(shapes: dict[str, tuple[int, ...]], seed: int = 0) -> dict[str, np.ndarray]:
+    """Weights for a CNN state dict that depend on each key's name and shape only (not on which
+    network built them), scaled so that activations neither vanish nor explode: He-normal
+    convolutions, 1/√fan-in linear layers, batch norms with γ, running variance in [0.5, 1.5) and
+    small shifts. The backbone reference fixture was computed from exactly these weights."""
+    out: dict[str, np.ndarray] = {}
+    for key in sorted(shapes):
+        shape = tuple(shapes[key])
+        rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
+        leaf = key.rsplit(".", 1)[-1]
+        is_bn = key.rsplit(".", 1)[0] + ".running_mean" in shapes
+        if leaf == "num_batches_tracked":
+            out[key] = np.zeros(shape, np.int64)
+            continue
+        if leaf == "weight" and len(shape) == 4:
+            v = rng.normal(0.0, math.sqrt(2.0 / (shape[1] * shape[2] * shape[3])), shape)
+        elif leaf == "weight" and len(shape) == 2:
+            v = rng.normal(0.0, 1.0 / math.sqrt(shape[1]), shape)
+        elif leaf in ("weight", "running_var") and is_bn:
+            v = rng.uniform(0.5, 1.5, shape)
+        else:  # biases, batch-norm shifts and running means
+            v = rng.normal(0.0, 0.1, shape)
+        out[key] = v.astype(np.float32)
+    return out

@@ -327,6 +327,9 @@ class VGG16(Backbone):
             else:
                 layers += [nn.Conv2d(cin, v, 3, padding=1), nn.ReLU(inplace=True)]
                 cin = v
+        # conv5_3's output is a stage of its own (pre-ReLU): the ReLU after it must not
+        # overwrite it in place when both conv5_3 and conv5 are asked for
+        layers[29] = nn.ReLU()
         self.features = nn.Sequential(*layers)
         self.avgpool = nn.AdaptiveAvgPool2d((7, 7))
         self.classifier = nn.Sequential(
