@@ -49,6 +49,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     "features": (
         ["topocli/features/*"],
         [
+            "tests/test_backbone_references.py",
             "tests/test_features.py",
             "tests/test_features_contracts.py",
             "tests/test_mlf.py",
