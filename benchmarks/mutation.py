@@ -52,6 +52,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_backbone_references.py",
             "tests/test_features.py",
             "tests/test_features_contracts.py",
+            "tests/test_feature_cache_contracts.py",
             "tests/test_mlf.py",
             "tests/test_netvlad.py",
             "tests/test_faithful_retrieval.py",

@@ -156,9 +156,9 @@ class FeatureCache:
         for r in rels:  # entries of a damaged shard count as missing
             if r in index and self._shard(index[r][0]) is None:
                 del index[r]
-        first = {
-            r: k for k, r in reversed(list(enumerate(rels)))
-        }  # one computation per distinct image
+        first: dict[str, int] = {}  # one computation per distinct image, in request order
+        for k, r in enumerate(rels):
+            first.setdefault(r, k)
         missing = [k for r, k in first.items() if index.get(r, (0, 0, ""))[2] != fps[k]]
         if on_image:
             on_image(len(paths) - len(missing))
