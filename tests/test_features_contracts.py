@@ -1,9 +1,10 @@
 """Small contracts of the feature modules, worked out by hand: the input-size grammar and its
-limits, the PCA's checks, solver choice, defaults and dtypes, and the ImageNet centre crop."""
+limits, the PCA's checks, solver choice, defaults and dtypes, the ImageNet centre crop, and the extractor's batching, threads, resizing and stages."""
 
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from topocli.errors import InputError
 from topocli.features.diagnostics import center_crop
@@ -137,3 +138,137 @@ def test_stage_maps_of_a_warmed_sequence_come_from_the_warm_up_and_equal_live_on
     assert calls == []
     bare = replace(frames[1], path=None)
     assert np.allclose(d.query_map(bare), live[1], atol=1e-5) and calls == [None]
+
+
+# -- the extractor's batching and threads ---------------------------------------------------
+@pytest.fixture(scope="module")
+def lite0():
+    from topocli.features.backbones import create_backbone
+
+    return create_backbone("efficientnet-lite0")
+
+
+def _png_files(tmp_path, n, hw=(32, 32), seed=0):
+    from topocli.data.images import write_rgb
+
+    rng = np.random.default_rng(seed)
+    imgs = rng.integers(0, 256, (n, *hw, 3), np.uint8)
+    paths = []
+    for k, im in enumerate(imgs):
+        paths.append(tmp_path / f"{k}.png")
+        write_rgb(paths[-1], im)
+    return paths, imgs
+
+
+@pytest.mark.parametrize(("omp", "pipelines"), [("1", 1), ("2", 2), ("3", 1), ("4", 1)])
+def test_two_pipelines_run_only_on_a_budget_of_two_threads(monkeypatch, lite0, omp, pipelines):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    monkeypatch.setenv("OMP_NUM_THREADS", omp)
+    before = torch.get_num_threads()
+    try:
+        ex = FeatureExtractor(FeatureSpec(layers=("block4",)), backbone=lite0)
+        assert ex.pipelines == pipelines
+        assert torch.get_num_threads() == int(omp)  # the budget, set on construction
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_batches_run_in_order_on_one_thread_each_and_threads_come_back(monkeypatch, lite0):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    before = torch.get_num_threads()
+    try:
+        ex = FeatureExtractor(FeatureSpec(layers=("block4",)), backbone=lite0)
+        seen = []
+
+        def work(s):
+            seen.append(torch.get_num_threads())
+            return np.full(1, s)
+
+        out = list(ex.map_batches([0, 3, 6, 9, 12], work))
+        assert [s for s, _ in out] == [0, 3, 6, 9, 12]
+        assert [int(v[0]) for _, v in out] == [0, 3, 6, 9, 12]
+        assert seen and set(seen) == {1}  # two pipelines of one thread on a budget of two
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("omp", ["1", "2"])
+def test_extraction_is_the_same_on_one_pipeline_or_two(monkeypatch, tmp_path, lite0, omp):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    paths, imgs = _png_files(tmp_path, 7)
+    monkeypatch.setenv("OMP_NUM_THREADS", omp)
+    before = torch.get_num_threads()
+    try:
+        ex = FeatureExtractor(FeatureSpec(layers=("block4",)), batch_size=3, backbone=lite0)
+        sizes = []
+        got = ex.extract(paths, on_batch=sizes.append, dtype="float16")
+        assert sizes == [3, 3, 1]
+        assert got.dtype == np.float16 and got.shape == (7, 40 * 4 * 4)
+        for k in range(7):
+            one = ex.forward(imgs[k : k + 1])[0]
+            assert np.allclose(got[k], one, rtol=2e-3, atol=2e-3), k
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 6, 7])
+@pytest.mark.parametrize("prefetch", [0, 1, 2, 5])
+def test_decoding_ahead_yields_every_batch_once_in_order(tmp_path, lite0, n, prefetch):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    paths, imgs = _png_files(tmp_path, n, hw=(8, 8), seed=n)
+    ex = FeatureExtractor(FeatureSpec(layers=("block4",)), batch_size=2, backbone=lite0)
+    got = list(ex.batches(paths, prefetch=prefetch))
+    assert [s for s, _ in got] == list(range(0, n, 2))
+    for s, batch in got:
+        assert len(batch) == min(2, n - s)
+        for k, im in enumerate(batch):
+            assert np.array_equal(im, imgs[s + k])
+
+
+def test_resizing_goes_to_height_by_width_with_area_interpolation(lite0):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    img = np.random.default_rng(3).integers(0, 256, (40, 60, 3), np.uint8)
+    ex = FeatureExtractor(FeatureSpec(layers=("block4",), image_size=(20, 24)), backbone=lite0)
+    assert np.array_equal(ex.resize(img), cv2.resize(img, (24, 20), interpolation=cv2.INTER_AREA))
+    same = img[:20, :24]
+    assert ex.resize(same) is same  # already the input size: not resampled
+    square = FeatureExtractor(FeatureSpec(layers=("block4",), image_size=16), backbone=lite0)
+    assert square.resize(img).shape == (16, 16, 3)
+    free = FeatureExtractor(FeatureSpec(layers=("block4",)), backbone=lite0)
+    assert free.resize(img) is img
+
+
+def test_feature_specs_read_sizes_from_json_and_name_their_stages(lite0):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    assert FeatureSpec(image_size=[12, 20]).image_size == (12, 20)
+    assert FeatureSpec(image_size=[12, 20]).input_hw == (12, 20)
+    assert FeatureSpec(image_size=9).input_hw == (9, 9)
+    assert FeatureSpec().input_hw is None
+    assert FeatureSpec().as_dict() == {
+        "backbone": "efficientnet-lite0",
+        "weights": None,
+        "layers": ("mlf",),
+        "pool": 4,
+        "image_size": None,
+    }
+    mlf = FeatureExtractor(FeatureSpec(), backbone=lite0)
+    last = FeatureExtractor(FeatureSpec(layers=("last",)), backbone=lite0)
+    maps = FeatureExtractor(FeatureSpec(layers=("block2", "block4")), backbone=lite0)
+    assert mlf.stages == lite0.block_stages() and len(mlf.stages) == 17
+    assert last.stages == ["block15"]
+    assert maps.stages == ["block2", "block4"]
+    x = np.zeros((1, 32, 32, 3), np.uint8)
+    assert last.forward(x).shape == (1, 320 * 16)
+    assert maps.forward(x).shape == (1, 24 * 8 * 8 + 40 * 4 * 4)  # raw maps, flattened
+    assert maps.stage_shapes((32, 64)) == {"block2": (24, 8, 16), "block4": (40, 4, 8)}
+    assert mlf.weights_id == lite0.weights_id != "random"
+    pooled2 = FeatureExtractor(FeatureSpec(layers=("last",), pool=2), backbone=lite0)
+    assert pooled2.forward(x).shape == (1, 320 * 4)
