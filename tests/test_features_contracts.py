@@ -1,5 +1,6 @@
 """Small contracts of the feature modules, worked out by hand: the input-size grammar and its
-limits, the PCA's checks, solver choice, defaults and dtypes, the ImageNet centre crop, and the extractor's batching, threads, resizing and stages."""
+limits, the PCA's checks, solver choice, defaults and dtypes, the ImageNet centre crop, and the
+extractor's batching, threads, resizing and stages."""
 
 import cv2
 import numpy as np
