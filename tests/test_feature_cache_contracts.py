@@ -87,7 +87,18 @@ def test_rows_come_back_in_request_order_across_shards_runs_and_duplicates(image
     assert ex.calls[-1] == ["7.png", "6.png"]  # each new image once, in order of first request
     assert (cache.computed, cache.reused) == (7, 9)
     fresh = FeatureCache(root, FakeExtractor())  # a reader that only reads
-    for req in ([0, 1, 2], [2, 1, 0], [0, 2], [1, 2, 3, 4], [4], [6, 7], [3, 4, 0, 1, 2]):
+    reqs = (
+        [0, 1, 2],
+        [2, 1, 0],
+        [0, 2],
+        [0, 0, 2],
+        [0, 2, 2],
+        [1, 2, 3, 4],
+        [4],
+        [6, 7],
+        [3, 4, 0, 1, 2],
+    )
+    for req in reqs:
         assert np.array_equal(fresh.get([paths[k] for k in req]), want([paths[k] for k in req]))
     assert fresh.computed == 0
 

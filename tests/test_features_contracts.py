@@ -273,3 +273,83 @@ def test_feature_specs_read_sizes_from_json_and_name_their_stages(lite0):
     assert mlf.weights_id == lite0.weights_id != "random"
     pooled2 = FeatureExtractor(FeatureSpec(layers=("last",), pool=2), backbone=lite0)
     assert pooled2.forward(x).shape == (1, 320 * 4)
+
+
+def test_a_frame_from_a_dataset_file_reads_the_cache_and_any_other_is_computed(
+    tiny_dataset, tmp_path
+):
+    """``for_frame`` with a path inside a dataset goes through that dataset's cache (float16,
+    a shard written); a frame without a path, or with one outside every dataset, is computed
+    live in float32 and leaves no cache."""
+    import shutil
+
+    from topocli.data.images import read_dataset_rgb
+    from topocli.features.extract import FeatureSpec
+    from topocli.features.provider import FeatureProvider, dataset_root_of
+
+    img = next((tiny_dataset / "envs").rglob("*.png"))
+    assert dataset_root_of(img.resolve().parent) == tiny_dataset.resolve()
+    outside = tmp_path / "loose" / "frame.png"
+    outside.parent.mkdir()
+    shutil.copy(img, outside)
+    assert dataset_root_of(outside.parent) is None
+    rgb = read_dataset_rgb(img)
+    p = FeatureProvider(FeatureSpec(layers=("block4",), image_size=32))
+    live = p.extractor.forward(p.extractor.resize(rgb)[None])
+    assert np.array_equal(p.for_frame(rgb, None), live)
+    assert np.array_equal(p.for_frame(rgb, outside), live)
+    assert not (tiny_dataset / ".topocli-cache").exists()
+    cached = p.for_frame(rgb, img)
+    assert cached.shape == live.shape and not np.array_equal(cached, live)
+    assert np.array_equal(cached, live.astype(np.float16).astype(np.float32))
+    (cache,) = p._caches.values()
+    assert cache.computed == 1 and cache.root == tiny_dataset.resolve()
+    uncached = FeatureProvider(FeatureSpec(layers=("block4",), image_size=32), use_cache=False)
+    assert np.array_equal(uncached.for_frame(rgb, img), live)
+    assert np.array_equal(uncached.for_paths([img]), live) and not uncached._caches
+
+
+def test_a_stage_map_that_was_not_warmed_asks_the_provider_with_its_path(tiny_dataset, monkeypatch):
+    from topocli.data.native import load_dataset
+    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+
+    seq = load_dataset(tiny_dataset).sequences(["test"])[0]
+    d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8))
+    d.use_images_of(seq.records[0].rgb)
+    frame = next(iter(seq.frames()))
+    calls = []
+    monkeypatch.setattr(
+        d.provider, "for_frame", lambda rgb, path: calls.append(path) or np.ones((1, 3))
+    )
+    assert np.array_equal(d.query_map(frame), np.ones((1, 3)))  # no warm-up at all
+    assert calls == [frame.path]
+
+
+def test_a_backbone_without_a_head_says_so():
+    from topocli.features.backbones import Backbone
+
+    b = Backbone()
+    b.name = "headless"
+    with pytest.raises(NotImplementedError, match="^headless has no classification head$"):
+        b.classify(torch.zeros(1))
+    with pytest.raises(NotImplementedError):
+        b.block_stages()
+
+
+def test_the_scene_graph_histogram_defaults_to_the_189_brs_codes():
+    from topocli.features.scene_graph import SceneGraph, histogram
+
+    g = SceneGraph(
+        category=np.array([0, 4, 4]),
+        range_bin=np.array([2, 0, 0]),
+        bearing=np.array([1, 7, 7]),
+        area=np.array([5, 50, 60]),
+        edges=np.array([[0, 1]]),
+    )
+    h = histogram(g)
+    assert h.shape == (189,) and h.sum() == 3
+    assert (
+        h[0 * 27 + 2 * 9 + 1] == 1 and h[4 * 27 + 0 * 9 + 7] == 2
+    )  # category × 27 + range × 9 + bearing
+    s = histogram(g, "s")
+    assert s.tolist() == [1, 0, 0, 0, 2, 0, 0]
