@@ -33,9 +33,9 @@ from topocli.graph.model import MacroNode, MicroNode, TopoGraph
 from topocli.nn.gn import EdgeSet, edge_geometry
 from topocli.nn.graph import (
     GraphBatch,
-    _to_torch,
     micro_adjacency_scipy,
     scaled_laplacian_scipy,
+    sparse_to_torch,
 )
 from topocli.nn.recurrent import ChebConv, GConvLSTM
 
@@ -98,7 +98,7 @@ def _t(a) -> torch.Tensor:
 
 
 def _csr(a: np.ndarray) -> torch.Tensor:
-    return _to_torch(sparse.csr_matrix(a))
+    return sparse_to_torch(sparse.csr_matrix(a))
 
 
 def _set_linear(lin, w, b=None) -> None:
@@ -409,7 +409,7 @@ def _permuted(batch: GraphBatch, perm: np.ndarray) -> GraphBatch:
     def p(op):
         if op is None:
             return None
-        return _to_torch(sparse.csr_matrix(op.to_dense().numpy()[np.ix_(perm, perm)]))
+        return sparse_to_torch(sparse.csr_matrix(op.to_dense().numpy()[np.ix_(perm, perm)]))
 
     return GraphBatch(
         p(batch.mean_op),

@@ -11,7 +11,12 @@ from topocli_grnn import GRNNConfig, GRNNLocalizer
 from topocli.backend import Localizer, register, unregister
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare
-from topocli.nn.graph import GraphBatch, _to_torch, gcn_operator_scipy, neighbourhood_mean_scipy
+from topocli.nn.graph import (
+    GraphBatch,
+    gcn_operator_scipy,
+    neighbourhood_mean_scipy,
+    sparse_to_torch,
+)
 from topocli.nn.grnn import GRNN, PreparedGraph
 
 SMALL = SMALL_GRNN
@@ -58,7 +63,7 @@ def test_batch_softmax_is_per_graph_and_shapes_hold():
 
 def _permuted_batch(batch: GraphBatch, perm: np.ndarray) -> GraphBatch:
     def p(op):
-        return _to_torch(sparse.csr_matrix(op.to_dense().numpy()[np.ix_(perm, perm)]))
+        return sparse_to_torch(sparse.csr_matrix(op.to_dense().numpy()[np.ix_(perm, perm)]))
 
     return GraphBatch(
         p(batch.mean_op), p(batch.gcn_op), batch.segment, batch.offsets, batch.macro_of[perm]

@@ -56,3 +56,29 @@ def test_an_upward_import_breaks_the_layers_contract(tree):
     assert "topocli.graph is not allowed to import topocli.eval:" in r.stdout
     assert "- topocli.graph.model -> topocli.eval.metrics" in r.stdout
     assert "topocli_sad is not allowed to import topocli_hog:" in r.stdout
+
+
+def _private_imports(root: Path) -> list[str]:
+    """``from topocli.X import _name`` (or a plugin's) in another module than the one that
+    defines it: a private name used across modules is an interface nobody declared."""
+    import ast
+
+    found = []
+    for path in sorted([*(root / "topocli").rglob("*.py"), *(root / "plugins").rglob("*.py")]):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                top = node.module.split(".")[0]
+                if top == "topocli" or top.startswith("topocli_"):
+                    for alias in node.names:
+                        if alias.name.startswith("_") and not alias.name.startswith("__"):
+                            found.append(f"{path.relative_to(root)}: {node.module}.{alias.name}")
+    return found
+
+
+def test_no_module_imports_another_modules_private_names(tmp_path):
+    assert _private_imports(ROOT) == []
+    bad = tmp_path / "topocli" / "x.py"
+    bad.parent.mkdir()
+    bad.write_text("from topocli.nn.graph import _hidden, visible\n")
+    (tmp_path / "plugins").mkdir()
+    assert _private_imports(tmp_path) == ["topocli/x.py: topocli.nn.graph._hidden"]

@@ -9,7 +9,7 @@ import pytest
 from helpers import tree_digest
 
 from topocli.data.native import load_dataset
-from topocli.graph.voxels import _segment_blocked
+from topocli.graph.voxels import segment_blocked
 from topocli.markers import marker_image
 from topocli.sim.flight import FlightPlanner
 from topocli.sim.indoor import IndoorPreset, generate_indoor_dataset
@@ -114,7 +114,7 @@ def test_flights_are_collision_free_and_labels_are_nearest_visible_nodes(indoor_
                 visible = [
                     m
                     for m in order
-                    if not _segment_blocked(
+                    if not segment_blocked(
                         occ.occupied, occ.origin, occ.voxel_size, p, g.positions[m]
                     )
                 ]

@@ -39,12 +39,12 @@ from topocli.errors import InputError
 from topocli.graph.io import load_graph, save_graph
 from topocli.graph.poses import (
     PoseRecord,
-    _associate,
-    _tum_lines,
+    associate_stamps,
     nearest_within,
     quaternion_yaw,
     read_pose_csv,
     read_tum_poses,
+    tum_lines,
     tum_stamps,
 )
 from topocli.graph.trajectory import TrajectoryGraphParams, build_trajectory_graph
@@ -120,7 +120,7 @@ def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
     for f in (rgb_txt, gt_txt):
         if not f.is_file():
             raise InputError(f"{f}: not found (a TUM RGB-D folder has rgb.txt and groundtruth.txt)")
-    rgb_rows = _tum_lines(rgb_txt, 2)
+    rgb_rows = tum_lines(rgb_txt, 2)
     if not rgb_rows:
         raise InputError(f"{rgb_txt}: lists no images")
     gt = read_tum_poses(gt_txt)
@@ -128,7 +128,7 @@ def read_tum_walk(folder: Path, max_dt: float = 0.02) -> Walk:
     if len(gt) == 0:
         raise InputError(f"{gt_txt}: no poses")
     gt = gt[np.argsort(gt[:, 0])]
-    depths = _associate(rgb_t, depth_txt, max_dt)  # all None without depth.txt
+    depths = associate_stamps(rgb_t, depth_txt, max_dt)  # all None without depth.txt
     poses, dropped = [], 0
     for (_, (t_s, rel, *_)), t, depth in zip(rgb_rows, rgb_t, depths, strict=True):
         j = nearest_within(gt[:, 0], t, max_dt)
@@ -185,7 +185,7 @@ def _convert_depth(src: Path, dst: Path, depth_per_m: float) -> None:
     write_depth(dst, read_depth(src) * (1000.0 / depth_per_m))  # read_depth reads units as mm
 
 
-def _copy_image(src: Path, dst_dir: Path, stem: str, depth_per_m: float | None = None) -> str:
+def copy_image(src: Path, dst_dir: Path, stem: str, depth_per_m: float | None = None) -> str:
     """Copy (or, for depth in other units, convert) one image; returns its name in dst_dir."""
     dst_dir.mkdir(parents=True, exist_ok=True)
     if depth_per_m is not None and depth_per_m != 1000.0:
@@ -246,7 +246,7 @@ def export_posed(dataset, env_id: str, out: Path, overwrite: bool = False) -> Pa
                 w.writerow(["t", "x", "y", "z", "yaw", "image", "depth", "semantics", *GT_COLS])
                 for r in seq.records:
                     files = [
-                        f"{m}/" + _copy_image(getattr(r, m), sdir / m, f"{r.index:05d}")
+                        f"{m}/" + copy_image(getattr(r, m), sdir / m, f"{r.index:05d}")
                         if getattr(r, m) is not None
                         else ""
                         for m in ("rgb", "depth", "semantics")
@@ -308,14 +308,14 @@ def import_walks(
             sdir = writer.sequence_dir(env, seq)
             rows, far = [], 0
             for k, p in enumerate(q.poses):
-                rgb = "rgb/" + _copy_image(p.rgb, sdir / "rgb", f"{k:05d}")
+                rgb = "rgb/" + copy_image(p.rgb, sdir / "rgb", f"{k:05d}")
                 depth = (
-                    "depth/" + _copy_image(p.depth, sdir / "depth", f"{k:05d}", q.depth_per_m)
+                    "depth/" + copy_image(p.depth, sdir / "depth", f"{k:05d}", q.depth_per_m)
                     if p.depth
                     else None
                 )
                 sem = (
-                    "semantics/" + _copy_image(p.semantics, sdir / "semantics", f"{k:05d}")
+                    "semantics/" + copy_image(p.semantics, sdir / "semantics", f"{k:05d}")
                     if p.semantics
                     else None
                 )

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from topocli.graph.model import TopoGraph
-from topocli.graph.voxels import _segment_blocked
+from topocli.graph.voxels import segment_blocked
 
 
 def views_per_macro(graph: TopoGraph) -> list[np.ndarray]:
@@ -28,9 +28,7 @@ def label_pose(
     macro = int(order[0])
     if occ is not None:
         for m in order[:12]:
-            if not _segment_blocked(
-                occ.occupied, occ.origin, occ.voxel_size, p, graph.positions[m]
-            ):
+            if not segment_blocked(occ.occupied, occ.origin, occ.voxel_size, p, graph.positions[m]):
                 macro = int(m)
                 break
     ids = views[macro]

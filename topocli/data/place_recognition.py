@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from topocli.data.images import check_image_sizes
-from topocli.data.importers import _copy_image
+from topocli.data.importers import copy_image
 from topocli.data.native import DatasetWriter
 from topocli.errors import InputError
 from topocli.graph.io import save_graph
@@ -271,7 +271,7 @@ def route_graph(
                 id=int(k),
                 macro=i,
                 yaw=float(yaw[k]),
-                image="images/" + _copy_image(images[k], gdir / "images", f"{k:06d}"),
+                image="images/" + copy_image(images[k], gdir / "images", f"{k:06d}"),
             )
             for k in members
         ]
@@ -351,7 +351,7 @@ def write_place_recognition(
                     "y": None if qp is None else float(qp[1]),
                     "z": None if qp is None else float(qp[2]),
                     "yaw": None if qp is None else 0.0,  # headings unknown: position only
-                    "rgb": "rgb/" + _copy_image(img, sdir / "rgb", f"{k:06d}"),
+                    "rgb": "rgb/" + copy_image(img, sdir / "rgb", f"{k:06d}"),
                     "gt_micro": micro,
                     "gt_macro": None if micro is None else int(graph.macro_of[micro]),
                     "gt_matches": tuple(sorted(m)),

@@ -220,7 +220,7 @@ class EfficientNetLite0(Backbone):
 
 
 # -- ResNet ---------------------------------------------------------------------------------
-class _BasicBlock(nn.Module):
+class BasicBlock(nn.Module):
     expansion = 1
 
     def __init__(self, cin: int, planes: int, stride: int):
@@ -242,7 +242,7 @@ class _BasicBlock(nn.Module):
         return self.relu(self.bn2(self.conv2(y)) + idt)
 
 
-class _Bottleneck(nn.Module):
+class Bottleneck(nn.Module):
     expansion = 4
 
     def __init__(self, cin: int, planes: int, stride: int):
@@ -271,7 +271,7 @@ class _Bottleneck(nn.Module):
 class ResNet(Backbone):
     def __init__(self, depth: int, num_classes: int = 1000):
         super().__init__()
-        block, layers = {18: (_BasicBlock, [2, 2, 2, 2]), 50: (_Bottleneck, [3, 4, 6, 3])}[depth]
+        block, layers = {18: (BasicBlock, [2, 2, 2, 2]), 50: (Bottleneck, [3, 4, 6, 3])}[depth]
         self.name = f"resnet{depth}"
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = BatchNorm2d(64)

@@ -108,7 +108,7 @@ def read_pose_csv(path: Path) -> list[PoseRecord]:
     return out
 
 
-def _tum_lines(path: Path, ncols: int) -> list[tuple[int, list[str]]]:
+def tum_lines(path: Path, ncols: int) -> list[tuple[int, list[str]]]:
     """(line number, fields) of each non-comment line with at least ``ncols`` fields."""
     rows = []
     for k, line in enumerate(path.read_text(encoding="utf-8").splitlines()):
@@ -143,7 +143,7 @@ _TUM_POSE_FIELDS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 def read_tum_poses(path: Path) -> np.ndarray:
     """N × 8 ``timestamp tx ty tz qx qy qz qw`` of a TUM trajectory: every field a finite
     number, no zero quaternion (errors name the line)."""
-    rows = _tum_lines(path, 8)
+    rows = tum_lines(path, 8)
     vals = np.array(
         [
             [_tum_number(path, k, v, f) for v, f in zip(parts[:8], _TUM_POSE_FIELDS, strict=True)]
@@ -166,11 +166,11 @@ def nearest_within(stamps: np.ndarray, t: float, max_dt: float) -> int | None:
     return best if abs(stamps[best] - t) <= max_dt else None
 
 
-def _associate(times: np.ndarray, list_file: Path, max_dt: float) -> list[Path | None]:
+def associate_stamps(times: np.ndarray, list_file: Path, max_dt: float) -> list[Path | None]:
     """Nearest-timestamp association of ``times`` with the entries of a TUM rgb.txt / depth.txt."""
     if not list_file.is_file():
         return [None] * len(times)
-    rows = _tum_lines(list_file, 2)
+    rows = tum_lines(list_file, 2)
     stamps = tum_stamps(list_file, rows)
     order = np.argsort(stamps)
     stamps = stamps[order]
@@ -183,8 +183,8 @@ def _associate(times: np.ndarray, list_file: Path, max_dt: float) -> list[Path |
 
 def read_tum(path: Path, max_dt: float = 0.02) -> list[PoseRecord]:
     vals = read_tum_poses(path)
-    rgb = _associate(vals[:, 0], path.parent / "rgb.txt", max_dt)
-    depth = _associate(vals[:, 0], path.parent / "depth.txt", max_dt)
+    rgb = associate_stamps(vals[:, 0], path.parent / "rgb.txt", max_dt)
+    depth = associate_stamps(vals[:, 0], path.parent / "depth.txt", max_dt)
     return [
         PoseRecord(
             t=v[0],

@@ -112,7 +112,7 @@ def _neighbour_graph(coords: np.ndarray):
     ).tocsr()
 
 
-def _mask_graph(mask: np.ndarray, weight_of=None):
+def mask_graph(mask: np.ndarray, weight_of=None):
     """26-neighbour graph of the True voxels of a dense mask (node k = k-th voxel of argwhere).
 
     ``weight_of(i, j, step)`` maps node pairs and step lengths to edge costs (default: step).
@@ -141,7 +141,7 @@ def _clearance_graph(mask: np.ndarray, edt: np.ndarray):
     """(voxel coords, graph) with edge cost step / clearance², which keeps paths on the medial axis."""
     coords = np.argwhere(mask)
     clear = np.maximum(edt[tuple(coords.T)], 1e-3)
-    return coords, _mask_graph(mask, lambda i, j, step: step / (0.5 * (clear[i] + clear[j])) ** 2)
+    return coords, mask_graph(mask, lambda i, j, step: step / (0.5 * (clear[i] + clear[j])) ** 2)
 
 
 def _trace(out: np.ndarray, pred: np.ndarray, v: int) -> list[int]:
@@ -379,7 +379,7 @@ def _order_path(adj, members: np.ndarray) -> np.ndarray:
     return np.array(order)
 
 
-def _segment_blocked(
+def segment_blocked(
     occ: np.ndarray, origin: np.ndarray, vs: float, a: np.ndarray, b: np.ndarray
 ) -> bool:
     """3D line traversal: sample the segment a→b (metres) at a quarter voxel; any occupied voxel blocks."""
@@ -511,7 +511,7 @@ def _emit_chain(path, a, b, world, nodes, edges, occupied, origin, vs, p) -> Non
     def split(i: int, j: int) -> None:
         if j - i < 2:
             return
-        if _segment_blocked(occupied, origin, vs, pts[i], pts[j]):
+        if segment_blocked(occupied, origin, vs, pts[i], pts[j]):
             chord = pts[j] - pts[i]
             rel = pts[i + 1 : j] - pts[i]
             norm = np.linalg.norm(chord)
@@ -539,8 +539,8 @@ def _emit_chain(path, a, b, world, nodes, edges, occupied, origin, vs, p) -> Non
                     i < k < j
                     and k not in ids
                     and not (
-                        _segment_blocked(occupied, origin, vs, pts[i], pts[k])
-                        or _segment_blocked(occupied, origin, vs, pts[k], pts[j])
+                        segment_blocked(occupied, origin, vs, pts[i], pts[k])
+                        or segment_blocked(occupied, origin, vs, pts[k], pts[j])
                     )
                 ):
                     ids[k] = len(nodes)

@@ -25,7 +25,7 @@ import torch
 from scipy import sparse
 from torch import nn
 
-from topocli.nn.graph import MLP, GraphBatch, _to_torch, segment_mean
+from topocli.nn.graph import MLP, GraphBatch, segment_mean, sparse_to_torch
 
 
 @dataclass
@@ -54,7 +54,7 @@ class EdgeSet:
         return cls(
             torch.from_numpy(recv.astype(np.int64)),
             torch.from_numpy(send.astype(np.int64)),
-            _to_torch(mean),
+            sparse_to_torch(mean),
             torch.from_numpy(seg.astype(np.int64)),
             torch.from_numpy(counts),
         )

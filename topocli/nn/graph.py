@@ -29,7 +29,8 @@ from torch import nn
 from topocli.graph.model import TopoGraph
 
 
-def _to_torch(m: sparse.spmatrix) -> torch.Tensor:
+def sparse_to_torch(m: sparse.spmatrix) -> torch.Tensor:
+    """A scipy sparse matrix as a float32 sparse CSR tensor, its indices sorted."""
     m = sparse.csr_matrix(m, dtype=np.float32)
     m.sort_indices()
     with warnings.catch_warnings():  # "CSR support is in beta": spmm on CSR is what we need
@@ -166,19 +167,19 @@ OPERATORS = {
 
 
 def neighbourhood_mean(graph: TopoGraph) -> torch.Tensor:
-    return _to_torch(neighbourhood_mean_scipy(graph))
+    return sparse_to_torch(neighbourhood_mean_scipy(graph))
 
 
 def gcn_operator(graph: TopoGraph) -> torch.Tensor:
-    return _to_torch(gcn_operator_scipy(graph))
+    return sparse_to_torch(gcn_operator_scipy(graph))
 
 
 def micro_adjacency(graph: TopoGraph) -> torch.Tensor:
-    return _to_torch(micro_adjacency_scipy(graph))
+    return sparse_to_torch(micro_adjacency_scipy(graph))
 
 
 def scaled_laplacian(graph: TopoGraph) -> torch.Tensor:
-    return _to_torch(scaled_laplacian_scipy(graph))
+    return sparse_to_torch(scaled_laplacian_scipy(graph))
 
 
 def segment_mean(x: torch.Tensor, segment: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
@@ -232,7 +233,9 @@ class GraphBatch:
         sizes = [g.n_micro for g in graphs]
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         segment = torch.from_numpy(np.repeat(np.arange(len(graphs)), sizes))
-        stacked = {op: _to_torch(sparse.block_diag(m, format="csr")) for op, m in built.items()}
+        stacked = {
+            op: sparse_to_torch(sparse.block_diag(m, format="csr")) for op, m in built.items()
+        }
         position = torch.from_numpy(
             np.concatenate([g.positions[g.macro_of] for g in graphs]).astype(np.float32)
         )

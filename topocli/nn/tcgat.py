@@ -222,7 +222,7 @@ class DepthEncoder(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        from topocli.features.backbones import BatchNorm2d, _BasicBlock
+        from topocli.features.backbones import BasicBlock, BatchNorm2d
 
         self.conv1 = nn.Conv2d(1, 64, 7, 2, 3, bias=False)
         self.bn1 = BatchNorm2d(64)
@@ -231,7 +231,7 @@ class DepthEncoder(nn.Module):
         cin, layers = 64, []
         for planes, stride in ((64, 1), (128, 2), (256, 2)):
             layers.append(
-                nn.Sequential(_BasicBlock(cin, planes, stride), _BasicBlock(planes, planes, 1))
+                nn.Sequential(BasicBlock(cin, planes, stride), BasicBlock(planes, planes, 1))
             )
             cin = planes
         self.layer1, self.layer2, self.layer3 = layers

@@ -23,7 +23,7 @@ from topocli.data.occupancy import Occupancy
 
 class FlightPlanner:
     def __init__(self, occ: Occupancy, clearance: float = 0.35, wall_weight: float = 0.5):
-        from topocli.graph.voxels import _mask_graph
+        from topocli.graph.voxels import mask_graph
 
         self.occ = occ
         vs = occ.voxel_size
@@ -37,7 +37,7 @@ class FlightPlanner:
         e = self.edt[:nz, :ny, :nx].reshape(nz // 2, 2, ny // 2, 2, nx // 2, 2).min(axis=(1, 3, 5))
         self.cells = np.argwhere(self.coarse)
         clear = np.maximum(e[tuple(self.cells.T)], 1e-3)
-        self.graph = _mask_graph(
+        self.graph = mask_graph(
             self.coarse, lambda i, j, step: step * (1 + wall_weight / (0.5 * (clear[i] + clear[j])))
         )
         self.clearance = clearance
