@@ -175,14 +175,28 @@ def log_softmax_per_graph(logits: np.ndarray, seg: np.ndarray) -> np.ndarray:
 def one_torch_thread():
     """Torch on one thread inside the block, restored after: tiny trainings on two busy cores
     run ~20x slower on two threads, and one thread adds a training's floats in one order
-    whatever the machine's core count."""
+    whatever the machine's core count. ``OMP_NUM_THREADS`` is set to 1 as well: topocli's
+    thread budget reads it, and a feature extractor built inside the block would otherwise
+    set torch back to every core (which it did, so "one thread" ran on two in CI). numpy's and
+    faiss's BLAS / OpenMP pools are limited to one thread too (threadpoolctl): a PCA's sums
+    otherwise depend on the pool size the process started with."""
+    import os
+
     import torch
+    from threadpoolctl import threadpool_limits
 
     before = torch.get_num_threads()
+    env = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
     try:
-        yield
+        with threadpool_limits(1):
+            yield
     finally:
+        if env is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = env
         torch.set_num_threads(before)
 
 

@@ -12,6 +12,7 @@ import torch
 from topocli.backend import FitReport, Localizer, Prediction, StageTimer, top_order
 from topocli.errors import BackendError
 from topocli.features.input_size import InputSize
+from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.nn.csmg import CSMGNet, count_flops, csmg_loss
@@ -80,6 +81,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)
+        enable_determinism()
         c = self.config
         stage = c.stage or DEFAULT_STAGES.get(c.backbone, DEFAULT_STAGE)
         self.setup_stage_maps(c.backbone, c.weights, stage, c.image_size)

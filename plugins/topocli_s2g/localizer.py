@@ -12,6 +12,7 @@ from torch import nn
 from topocli.backend import Localizer, Prediction, StageTimer
 from topocli.data.model import Frame
 from topocli.errors import BackendError
+from topocli.features.runtime import enable_determinism
 from topocli.features.scene_graph import (
     DESCRIPTORS,
     TABLES,
@@ -137,6 +138,7 @@ class S2GLocalizer(Localizer):
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
+        enable_determinism()
         self.segmenter = None
         self.stats = MapStats()
         self.reconfigured()

@@ -13,6 +13,7 @@ import torch
 from topocli.backend import FitReport, Localizer, Prediction, StageTimer
 from topocli.errors import BackendError, InputError
 from topocli.features.pca import PCAProjection, unit_rows
+from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
 from topocli.nn.local_model import LocalModel
 from topocli.nn.tcgat import TCGATNet, tc_gat
@@ -128,6 +129,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
+        enable_determinism()
         from topocli.features.backbones import create_backbone, load_state_file
 
         c = self.config

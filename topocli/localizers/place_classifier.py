@@ -22,6 +22,7 @@ from torch import nn
 
 from topocli.backend import Localizer, Prediction, StageTimer
 from topocli.data.model import Frame
+from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
 
 HSV_FACTORS = (0.2, 0.4, 1.4, 1.6)  # the thesis's lightness copies (§5.1.1)
@@ -129,6 +130,7 @@ class PlaceClassifier(Localizer):
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
+        enable_determinism()
         self.net: nn.Module | None = None
         self.fit_seconds = 0.0
         self.samples = 0

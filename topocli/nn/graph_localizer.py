@@ -37,6 +37,7 @@ from topocli.errors import BackendError
 from topocli.features.extract import FeatureSpec
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
+from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
 from topocli.nn.graph import GraphBatch
 from topocli.nn.subgraph import SubgraphStepper
@@ -154,6 +155,7 @@ class GraphLocalizer(Localizer):
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
+        enable_determinism()
         self.provider = FeatureProvider(self.feature_spec())
         torch.manual_seed(seed)
         self.model = self.build_model()

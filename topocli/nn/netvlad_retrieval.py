@@ -23,6 +23,7 @@ import torch
 from topocli.backend import FitReport, Localizer, Prediction, StageTimer
 from topocli.errors import BackendError
 from topocli.features.input_size import InputSize
+from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.nn.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
@@ -97,6 +98,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         self._setup()
 
     def _setup(self) -> None:
+        enable_determinism()
         c = self.config
         self.setup_stage_maps(c.backbone, c.weights, c.stage, c.image_size)
         with torch.random.fork_rng(devices=[]):  # seeded: a checkpoint's bytes follow --seed
