@@ -353,3 +353,95 @@ def test_the_scene_graph_histogram_defaults_to_the_189_brs_codes():
     )  # category × 27 + range × 9 + bearing
     s = histogram(g, "s")
     assert s.tolist() == [1, 0, 0, 0, 2, 0, 0]
+
+
+def test_pca_to_exactly_as_many_dimensions_as_the_features_is_a_rotation():
+    x = np.random.default_rng(5).standard_normal((12, 4)).astype(np.float32)
+    p = PCAProjection.fit(x, dim=4)
+    assert p.components.shape == (4, 4)
+    assert np.allclose(p.components @ p.components.T, np.eye(4), atol=1e-5)
+    y = p.transform(x)
+    assert np.allclose(np.linalg.norm(y, axis=1), np.linalg.norm(x - x.mean(0), axis=1), atol=1e-4)
+
+
+def test_pca_fits_in_float32_whatever_the_input_dtype():
+    """MLF vectors are 242,688 values each: a float64 copy would double the fit's memory."""
+    x = np.random.default_rng(6).standard_normal((40, 30)).astype(np.float32)
+    a = PCAProjection.fit(x.astype(np.float64), dim=5)
+    b = PCAProjection.fit(x, dim=5)
+    assert np.array_equal(a.components, b.components) and np.array_equal(a.mean, b.mean)
+
+
+@pytest.mark.parametrize(
+    ("name", "blocks"), [("resnet18", (2, 2, 2, 2)), ("resnet50", (3, 4, 6, 3))]
+)
+def test_a_resnet_layer_is_the_output_of_its_last_block(name, blocks):
+    import warnings
+
+    from topocli.features.backbones import create_backbone
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = create_backbone(name)
+    x = model.preprocess(np.random.default_rng(0).integers(0, 256, (1, 40, 40, 3), np.uint8))
+    wanted = ["layer1", "layer2", "layer4", "layer3.0"]
+    with torch.no_grad():
+        got = model.forward_stages(x, wanted)
+        ends = model.forward_stages(x, [f"layer{k}.{n - 1}" for k, n in enumerate(blocks, 1)])
+        firsts = model.forward_stages(x, [f"layer{k}.0" for k in range(1, 5)])
+    assert list(got) == wanted
+    for k in (1, 2, 4):
+        assert torch.equal(got[f"layer{k}"], ends[f"layer{k}.{blocks[k - 1] - 1}"]), k
+        assert not torch.equal(got[f"layer{k}"], firsts[f"layer{k}.0"]), k
+    assert "layer4" in model.stage_names and "layer3.0" in model.stage_names
+
+
+def test_the_scene_graph_topologies_and_their_refusal():
+    from topocli.features.scene_graph import SceneGraph, graph_arrays
+
+    g = SceneGraph(
+        category=np.array([0, 4]),
+        range_bin=np.array([2, 0]),
+        bearing=np.array([1, 7]),
+        area=np.array([5, 50]),
+        edges=np.array([[0, 1]]),
+    )
+    x, e = graph_arrays(g, "s", "image")
+    assert x.tolist() == [[1, 0, 0, 0, 1, 0, 0]] and e.shape == (0, 2) and e.dtype == np.int64
+    x, e = graph_arrays(g, "s")
+    assert x.shape == (2, 7) and e.tolist() == [[0, 1]]
+    with pytest.raises(ValueError, match=r"^unknown topology 'grid' \(known: regions, image\)$"):
+        graph_arrays(g, "s", "grid")
+
+
+def test_a_provider_passes_its_batch_size_and_nothing_gives_an_empty_array():
+    from topocli.features.extract import FeatureSpec
+    from topocli.features.provider import FeatureProvider
+
+    p = FeatureProvider(FeatureSpec(layers=("block4",)), batch_size=5)
+    assert p.extractor.batch_size == 5 and p.use_cache is True
+    got = p.for_paths([])
+    assert got.shape == (0, 0) and got.dtype == np.float32
+
+
+def test_stage_maps_carry_backbone_and_weights_and_name_an_unreadable_image(tmp_path):
+    import warnings
+
+    from topocli.errors import BackendError
+    from topocli.features.backbones import create_backbone
+    from topocli.features.stage_maps import StageMaps
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        state = create_backbone("resnet18").state_dict()
+    weights = tmp_path / "r18.pth"
+    torch.save(state, weights)
+    m = StageMaps()
+    m.setup_stage_maps("resnet18", str(weights), "layer3", 64)
+    spec = m.provider.extractor.spec
+    assert (spec.backbone, spec.weights, spec.layers) == ("resnet18", str(weights), ("layer3",))
+    assert m.map_shape == (256, 4, 4) and m.input_hw == (64, 64) and m.cell_px == 16.0
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"not an image")
+    with pytest.raises(BackendError, match=r"broken\.png: cannot read the image size \("):
+        m.use_images_of(bad)
