@@ -445,3 +445,114 @@ def test_stage_maps_carry_backbone_and_weights_and_name_an_unreadable_image(tmp_
     bad.write_bytes(b"not an image")
     with pytest.raises(BackendError, match=r"broken\.png: cannot read the image size \("):
         m.use_images_of(bad)
+
+
+@pytest.mark.parametrize("name", ["efficientnet-lite0", "resnet18", "vgg16"])
+def test_stage_channels_say_what_each_stage_returns(name):
+    import warnings
+
+    from topocli.features.backbones import create_backbone
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = create_backbone(name)
+    stages = [s for s in model.stage_names if s in model.stage_channels]
+    assert set(model.stage_channels) == set(model.stage_names)
+    with torch.no_grad():
+        out = model.forward_stages(model.preprocess(np.zeros((1, 32, 32, 3), np.uint8)), stages)
+    assert {s: int(v.shape[1]) for s, v in out.items()} == model.stage_channels
+
+
+def test_mixed_image_sizes_keep_the_asked_dtype_and_name_both_sizes(tmp_path, lite0):
+    from topocli.errors import DatasetError
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    rng = np.random.default_rng(4)
+    imgs = [rng.integers(0, 256, s, np.uint8) for s in [(32, 40, 3), (24, 24, 3), (32, 40, 3)]]
+    paths = [tmp_path / f"{k}.png" for k in range(3)]
+    mlf = FeatureExtractor(FeatureSpec(layers=("last",)), backbone=lite0)
+    assert mlf.forward_images(paths, imgs).dtype == np.float32
+    half = mlf.forward_images(paths, imgs, "float16")
+    assert half.dtype == np.float16 and half.shape == (3, 320 * 16)
+    maps = FeatureExtractor(FeatureSpec(layers=("block2", "block4")), backbone=lite0)
+    with pytest.raises(DatasetError) as err:
+        maps.forward_images(paths, imgs)
+    assert str(err.value) == (
+        f"{paths[1]}: image is 24 × 24, 0.png 40 × 32: feature maps of block2, block4 differ in size"
+    )
+    assert err.value.hint == "give the dataset one image size, or the backend a fixed image_size"
+
+
+@pytest.mark.parametrize("prefetch", [0, 1, 2])
+def test_decoding_runs_exactly_prefetch_batches_ahead(tmp_path, lite0, monkeypatch, prefetch):
+    """When batch j is handed out, the images of batches up to j + prefetch have been given to
+    the decoding threads, no more (memory) and no fewer (the network would wait)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from topocli.features import extract as extract_mod
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    submitted = []
+
+    class Counting(ThreadPoolExecutor):
+        def submit(self, fn, *args, **kwargs):
+            submitted.append(args[0])
+            return super().submit(fn, *args, **kwargs)
+
+    monkeypatch.setattr(extract_mod, "ThreadPoolExecutor", Counting)
+    paths, _ = _png_files(tmp_path, 9, hw=(8, 8))
+    ex = FeatureExtractor(FeatureSpec(layers=("block4",)), batch_size=2, backbone=lite0)
+    seen = [len(submitted) for _ in ex.batches(paths, prefetch=prefetch)]
+    n_batches = 5
+    assert seen == [min(2 * (prefetch + 1 + j), 9) for j in range(n_batches)]
+
+
+def test_extracting_nothing_gives_an_empty_float32_array(lite0):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    got = FeatureExtractor(FeatureSpec(layers=("block4",)), backbone=lite0).extract([])
+    assert got.shape == (0, 0) and got.dtype == np.float32
+
+
+def test_scene_graph_settings_at_their_limits():
+    from topocli.features.scene_graph import SceneGraphConfig, category_lookup
+
+    SceneGraphConfig(min_area=0.0, merge_area=0.0)  # nothing dropped: allowed
+    SceneGraphConfig(medium_area=0.5, short_area=1.0)
+    areas = "^min_area and merge_area are fractions of the image in \\[0, 1\\)$"
+    ranges = "^range thresholds need 0 < medium_area < short_area <= 1$"
+    for bad, msg in [
+        (dict(min_area=1.0), areas), (dict(min_area=-0.1), areas), (dict(merge_area=1.0), areas),
+        (dict(merge_area=-0.1), areas), (dict(min_area=1.5), areas),
+        (dict(medium_area=0.0), ranges), (dict(medium_area=0.2, short_area=0.2), ranges),
+        (dict(short_area=1.01), ranges),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError, match=msg):
+            SceneGraphConfig(**bad)
+    with pytest.raises(
+        ValueError, match=r"^unknown category table 'ade' \(known: indoor, cityscapes\)$"
+    ):
+        category_lookup("ade")
+
+
+def test_scene_graph_storage_and_node_features_by_hand():
+    from topocli.features.scene_graph import SceneGraph, node_features
+
+    g = SceneGraph(
+        category=np.array([6, 0, 2, 2, 5]),
+        range_bin=np.array([0, 1, 2, 2, 0]),
+        bearing=np.array([8, 0, 4, 3, 1]),
+        area=np.ones(5, int),
+        edges=np.zeros((0, 2), int),
+    )
+    bits = g.bits()
+    assert bits == (40, 10) and all(type(b) is int for b in bits)
+    brs = node_features(g)
+    assert brs.shape == (5, 189) and brs.dtype == np.float32
+    assert np.flatnonzero(brs[0]).tolist() == [6 * 27 + 0 * 9 + 8]
+    s = node_features(g, "s")
+    assert s[2].tolist() == [0, 0, 1, 0, 0, 0, 0] and s.sum() == 5
+    brs3 = node_features(g, "b-r-s")
+    assert np.flatnonzero(brs3[3]).tolist() == [3, 9 + 2, 12 + 2] and brs3.max() == 1
+    with pytest.raises(ValueError, match=r"^unknown descriptor 'BRS' \(known: brs, s, b-r-s\)$"):
+        node_features(g, "BRS")
