@@ -556,3 +556,77 @@ def test_scene_graph_storage_and_node_features_by_hand():
     assert np.flatnonzero(brs3[3]).tolist() == [3, 9 + 2, 12 + 2] and brs3.max() == 1
     with pytest.raises(ValueError, match=r"^unknown descriptor 'BRS' \(known: brs, s, b-r-s\)$"):
         node_features(g, "BRS")
+
+
+# -- building a scene graph, by hand -------------------------------------------------------
+IDENTITY = np.arange(7)  # class id k is category k
+
+
+def _sg(img, lookup=IDENTITY, **cfg):
+    from topocli.features.scene_graph import SceneGraphConfig, build_scene_graph
+
+    cfg = {"min_area": 0.0, "merge": False, **cfg}
+    return build_scene_graph(np.array(img), lookup, SceneGraphConfig(**cfg))
+
+
+def test_regions_are_4_connected_and_edges_join_4_neighbours():
+    """[[1, 0], [0, 1]]: the two 1s (and the two 0s) touch only diagonally, so four regions,
+    numbered in reading order, each touching the two of the other class: edges (0, 1), (0, 2),
+    (1, 3), (2, 3). Centroids on the 3 × 3 bearing grid of a 2 × 2 image: row/column 0 → cell 0,
+    1 → ⌊1 · 3 / 2⌋ = 1."""
+    g = _sg([[1, 0], [0, 1]])
+    assert g.category.tolist() == [1, 0, 0, 1]
+    assert g.area.tolist() == [1, 1, 1, 1]
+    assert g.edges.tolist() == [[0, 1], [0, 2], [1, 3], [2, 3]]
+    assert g.bearing.tolist() == [0, 1, 3, 4]
+    for a in (g.category, g.range_bin, g.bearing, g.area, g.edges):
+        assert a.dtype == np.int64
+
+
+def test_bearing_cells_reach_the_last_third_of_the_image():
+    g = _sg([[0, 1, 2], [3, 4, 5], [6, 6, 6]])
+    assert g.bearing.tolist() == [0, 1, 2, 3, 4, 5, 7]  # the bottom row's centroid is column 1
+
+
+def test_range_bins_at_their_thresholds_are_the_farther_bin():
+    """Areas 4, 2 and 2 of an 8-pixel image: shares 0.5, 0.25, 0.25. A share equal to
+    short_area is "medium", equal to medium_area "long"; above them "short" and "medium"."""
+    img = [[0, 0, 1, 1], [0, 0, 2, 2]]
+    assert _sg(img, short_area=0.5, medium_area=0.25).range_bin.tolist() == [1, 2, 2]
+    assert _sg(img, short_area=0.49, medium_area=0.24).range_bin.tolist() == [0, 1, 1]
+
+
+def test_a_region_exactly_at_the_minimum_area_is_kept_and_dropped_ones_leave_no_edges():
+    """2 × 4, regions of 4, 2, 1 and 1 pixels; min_area 0.25 keeps the 2-pixel region (2 =
+    0.25 · 8) and drops the 1-pixel ones, whose pixels belong to no node: the 4-pixel region's
+    edge to the dropped pixel is gone, its edge to the kept 2-pixel region stays."""
+    img = [[0, 0, 1, 1], [0, 0, 2, 3]]
+    g = _sg(img, min_area=0.25)
+    assert g.category.tolist() == [0, 1] and g.area.tolist() == [4, 2]
+    assert g.edges.tolist() == [[0, 1]]
+    merged = _sg(img, min_area=0.0, merge=True, merge_area=0.25)
+    assert merged.category.tolist() == [0, 1]  # with RM the merge area decides
+
+
+def test_class_ids_beyond_the_table_are_its_last_entry_and_negative_ones_its_first():
+    g = _sg([[99, -3]], lookup=np.array([5, 1, 2, 3]))
+    assert g.category.tolist() == [3, 5]
+
+
+def test_one_region_is_a_graph_of_one_node_and_none_an_empty_one():
+    one = _sg([[4]])
+    assert one.n_nodes == 1 and one.category.tolist() == [4]
+    assert one.edges.shape == (0, 2) and one.edges.dtype == np.int64
+    none = _sg([[0, 1], [2, 3]], min_area=0.5)
+    assert none.n_nodes == 0
+    for a in (none.category, none.range_bin, none.bearing, none.area):
+        assert a.shape == (0,) and a.dtype == np.int64
+    assert none.edges.shape == (0, 2) and none.edges.dtype == np.int64
+
+
+@pytest.mark.parametrize("bad", [np.zeros(4, int), np.zeros((0, 3), int), np.zeros((2, 2, 1), int)])
+def test_a_class_image_must_be_a_non_empty_matrix(bad):
+    from topocli.features.scene_graph import build_scene_graph
+
+    with pytest.raises(ValueError, match="^a class image is a non-empty H × W array$"):
+        build_scene_graph(bad, IDENTITY)
