@@ -630,3 +630,57 @@ def test_a_class_image_must_be_a_non_empty_matrix(bad):
 
     with pytest.raises(ValueError, match="^a class image is a non-empty H × W array$"):
         build_scene_graph(bad, IDENTITY)
+
+
+# -- weights files ---------------------------------------------------------------------------
+def test_weights_load_from_safetensors_or_torch_files_nested_or_from_data_parallel(tmp_path):
+    from safetensors.torch import save_file
+
+    from topocli.features.backbones import load_state_file
+
+    state = {"conv.weight": torch.arange(6.0).reshape(2, 3), "fc.bias": torch.ones(2)}
+    save_file(state, str(tmp_path / "w.safetensors"))
+    torch.save({"state_dict": {f"module.{k}": v for k, v in state.items()}, "epoch": 3},
+               tmp_path / "nested.pth")  # fmt: skip
+    torch.save({"module.conv.weight": state["conv.weight"], "head.module.x": torch.zeros(1)},
+               tmp_path / "dp.pt")  # fmt: skip
+    for name in ("w.safetensors", "nested.pth"):
+        got = load_state_file(tmp_path / name)
+        assert sorted(got) == ["conv.weight", "fc.bias"], name
+        assert torch.equal(got["conv.weight"], state["conv.weight"]), name
+    assert sorted(load_state_file(tmp_path / "dp.pt")) == ["conv.weight", "head.module.x"]
+
+
+def test_weights_files_that_are_not_state_dicts_are_refused_without_running_their_code(tmp_path):
+    import pickle
+
+    from topocli.features.backbones import load_state_file
+
+    with pytest.raises(InputError, match=r"missing\.pth: weights file not found$"):
+        load_state_file(tmp_path / "missing.pth")
+    torch.save([torch.zeros(1)], tmp_path / "list.pth")
+    with pytest.raises(InputError, match=r"list\.pth: not a state dict$"):
+        load_state_file(tmp_path / "list.pth")
+    (tmp_path / "evil.pth").write_bytes(pickle.dumps(Exception("runs on load"), protocol=2))
+    with pytest.raises(InputError, match=r"evil\.pth: cannot read weights \(UnpicklingError: "):
+        load_state_file(tmp_path / "evil.pth")
+    (tmp_path / "bad.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}")
+    with pytest.raises(InputError, match=r"bad\.safetensors: cannot read weights \("):
+        load_state_file(tmp_path / "bad.safetensors")
+
+
+def test_a_weights_file_is_named_by_a_12_digit_fingerprint_of_its_path_size_and_time(tmp_path):
+    import os
+    import warnings
+
+    from topocli.features.backbones import create_backbone
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.save(create_backbone("resnet18").state_dict(), tmp_path / "r18.pth")
+    a = create_backbone("resnet18", tmp_path / "r18.pth").weights_id
+    assert len(a) == 12 and int(a, 16) >= 0
+    st = (tmp_path / "r18.pth").stat()
+    os.utime(tmp_path / "r18.pth", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    b = create_backbone("resnet18", tmp_path / "r18.pth").weights_id
+    assert len(b) == 12 and b != a
