@@ -63,6 +63,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     "nn": (
         ["topocli/nn/*"],
         [
+            "tests/test_nn_contracts.py",
             "tests/test_grnn.py",
             "tests/test_graph_baselines.py",
             "tests/test_csmg.py",
