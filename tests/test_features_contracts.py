@@ -483,7 +483,7 @@ def test_mixed_image_sizes_keep_the_asked_dtype_and_name_both_sizes(tmp_path, li
     assert err.value.hint == "give the dataset one image size, or the backend a fixed image_size"
 
 
-@pytest.mark.parametrize("prefetch", [0, 1, 2])
+@pytest.mark.parametrize("prefetch", [0, 1, 2, None])
 def test_decoding_runs_exactly_prefetch_batches_ahead(tmp_path, lite0, monkeypatch, prefetch):
     """When batch j is handed out, the images of batches up to j + prefetch have been given to
     the decoding threads, no more (memory) and no fewer (the network would wait)."""
@@ -502,9 +502,11 @@ def test_decoding_runs_exactly_prefetch_batches_ahead(tmp_path, lite0, monkeypat
     monkeypatch.setattr(extract_mod, "ThreadPoolExecutor", Counting)
     paths, _ = _png_files(tmp_path, 9, hw=(8, 8))
     ex = FeatureExtractor(FeatureSpec(layers=("block4",)), batch_size=2, backbone=lite0)
-    seen = [len(submitted) for _ in ex.batches(paths, prefetch=prefetch)]
-    n_batches = 5
-    assert seen == [min(2 * (prefetch + 1 + j), 9) for j in range(n_batches)]
+    if prefetch is None:  # the default: two batches ahead
+        seen, prefetch = [len(submitted) for _ in ex.batches(paths)], 2
+    else:
+        seen = [len(submitted) for _ in ex.batches(paths, prefetch=prefetch)]
+    assert seen == [min(2 * (prefetch + 1 + j), 9) for j in range(5)]
 
 
 def test_extracting_nothing_gives_an_empty_float32_array(lite0):
