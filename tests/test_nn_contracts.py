@@ -120,3 +120,76 @@ def test_unreadable_or_failing_models_are_named_with_their_cause(tmp_path):
     with pytest.raises(BackendError, match=r"m\.pt: the depth model failed \(.+\)$"):
         m.run(_rgb())
     assert str(m.fail("is odd")) == f"{tmp_path / 'm.pt'}: the depth model is odd"
+
+
+# -- the graph localizers' training settings -----------------------------------------------
+def test_graph_training_settings_refuse_each_bad_value_and_allow_their_limits():
+    from topocli.nn.graph_localizer import GraphTrainingConfig as C
+
+    C(window=1, batch_sequences=1, epochs=1, lr_step=1, validation=0.0, patience=1,
+      feature_norm="l2", subgraph_above=0, subgraph_hops=1, lost_below=0.0)  # fmt: skip
+    C(validation=0.999, lost_below=0.999)
+    cases = [
+        ({"window": 0}, "window and batch_sequences must be >= 1"),
+        ({"batch_sequences": 0}, "window and batch_sequences must be >= 1"),
+        ({"epochs": 0}, "epochs and lr_step must be >= 1"),
+        ({"lr_step": 0}, "epochs and lr_step must be >= 1"),
+        ({"validation": 1.0}, r"validation must be a share in \[0, 1\)"),
+        ({"validation": -0.1}, r"validation must be a share in \[0, 1\)"),
+        ({"patience": 0}, "patience must be >= 1"),
+        ({"feature_norm": "L2"}, "feature_norm must be 'none' or 'l2'"),
+        ({"subgraph_above": -1}, "subgraph_above >= 0, subgraph_hops >= 1, 0 <= lost_below < 1"),
+        ({"subgraph_hops": 0}, "subgraph_above >= 0, subgraph_hops >= 1, 0 <= lost_below < 1"),
+        ({"lost_below": 1.0}, "subgraph_above >= 0, subgraph_hops >= 1, 0 <= lost_below < 1"),
+        ({"lost_below": -0.01}, "subgraph_above >= 0, subgraph_hops >= 1, 0 <= lost_below < 1"),
+    ]
+    for bad, msg in cases:
+        with pytest.raises(ValueError, match=f"^{msg}$"):
+            C(**bad)
+
+
+def test_graph_training_defaults_are_the_papers_and_the_schedule_records_them():
+    from topocli.nn.graph_localizer import GraphTrainingConfig as C
+
+    c = C()
+    assert (c.backbone, c.weights, c.image_size, c.feature_dim, c.feature_norm) == (
+        "efficientnet-lite0", None, None, 512, "none")  # fmt: skip
+    assert (c.epochs, c.lr, c.lr_decay, c.lr_step, c.weight_decay) == (20, 1e-4, 0.7, None, 1e-3)
+    assert (c.batch_sequences, c.window, c.validation, c.patience, c.keep_best) == (
+        32, 8, 0.1, None, True)  # fmt: skip
+    assert (c.subgraph_above, c.subgraph_hops, c.lost_below, c.lost_margin) == (
+        2000, 4, 0.05, 0.1)  # fmt: skip
+    assert [C(epochs=e).decay_step for e in (1, 2, 5, 6, 10, 80)] == [1, 1, 1, 2, 2, 20]
+    assert C(epochs=9, lr=3e-4, batch_sequences=4, window=2, patience=3).schedule() == {
+        "optimizer": "adam",
+        "lr": 3e-4,
+        "weight_decay": 1e-3,
+        "lr_decay": 0.7,
+        "decay_every_epochs": 2,
+        "epochs": 9,
+        "batch_sequences": 4,
+        "window": 2,
+        "validation": "held-out scenes",
+        "validation_share": 0.1,
+        "patience": 3,
+        "keep_best": True,
+        "paper": {"lr": 1e-4, "lr_decay": 0.7, "decay_every_epochs": 20, "epochs": 80},
+    }
+
+
+def test_validation_holds_out_a_rounded_share_of_scenes_at_least_one_never_all():
+    from types import SimpleNamespace
+
+    from topocli.nn.graph_localizer import validation_split
+
+    def seqs(n_envs, per=2):
+        return [SimpleNamespace(env_id=f"e{k}") for k in range(n_envs) for _ in range(per)]
+
+    rng = np.random.default_rng
+    for n, share, want in [(10, 0.1, 1), (10, 0.25, 2), (10, 0.35, 4), (2, 0.1, 1), (2, 0.9, 1),
+                           (3, 0.9, 2), (20, 0.5, 10), (1, 0.5, 0), (5, 0.0, 0)]:  # fmt: skip
+        val, train, held = validation_split(seqs(n), set(), share, rng(0))
+        assert len(held) == want, (n, share)
+        assert len(val) == 2 * want and len(train) == 2 * (n - want)
+        assert sorted(val + train) == list(range(2 * n))
+        assert held == [e for e in (f"e{k}" for k in range(n)) if e in set(held)]  # in scene order
