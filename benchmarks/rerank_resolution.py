@@ -17,7 +17,7 @@ import json
 import time
 from pathlib import Path
 
-from topocli.backend import backend_class, parse_spec
+from topocli.backend import BackendSpec, backend_class
 from topocli.data.native import load_dataset
 from topocli.eval.runner import evaluate, run_backend
 
@@ -44,9 +44,9 @@ def main() -> None:
     out = {}
     for size in (int(s) for s in a.sizes.split(",")):
         for spec, extra in (r for r in ROWS if r[0] in a.backends.split(",")):
-            name, variant = parse_spec(spec)
-            cls = backend_class(name)
-            backend = cls(cls.config_for(variant, {"image_size": size, **extra}), seed=0)
+            parsed = BackendSpec.parse(spec)
+            cls = backend_class(parsed.name)
+            backend = cls(cls.config_for(parsed.variant, {"image_size": size, **extra}), seed=0)
             t0 = time.perf_counter()
             run = run_backend(backend, ds, seqs, spec=spec)
             m = evaluate(ds, run, [a.split])[a.split]["metrics"]

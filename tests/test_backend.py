@@ -1,18 +1,19 @@
 """The Localizer interface, the registry, variants and checkpoints."""
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from topocli.backend import (
+    BackendSpec,
     Localizer,
     Prediction,
     backend_class,
     check_modalities,
     create_backend,
     installed_backends,
-    parse_spec,
     register,
     unregister,
 )
@@ -31,8 +32,24 @@ def test_unknown_backend_lists_installed():
 
 
 def test_spec_parsing_and_variants():
-    assert parse_spec("patchnetvlad:5") == ("patchnetvlad", "5")
-    assert parse_spec("sad") == ("sad", None)
+    s = BackendSpec.parse(" grnn:nogc+seq+rrf@diverse.2 ")
+    assert (s.name, s.variant, s.wrappers, s.label) == ("grnn", "nogc", ("seq", "rrf"), "diverse.2")
+    assert (s.base, s.body, str(s)) == (
+        "grnn:nogc",
+        "grnn:nogc+seq+rrf",
+        "grnn:nogc+seq+rrf@diverse.2",
+    )
+    assert BackendSpec.parse(s) is s and BackendSpec.parse("sad") == BackendSpec("sad")
+    assert str(BackendSpec.parse("patchnetvlad:5")) == "patchnetvlad:5"
+    for bad, msg in [
+        ("sad@", "a row label after '@' is letters, digits, '_', '.' or '-'"),
+        ("sad@a b", "a row label after '@' is letters, digits"),
+        ("sad+sq", r"unknown wrapper 'sq' \(known: seq, rrf\); did you mean seq\?"),
+        (":x", "empty backend name"),
+        ("", "empty backend name"),
+    ]:
+        with pytest.raises(BackendError, match=f"^backend spec {re.escape(repr(bad))}: {msg}"):
+            BackendSpec.parse(bad)
     b = create_backend("sad:nonorm")
     assert b.config.patch == 0 and b.variant == "nonorm"
     with pytest.raises(

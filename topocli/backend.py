@@ -13,6 +13,7 @@ import abc
 import contextlib
 import contextvars
 import dataclasses
+import functools
 import importlib
 import json
 import time
@@ -528,40 +529,59 @@ WRAPPERS = ("seq", "rrf")
 LABEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
 
 
-def split_label(spec: str) -> tuple[str, str | None]:
-    """``"grnn:nogc@diverse"`` → (``"grnn:nogc"``, ``"diverse"``): a row label, so that one
-    comparison can hold a backend twice (two checkpoints, two ``--param`` settings); the label
-    names the row and its ``--checkpoint``/``--param`` keys and is not part of the backend."""
-    body, sep, label = spec.strip().partition("@")
-    if not sep:
-        return body, None
-    if not label or not set(label) <= LABEL_CHARS:
+@dataclass(frozen=True)
+class BackendSpec:
+    """A backend spec, ``name[:variant][+wrapper…][@label]``, parsed once where it enters
+    (the command line, a config file, a library call) and passed on as this object, to worker
+    processes too. ``grnn:nogc+seq@diverse`` → name ``grnn``, variant ``nogc``, wrappers
+    ``("seq",)``, label ``diverse``: a row label lets one comparison hold a backend twice (two
+    checkpoints, two ``--param`` settings); it names the row and its ``--checkpoint`` /
+    ``--param`` keys and is not part of the backend. ``str(spec)`` is the canonical text."""
+
+    name: str
+    variant: str | None = None
+    wrappers: tuple[str, ...] = ()
+    label: str | None = None
+
+    @classmethod
+    def parse(cls, spec: str | BackendSpec) -> BackendSpec:
+        """The parsed spec (a :class:`BackendSpec` is returned as it is); a malformed one is a
+        :class:`BackendError` naming it. Whether the backend and variant exist is
+        :func:`validate_spec`'s question."""
+        return spec if isinstance(spec, BackendSpec) else _parse_spec_text(spec)
+
+    @property
+    def base(self) -> str:
+        """``name[:variant]``: the backend without wrappers or label."""
+        return self.name if self.variant is None else f"{self.name}:{self.variant}"
+
+    @property
+    def body(self) -> str:
+        """``name[:variant][+wrapper…]``: the row's backend, without its label."""
+        return self.base + "".join(f"+{w}" for w in self.wrappers)
+
+    def __str__(self) -> str:
+        return self.body if self.label is None else f"{self.body}@{self.label}"
+
+
+@functools.lru_cache(maxsize=1024)
+def _parse_spec_text(text: str) -> BackendSpec:
+    body, sep, label = text.strip().partition("@")
+    if sep and (not label or not set(label) <= LABEL_CHARS):
         raise BackendError(
-            f"backend spec {spec!r}: a row label after '@' is letters, digits, '_', '.' or '-'"
+            f"backend spec {text!r}: a row label after '@' is letters, digits, '_', '.' or '-'"
         )
-    return body.strip(), label
-
-
-def split_wrappers(spec: str) -> tuple[str, tuple[str, ...]]:
-    """``"netvlad:kmeans+seq"`` → (``"netvlad:kmeans"``, (``"seq"``,)); a row label
-    (``@label``, :func:`split_label`) is not part of either."""
-    base, *wrappers = split_label(spec)[0].split("+")
+    base, *wrappers = body.strip().split("+")
     for w in wrappers:
         if w not in WRAPPERS:
             raise BackendError(
-                f"backend spec {spec!r}: unknown wrapper {w!r} (known: {', '.join(WRAPPERS)})"
+                f"backend spec {text!r}: unknown wrapper {w!r} (known: {', '.join(WRAPPERS)})"
+                + _close(w, WRAPPERS)
             )
-    return base.strip(), tuple(wrappers)
-
-
-def parse_spec(spec: str) -> tuple[str, str | None]:
-    """``"name:variant"`` → (name, variant); ``"name"`` → (name, None); wrapper suffixes
-    (``+seq``) are not part of either."""
-    base, _ = split_wrappers(spec)
-    if not base:
-        raise BackendError("empty backend name")
-    name, _, variant = base.partition(":")
-    return name, (variant or None)
+    name, _, variant = base.strip().partition(":")
+    if not name:
+        raise BackendError(f"backend spec {text!r}: empty backend name")
+    return BackendSpec(name, variant or None, tuple(wrappers), label if sep else None)
 
 
 def _close(name: str, choices) -> str:
@@ -569,20 +589,12 @@ def _close(name: str, choices) -> str:
     return f"; did you mean {best}?" if best else ""
 
 
-def validate_spec(spec: str) -> None:
+def validate_spec(spec: str | BackendSpec) -> BackendSpec:
     """Refuse, before any work, a spec whose backend, variant or wrapper does not exist, with
-    the closest valid name (``netvlad:kmean`` → did you mean netvlad:kmeans?)."""
-    body, _ = split_label(spec)
-    base, *wrappers = body.split("+")
-    for w in wrappers:
-        if w not in WRAPPERS:
-            raise BackendError(
-                f"backend spec {spec!r}: unknown wrapper {w!r} (known: {', '.join(WRAPPERS)})"
-                + _close(w, WRAPPERS)
-            )
-    name, _, variant = base.strip().partition(":")
-    if not name:
-        raise BackendError(f"backend spec {spec!r}: empty backend name")
+    the closest valid name (``netvlad:kmean`` → did you mean netvlad:kmeans?); returns it
+    parsed."""
+    parsed = BackendSpec.parse(spec)
+    name, variant = parsed.name, parsed.variant
     installed = installed_backends()
     if name not in installed:
         raise BackendError(
@@ -598,6 +610,7 @@ def validate_spec(spec: str) -> None:
             + _close(f"{name}:{variant}", [f"{name}:{v}" for v in variants]),
             hint="list them with `topocli backends`",
         )
+    return parsed
 
 
 def wrapper_config(name: str) -> type:
@@ -609,7 +622,7 @@ def wrapper_config(name: str) -> type:
 
 def validate_params(
     params: dict[str, dict[str, Any]],
-    specs: list[str],
+    specs: list[str | BackendSpec],
     extra: dict[str, type] | None = None,
     option: str = "--param",
     optional: frozenset[str] = frozenset(),
@@ -622,14 +635,12 @@ def validate_params(
     this run are dropped instead. Returns the overrides that apply."""
     extra = extra or {}
     targets: dict[str, type] = dict(extra)
-    for spec in specs:
-        base, wrappers = split_wrappers(spec)
-        name, _ = parse_spec(spec)
-        cls = backend_class(name)
-        label = split_label(spec)[1]
-        for t in (name, base) + ((f"{base}@{label}",) if label else ()):
+    for spec in map(BackendSpec.parse, specs):
+        cls = backend_class(spec.name)
+        base, label = spec.base, spec.label
+        for t in (spec.name, base) + ((f"{base}@{label}",) if label else ()):
             targets[t] = cls.Config
-        for w in wrappers:
+        for w in spec.wrappers:
             targets[w] = wrapper_config(w)
     params = dict(params)
     for target in [t for t in params if t in optional and t not in targets]:
@@ -653,25 +664,26 @@ def validate_params(
     return params
 
 
-def overrides_for(spec: str, params: dict[str, dict[str, Any]] | None) -> dict[str, dict]:
+def overrides_for(
+    spec: str | BackendSpec, params: dict[str, dict[str, Any]] | None
+) -> dict[str, dict]:
     """The ``--param`` overrides that apply to ``spec``, per target: ``"backend"`` (keys given
     for the backend's name or for exactly this base spec; the exact spec wins) and each wrapper
     (keys given for ``seq``). ``params`` maps a target (``patchnetvlad``, ``patchnetvlad:5``,
     ``seq``) to its ``{key: value}``."""
     params = params or {}
-    base, wrappers = split_wrappers(spec)
-    name, _ = parse_spec(spec)
-    label = split_label(spec)[1]
-    out = {"backend": {**params.get(name, {}), **params.get(base, {})}}
+    spec = BackendSpec.parse(spec)
+    base, label = spec.base, spec.label
+    out = {"backend": {**params.get(spec.name, {}), **params.get(base, {})}}
     if label:  # keys given for this labelled row (``base@label``) win over its backend's
         out["backend"].update(params.get(f"{base}@{label}", {}))
-    for w in wrappers:
+    for w in spec.wrappers:
         out[w] = dict(params.get(w, {}))
     return out
 
 
 def create_backend(
-    spec: str,
+    spec: str | BackendSpec,
     checkpoint: str | Path | None = None,
     seed: int = 0,
     device: str = "cpu",
@@ -679,10 +691,10 @@ def create_backend(
 ) -> Localizer:
     """Instantiate ``name[:variant][+wrapper]``, from a checkpoint when given, with the
     ``params`` overrides that apply to it (see :func:`overrides_for`)."""
-    _, wrappers = split_wrappers(spec)
+    spec = BackendSpec.parse(spec)
     over = overrides_for(spec, params)
     obj = _create_base(spec, checkpoint, seed, device, over["backend"])
-    for w in wrappers:
+    for w in spec.wrappers:
         if w == "seq":
             from topocli.temporal import SeqConfig, SequenceLocalizer
 
@@ -707,10 +719,14 @@ def effective_config(backend: Localizer) -> dict[str, Any]:
 
 
 def _create_base(
-    spec: str, checkpoint: str | Path | None, seed: int, device: str, overrides: dict[str, Any]
+    spec: BackendSpec,
+    checkpoint: str | Path | None,
+    seed: int,
+    device: str,
+    overrides: dict[str, Any],
 ) -> Localizer:
-    name, variant = parse_spec(spec)
-    cls = backend_class(name)
+    variant = spec.variant
+    cls = backend_class(spec.name)
     if checkpoint is not None and overrides:
         learned = sorted(set(overrides) - cls.inference_fields)
         if learned:
@@ -730,7 +746,9 @@ def _create_base(
     return obj
 
 
-def _from_checkpoint(cls, spec: str, variant: str | None, checkpoint, device: str) -> Localizer:
+def _from_checkpoint(
+    cls, spec: BackendSpec, variant: str | None, checkpoint, device: str
+) -> Localizer:
     """A checkpoint, with a command-line variant applied where it changes inference only."""
     obj = cls.load(checkpoint, device=device)
     if variant is not None and variant != obj.variant:
@@ -740,7 +758,7 @@ def _from_checkpoint(cls, spec: str, variant: str | None, checkpoint, device: st
         learned = sorted(set(changes) - cls.inference_fields)
         if learned:
             raise BackendError(
-                f"{checkpoint}: variant {spec!r} changes what training learns "
+                f"{checkpoint}: variant {str(spec)!r} changes what training learns "
                 f"({', '.join(learned)}); train it separately",
                 hint=f"topocli train --backend {spec} DATASET --out DIR",
             )

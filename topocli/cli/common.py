@@ -238,7 +238,7 @@ def with_model_file(
     config has ``field``; an error when none has it. ``what`` names the file in errors."""
     import dataclasses
 
-    from topocli.backend import backend_class, parse_spec
+    from topocli.backend import BackendSpec, backend_class
 
     if path is None:
         return params
@@ -247,7 +247,7 @@ def with_model_file(
     names = sorted(
         {
             name
-            for name in (parse_spec(s)[0] for s in specs)
+            for name in (BackendSpec.parse(s).name for s in specs)
             if dataclasses.is_dataclass(cfg := backend_class(name).Config)
             and field in {f.name for f in dataclasses.fields(cfg)}
         }
@@ -275,9 +275,11 @@ def with_segmenter(params: dict[str, dict], specs: list[str], path: Path | None)
 def with_fusion(spec: str, fusion: str | None) -> str:
     """``spec`` wrapped in the ``--fusion`` wrapper (``netvlad`` → ``netvlad+rrf``), a row
     label kept last; unchanged when it is wrapped so already or no fusion is asked."""
-    from topocli.backend import split_label, split_wrappers
+    import dataclasses
 
-    if not fusion or fusion in split_wrappers(spec)[1]:
+    from topocli.backend import BackendSpec
+
+    parsed = BackendSpec.parse(spec)
+    if not fusion or fusion in parsed.wrappers:
         return spec
-    body, label = split_label(spec)
-    return f"{body}+{fusion}" + (f"@{label}" if label else "")
+    return str(dataclasses.replace(parsed, wrappers=(*parsed.wrappers, fusion)))

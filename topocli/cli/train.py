@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from topocli.backend import create_backend, parse_spec, validate_params, validate_spec
+from topocli.backend import create_backend, validate_params, validate_spec
 from topocli.cli.common import (
     CONFIG_FILE_HELP,
     DEPTH_MODEL_HELP,
@@ -59,8 +59,7 @@ def train_cmd(
     seed: int,
 ) -> None:
     """Train a backend on DATASET and write config.json + weights.safetensors to --out."""
-    validate_spec(spec)
-    name, _ = parse_spec(spec)
+    name = validate_spec(spec).name
     params_, from_file = gather_params(params, config)
     if legacy_overrides:
         deprecated(

@@ -11,12 +11,11 @@ from typing import Any
 
 from topocli.backend import (
     TOP_K,
+    BackendSpec,
     backend_class,
     check_modalities,
     create_backend,
     effective_config,
-    parse_spec,
-    split_label,
 )
 from topocli.data.model import Dataset
 from topocli.data.native import dataset_fingerprint
@@ -45,7 +44,7 @@ from topocli.eval.runner import (
 
 
 def results_entry(
-    spec: str,
+    spec: str | BackendSpec,
     dataset: Dataset,
     run: BackendRun,
     sets: list[str],
@@ -64,7 +63,7 @@ def results_entry(
 
 
 def ok_entry(
-    spec: str,
+    spec: str | BackendSpec,
     checkpoint: str | None,
     sets: dict,
     latency_doc: dict,
@@ -73,11 +72,11 @@ def ok_entry(
 ) -> dict:
     """A results.json row that ran: its per-set results, latency, map preparation times and,
     for searching backends, how each map was searched."""
-    name, variant = parse_spec(spec)
+    spec = BackendSpec.parse(spec)
     return {
-        "spec": spec,
-        "name": name,
-        "variant": variant,
+        "spec": str(spec),
+        "name": spec.name,
+        "variant": spec.variant,
         "checkpoint": checkpoint,
         "status": "ok",
         "error": None,
@@ -88,12 +87,12 @@ def ok_entry(
     }
 
 
-def failed_entry(spec: str, error: str) -> dict:
-    name, variant = parse_spec(spec)
+def failed_entry(spec: str | BackendSpec, error: str) -> dict:
+    spec = BackendSpec.parse(spec)
     return {
-        "spec": spec,
-        "name": name,
-        "variant": variant,
+        "spec": str(spec),
+        "name": spec.name,
+        "variant": spec.variant,
         "checkpoint": None,
         "status": "error",
         "error": error,
@@ -128,18 +127,18 @@ def checkpoint_warnings(backend, dataset: Dataset, sets: list[str], fingerprint)
     return []
 
 
-def checkpoint_for(spec: str, checkpoints: dict[str, str]) -> str | None:
+def checkpoint_for(spec: str | BackendSpec, checkpoints: dict[str, str]) -> str | None:
     """The ``--checkpoint`` of a row: given for exactly its spec, else for its backend's name
     with the row's label (``grnn@diverse`` for ``grnn:nogc@diverse``), else for the name."""
-    name = parse_spec(spec)[0]
-    label = split_label(spec)[1]
-    keys = [spec.strip()] + ([f"{name}@{label}"] if label else []) + [name]
+    spec = BackendSpec.parse(spec)
+    name, label = spec.name, spec.label
+    keys = [str(spec)] + ([f"{name}@{label}"] if label else []) + [name]
     return next((checkpoints[k] for k in keys if k in checkpoints), None)
 
 
 def compare(
     dataset: Dataset,
-    specs: list[str],
+    specs: list[str | BackendSpec],
     sets: list[str],
     checkpoints: dict[str, str] | None = None,
     radius: float | None = None,
@@ -173,8 +172,9 @@ def compare(
     ex = executor or LocalExecutor()
     started = time.perf_counter()
     checkpoints = checkpoints or {}
+    specs = [BackendSpec.parse(s) for s in specs]  # parsed once, passed on as objects
     for spec in specs:
-        backend_class(parse_spec(spec)[0])
+        backend_class(spec.name)
     fingerprint = dataset_fingerprint(dataset.root)
     all_seqs = dataset.sequences(sets)  # unknown set names fail here
     n_frames = sum(len(s) for s in all_seqs)
@@ -187,7 +187,7 @@ def compare(
                 checkpoint_warnings(row.backend, dataset, sets, fingerprint) if row.ckpt else []
             )
             for w in row.leaks:
-                logging.getLogger("topocli").warning("compare: %s: %s", row.spec, w)
+                logging.getLogger("topocli").warning("compare: %s: %s", row.text, w)
         except Exception as exc:  # noqa: BLE001 - one backend's bug must not lose the other rows
             row.error = failure(exc)
     _train(rows, dataset, ex, seed, params, on_train, on_train_progress)
@@ -202,15 +202,15 @@ def compare(
             entries.append(failed_entry(row.spec, row.error))
             continue
         if on_start:
-            on_start(row.spec, n_frames)
+            on_start(row.text, n_frames)
         results = iter(_run_row(row, dataset, env_ids, sets, modalities, ex, seed, params, depth))
         per_env, timings, prepare_s, search, kept = {}, [], {}, {}, []
         for env_id in env_ids:
             if on_prepare:  # the next result prepares its map (this process) or waits for it
-                on_prepare(row.spec, env_id)
+                on_prepare(row.text, env_id)
             res = next(results)
             if on_prepared:
-                on_prepared(row.spec, env_id)
+                on_prepared(row.text, env_id)
             if res.error is not None:
                 row.error = res.error
                 break
@@ -221,7 +221,7 @@ def compare(
                 scorer.add(run)
                 timings.append(run.timings)
                 if on_sequences:
-                    on_sequences(row.spec, [run])
+                    on_sequences(row.text, [run])
                 if keep_runs is not None:
                     kept.append(run)
                 if on_frame:
@@ -238,7 +238,7 @@ def compare(
             entries.append(failed_entry(row.spec, row.error))
             continue
         if keep_runs is not None:
-            keep_runs[row.spec] = BackendRun(row.spec, kept, prepare_s, search)
+            keep_runs[row.text] = BackendRun(row.text, kept, prepare_s, search)
         entry = ok_entry(
             row.spec,
             str(row.ckpt) if row.ckpt else None,
@@ -312,7 +312,7 @@ def peak_rss_mb() -> dict[str, float]:
 
 @dataclass
 class _Row:
-    spec: str
+    spec: BackendSpec
     ckpt: str | None
     backend: Any = None
     leaks: list[str] = field(default_factory=list)
@@ -320,6 +320,11 @@ class _Row:
     error: str | None = None
     state: dict | None = None  # trained weights, for workers that build the backend anew
     train_info: dict | None = None
+
+    @property
+    def text(self) -> str:
+        """The row's spec as results, callbacks and logs name it."""
+        return str(self.spec)
 
 
 def _recipe(row: _Row, seed: int, params, state=None, info=None):
@@ -344,7 +349,7 @@ def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None
     if ex.parallel:
         for r in leaders:
             if on_train:
-                on_train(r.spec)
+                on_train(r.text)
         jobs = [TrainJob(str(dataset.root), _recipe(r, seed, params)) for r in leaders]
         for r, out in zip(leaders, ex.map(jobs), strict=True):
             if isinstance(out, str):
@@ -356,7 +361,7 @@ def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None
     else:
         for r in leaders:
             if on_train:
-                on_train(r.spec)
+                on_train(r.text)
             try:
                 r.state, r.train_info, r.trained = train_backend(
                     r.backend, dataset, on_train_progress
@@ -373,7 +378,7 @@ def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None
         r.backend.load_state_dict(lead.state)
         r.backend.train_info = dict(lead.train_info)
         r.state, r.train_info = lead.state, lead.train_info
-        r.trained = {**lead.trained, "shared_with": lead.spec}
+        r.trained = {**lead.trained, "shared_with": lead.text}
 
 
 def _extract_features(rows, dataset, seqs, ex) -> None:

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from topocli.backend import TOP_K, ranking_depth
+from topocli.backend import TOP_K, BackendSpec, ranking_depth
 from topocli.errors import InputError
 
 EXECUTORS = ("local", "process", "ray")
@@ -44,7 +44,7 @@ class BackendRecipe:
     a training done elsewhere."""
 
     key: str  # equal for recipes that build the same backend (a worker's cache key)
-    spec: str
+    spec: BackendSpec  # parsed once by compare: workers do not parse it again
     checkpoint: str | None
     seed: int
     params: dict[str, dict] | None

@@ -340,10 +340,10 @@ def parse_switches(text: str) -> list[tuple[str, str, str | None]]:
 
 
 def _switch_cell(spec: str, field: str, off: str | None) -> str:
-    from topocli.backend import backend_class, parse_spec
+    from topocli.backend import BackendSpec, backend_class
 
-    name, variant = parse_spec(spec)
-    cfg = backend_class(name).config_for(variant)
+    parsed = BackendSpec.parse(spec)
+    cfg = backend_class(parsed.name).config_for(parsed.variant)
     if not hasattr(cfg, field):
         return "—"  # another backend's row: the component does not exist there
     value = getattr(cfg, field)
