@@ -101,6 +101,11 @@ def test_rows_come_back_in_request_order_across_shards_runs_and_duplicates(image
     for req in reqs:
         assert np.array_equal(fresh.get([paths[k] for k in req]), want([paths[k] for k in req]))
     assert fresh.computed == 0
+    fresh.get(paths[:2])
+    assert (fresh.computed, fresh.reused) == (0, sum(map(len, reqs)) + 2)  # counted over calls
+    # one shard's rows at every other place of a request (shards 0: 0-2, 1: 3-4, 2: 6-7)
+    order = [0, 3, 1, 4, 2, 6, 0]
+    assert np.array_equal(fresh.get([paths[k] for k in order]), want([paths[k] for k in order]))
 
 
 def test_progress_counts_reused_images_first_then_each_computed_batch(images):

@@ -474,6 +474,7 @@ def test_mixed_image_sizes_keep_the_asked_dtype_and_name_both_sizes(tmp_path, li
     assert mlf.forward_images(paths, imgs).dtype == np.float32
     half = mlf.forward_images(paths, imgs, "float16")
     assert half.dtype == np.float16 and half.shape == (3, 320 * 16)
+    assert mlf.forward_images(paths[:1], imgs[:1], "float16").dtype == np.float16  # one size
     maps = FeatureExtractor(FeatureSpec(layers=("block2", "block4")), backbone=lite0)
     with pytest.raises(DatasetError) as err:
         maps.forward_images(paths, imgs)
@@ -686,3 +687,66 @@ def test_a_weights_file_is_named_by_a_12_digit_fingerprint_of_its_path_size_and_
     os.utime(tmp_path / "r18.pth", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     b = create_backbone("resnet18", tmp_path / "r18.pth").weights_id
     assert len(b) == 12 and b != a
+
+
+def test_enabling_determinism_switches_torch_to_deterministic_kernels_that_warn():
+    from topocli.features.runtime import enable_determinism
+
+    before = (torch.are_deterministic_algorithms_enabled(),
+              torch.is_deterministic_algorithms_warn_only_enabled())  # fmt: skip
+    try:
+        torch.use_deterministic_algorithms(False)
+        enable_determinism()
+        assert torch.are_deterministic_algorithms_enabled()
+        assert torch.is_deterministic_algorithms_warn_only_enabled()
+        enable_determinism()  # again: unchanged
+        assert torch.is_deterministic_algorithms_warn_only_enabled()
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+
+def test_an_extractor_folds_a_copy_and_leaves_the_given_backbone_alone(lite0):
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    x = lite0.preprocess(np.random.default_rng(2).integers(0, 256, (1, 32, 32, 3), np.uint8))
+    with torch.no_grad():
+        want = lite0.forward_stages(x, ["block4"])["block4"]
+    ex = FeatureExtractor(FeatureSpec(layers=("block4",)), backbone=lite0)
+    assert ex.model is not lite0
+    assert not any(getattr(m, "folded", False) for m in lite0.modules())
+    with torch.no_grad():
+        assert torch.equal(lite0.forward_stages(x, ["block4"])["block4"], want)
+    assert lite0.name == "efficientnet-lite0"
+
+
+def test_resnets_are_named_by_depth():
+    import warnings
+
+    from topocli.features.backbones import ResNet
+
+    with warnings.catch_warnings(), torch.device("meta"):
+        warnings.simplefilter("ignore")
+        assert (ResNet(18).name, ResNet(50).name) == ("resnet18", "resnet50")
+
+
+@pytest.mark.parametrize("omp", ["1", "2"])
+def test_stage_maps_of_two_sizes_name_the_odd_file_on_either_pipeline(
+    monkeypatch, tmp_path, lite0, omp
+):
+    from topocli.data.images import write_rgb
+    from topocli.errors import DatasetError
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    rng = np.random.default_rng(8)
+    paths = []
+    for k, hw in enumerate([(16, 16), (16, 16), (24, 16)]):
+        paths.append(tmp_path / f"{k}.png")
+        write_rgb(paths[-1], rng.integers(0, 256, (*hw, 3), np.uint8))
+    monkeypatch.setenv("OMP_NUM_THREADS", omp)
+    before = torch.get_num_threads()
+    try:
+        ex = FeatureExtractor(FeatureSpec(layers=("block4",)), batch_size=8, backbone=lite0)
+        with pytest.raises(DatasetError, match=r"2\.png: image is 16 × 24, 0\.png 16 × 16: "):
+            ex.extract(paths)
+    finally:
+        torch.set_num_threads(before)

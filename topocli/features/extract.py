@@ -144,11 +144,8 @@ class FeatureExtractor:
     def map_batches(
         self, starts: Sequence[int], work: Callable[[int], np.ndarray]
     ) -> Iterator[tuple[int, np.ndarray]]:
-        """(start, work(start)) in order, ``work`` running on :attr:`pipelines` threads."""
-        if self.pipelines == 1:
-            for s in starts:
-                yield s, work(s)
-            return
+        """(start, work(start)) in order, ``work`` running on :attr:`pipelines` threads, each
+        with its share of the thread budget (restored after)."""
         torch.set_num_threads(max(1, thread_budget() // self.pipelines))
         try:
             with ThreadPoolExecutor(max_workers=self.pipelines) as pool:
