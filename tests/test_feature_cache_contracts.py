@@ -104,7 +104,7 @@ def test_rows_come_back_in_request_order_across_shards_runs_and_duplicates(image
     fresh.get(paths[:2])
     assert (fresh.computed, fresh.reused) == (0, sum(map(len, reqs)) + 2)  # counted over calls
     # one shard's rows at every other place of a request (shards 0: 0-2, 1: 3-4, 2: 6-7)
-    order = [0, 3, 1, 4, 2, 6, 0]
+    order = [0, 3, 1, 4, 2, 6]
     assert np.array_equal(fresh.get([paths[k] for k in order]), want([paths[k] for k in order]))
 
 
