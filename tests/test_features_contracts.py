@@ -750,3 +750,52 @@ def test_stage_maps_of_two_sizes_name_the_odd_file_on_either_pipeline(
             ex.extract(paths)
     finally:
         torch.set_num_threads(before)
+
+
+def test_random_backbones_are_seed_0_networks_and_say_so_from_the_callers_line():
+    import warnings
+
+    from topocli.features.backbones import ResNet, create_backbone
+
+    rng_before = torch.random.get_rng_state()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        a = create_backbone("resnet18")
+        b = create_backbone("resnet18")
+    assert torch.equal(torch.random.get_rng_state(), rng_before)  # the caller's RNG untouched
+    (w, _) = caught
+    assert str(w.message) == (
+        "backbone resnet18: no weights given, using RANDOM initialisation; results will not be "
+        "comparable to the papers (pass --weights FILE with a torchvision checkpoint)"
+    )
+    assert w.filename == __file__  # attributed to the caller, not to topocli
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        want = ResNet(18).state_dict()
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, want[k]) and torch.equal(v, b.state_dict()[k]), k
+    assert a.weights_id == "random-seed0" and not a.training
+
+
+def test_backbone_and_stage_errors_list_what_exists(tmp_path, lite0):
+    from topocli.features.backbones import create_backbone
+
+    with pytest.raises(InputError) as err:
+        create_backbone("resnet34")
+    assert err.value.message == (
+        "unknown backbone 'resnet34' (one of efficientnet-lite0, resnet18, resnet50, vgg16)"
+    )
+    with pytest.raises(InputError) as err:
+        lite0.forward_stages(torch.zeros(1, 3, 8, 8), ["block2", "block99"])
+    names = ", ".join(lite0.stage_names)
+    assert (
+        err.value.message
+        == f"backbone efficientnet-lite0: unknown stage(s) ['block99'] (has: {names})"
+    )
+    torch.save({"nope.weight": torch.zeros(1)}, tmp_path / "bad.pth")
+    with pytest.raises(InputError) as err:
+        create_backbone("resnet18", tmp_path / "bad.pth")
+    assert err.value.message.startswith(
+        f"{tmp_path / 'bad.pth'}: does not match resnet18 (Error(s) in loading state_dict for ResNet:"
+    )
+    assert "\n" not in err.value.message
