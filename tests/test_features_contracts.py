@@ -799,3 +799,24 @@ def test_backbone_and_stage_errors_list_what_exists(tmp_path, lite0):
         f"{tmp_path / 'bad.pth'}: does not match resnet18 (Error(s) in loading state_dict for ResNet:"
     )
     assert "\n" not in err.value.message
+
+
+def test_an_extractor_loads_the_weights_its_spec_names(tmp_path):
+    import warnings
+
+    from topocli.features.backbones import create_backbone
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        state = create_backbone("resnet18").state_dict()
+    state = {k: v + 0.5 if v.is_floating_point() else v for k, v in state.items()}
+    torch.save(state, tmp_path / "r18.pth")
+    ex = FeatureExtractor(FeatureSpec(backbone="resnet18", weights=str(tmp_path / "r18.pth"),
+                                      layers=("layer1",)))  # fmt: skip
+    loaded = create_backbone("resnet18", tmp_path / "r18.pth")
+    assert ex.weights_id == loaded.weights_id != "random-seed0"
+    x = np.random.default_rng(1).integers(0, 256, (1, 32, 32, 3), np.uint8)
+    with torch.no_grad():
+        want = loaded.forward_stages(loaded.preprocess(x), ["layer1"])["layer1"].flatten(1)
+    assert np.allclose(ex.forward(x), want.numpy(), rtol=1e-4, atol=1e-4)
