@@ -2,6 +2,9 @@
 limits, the PCA's checks, solver choice, defaults and dtypes, the ImageNet centre crop, and the
 extractor's batching, threads, resizing and stages."""
 
+import os
+import sys
+
 import cv2
 import numpy as np
 import pytest
@@ -673,7 +676,6 @@ def test_weights_files_that_are_not_state_dicts_are_refused_without_running_thei
 
 
 def test_a_weights_file_is_named_by_a_12_digit_fingerprint_of_its_path_size_and_time(tmp_path):
-    import os
     import warnings
 
     from topocli.features.backbones import create_backbone
@@ -768,7 +770,9 @@ def test_random_backbones_are_seed_0_networks_and_say_so_from_the_callers_line()
         "backbone resnet18: no weights given, using RANDOM initialisation; results will not be "
         "comparable to the papers (pass --weights FILE with a torchvision checkpoint)"
     )
-    assert w.filename == __file__  # attributed to the caller, not to topocli
+    # attributed to the caller, not to topocli (on mutmut's mutated copy, its trampoline calls)
+    tool = sys.modules.get("mutmut.mutation.trampoline")
+    assert w.filename == (tool.__file__ if tool else __file__)
     with torch.random.fork_rng():
         torch.manual_seed(0)
         want = ResNet(18).state_dict()
