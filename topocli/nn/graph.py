@@ -2,18 +2,20 @@
 
 A topological graph enters a network as fixed sparse operators over its micro nodes:
 
-- :func:`neighbourhood_mean` — the averaging of the MAV paper's Node Model (Alg. 2): for micro
+- :func:`neighbourhood_mean_scipy` — the averaging of the MAV paper's Node Model (Alg. 2): for micro
   node (i, j), the mean over itself and every micro node of every macro node adjacent to i;
-- :func:`gcn_operator` — Kipf & Welling's D̃^{-1/2} (A + I) D̃^{-1/2} over the *macro* graph, lifted
+- :func:`gcn_operator_scipy` — Kipf & Welling's D̃^{-1/2} (A + I) D̃^{-1/2} over the *macro* graph, lifted
   to micro nodes so that view (i, j) exchanges state with the view of each neighbour macro node
   that looks the same way (nearest yaw): one GCN shared across the views;
-- :func:`micro_adjacency` and :func:`scaled_laplacian` — the micro-node graph of GOLN's message
+- :func:`micro_adjacency_scipy` and :func:`scaled_laplacian_scipy` — the micro-node graph of GOLN's message
   passing and ST-GLN's Chebyshev filters (views of one place connected, plus the nearest-heading
   view of each adjacent place);
 - :class:`GraphBatch` — several graphs as one block-diagonal graph (no padding), with the segment
   bookkeeping that per-graph means and per-graph softmaxes need.
 
-Operators are ``torch.sparse_csr`` tensors; building them costs O(edges × views²) once per graph.
+Operators are scipy sparse matrices (:data:`OPERATORS`), handed to torch as ``sparse_csr``
+tensors (:func:`sparse_to_torch`) once per batch of graphs; building them costs
+O(edges × views²) once per graph.
 """
 
 from __future__ import annotations
@@ -164,22 +166,6 @@ OPERATORS = {
     "adj": micro_adjacency_scipy,
     "cheb": scaled_laplacian_scipy,
 }
-
-
-def neighbourhood_mean(graph: TopoGraph) -> torch.Tensor:
-    return sparse_to_torch(neighbourhood_mean_scipy(graph))
-
-
-def gcn_operator(graph: TopoGraph) -> torch.Tensor:
-    return sparse_to_torch(gcn_operator_scipy(graph))
-
-
-def micro_adjacency(graph: TopoGraph) -> torch.Tensor:
-    return sparse_to_torch(micro_adjacency_scipy(graph))
-
-
-def scaled_laplacian(graph: TopoGraph) -> torch.Tensor:
-    return sparse_to_torch(scaled_laplacian_scipy(graph))
 
 
 def segment_mean(x: torch.Tensor, segment: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:

@@ -167,8 +167,8 @@ class GraphLocalizer(Localizer):
 
     # -- what a subclass provides -----------------------------------------------------------
     def feature_spec(self) -> FeatureSpec:
-        c = self.config
-        return FeatureSpec(backbone=c.backbone, weights=c.weights, image_size=c.image_size)
+        """The CNN features the network reads (multi-level, last block, pooling grid)."""
+        raise NotImplementedError
 
     def build_model(self) -> torch.nn.Module:
         raise NotImplementedError

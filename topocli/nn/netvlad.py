@@ -52,12 +52,6 @@ class NetVLAD(nn.Module):
             self.conv.weight.copy_((2.0 * self.alpha * c)[:, :, None, None])
             self.conv.bias.copy_(-self.alpha * (c * c).sum(dim=1))
 
-    def assignments(self, x: torch.Tensor) -> torch.Tensor:
-        """Soft assignment ᾱ, N × K × H × W."""
-        if self.normalize_input:
-            x = F.normalize(x, dim=1)
-        return F.softmax(self.conv(x), dim=1)
-
     def aggregate(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Unnormalised V (N × K × D) of descriptors x (N × D × L) with assignments a (N × K × L)."""
         # Σ_i a_k(x_i) x_i(j) − c_k(j) Σ_i a_k(x_i)
