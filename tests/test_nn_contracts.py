@@ -193,3 +193,38 @@ def test_validation_holds_out_a_rounded_share_of_scenes_at_least_one_never_all()
         assert len(val) == 2 * want and len(train) == 2 * (n - want)
         assert sorted(val + train) == list(range(2 * n))
         assert held == [e for e in (f"e{k}" for k in range(n)) if e in set(held)]  # in scene order
+
+
+# -- NetVLAD's triplet mining ----------------------------------------------------------------
+def test_netvlad_mines_its_own_places_views_and_the_hardest_far_views_by_hand():
+    """A path of five places 0–1–2–3–4, two views each (micro ids 2i, 2i + 1). With
+    ``neg_min_hops`` 3, a query of place 0 has negatives at places 3 and 4 (views 6–9), of
+    place 1 at place 4 (views 8, 9), of place 2 none (skipped). Similarities to the query
+    descriptor (1, 0): view 6 → 0.1, 7 → 0.9, 8 → 0.5, 9 → 0.9, so the hardest three are 7, 9
+    (the tie in index order), 8; asking for six repeats them in turn: 7, 9, 8, 6, 7, 9."""
+    from dataclasses import replace
+
+    from helpers import make_graph
+
+    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+
+    g = make_graph(5, [(0, 1), (1, 2), (2, 3), (3, 4)], views=2)
+    sim = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.9, 0.5, 0.9])
+    desc = {"e": np.stack([sim, np.sqrt(1 - sim**2)], axis=1)}
+    feats = np.arange(10)[:, None] * np.ones((1, 4))
+    db = {"e": (g, feats)}
+    flat = [("e", 0, "q0"), ("e", 2, "q2"), ("e", 1, "q1")]
+    qdesc = np.array([[1.0, 0.0]] * 3)
+    d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8, negatives=3))
+    assert (d.config.neg_min_hops, NetVLADConfig().negatives) == (3, 10)  # the paper's
+    got = d.mine_triplets(db, flat, np.array([0, 1, 2]), desc, qdesc)
+    assert [k for k, _, _ in got] == [0, 2]  # place 2 has no view 3 hops away
+    (_, pos0, neg0), (_, pos1, neg1) = got
+    assert pos0.tolist() == [0, 1] and neg0.tolist() == [7, 9, 8]
+    assert pos1.tolist() == [2, 3] and neg1.tolist() == [9, 8, 9]
+    d.config = replace(d.config, negatives=6)
+    (_, _, neg0), _ = d.mine_triplets(db, flat, np.array([0, 1, 2]), desc, qdesc)
+    assert neg0.tolist() == [7, 9, 8, 6, 7, 9]
+    d.config = replace(d.config, neg_min_hops=4)
+    ((k, _, neg),) = d.mine_triplets(db, flat, np.array([0, 1, 2]), desc, qdesc)
+    assert k == 0 and neg.tolist() == [9, 8, 9, 8, 9, 8]  # only place 4 is 4 hops from 0

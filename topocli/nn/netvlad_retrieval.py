@@ -206,19 +206,10 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         pick = rng.choice(len(flat), size=min(len(flat), c.queries_per_epoch), replace=False)
         desc = {e: self.describe(f) for e, (_, f) in db.items()}
         qdesc = self.describe(np.stack([flat[k][2] for k in pick]))
-        triplets = []
-        for q, k in zip(qdesc, pick, strict=True):
-            env, macro, qf = flat[k]
-            g, feats = db[env]
-            hops = g.hop_distances[macro][g.macro_of]
-            pos = np.flatnonzero(g.macro_of == macro)
-            neg = np.flatnonzero(hops >= c.neg_min_hops)
-            if len(neg) == 0:
-                continue
-            hardest = neg[np.argsort(-(desc[env][neg] @ q), kind="stable")[: c.negatives]]
-            if len(hardest) < c.negatives:
-                hardest = np.resize(hardest, c.negatives)
-            triplets.append((qf, feats[pos], feats[hardest]))
+        triplets = [
+            (flat[k][2], db[flat[k][0]][1][pos], db[flat[k][0]][1][neg])
+            for k, pos, neg in self.mine_triplets(db, flat, pick, desc, qdesc)
+        ]
         self.layer.train()
         total, n = 0.0, 0
         for s in range(0, len(triplets), c.batch_size):
@@ -238,6 +229,32 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
             total += loss.item() * len(chunk)
             n += len(chunk)
         return total / max(n, 1)
+
+    def mine_triplets(
+        self, db, flat, pick, desc, qdesc
+    ) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """NetVLAD's weakly supervised triplets, one per picked query ``k`` of ``flat``
+        ((environment, place, map) rows): its positives, every view of its own place (the loss
+        takes the closest), and its ``negatives`` hardest negatives, the views at least
+        ``neg_min_hops`` hops away most similar to the query's current descriptor (``qdesc``,
+        against each map's ``desc``; ties in index order), repeated in turn when there are
+        fewer. A query with no negative gives no triplet. Returns (k, positive views, negative
+        views)."""
+        c = self.config
+        out = []
+        for q, k in zip(qdesc, pick, strict=True):
+            env, macro, _ = flat[k]
+            g, _ = db[env]
+            hops = g.hop_distances[macro][g.macro_of]
+            pos = np.flatnonzero(g.macro_of == macro)
+            neg = np.flatnonzero(hops >= c.neg_min_hops)
+            if len(neg) == 0:
+                continue
+            hardest = neg[np.argsort(-(desc[env][neg] @ q), kind="stable")[: c.negatives]]
+            if len(hardest) < c.negatives:
+                hardest = np.resize(hardest, c.negatives)
+            out.append((int(k), pos, hardest))
+        return out
 
     def pca_samples(self, db_feats: np.ndarray) -> np.ndarray:
         """WPCA training samples: the global NetVLAD descriptor of every map image and the
