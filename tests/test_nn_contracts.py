@@ -228,3 +228,60 @@ def test_netvlad_mines_its_own_places_views_and_the_hardest_far_views_by_hand():
     d.config = replace(d.config, neg_min_hops=4)
     ((k, _, neg),) = d.mine_triplets(db, flat, np.array([0, 1, 2]), desc, qdesc)
     assert k == 0 and neg.tolist() == [9, 8, 9, 8, 9, 8]  # only place 4 is 4 hops from 0
+
+
+def test_wpca_whitens_with_enough_samples_and_says_why_it_falls_back(monkeypatch, caplog):
+    """Patch-NetVLAD's WPCA: the principal axes scaled by 1 / √variance, so the training
+    samples' projections have unit variance on every axis. It needs pca_min_ratio samples per
+    dimension (2 · 3 = 6 here) and no more dimensions than the descriptors have; either lack
+    falls back to no PCA, named in the fit record and the log."""
+    import logging
+
+    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+
+    rng = np.random.default_rng(3)
+    d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8, pca_dim=3))
+    assert d.config.pca_min_ratio == 2.0
+    x = (rng.standard_normal((6, 5)) * [3.0, 2.0, 1.0, 0.5, 0.1]).astype(np.float32)
+    monkeypatch.setattr(d, "pca_samples", lambda feats: x)
+    d._fit_pca(None)
+    assert d.pca_info == {"dim": 3, "samples": 6} and d.pca_proj.shape == (5, 3)
+    proj = (x - d.pca_mean) @ d.pca_proj
+    assert np.allclose(proj.var(axis=0), 1.0, atol=1e-4)
+    monkeypatch.setattr(d, "pca_samples", lambda feats: x[:5])
+    with caplog.at_level(logging.WARNING, logger="topocli"):
+        d._fit_pca(None)
+    assert d.pca_proj is None and d.pca_mean is None
+    assert d.pca_info == {"dim": 0, "requested": 3, "samples": 5,
+                          "fallback": "5 samples < 6 needed for 3 dimensions: no PCA"}  # fmt: skip
+    assert "WPCA to 3 dimensions: 5 samples < 6 needed; using no PCA" in caplog.text
+    monkeypatch.setattr(d, "pca_samples", lambda feats: x[:, :2].repeat(4, axis=0))
+    d._fit_pca(None)
+    assert d.pca_info["fallback"] == (
+        "the descriptors have only 2 dimensions for 3 dimensions: no PCA"
+    )
+
+
+def test_the_depth_branch_takes_resnet18_weights_summing_the_rgb_stem():
+    import warnings
+
+    from topocli.features.backbones import create_backbone
+    from topocli.nn.tcgat import DepthEncoder
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        state = create_backbone("resnet18").state_dict()
+    enc = DepthEncoder()
+    enc.load_resnet18(state)
+    assert torch.equal(enc.conv1.weight, state["conv1.weight"].sum(dim=1, keepdim=True))
+    assert torch.equal(enc.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
+    one = {**state, "conv1.weight": state["conv1.weight"][:, :1] * 2}  # already one channel
+    enc.load_resnet18(one)
+    assert torch.equal(enc.conv1.weight, one["conv1.weight"])
+    partial = {k: v for k, v in state.items() if not k.startswith(("conv1.", "bn1."))}
+    n_missing = 1 + sum(1 for k in enc.state_dict() if k.startswith("bn1."))
+    with pytest.raises(ValueError) as err:
+        DepthEncoder().load_resnet18(partial)
+    assert str(err.value) == (
+        f"not a ResNet-18 state dict (missing bn1.bias and {n_missing - 1} more)"
+    )

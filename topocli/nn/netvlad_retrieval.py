@@ -286,19 +286,20 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         x = self.pca_samples(db_feats)
         dim = c.pca_dim
         need = int(np.ceil(c.pca_min_ratio * dim))
-        if len(x) < need or dim > x.shape[1]:
+        if dim > x.shape[1] or len(x) < need:
+            why = (
+                f"the descriptors have only {x.shape[1]} dimensions"
+                if dim > x.shape[1]
+                else f"{len(x)} samples < {need} needed"
+            )
             self.pca_info = {
                 "dim": 0,
                 "requested": dim,
                 "samples": len(x),
-                "fallback": f"{len(x)} samples < {need} needed for {dim} dimensions: no PCA",
+                "fallback": f"{why} for {dim} dimensions: no PCA",
             }
             logging.getLogger("topocli").warning(
-                "%s: WPCA to %d dimensions needs %d samples, the map gives %d; using no PCA",
-                self.name,
-                dim,
-                need,
-                len(x),
+                "%s: WPCA to %d dimensions: %s; using no PCA", self.name, dim, why
             )
             return
         pca = PCAProjection.fit(x, dim, seed=self.seed)
