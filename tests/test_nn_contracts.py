@@ -285,3 +285,34 @@ def test_the_depth_branch_takes_resnet18_weights_summing_the_rgb_stem():
     assert str(err.value) == (
         f"not a ResNet-18 state dict (missing bn1.bias and {n_missing - 1} more)"
     )
+
+
+def test_csmg_losses_default_to_the_papers_margin_and_pass_the_one_given():
+    """CSMG's Eq. (9)–(10): α = 0.1 and β = 0.5 unless given; a margin given to the mix
+    reaches both of its terms."""
+    from topocli.nn.csmg import cosine_triplet_loss, csmg_loss
+
+    g = torch.Generator().manual_seed(0)
+    a, pos, negs = (
+        torch.randn(3, 4, generator=g),
+        torch.randn(3, 2, 4, generator=g),
+        torch.randn(3, 5, 4, generator=g),
+    )
+    b, pos2, negs2 = (
+        torch.randn(3, 4, generator=g),
+        torch.randn(3, 2, 4, generator=g),
+        torch.randn(3, 5, 4, generator=g),
+    )
+    assert torch.equal(cosine_triplet_loss(a, pos, negs), cosine_triplet_loss(a, pos, negs, 0.1))
+    assert torch.allclose(
+        csmg_loss((a, pos, negs), (b, pos2, negs2)),
+        0.5 * cosine_triplet_loss(a, pos, negs, 0.1)
+        + 0.5 * cosine_triplet_loss(b, pos2, negs2, 0.1),
+    )
+    wide = csmg_loss((a, pos, negs), (b, pos2, negs2), beta=0.25, margin=0.7)
+    want = 0.25 * cosine_triplet_loss(a, pos, negs, 0.7) + 0.75 * cosine_triplet_loss(
+        b, pos2, negs2, 0.7
+    )
+    assert torch.allclose(wide, want) and not torch.allclose(
+        wide, csmg_loss((a, pos, negs), (b, pos2, negs2), beta=0.25)
+    )
