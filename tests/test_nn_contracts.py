@@ -316,3 +316,24 @@ def test_csmg_losses_default_to_the_papers_margin_and_pass_the_one_given():
     assert torch.allclose(wide, want) and not torch.allclose(
         wide, csmg_loss((a, pos, negs), (b, pos2, negs2), beta=0.25)
     )
+
+
+def test_the_place_sharing_gcn_operator_by_hand():
+    """Places 0–1 joined, two views each; place 2 alone with one view. Â = D̃^{−1/2}(A + I)D̃^{−1/2}
+    is 1/2 everywhere between 0 and 1 and 1 on place 2's loop; each view of i receives
+    Â[i, z] / |views of z| from every view of z: 1/4 among the four views of 0 and 1, and 1 from
+    place 2's single view to itself."""
+    from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
+    from topocli.nn.graph import gcn_place_operator_scipy
+
+    macros = [
+        MacroNode(0, (0.0, 0.0, 0.0), "keyframe", [MicroNode(0, 0, 0.0), MicroNode(1, 0, 3.14)]),
+        MacroNode(1, (1.0, 0.0, 0.0), "keyframe", [MicroNode(2, 1, 0.0), MicroNode(3, 1, 3.14)]),
+        MacroNode(2, (5.0, 0.0, 0.0), "keyframe", [MicroNode(4, 2, 0.0)]),
+    ]
+    m = gcn_place_operator_scipy(TopoGraph(macros, [Edge(0, 1, 1.0)]))
+    want = np.zeros((5, 5), np.float32)
+    want[:4, :4] = 0.25
+    want[4, 4] = 1.0
+    assert m.shape == (5, 5) and m.dtype == np.float32
+    assert np.allclose(m.toarray(), want, rtol=1e-6, atol=0)
