@@ -337,3 +337,30 @@ def test_the_place_sharing_gcn_operator_by_hand():
     want[4, 4] = 1.0
     assert m.shape == (5, 5) and m.dtype == np.float32
     assert np.allclose(m.toarray(), want, rtol=1e-6, atol=0)
+
+
+def test_wpca_samples_are_every_global_descriptor_then_a_seeded_share_of_each_maps_windows():
+    from dataclasses import replace
+
+    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+    from topocli.rerank.patches import patch_descriptors_batch
+
+    cfg = NetVLADConfig(train=False, image_size=64, clusters=4, pca_dim=8, pca_patch=2,
+                        pca_samples=23)  # fmt: skip
+    d = NetVLADDescriptor(cfg, seed=5)
+    c, h, w = d.map_shape
+    feats = np.random.default_rng(0).standard_normal((20, c * h * w)).astype(np.float32)
+    x = d.pca_samples(feats)
+    glob = d.describe(feats)
+    assert x.shape == (23, glob.shape[1])
+    assert np.array_equal(x[:20], glob)  # every map image's global descriptor first
+    # then (23 − 20) // 20 → at least one window per map, in map order, until 23 rows
+    (patches,) = next(iter(patch_descriptors_batch(d.layer, d._maps(feats[:1]), (2,))))
+    assert any(np.allclose(x[20], p, atol=1e-6) for p in patches)
+    assert np.array_equal(NetVLADDescriptor(cfg, seed=5).pca_samples(feats), x)  # seeded
+    more = NetVLADDescriptor(replace(cfg, pca_samples=20 + 20 * 3), seed=5).pca_samples(feats)
+    assert len(more) == 80  # (80 − 20) // 20 = 3 windows of each map, map after map
+    for k in range(3):
+        (windows,) = next(iter(patch_descriptors_batch(d.layer, d._maps(feats[k : k + 1]), (2,))))
+        for row in more[20 + 3 * k : 23 + 3 * k]:
+            assert any(np.allclose(row, p, atol=1e-6) for p in windows), k
