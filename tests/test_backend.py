@@ -198,3 +198,23 @@ def test_no_plugin_imports_another_plugin():
                 for m in mods:
                     top = m.split(".")[0]
                     assert top not in names - {pkg}, f"{f}: imports {m}"
+
+
+def test_backends_say_which_image_features_they_read_through_any_wrappers(tiny_dataset):
+    """A parallel compare extracts ahead what ``feature_providers`` names: the CNN backends'
+    providers (stage maps at the input size the map's first view resolves to), none for the
+    others, and a wrapper's are its backend's, through every wrapper."""
+    from topocli.data.native import load_dataset
+
+    view = next(iter(load_dataset(tiny_dataset).environments.values())).graph.view_path(0)
+
+    def layers(spec):
+        return [p.extractor.spec.layers for p in create_backend(spec).feature_providers(view)]
+
+    assert layers("sad") == [] and layers("sad+seq+rrf") == [] and layers("bovw") == []
+    assert layers("mlf") == [("mlf",)] and layers("grnn") == [("mlf",)]
+    assert layers("stgln") == [("last",)]
+    assert layers("netvlad:kmeans") == layers("netvlad:kmeans+seq+rrf") != []
+    nv = create_backend("netvlad:kmeans")
+    (p,) = nv.feature_providers(view)
+    assert p is nv.provider and p.extractor.spec.image_size == nv.input_hw

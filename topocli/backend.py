@@ -292,6 +292,13 @@ class Localizer(abc.ABC):
     def reset(self) -> None:  # noqa: B027 - stateless backends need no reset
         """A new sequence begins: clear any temporal state."""
 
+    def feature_providers(self, first_view: Path | None = None) -> list:
+        """The feature providers (``topocli.features.provider.FeatureProvider``) whose image
+        features this backend reads, so that a parallel ``compare`` can extract them into the
+        dataset's shared cache ahead of the run jobs; ``first_view`` (a map view) resolves an
+        input size chosen per map. Default: none."""
+        return []
+
     def warm(self, seq: Sequence) -> None:  # noqa: B027 - optional hook
         """Before a recorded sequence is stepped through: batch work that ``step`` would otherwise
         do frame by frame (e.g. fill the feature cache). Not part of the per-step latency."""

@@ -56,6 +56,9 @@ class MLFLocalizer(SearchesMap, Localizer):
         self.pca: PCAProjection | None = None
         self._warm: dict = {}
 
+    def feature_providers(self, first_view=None) -> list[FeatureProvider]:
+        return [self.provider]
+
     @property
     def needs_training(self) -> bool:
         return self.config.pca_on == "train" and self.config.feature_dim > 0

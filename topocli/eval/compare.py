@@ -385,18 +385,13 @@ def _extract_features(rows, dataset, seqs, ex) -> None:
     """Backbone features of every map view and frame, one job per environment's map and per
     sequence, for each distinct backbone setting of the rows (what each run job then reads from
     the shared cache)."""
-    from topocli.features.provider import FeatureProvider
-
     specs: dict[str, tuple] = {}
     envs = list(dict.fromkeys(s.env_id for s in seqs))
+    first = dataset.environments[envs[0]].graph.view_path(0) if envs else None
     for r in rows:
         if r.error is not None:
             continue
-        b = getattr(r.backend, "inner", r.backend)
-        if hasattr(b, "use_images_of") and envs:  # stage maps: the input size of these images
-            b.use_images_of(dataset.environments[envs[0]].graph.view_path(0))
-        p = getattr(b, "provider", None)
-        if isinstance(p, FeatureProvider) and "rgb" in b.modalities:
+        for p in r.backend.feature_providers(first):  # what the backend says it reads
             specs.setdefault(repr(p.extractor.spec), (p.extractor.spec, p.extractor.batch_size))
     groups = []
     for env_id in envs:

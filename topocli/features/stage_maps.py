@@ -51,6 +51,12 @@ class StageMaps:
             raise BackendError(f"{image}: cannot read the image size ({exc})") from None
         self.use_input_size(self.input_size.resolve((h, w)))
 
+    def feature_providers(self, first_view: Path | None = None) -> list[FeatureProvider]:
+        """The provider of the stage maps, at the input size ``first_view`` resolves to."""
+        if first_view is not None:
+            self.use_images_of(first_view)
+        return [self.provider]
+
     @property
     def cell_px(self) -> float:
         """Feature-map cell size in input pixels (the stage's output stride)."""

@@ -170,6 +170,9 @@ class GraphLocalizer(Localizer):
         """The CNN features the network reads (multi-level, last block, pooling grid)."""
         raise NotImplementedError
 
+    def feature_providers(self, first_view=None) -> list[FeatureProvider]:
+        return [self.provider]
+
     def build_model(self) -> torch.nn.Module:
         raise NotImplementedError
 

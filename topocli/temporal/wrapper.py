@@ -41,6 +41,9 @@ class ScoreWrapper(Localizer):
     def needs_training(self) -> bool:
         return self.inner.needs_training
 
+    def feature_providers(self, first_view=None) -> list:
+        return self.inner.feature_providers(first_view)
+
     def fit(self, data, sets=("train",), progress=None):
         self.inner.work_dir = self.work_dir
         report = self.inner.fit(data, sets, progress)
