@@ -218,3 +218,15 @@ def test_backends_say_which_image_features_they_read_through_any_wrappers(tiny_d
     nv = create_backend("netvlad:kmeans")
     (p,) = nv.feature_providers(view)
     assert p is nv.provider and p.extractor.spec.image_size == nv.input_hw
+
+
+def test_a_rows_recorded_settings_are_its_backends_then_each_wrappers_under_its_name():
+    from dataclasses import asdict
+
+    from topocli.backend import effective_config
+
+    b = create_backend("sad:nonorm+seq+rrf")
+    doc = effective_config(b)
+    inner = b.inner.inner
+    assert doc == {**asdict(inner.config), "seq": asdict(b.inner.config), "rrf": asdict(b.config)}
+    assert doc["patch"] == 0 and effective_config(inner) == asdict(inner.config)

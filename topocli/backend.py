@@ -292,6 +292,12 @@ class Localizer(abc.ABC):
     def reset(self) -> None:  # noqa: B027 - stateless backends need no reset
         """A new sequence begins: clear any temporal state."""
 
+    def config_doc(self) -> dict[str, Any]:
+        """The settings this backend runs with, as results.json records them: its config's
+        fields (a wrapper adds its own under its name)."""
+        cfg = self.config
+        return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else {}
+
     def feature_providers(self, first_view: Path | None = None) -> list:
         """The feature providers (``topocli.features.provider.FeatureProvider``) whose image
         features this backend reads, so that a parallel ``compare`` can extract them into the
@@ -715,14 +721,8 @@ def create_backend(
 
 def effective_config(backend: Localizer) -> dict[str, Any]:
     """The configuration a row ran with, for results.json: the backend's config fields, and
-    each wrapper's under its name."""
-    inner = getattr(backend, "inner", None)
-    if inner is not None:
-        out = effective_config(inner)
-        out[backend.name.rsplit("+", 1)[-1]] = dataclasses.asdict(backend.config)
-        return out
-    cfg = backend.config
-    return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else {}
+    each wrapper's under its name (:meth:`Localizer.config_doc`)."""
+    return backend.config_doc()
 
 
 def _create_base(

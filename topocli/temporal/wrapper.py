@@ -6,6 +6,7 @@ implement :meth:`fuse` (and, for state that a new map or sequence must clear, :m
 from __future__ import annotations
 
 import abc
+from dataclasses import asdict
 
 import numpy as np
 
@@ -43,6 +44,9 @@ class ScoreWrapper(Localizer):
 
     def feature_providers(self, first_view=None) -> list:
         return self.inner.feature_providers(first_view)
+
+    def config_doc(self) -> dict:
+        return {**self.inner.config_doc(), self.name.rsplit("+", 1)[-1]: asdict(self.config)}
 
     def fit(self, data, sets=("train",), progress=None):
         self.inner.work_dir = self.work_dir
