@@ -364,3 +364,33 @@ def test_wpca_samples_are_every_global_descriptor_then_a_seeded_share_of_each_ma
         (windows,) = next(iter(patch_descriptors_batch(d.layer, d._maps(feats[k : k + 1]), (2,))))
         for row in more[20 + 3 * k : 23 + 3 * k]:
             assert any(np.allclose(row, p, atol=1e-6) for p in windows), k
+
+
+def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
+    """Five queries in batches of two: the batch losses (stubbed as the batch size, 2, 2, 1)
+    weigh by their batch's size, (2·2 + 2·2 + 1·1) / 5 = 1.8; a query without negatives adds
+    nothing."""
+    from helpers import make_graph
+
+    from topocli.nn import netvlad_retrieval as nr
+
+    d = nr.NetVLADDescriptor(
+        nr.NetVLADConfig(
+            train=False, image_size=64, clusters=4, negatives=2, batch_size=2, queries_per_epoch=6
+        )  # fmt: skip
+    )
+    c, h, w = d.map_shape
+    g = make_graph(5, [(0, 1), (1, 2), (2, 3), (3, 4)], views=2)
+    feats = np.random.default_rng(0).standard_normal((10, c * h * w)).astype(np.float32)
+    flat = [("e", m, feats[2 * m]) for m in (0, 1, 3, 4, 0, 2)]  # place 2: no negative
+    seen = []
+
+    def stub(qs, ps, ns, margin):
+        seen.append((len(qs), ps.shape[1], ns.shape[1], margin))
+        return qs.sum() * 0 + float(len(qs))
+
+    monkeypatch.setattr(nr, "triplet_ranking_loss", stub)
+    opt = torch.optim.SGD(d.layer.parameters(), lr=0.0)
+    loss = d._epoch({"e": (g, feats)}, flat, np.random.default_rng(1), opt)
+    assert sorted(b for b, *_ in seen) == [1, 2, 2] and loss == pytest.approx(1.8)
+    assert all(p == 2 and n == 2 and m == d.config.margin for _, p, n, m in seen)
