@@ -743,7 +743,7 @@ def _create_base(
                 hint=f"topocli train --backend {spec} DATASET --set KEY=VALUE --out DIR",
             )
     if checkpoint is not None:
-        obj = _from_checkpoint(cls, spec, variant, checkpoint, device)
+        obj = _from_checkpoint(cls, spec, checkpoint, device)
         if overrides:  # validated and type-converted like any config
             obj.config = cls.config_for(None, {**dataclasses.asdict(obj.config), **overrides})
             obj.reconfigured()
@@ -753,10 +753,9 @@ def _create_base(
     return obj
 
 
-def _from_checkpoint(
-    cls, spec: BackendSpec, variant: str | None, checkpoint, device: str
-) -> Localizer:
+def _from_checkpoint(cls, spec: BackendSpec, checkpoint, device: str) -> Localizer:
     """A checkpoint, with a command-line variant applied where it changes inference only."""
+    variant = spec.variant
     obj = cls.load(checkpoint, device=device)
     if variant is not None and variant != obj.variant:
         # A variant on the command line overrides the checkpoint's inference settings.

@@ -206,10 +206,11 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         pick = rng.choice(len(flat), size=min(len(flat), c.queries_per_epoch), replace=False)
         desc = {e: self.describe(f) for e, (_, f) in db.items()}
         qdesc = self.describe(np.stack([flat[k][2] for k in pick]))
-        triplets = [
-            (flat[k][2], db[flat[k][0]][1][pos], db[flat[k][0]][1][neg])
-            for k, pos, neg in self.mine_triplets(db, flat, pick, desc, qdesc)
-        ]
+        triplets = []
+        for k, pos, neg in self.mine_triplets(db, flat, pick, desc, qdesc):
+            env, _, qf = flat[k]
+            feats = db[env][1]
+            triplets.append((qf, feats[pos], feats[neg]))
         self.layer.train()
         total, n = 0.0, 0
         for s in range(0, len(triplets), c.batch_size):

@@ -49,9 +49,8 @@ HEADING_BINS = 72  # 5° bins of the motion model's heading lookup
 class RRFConfig:
     k: float = 60.0  # Cormack et al.'s constant
     length: int = 4  # viewpoints fused, the current one included (the S2G paper's n = 4)
-    spacing: float = (
-        1.0  # metres of travel between fused viewpoints (the S2G paper's 1 m step); 0: all
-    )
+    # metres of travel between fused viewpoints (the S2G paper's 1 m step); 0: all
+    spacing: float = 1.0
     motion: str = "odometry"  # "odometry": noise-free motion from frame poses; "none": stay put
     radius: float | None = None  # farthest implied position from a place; None: 1.5 × median edge
     resolution: float = 0.5  # metres between the filter's grid states (finer than the places)
