@@ -64,6 +64,15 @@ def tiny_copy(tiny_dataset_master):
     return copy
 
 
+@pytest.fixture(scope="module")
+def lite0():
+    """EfficientNet-Lite0 with its packaged ImageNet weights, one per test module (tests must
+    not change it: an extractor folds a copy)."""
+    from topocli.features.backbones import create_backbone
+
+    return create_backbone("efficientnet-lite0")
+
+
 @pytest.fixture
 def tiny_dataset(tiny_copy, tmp_path) -> Path:
     """A private copy of the tiny dataset that a test may modify."""

@@ -14,11 +14,6 @@ from topocli.features.extract import FeatureExtractor, FeatureSpec
 from topocli.features.pca import PCAProjection
 
 
-@pytest.fixture(scope="module")
-def lite0():
-    return create_backbone("efficientnet-lite0")
-
-
 def test_pretrained_efficientnet_lite0_recognises_sample_photos(lite0):
     import skimage.data
 

@@ -145,13 +145,6 @@ def test_stage_maps_of_a_warmed_sequence_come_from_the_warm_up_and_equal_live_on
 
 
 # -- the extractor's batching and threads ---------------------------------------------------
-@pytest.fixture(scope="module")
-def lite0():
-    from topocli.features.backbones import create_backbone
-
-    return create_backbone("efficientnet-lite0")
-
-
 def _png_files(tmp_path, n, hw=(32, 32), seed=0):
     from topocli.data.images import write_rgb
 
