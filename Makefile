@@ -39,7 +39,7 @@ test: $(STAMP)
 
 # Mutation testing of the method and metric modules (hours on two cores; not in CI):
 # make mutation GROUPS=metrics,rerank runs some groups only (docs/testing.md).
-GROUPS ?= metrics,rerank,temporal,features,nn,plugins
+GROUPS ?= metrics,rerank,temporal,features,methods,plugins
 mutation: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[mutation]'
 	$(BIN)/python benchmarks/mutation.py --groups $(GROUPS)

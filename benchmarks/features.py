@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.data.images import read_rgb, write_rgb
+from topocli.core.images import read_rgb, write_rgb
 from topocli.features.cache import FeatureCache
 from topocli.features.extract import FeatureExtractor, FeatureSpec
 from topocli.sim.toy import STYLES, Camera, make_world, random_flight, render

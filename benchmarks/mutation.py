@@ -33,11 +33,11 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
         ["tests/test_metrics.py", "tests/test_intervals.py", "tests/test_place_recognition.py"],
     ),
     "rerank": (
-        ["topocli/rerank/*"],
+        ["topocli/methods/rerank/*"],
         ["tests/test_rerank.py", "tests/test_faithful_retrieval.py", "tests/test_grnn.py", *BLOCKS],
     ),
     "temporal": (
-        ["topocli/temporal/*"],
+        ["topocli/methods/temporal/*"],
         [
             "tests/test_temporal_contracts.py",
             "tests/test_seqslam.py",
@@ -60,10 +60,17 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             *BLOCKS,
         ],
     ),
-    "nn": (
-        ["topocli/nn/*"],
+    "methods": (
+        [
+            "topocli/methods/layers/*",
+            "topocli/methods/graph_localizer.py",
+            "topocli/methods/place_classifier.py",
+            "topocli/methods/retrieval.py",
+            "topocli/methods/subgraph.py",
+        ],
         [
             "tests/test_nn_contracts.py",
+            "tests/test_place_classifiers.py",
             "tests/test_grnn.py",
             "tests/test_graph_baselines.py",
             "tests/test_csmg.py",
@@ -100,26 +107,46 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
 STATUS = {1: "killed", 3: "killed", 0: "survived", 36: "timeout", 24: "timeout", -24: "timeout"}
 
 
-def scratch(group: str, tests_from: str | None = None) -> Path:
+def _extract(rev: str, paths: list[str], into: Path) -> None:
+    archive = subprocess.run(
+        ["git", "archive", rev, *paths], cwd=ROOT, capture_output=True, check=True
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+
+
+def scratch(
+    group: str, tests_from: str | None = None, resume: bool = False, code_from: str | None = None
+) -> Path:
     """A copy of the package with the plugins at its top level and mutmut's settings; with
-    ``tests_from``, the tests of that git revision (the score before a change of the tests)."""
+    ``tests_from``, the tests of that git revision (the score before a change of the tests);
+    with ``code_from``, code and tests of that revision (the score of the suite of that day on
+    the code of that day, for modules whose interfaces have changed since).
+    With ``resume``, an existing copy is kept as it is, and mutmut goes on with the mutants
+    it has not run yet (a run of a large group can span several sittings)."""
+    rev = code_from or tests_from
+    d = WORK / (group if rev is None else f"{group}@{rev}")
+    if resume and (d / "pyproject.toml").is_file():
+        return d
     only, tests = GROUPS[group]
-    d = WORK / (group if tests_from is None else f"{group}@{tests_from}")
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)
     ignore = shutil.ignore_patterns("__pycache__", ".topocli-cache")
-    shutil.copytree(ROOT / "topocli", d / "topocli", ignore=ignore)
-    plugins = sorted(p.name for p in (ROOT / "plugins").iterdir() if p.is_dir())
+    src = ROOT
+    if code_from is not None:  # the whole tree of that revision: its code under its tests
+        src = d / ".tree"
+        src.mkdir()
+        _extract(code_from, ["topocli", "plugins", "tests"], src)
+    shutil.copytree(src / "topocli", d / "topocli", ignore=ignore)
+    plugins = sorted(p.name for p in (src / "plugins").iterdir() if p.is_dir())
     for name in plugins:
-        shutil.copytree(ROOT / "plugins" / name, d / name, ignore=ignore)
+        shutil.copytree(src / "plugins" / name, d / name, ignore=ignore)
     if tests_from is None:
-        shutil.copytree(ROOT / "tests", d / "tests", ignore=ignore)
+        shutil.copytree(src / "tests", d / "tests", ignore=ignore)
     else:
-        archive = subprocess.run(
-            ["git", "archive", tests_from, "tests"], cwd=ROOT, capture_output=True, check=True
-        ).stdout
-        subprocess.run(["tar", "-x", "-C", str(d)], input=archive, check=True)
+        _extract(tests_from, ["tests"], d)
+    if code_from is not None:
+        shutil.rmtree(src)
     tests = [t for t in tests if (d / t).is_file()]
     settings = {
         "source_paths": ["topocli", *plugins],
@@ -166,11 +193,15 @@ def main() -> None:
     )
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--tests-from", help="score the tests of this git revision instead")
+    ap.add_argument("--at", help="score the code and the tests of this git revision")
+    ap.add_argument(
+        "--resume", action="store_true", help="go on with an interrupted run's copy and results"
+    )
     args = ap.parse_args()
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     all_scores: dict[str, Counter] = {}
     for group in args.groups.split(","):
-        d = scratch(group, args.tests_from)
+        d = scratch(group, args.tests_from, args.resume, args.at)
         # one thread per child: two children on two cores, no oversubscription
         env = {
             **os.environ,
@@ -183,7 +214,8 @@ def main() -> None:
         survivors = subprocess.run([mutmut, "results"], cwd=d, capture_output=True, text=True)
         (d.parent / f"{d.name}-survivors.txt").write_text(survivors.stdout)
     text = table(all_scores)
-    (WORK / f"scores{'@' + args.tests_from if args.tests_from else ''}.md").write_text(text)
+    rev = args.at or args.tests_from
+    (WORK / f"scores{'@' + rev if rev else ''}.md").write_text(text)
     print(text)
 
 

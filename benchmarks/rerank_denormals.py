@@ -19,8 +19,8 @@ import time
 import numpy as np
 import torch
 
-import topocli.rerank.patches as patches
-from topocli.backend import create_backend
+import topocli.methods.layers.patches as patches
+from topocli.backends import create_backend
 from topocli.data.native import load_dataset
 
 

@@ -17,7 +17,7 @@ import json
 import time
 from pathlib import Path
 
-from topocli.backend import BackendSpec, backend_class
+from topocli.backends import BackendSpec, backend_class
 from topocli.data.native import load_dataset
 from topocli.eval.runner import evaluate, run_backend
 

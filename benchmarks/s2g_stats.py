@@ -25,7 +25,7 @@ def stats(root: str, sets: list[str], table: str = "indoor") -> str:
     images = [r.semantics for s in ds.sequences(sets) for r in s.records if r.semantics]
     if not images:
         raise SystemExit(f"{root}: no semantics images in {', '.join(sets)}")
-    from topocli.data.images import read_modality
+    from topocli.core.images import read_modality
 
     classes = [read_modality(p, "semantics") for p in images]
     lines = [

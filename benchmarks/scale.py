@@ -52,7 +52,7 @@ def load_spectrum(arg: str) -> tuple[list[float] | None, float]:
 def _pooled(args):
     """A backend fitted on the dataset's first map, its descriptors of every map view of every
     environment (one descriptor space), and the offset of each environment's views in them."""
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
     from topocli.data.native import load_dataset
 
     ds = load_dataset(args.dataset)
@@ -294,7 +294,7 @@ def grnn(args) -> dict:
     from topocli_grnn import GRNNConfig, GRNNLocalizer
 
     from topocli.features.pca import PCAProjection, unit_rows
-    from topocli.nn.subgraph import SubgraphStepper
+    from topocli.methods.subgraph import SubgraphStepper
     from topocli.sim.large import grid_graph
 
     side = int(round(args.places**0.5))
@@ -379,7 +379,7 @@ def _pose_noise_backend():
     distance to the places (the nearest heading's view); cheap, so memory is what is measured."""
     from scipy.spatial import cKDTree
 
-    from topocli.backend import Localizer, Prediction, StageTimer
+    from topocli.api import Localizer, Prediction, StageTimer
 
     class PoseNoise(Localizer):
         name = "pose-noise"
@@ -438,7 +438,7 @@ def stream(args) -> dict:
 
 
 def stream_one(data: str, out: str) -> int:
-    from topocli.backend import register
+    from topocli.backends import register
     from topocli.cli.main import main as topocli_main
 
     register(_pose_noise_backend())

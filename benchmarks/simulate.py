@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.data.images import write_frame_images
+from topocli.core.images import write_frame_images
 from topocli.sim.flight import FlightPlanner
 from topocli.sim.render import Camera, PybulletScene
 from topocli.sim.scene import STYLES, generate_scene, scene_occupancy

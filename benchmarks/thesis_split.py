@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.backend import create_backend
+from topocli.backends import create_backend
 from topocli.cli.common import parse_params
 from topocli.data.native import load_dataset
 

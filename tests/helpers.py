@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.backend import Localizer, Prediction
-from topocli.data.images import write_rgb
+from topocli.api import Localizer, Prediction
+from topocli.core.images import write_rgb
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
 

@@ -6,18 +6,16 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from topocli.backend import (
+from topocli.api import Localizer, Prediction, check_modalities
+from topocli.backends import (
     BackendSpec,
-    Localizer,
-    Prediction,
     backend_class,
-    check_modalities,
     create_backend,
     installed_backends,
     register,
     unregister,
 )
-from topocli.errors import BackendError
+from topocli.core.errors import BackendError
 
 
 def test_sad_is_registered_by_entry_point():
@@ -131,7 +129,7 @@ def test_the_demo_lists_every_installed_backend():
     from importlib.metadata import entry_points
     from pathlib import Path
 
-    from topocli.backend import ENTRY_POINT_GROUP
+    from topocli.backends import ENTRY_POINT_GROUP
 
     makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
     listed = re.search(r"^DEMO_BACKENDS := (\S+)$", makefile, re.M).group(1).split(",")
@@ -142,7 +140,8 @@ def test_the_demo_lists_every_installed_backend():
 
 def test_every_installed_backend_card_matches_its_class():
     """``topocli backends`` reads the cards, everything else the classes: they must agree."""
-    from topocli.backend import BackendCard, backend_card, installed_backends
+    from topocli.api import BackendCard
+    from topocli.backends import backend_card, installed_backends
 
     names = installed_backends()
     assert {"grnn", "netvlad", "patchnetvlad", "sad"} <= set(names)
@@ -153,7 +152,8 @@ def test_every_installed_backend_card_matches_its_class():
 
 
 def test_a_backend_without_a_card_is_described_from_its_class():
-    from topocli.backend import BackendCard, Localizer, backend_card, register, unregister
+    from topocli.api import BackendCard, Localizer
+    from topocli.backends import backend_card, register, unregister
 
     class Plain(Localizer):
         name = "plain-test"
@@ -178,7 +178,7 @@ def test_a_backend_without_a_card_is_described_from_its_class():
 def test_no_plugin_imports_another_plugin():
     """docs/architecture.md, 'Plugins': a plugin imports topocli's public API only; blocks two
     backends share live in topocli/ (the GRNN network that goln's paper row reuses is
-    topocli.nn.grnn)."""
+    topocli.methods.layers.grnn)."""
     import ast
     from pathlib import Path
 
@@ -223,7 +223,7 @@ def test_backends_say_which_image_features_they_read_through_any_wrappers(tiny_d
 def test_a_rows_recorded_settings_are_its_backends_then_each_wrappers_under_its_name():
     from dataclasses import asdict
 
-    from topocli.backend import effective_config
+    from topocli.backends import effective_config
 
     b = create_backend("sad:nonorm+seq+rrf")
     doc = effective_config(b)

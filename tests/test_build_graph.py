@@ -11,9 +11,9 @@ import pytest
 from helpers import make_graph
 from scipy.spatial import cKDTree
 
-from topocli.data.images import write_rgb
-from topocli.data.occupancy import Occupancy
-from topocli.errors import GraphError
+from topocli.core.errors import GraphError
+from topocli.core.images import write_rgb
+from topocli.core.occupancy import Occupancy
 from topocli.graph.grid import GridGraphParams, build_grid_graph
 from topocli.graph.io import load_graph
 from topocli.graph.model import Edge, TopoGraph

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from helpers import clear_depth
 
-from topocli.backend import Localizer, Prediction, register, unregister
+from topocli.api import Localizer, Prediction
+from topocli.backends import register, unregister
 from topocli.eval.predictions import COLUMNS
 
 

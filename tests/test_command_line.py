@@ -231,7 +231,7 @@ def test_metric_names_say_which_recall_and_single_environments_show_no_spread(
 
 
 def test_prediction_grids_are_labelled(cli, tiny_dataset, tmp_path):
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
 
     r = cli("compare", tiny_dataset, "--backends", "sad", "--set", "test", "--grids", "3",
             "--out", tmp_path / "o")  # fmt: skip
@@ -306,7 +306,7 @@ def test_loops_without_positions_have_no_metric_radius_and_warn_on_few_queries(c
     assert "R@1@" not in r.out and "VPR R@20" in r.out and "PR AUC" in r.out
     assert "R@100%P" in r.out
     # three panels (hop R@N, VPR R@N, precision-recall): no empty metric-radius panel
-    from topocli.eval.report import recall_panels
+    from topocli.eval.plots import recall_panels
 
     res = json.loads((tmp_path / "res" / "results.json").read_text())
     _, panels = recall_panels(res, res["recall_set"])

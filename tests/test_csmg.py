@@ -5,10 +5,9 @@ encoder and its node sorting, the cosine triplet loss, and the model size of Tab
 import numpy as np
 import pytest
 import torch
+from topocli_csmg.model import CSMGEncoder, CSMGNet, cosine_triplet_loss, count_flops, csmg_loss
+from topocli_csmg.nonlocal_block import NonLocalBlock
 from torch.nn import functional as F
-
-from topocli.nn.csmg import CSMGEncoder, CSMGNet, cosine_triplet_loss, count_flops, csmg_loss
-from topocli.nn.nonlocal_block import NonLocalBlock
 
 
 def _conv1x1(conv) -> tuple[np.ndarray, np.ndarray]:
@@ -185,7 +184,7 @@ FAST = {"epochs": 2, "anchors_per_epoch": 24, "batch_size": 8, "image_size": 64}
 def trained_csmg(tiny_dataset_master, tmp_path_factory):
     import shutil
 
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
     from topocli.data.native import load_dataset
 
     root = tmp_path_factory.mktemp("csmg-data") / "ds"
@@ -199,7 +198,7 @@ def trained_csmg(tiny_dataset_master, tmp_path_factory):
 
 
 def test_csmg_trains_deterministically_and_its_checkpoint_predicts_the_same(trained_csmg):
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
     from topocli.eval.runner import run_backend
 
     ds, b, report, out = trained_csmg
@@ -222,7 +221,7 @@ def test_csmg_trains_deterministically_and_its_checkpoint_predicts_the_same(trai
 def test_csmg_retrieval_is_algorithm_1(trained_csmg):
     """``csmg`` re-orders only the global top-N (by the semi-global cosine) and keeps the global
     order below it; ``csmg:global`` is Ω alone; ``csmg:semi`` the semi-global cosine alone."""
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     ds, _, _, out = trained_csmg
     env = ds.environments[ds.sequences(["test"])[0].env_id]
@@ -243,7 +242,7 @@ def test_csmg_retrieval_is_algorithm_1(trained_csmg):
     assert np.array_equal(got[3:], omega_order[3:])
     semi = np.argsort(-rows["csmg:semi"][1].scores, kind="stable")
     assert np.array_equal(semi, np.argsort(-(b.db_f @ q_f[0]), kind="stable"))
-    from topocli.rerank.fusion import reciprocal_rank_fusion
+    from topocli.methods.rerank.fusion import reciprocal_rank_fusion
 
     rrf = create_backend("csmg:rrf", checkpoint=out, params={"csmg": {"top_n": 3}})
     rrf.prepare(env.graph)
@@ -253,9 +252,9 @@ def test_csmg_retrieval_is_algorithm_1(trained_csmg):
 
 
 def test_csmg_untrained_or_misconfigured_fails_with_one_line(tiny_dataset):
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
+    from topocli.core.errors import BackendError
     from topocli.data.native import load_dataset
-    from topocli.errors import BackendError
 
     g = next(iter(load_dataset(tiny_dataset).environments.values())).graph
     with pytest.raises(BackendError, match="csmg: not trained"):
@@ -266,7 +265,7 @@ def test_csmg_untrained_or_misconfigured_fails_with_one_line(tiny_dataset):
 
 
 def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_dataset, cli, tmp_path):
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
 
     _, _, _, ck = trained_csmg
     out = tmp_path / "run"
@@ -317,7 +316,7 @@ def test_with_vgg16_the_cut_is_conv4_pooled_to_stride_16():
     after the default backbone's stride-16 stage no pooling."""
     import warnings
 
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # random VGG16 weights: shapes only

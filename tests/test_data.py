@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from helpers import tree_digest
 
-from topocli.data.images import (
+from topocli.core.errors import DatasetError
+from topocli.core.images import (
     read_depth,
     read_rgb,
     read_semantics,
@@ -18,7 +19,6 @@ from topocli.data.images import (
     write_semantics,
 )
 from topocli.data.native import load_dataset
-from topocli.errors import DatasetError
 from topocli.sim.toy_dataset import generate_toy_dataset
 
 

@@ -33,11 +33,11 @@ def test_importing_changes_no_torch_setting_and_building_a_torch_backend_does(tm
     code = f"""
 import importlib.metadata, warnings
 import torch
-import topocli.nn, topocli.features.backbones, topocli.localizers.place_classifier
+import topocli.methods.layers, topocli.features.backbones, topocli.methods.place_classifier
 for ep in importlib.metadata.entry_points(group="topocli.backends"):
     ep.load()
 assert not torch.are_deterministic_algorithms_enabled(), "an import switched it on"
-from topocli.backend import create_backend
+from topocli.backends import create_backend
 for name in {torch_backends!r}:
     torch.use_deterministic_algorithms(False)
     with warnings.catch_warnings():

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from topocli.core.errors import InputError
 from topocli.data.native import load_dataset
-from topocli.errors import InputError
 from topocli.eval.compare import compare
 from topocli.eval.executors import make_executor
 
@@ -150,7 +150,7 @@ def test_this_process_steps_a_sequence_only_when_compare_asks_for_it(tiny_datase
     (scored, written, let go): nothing is stepped before it is asked for, a failure while
     stepping ends the environment with the row's error, and the runs are those of a whole
     run_environment."""
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
     from topocli.eval.executors import RunJob, do_run
     from topocli.eval.runner import run_environment
 

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from topocli.backend import create_backend, effective_config
+from topocli.backends import create_backend, effective_config
+from topocli.core.errors import BackendError
 from topocli.data.native import load_dataset
-from topocli.errors import BackendError
 from topocli.eval.runner import run_backend
 from topocli.features.input_size import InputSize
-from topocli.rerank.fusion import fuse_orders, reciprocal_rank_fusion
+from topocli.methods.rerank.fusion import fuse_orders, reciprocal_rank_fusion
 
 
 def test_input_size_keeps_the_aspect_ratio_and_caps_upsampling():
@@ -47,8 +47,8 @@ def test_geometry_flips_a_wrong_netvlad_top1():
     (pooling ignores where descriptors are); the true match is the query seen 3 cells to the
     side. NetVLAD ranks the shuffled impostor first; geometric consistency (GC and s-GC) puts
     the translated view first, and the replacing re-ranked order follows it."""
-    from topocli.nn.netvlad import NetVLAD
-    from topocli.rerank.verifier import GeometricVerifier, RerankConfig
+    from topocli.methods.layers.netvlad import NetVLAD
+    from topocli.methods.rerank.verifier import GeometricVerifier, RerankConfig
 
     torch.manual_seed(0)
     d, h, w = 16, 12, 16
@@ -95,16 +95,17 @@ SMALL = {"image_size": 64, "clusters": 8}
 def test_training_free_results_do_not_depend_on_environment_order(tiny_dataset, spec):
     """One backend instance run over the environments in two orders gives every environment
     the same predictions (k-means and WPCA come from each environment's own map)."""
+    from topocli.methods import retrieval
+
     ds = load_dataset(tiny_dataset)
     envs = sorted({s.env_id for s in ds.sequences(["test", "tr-a"])})
     assert len(envs) >= 2
     params = {spec: {**SMALL, "train": False, "pca_dim": 16}}
     seqs = ds.sequences(["test", "tr-a"])
     runs = {}
-    from topocli.nn import netvlad_retrieval
 
     for order in (envs, envs[::-1]):
-        netvlad_retrieval._MAP_FITS.clear()  # each order fits its maps itself
+        retrieval._MAP_FITS.clear()  # each order fits its maps itself
         b = create_backend(spec, params=params)
         ordered = sorted(seqs, key=lambda s: order.index(s.env_id))
         run = run_backend(b, ds, ordered, spec=spec)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 from topocli.features.backbones import create_backbone, fold_batchnorm
 from topocli.features.cache import FeatureCache
 from topocli.features.diagnostics import flip_difference, imagenet_top5
@@ -114,7 +114,7 @@ def test_folding_batchnorm_into_convolutions_keeps_every_stage_output(name):
 
 
 def test_extractor_runs_batches_in_order_and_restores_threads(tmp_path, lite0):
-    from topocli.data.images import write_rgb
+    from topocli.core.images import write_rgb
 
     rng = np.random.default_rng(1)
     imgs = rng.integers(0, 256, (70, 32, 32, 3), np.uint8)
@@ -134,8 +134,8 @@ def test_extractor_runs_batches_in_order_and_restores_threads(tmp_path, lite0):
 def test_images_of_several_sizes_pool_alike_and_stage_maps_refuse(tmp_path, lite0):
     """MLF vectors of a batch mixing sizes equal each image's own; stage maps of two sizes are
     a clear error naming the odd image (it was an internal error)."""
-    from topocli.data.images import write_rgb
-    from topocli.errors import DatasetError
+    from topocli.core.errors import DatasetError
+    from topocli.core.images import write_rgb
 
     rng = np.random.default_rng(2)
     shapes = [(32, 32), (48, 64), (32, 32), (40, 40), (48, 64)]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 from topocli.features.diagnostics import center_crop
 from topocli.features.input_size import InputSize
 from topocli.features.pca import PCAProjection, unit_rows
@@ -121,7 +121,7 @@ def test_stage_maps_of_a_warmed_sequence_come_from_the_warm_up_and_equal_live_on
     from dataclasses import replace
 
     from topocli.data.native import load_dataset
-    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
 
     ds = load_dataset(tiny_dataset)
     seq = ds.sequences(["test"])[0]
@@ -146,7 +146,7 @@ def test_stage_maps_of_a_warmed_sequence_come_from_the_warm_up_and_equal_live_on
 
 # -- the extractor's batching and threads ---------------------------------------------------
 def _png_files(tmp_path, n, hw=(32, 32), seed=0):
-    from topocli.data.images import write_rgb
+    from topocli.core.images import write_rgb
 
     rng = np.random.default_rng(seed)
     imgs = rng.integers(0, 256, (n, *hw, 3), np.uint8)
@@ -279,7 +279,7 @@ def test_a_frame_from_a_dataset_file_reads_the_cache_and_any_other_is_computed(
     live in float32 and leaves no cache."""
     import shutil
 
-    from topocli.data.images import read_dataset_rgb
+    from topocli.core.images import read_dataset_rgb
     from topocli.features.extract import FeatureSpec
     from topocli.features.provider import FeatureProvider, dataset_root_of
 
@@ -307,7 +307,7 @@ def test_a_frame_from_a_dataset_file_reads_the_cache_and_any_other_is_computed(
 
 def test_a_stage_map_that_was_not_warmed_asks_the_provider_with_its_path(tiny_dataset, monkeypatch):
     from topocli.data.native import load_dataset
-    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
 
     seq = load_dataset(tiny_dataset).sequences(["test"])[0]
     d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8))
@@ -423,7 +423,7 @@ def test_a_provider_passes_its_batch_size_and_nothing_gives_an_empty_array():
 def test_stage_maps_carry_backbone_and_weights_and_name_an_unreadable_image(tmp_path):
     import warnings
 
-    from topocli.errors import BackendError
+    from topocli.core.errors import BackendError
     from topocli.features.backbones import create_backbone
     from topocli.features.stage_maps import StageMaps
 
@@ -460,7 +460,7 @@ def test_stage_channels_say_what_each_stage_returns(name):
 
 
 def test_mixed_image_sizes_keep_the_asked_dtype_and_name_both_sizes(tmp_path, lite0):
-    from topocli.errors import DatasetError
+    from topocli.core.errors import DatasetError
     from topocli.features.extract import FeatureExtractor, FeatureSpec
 
     rng = np.random.default_rng(4)
@@ -728,8 +728,8 @@ def test_resnets_are_named_by_depth():
 def test_stage_maps_of_two_sizes_name_the_odd_file_on_either_pipeline(
     monkeypatch, tmp_path, lite0, omp
 ):
-    from topocli.data.images import write_rgb
-    from topocli.errors import DatasetError
+    from topocli.core.errors import DatasetError
+    from topocli.core.images import write_rgb
     from topocli.features.extract import FeatureExtractor, FeatureSpec
 
     rng = np.random.default_rng(8)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 
-from topocli.errors import TopocliError
+from topocli.core.errors import TopocliError
 from topocli.eval import metrics as M
 from topocli.graph.io import GRAPH_SCHEMA, graph_from_dict
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from helpers import make_graph
 
-from topocli.errors import GraphError
+from topocli.core.errors import GraphError
 from topocli.graph.export import export_graph, to_node_link
 from topocli.graph.io import load_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
@@ -113,7 +113,7 @@ def test_graphml_and_node_link_export(tmp_path):
 
 
 def test_plot_writes_png_with_occupancy(tmp_path):
-    from topocli.data.occupancy import Occupancy
+    from topocli.core.occupancy import Occupancy
 
     g = make_graph(3, [(0, 1), (1, 2)], kinds=["end", "corner", "branch"])
     occ = Occupancy(np.zeros((4, 10, 10), bool), 0.5, np.zeros(3))

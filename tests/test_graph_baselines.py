@@ -1,4 +1,4 @@
-"""GOLN and ST-GLN: their graph layers (topocli.nn.gn, topocli.nn.recurrent), the networks and
+"""GOLN and ST-GLN: their graph layers (topocli_goln.model, topocli_stgln.model), the networks and
 the localizers; the toy overfit of all three graph localizers (GRNN too).
 
 The layers and networks are checked against references computed by hand or in numpy from
@@ -24,20 +24,20 @@ from helpers import (
 )
 from scipy import sparse
 from topocli_goln import GOLN, GOLNConfig, GOLNLocalizer
+from topocli_goln.model import EdgeSet, edge_geometry
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 from topocli_stgln import STGLN, STGLNConfig, STGLNLocalizer
+from topocli_stgln.model import ChebConv, GConvLSTM
 
 from topocli.data.native import load_dataset
 from topocli.eval.runner import evaluate, run_backend
 from topocli.graph.model import MacroNode, MicroNode, TopoGraph
-from topocli.nn.gn import EdgeSet, edge_geometry
-from topocli.nn.graph import (
+from topocli.methods.layers.graph import (
     GraphBatch,
     micro_adjacency_scipy,
     scaled_laplacian_scipy,
     sparse_to_torch,
 )
-from topocli.nn.recurrent import ChebConv, GConvLSTM
 
 GOLN_SMALL = dict(network="gn", feature_dim=16, latent=16, hidden=32, dropout=0.0)
 GRNN_SMALL = dict(
@@ -274,7 +274,7 @@ def test_stgln_step_is_the_gclstm_on_node_frame_and_product_inputs():
 
 
 def _np_edge_geometry(pos, yaw, edges):
-    """GOLN's edge attributes (topocli.nn.gn.edge_geometry's definition) in numpy."""
+    """GOLN's edge attributes (topocli_goln.model.edge_geometry's definition) in numpy."""
     out = []
     for r, s in edges:
         d = pos[s] - pos[r]
@@ -567,7 +567,7 @@ def test_goln_default_is_the_papers_goln_row_the_spatial_network_without_tc():
     the spatial module of Alg. 1-3 with §III-C2's sizes (hidden 512, Φ^v → 256), Eq. (3) read
     on Z = X'' (no temporal module: no GCN, no ReLU, no state), no re-ranking. Reference in
     numpy with weights set here (sparse multiples of ½), on graph A."""
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     loc = GOLNLocalizer(GOLNConfig(feature_dim=2))
     spec = loc.feature_spec()

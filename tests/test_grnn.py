@@ -8,16 +8,17 @@ from helpers import SMALL_GRNN, assert_checkpoint_reproduces, assert_history_mat
 from scipy import sparse
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 
-from topocli.backend import Localizer, register, unregister
+from topocli.api import Localizer
+from topocli.backends import register, unregister
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare
-from topocli.nn.graph import (
+from topocli.methods.layers.graph import (
     GraphBatch,
     gcn_operator_scipy,
     neighbourhood_mean_scipy,
     sparse_to_torch,
 )
-from topocli.nn.grnn import GRNN, PreparedGraph
+from topocli.methods.layers.grnn import GRNN, PreparedGraph
 
 SMALL = SMALL_GRNN
 
@@ -38,7 +39,7 @@ def test_graph_operators_follow_the_paper():
     assert gcn[0, 3] == 0  # the opposite heading does not exchange state
     assert np.allclose(gcn, gcn.T) and deg.sum() == 7
     # tc_views="place": every view of a place and of its neighbours, averaged per place
-    from topocli.nn.graph import gcn_place_operator_scipy
+    from topocli.methods.layers.graph import gcn_place_operator_scipy
 
     place = gcn_place_operator_scipy(g).toarray()
     assert place[0, 0] == place[0, 1] == pytest.approx(1 / 2 / 2)  # both views of macro 0
@@ -157,7 +158,7 @@ class _Counting(Localizer):
     variants = {"flip": {"flip": True}, "heavy": {"weight": 2.0}}
 
     def fit(self, data, sets=("train",), progress=None):
-        from topocli.backend import FitReport
+        from topocli.api import FitReport
 
         type(self).fits += 1
         self.w = np.array([self.config.weight * 10], np.float32)
@@ -173,7 +174,7 @@ class _Counting(Localizer):
         self.n = graph.n_micro
 
     def step(self, frame):
-        from topocli.backend import Prediction
+        from topocli.api import Prediction
 
         s = np.arange(self.n, dtype=np.float64) * float(self.w[0])
         return Prediction.from_scores(-s if self.config.flip else s)
@@ -193,8 +194,8 @@ def test_compare_trains_variants_that_share_weights_once(tiny_dataset):
 
 
 def test_a_variant_that_changes_learned_settings_cannot_reuse_a_checkpoint(tmp_path, tiny_dataset):
-    from topocli.backend import create_backend
-    from topocli.errors import BackendError
+    from topocli.backends import create_backend
+    from topocli.core.errors import BackendError
 
     register(_Counting)
     try:
@@ -256,8 +257,8 @@ def test_a_map_smaller_than_the_pca_shrinks_it_and_says_so(tiny_dataset, tmp_pat
 def test_gc_is_a_component_grnn_owns_and_reranks_only_the_top_five(tiny_dataset, tmp_path):
     """§III-B5: the top-5 micro nodes re-ordered by probability × consistency; the module is a
     GeometricConsistency (not a Localizer) whose weights travel in GRNN's checkpoint."""
-    from topocli.backend import Localizer
-    from topocli.rerank.consistency import GeometricConsistency
+    from topocli.api import Localizer
+    from topocli.methods.rerank.consistency import GeometricConsistency
 
     ds = load_dataset(tiny_dataset)
     cfg = {**SMALL, "rerank": "gc", "gc_pca_dim": 0, "epochs": 1}
@@ -299,7 +300,7 @@ def test_place_variant_moves_state_between_the_views_of_a_place(tiny_dataset):
 def test_a_variant_applied_to_a_checkpoint_changes_the_gc_scorer(tiny_dataset, tmp_path):
     """grnn:sgc loaded from a grnn (GC) checkpoint re-ranks with rapid spatial scoring: the
     scorer was fixed at construction, so every grnn:sgc row from a checkpoint ran RANSAC."""
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     ds = load_dataset(tiny_dataset)
     cfg = {**SMALL, "rerank": "gc", "gc_pca_dim": 0, "epochs": 1}

@@ -7,7 +7,7 @@ from helpers import make_graph
 from skimage.feature import hog
 from topocli_hog import HogConfig, HogLocalizer, hog_descriptor
 
-from topocli.backend import create_backend, installed_backends, register, unregister
+from topocli.backends import create_backend, installed_backends, register, unregister
 from topocli.data.model import Frame
 
 SMALL = HogConfig(width=32, height=32, pixels_per_cell=8, cells_per_block=2)

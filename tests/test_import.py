@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from helpers import corridor, posed_folder, tree_digest, tum_folder
 
+from topocli.core.occupancy import Occupancy
 from topocli.data.labels import label_pose
 from topocli.data.native import load_dataset
-from topocli.data.occupancy import Occupancy
 from topocli.eval.runner import evaluate, run_backend
 from topocli.graph.io import load_graph
 

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(not LINT.exists(), reason=f"{LINT} not installed
 def _lint(tree: Path) -> subprocess.CompletedProcess:
     env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": f"{tree}:{tree / 'plugins'}"}
     return subprocess.run(
-        [str(LINT), "--config", str(tree / "pyproject.toml"), "--no-cache"],
+        [str(LINT), str(tree / "pyproject.toml"), "--no-cache"],
         cwd=tree, env=env, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
 
@@ -36,7 +36,17 @@ def tree(tmp_path_factory):
 def test_the_code_keeps_every_contract(tree):
     r = _lint(tree)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "Contracts: 3 kept, 0 broken." in r.stdout
+    assert "Contracts: 5 kept, 0 broken." in r.stdout
+
+
+def test_no_contract_lists_exceptions():
+    """Every contract holds without ``ignored_imports``: no known upward import is tolerated."""
+    import tomllib
+
+    doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    contracts = doc["tool"]["importlinter"]["contracts"]
+    assert len(contracts) == 5
+    assert [c["name"] for c in contracts if c.get("ignored_imports")] == []
 
 
 def test_an_upward_import_breaks_the_layers_contract(tree):
@@ -46,13 +56,19 @@ def test_an_upward_import_breaks_the_layers_contract(tree):
     plugin = tree / "plugins" / "topocli_sad" / "__init__.py"
     plugin_text = plugin.read_text()
     plugin.write_text(plugin_text + "\nimport topocli_hog  # noqa: E402\n")
+    layer = tree / "topocli" / "methods" / "layers" / "netvlad.py"
+    layer_text = layer.read_text()
+    layer.write_text(layer_text + "\nfrom topocli.methods import retrieval  # noqa: E402\n")
     try:
         r = _lint(tree)
     finally:
         model.write_text(text)
         plugin.write_text(plugin_text)
+        layer.write_text(layer_text)
     assert r.returncode == 1
-    assert "Contracts: 1 kept, 2 broken." in r.stdout
+    assert "Contracts: 2 kept, 3 broken." in r.stdout
+    assert "topocli.methods.layers is not allowed to import topocli.methods.retrieval:" in r.stdout
+    assert "- topocli.methods.layers.netvlad -> topocli.methods.retrieval" in r.stdout
     assert "topocli.graph is not allowed to import topocli.eval:" in r.stdout
     assert "- topocli.graph.model -> topocli.eval.metrics" in r.stdout
     assert "topocli_sad is not allowed to import topocli_hog:" in r.stdout
@@ -79,6 +95,6 @@ def test_no_module_imports_another_modules_private_names(tmp_path):
     assert _private_imports(ROOT) == []
     bad = tmp_path / "topocli" / "x.py"
     bad.parent.mkdir()
-    bad.write_text("from topocli.nn.graph import _hidden, visible\n")
+    bad.write_text("from topocli.methods.layers.graph import _hidden, visible\n")
     (tmp_path / "plugins").mkdir()
-    assert _private_imports(tmp_path) == ["topocli/x.py: topocli.nn.graph._hidden"]
+    assert _private_imports(tmp_path) == ["topocli/x.py: topocli.methods.layers.graph._hidden"]

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from helpers import tree_digest
 
+from topocli.core.freespace import segment_blocked
 from topocli.data.native import load_dataset
-from topocli.graph.voxels import segment_blocked
 from topocli.markers import marker_image
 from topocli.sim.flight import FlightPlanner
 from topocli.sim.indoor import IndoorPreset, generate_indoor_dataset
@@ -99,7 +99,7 @@ def test_occupancy_matches_rendered_depth(style):
 
 def test_flights_are_collision_free_and_labels_are_nearest_visible_nodes(indoor_dataset):
     ds = load_dataset(indoor_dataset)
-    from topocli.data.occupancy import load_occupancy
+    from topocli.core.occupancy import load_occupancy
 
     for env in ds.environments.values():
         occ = load_occupancy(env.occupancy_path)
@@ -179,7 +179,7 @@ def test_marker_encodes_nine_bits():
 def test_night_frames_are_darker_than_the_map_views(indoor_dataset):
     """test-night flies in the test scene under dim light: its frames are far darker than the
     map views of the same scene; test flights under the map's light are not."""
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
 
     ds = load_dataset(indoor_dataset)
     env = ds.environments["test-000"]

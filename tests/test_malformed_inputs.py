@@ -551,7 +551,8 @@ MODALITY_CASES = _modality_cases()
 def all_modalities_backend():
     import numpy as np
 
-    from topocli.backend import Localizer, Prediction, register, unregister
+    from topocli.api import Localizer, Prediction
+    from topocli.backends import register, unregister
 
     class AllModalities(Localizer):
         name = "probe-all-modalities"
@@ -1012,7 +1013,7 @@ def test_the_loop_fixture_imports_when_intact(cli, tmp_path, symmetric):
 
 
 def test_an_oversized_json_file_is_refused_before_it_is_read(cli, tiny_dataset, tmp_path):
-    import topocli.storage as storage
+    import topocli.core.storage as storage
 
     old, storage.MAX_JSON_BYTES = storage.MAX_JSON_BYTES, 1000  # dataset.json is ~2.6 kB
     try:

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from topocli.data.images import read_rgb, write_rgb
+from topocli.core.images import read_rgb, write_rgb
 from topocli.markers import marker_image
 from topocli.markers.detect import DetectorConfig, MarkerTracker, detect_markers
 from topocli.markers.label import label_walk, walk_frames

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from helpers import make_graph
 
-from topocli.backend import rank_scores
+from topocli.api import rank_scores
 from topocli.eval import metrics as M
 from topocli.eval.runner import SequenceRun, env_metrics
 

@@ -12,7 +12,7 @@ from helpers import assert_checkpoint_reproduces
 from topocli_mlf import MLFConfig, MLFLocalizer
 from torch import nn
 
-from topocli.backend import create_backend
+from topocli.backends import create_backend
 from topocli.data.native import load_dataset
 
 
@@ -135,7 +135,7 @@ def test_map_variant_is_training_free_and_fits_on_each_map(tiny_dataset, hand_fe
 
 def test_untrained_row_says_so_and_bad_config_is_refused(tiny_dataset):
     ds = load_dataset(tiny_dataset)
-    from topocli.errors import BackendError
+    from topocli.core.errors import BackendError
 
     with pytest.raises(BackendError, match="not trained"):
         MLFLocalizer().prepare(ds.environments[ds.sequences(["test"])[0].env_id].graph)

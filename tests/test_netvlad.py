@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from topocli.nn.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
+from topocli.methods.layers.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
 
 
 def test_netvlad_three_features_two_clusters_matches_the_formula():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from topocli.backend import create_backend
+from topocli.backends import create_backend
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare
 
@@ -64,7 +64,7 @@ def test_netvlad_beats_sad_on_the_tiny_world(tiny_dataset):
 
     from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
 
-    from topocli.backend import register, unregister
+    from topocli.backends import register, unregister
 
     @dataclass
     class SmallConfig(NetVLADConfig):

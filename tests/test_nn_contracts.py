@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from topocli.errors import BackendError, InputError
-from topocli.nn.local_model import LocalModel, Segmenter
+from topocli.core.errors import BackendError, InputError
+from topocli.methods.layers.local_model import LocalModel, Segmenter
 
 
 class _Scores(torch.nn.Module):
@@ -124,7 +124,7 @@ def test_unreadable_or_failing_models_are_named_with_their_cause(tmp_path):
 
 # -- the graph localizers' training settings -----------------------------------------------
 def test_graph_training_settings_refuse_each_bad_value_and_allow_their_limits():
-    from topocli.nn.graph_localizer import GraphTrainingConfig as C
+    from topocli.methods.graph_localizer import GraphTrainingConfig as C
 
     C(window=1, batch_sequences=1, epochs=1, lr_step=1, validation=0.0, patience=1,
       feature_norm="l2", subgraph_above=0, subgraph_hops=1, lost_below=0.0)  # fmt: skip
@@ -149,7 +149,7 @@ def test_graph_training_settings_refuse_each_bad_value_and_allow_their_limits():
 
 
 def test_graph_training_defaults_are_the_papers_and_the_schedule_records_them():
-    from topocli.nn.graph_localizer import GraphTrainingConfig as C
+    from topocli.methods.graph_localizer import GraphTrainingConfig as C
 
     c = C()
     assert (c.backbone, c.weights, c.image_size, c.feature_dim, c.feature_norm) == (
@@ -180,7 +180,7 @@ def test_graph_training_defaults_are_the_papers_and_the_schedule_records_them():
 def test_validation_holds_out_a_rounded_share_of_scenes_at_least_one_never_all():
     from types import SimpleNamespace
 
-    from topocli.nn.graph_localizer import validation_split
+    from topocli.methods.graph_localizer import validation_split
 
     def seqs(n_envs, per=2):
         return [SimpleNamespace(env_id=f"e{k}") for k in range(n_envs) for _ in range(per)]
@@ -206,7 +206,7 @@ def test_netvlad_mines_its_own_places_views_and_the_hardest_far_views_by_hand():
 
     from helpers import make_graph
 
-    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
 
     g = make_graph(5, [(0, 1), (1, 2), (2, 3), (3, 4)], views=2)
     sim = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.9, 0.5, 0.9])
@@ -237,7 +237,7 @@ def test_wpca_whitens_with_enough_samples_and_says_why_it_falls_back(monkeypatch
     falls back to no PCA, named in the fit record and the log."""
     import logging
 
-    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
 
     rng = np.random.default_rng(3)
     d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8, pca_dim=3))
@@ -265,8 +265,9 @@ def test_wpca_whitens_with_enough_samples_and_says_why_it_falls_back(monkeypatch
 def test_the_depth_branch_takes_resnet18_weights_summing_the_rgb_stem():
     import warnings
 
+    from topocli_tcgat.model import DepthEncoder
+
     from topocli.features.backbones import create_backbone
-    from topocli.nn.tcgat import DepthEncoder
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -290,7 +291,7 @@ def test_the_depth_branch_takes_resnet18_weights_summing_the_rgb_stem():
 def test_csmg_losses_default_to_the_papers_margin_and_pass_the_one_given():
     """CSMG's Eq. (9)–(10): α = 0.1 and β = 0.5 unless given; a margin given to the mix
     reaches both of its terms."""
-    from topocli.nn.csmg import cosine_triplet_loss, csmg_loss
+    from topocli_csmg.model import cosine_triplet_loss, csmg_loss
 
     g = torch.Generator().manual_seed(0)
     a, pos, negs = (
@@ -324,7 +325,7 @@ def test_the_place_sharing_gcn_operator_by_hand():
     Â[i, z] / |views of z| from every view of z: 1/4 among the four views of 0 and 1, and 1 from
     place 2's single view to itself."""
     from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-    from topocli.nn.graph import gcn_place_operator_scipy
+    from topocli.methods.layers.graph import gcn_place_operator_scipy
 
     macros = [
         MacroNode(0, (0.0, 0.0, 0.0), "keyframe", [MicroNode(0, 0, 0.0), MicroNode(1, 0, 3.14)]),
@@ -342,8 +343,8 @@ def test_the_place_sharing_gcn_operator_by_hand():
 def test_wpca_samples_are_every_global_descriptor_then_a_seeded_share_of_each_maps_windows():
     from dataclasses import replace
 
-    from topocli.nn.netvlad_retrieval import NetVLADConfig, NetVLADDescriptor
-    from topocli.rerank.patches import patch_descriptors_batch
+    from topocli.methods.layers.patches import patch_descriptors_batch
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
 
     cfg = NetVLADConfig(train=False, image_size=64, clusters=4, pca_dim=8, pca_patch=2,
                         pca_samples=23)  # fmt: skip
@@ -372,7 +373,7 @@ def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
     nothing."""
     from helpers import make_graph
 
-    from topocli.nn import netvlad_retrieval as nr
+    from topocli.methods import retrieval as nr
 
     d = nr.NetVLADDescriptor(
         nr.NetVLADConfig(

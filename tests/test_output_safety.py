@@ -57,8 +57,8 @@ def test_a_file_added_during_the_run_is_not_deleted(tiny_dataset, tmp_path):
     """The folder is checked again just before the new one is renamed in."""
     import pytest
 
-    from topocli.errors import InputError
-    from topocli.storage import atomic_directory
+    from topocli.core.errors import InputError
+    from topocli.core.storage import atomic_directory
 
     out = tmp_path / "o"
     with atomic_directory(out, command="compare") as tmp:
@@ -148,7 +148,7 @@ def test_outputs_follow_the_umask(tmp_path):
     import numpy as np
     from safetensors.numpy import save_file
 
-    from topocli.storage import atomic_directory, write_text_atomic, write_with_atomic
+    from topocli.core.storage import atomic_directory, write_text_atomic, write_with_atomic
 
     old = os.umask(0o022)
     try:

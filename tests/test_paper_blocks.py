@@ -14,7 +14,7 @@ def test_patchnetvlad_fusion_standardises_each_scale_before_weighting():
     scales: standardised, scale 1 gives z = (−1, +1) and scale 2 z = (+1, −1), so with weights
     0.6 / 0.4 the fused scores are (−0.2, +0.2) — candidate 1 first. Weighting the raw scores
     instead would give (40, 36.6): candidate 0 first."""
-    from topocli.rerank.scoring import fuse_scales
+    from topocli.methods.rerank.scoring import fuse_scales
 
     fused = fuse_scales(np.array([[0.0, 100.0], [1.0, 90.0]]), (0.6, 0.4))
     assert fused == pytest.approx([-0.2, 0.2])
@@ -30,7 +30,7 @@ def test_ransac_score_counts_inliers_of_a_homography_over_query_patches():
     """Patch-NetVLAD §3.4 (GC): inliers of a RANSAC homography between matched patch centres,
     divided by the query's patch count. Eight matches on one translation and two far off it:
     8 inliers of 20 query patches."""
-    from topocli.rerank.scoring import ransac_score
+    from topocli.methods.rerank.scoring import ransac_score
 
     q = np.array([[0, 0], [10, 0], [0, 10], [10, 10], [5, 5], [20, 0], [0, 20], [20, 20]], float)
     c = q + np.array([3.0, -2.0])
@@ -46,7 +46,7 @@ def test_tcgat_cross_attention_is_eq_2_and_3_sigmoid_not_softmax():
     identity projections and zero offsets, two reference points on four tokens sit at −0.5 and
     +0.5, i.e. halfway between tokens 0 and 1 and between tokens 2 and 3 (linear interpolation,
     grid edges at ±1); the output is then computed here with numpy alone."""
-    from topocli.nn.tcgat import DeformableCrossAttention
+    from topocli_tcgat.model import DeformableCrossAttention
 
     torch.manual_seed(0)
     att = DeformableCrossAttention(dim=4, heads=1, ratio=2)

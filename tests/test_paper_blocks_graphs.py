@@ -14,13 +14,19 @@ import math
 import numpy as np
 import pytest
 import torch
+from topocli_csmg.model import CSMGEncoder, cosine_triplet_loss, csmg_loss
+from topocli_csmg.nonlocal_block import NonLocalBlock
 from topocli_s2g.localizer import S2GNet, collate
+from topocli_tcgat.model import SharedFusionBlock, tc_gat
 
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.nn.csmg import CSMGEncoder, cosine_triplet_loss, csmg_loss
-from topocli.nn.nonlocal_block import NonLocalBlock
-from topocli.nn.tcgat import SharedFusionBlock, tc_gat
-from topocli.temporal.rrf import MotionModel, fuse_views, reciprocal_ranks, relative_pose, rrf
+from topocli.methods.temporal.rrf import (
+    MotionModel,
+    fuse_views,
+    reciprocal_ranks,
+    relative_pose,
+    rrf,
+)
 
 EYE2 = np.eye(2, dtype=np.float32)
 

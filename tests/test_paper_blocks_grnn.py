@@ -19,7 +19,7 @@ import torch
 from helpers import log_softmax_per_graph, make_graph
 from torch import nn
 
-from topocli.nn.graph import GraphBatch
+from topocli.methods.layers.graph import GraphBatch
 
 # -- hand-written graph structure ---------------------------------------------------------------
 # Alg. 2: N_i = X_V[z, :, :] for every z with e_iz ∈ E; micro node (i, j) averages itself and
@@ -112,7 +112,7 @@ def test_grnn_node_model_averages_phi_v_of_self_and_every_view_of_adjacent_place
     (8, 3) / 5, X'[2] = (0, 2) + (3.2, 1.2) + (3, 0) = (6.2, 3.2). Graph B (u = (2, 3)) gets its
     own u: X'_B = (0, 0) + (2, 0) + (6, 9) = (8, 9) and (2, 0) + (2, 0) + (6, 9) = (10, 9).
     Averaging the raw features before Φ^v would give (2/3, 2/3) for node 0's aggregate."""
-    from topocli.nn.grnn import NodeModel
+    from topocli.methods.layers.grnn import NodeModel
 
     ga, gb = _graphs()
     batch = GraphBatch.of([ga, gb], ops=("mean",))
@@ -144,7 +144,7 @@ def test_grnn_global_model_is_phi_u_of_u_and_the_mean_over_each_graphs_nodes():
     u_A = (1, −1); B's two rows average to (2, −2), u'_B = (0, 5) + (4, 0) = (4, 5) for
     u_B = (−3, 5). A sum instead of the mean would give (13, 12) for A; a mean over the whole
     batch (1.25, 0.25)."""
-    from topocli.nn.grnn import GlobalModel
+    from topocli.methods.layers.grnn import GlobalModel
 
     ga, gb = _graphs()
     batch = GraphBatch.of([ga, gb], ops=("mean",))
@@ -173,7 +173,7 @@ def test_grnn_temporal_eq2_is_relu_of_x2_plus_normalised_gcn_of_previous_state()
     Â = [[½, ½], [½, ½]]: Z_{k−1} = (4, 0), (0, 2) gives (2, 1) − 1 = (1, 0) on both nodes.
     First frame with b = (0.5, 2): ReLU(−1 + b) = (0, 1) everywhere. Without Â's normalisation
     Z[0] would be (2, 0); without the ReLU, Z[0] would be (0.3165, −1)."""
-    from topocli.nn.grnn import GRNN
+    from topocli.methods.layers.grnn import GRNN
 
     ga, gb = _graphs()
     batch = GraphBatch.of([ga, gb])
@@ -250,7 +250,7 @@ def test_grnn_step_is_node_global_node_then_eq2_and_eq3_in_training_and_inferenc
     (multiples of ½) are set by hand and the same step is computed with numpy for two frames
     (the second carrying the first's state), for the batched network used in training and for
     the precomputed single-graph step used at inference (§III-C3)."""
-    from topocli.nn.grnn import GRNN
+    from topocli.methods.layers.grnn import GRNN
 
     p = _grnn_params(np.random.default_rng(7))
     ga, gb = _graphs()
@@ -397,7 +397,7 @@ def test_mlf_backend_scores_are_the_cosine_of_pca_projected_mlf_vectors(tmp_path
     the hand backbone's features, the PCA by numpy's SVD, the cosine — all in numpy."""
     from topocli_mlf import MLFConfig, MLFLocalizer
 
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
     from topocli.data.model import Frame
 
     monkeypatch.setattr(
@@ -431,7 +431,7 @@ def test_goln_gn_block_updates_edges_then_nodes_then_the_global_with_residuals()
     u'_1 = 35/4 + 2·13.5 + 3 = 38.75, u'_2 = 10.5 + 2·14.5 = 39.5. With residuals V = (13, 12.5,
     18, 14, 19), E = (8, 7, 14, 10, 11, 11), U = (39.75, 39.5). A sum aggregator would give
     node 1 ē' = 19; aggregating by sender 8."""
-    from topocli.nn.gn import EdgeSet, GNBlock
+    from topocli_goln.model import EdgeSet, GNBlock
 
     g1, g2 = make_graph(3, [(0, 1), (1, 2)]), make_graph(2, [(0, 1)])
     batch = GraphBatch.of([g1, g2], ops=("adj",))

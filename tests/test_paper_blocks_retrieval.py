@@ -45,7 +45,7 @@ def test_rapid_spatial_score_by_hand():
     s = (4 · (1² + 1²) + 2 · (0² + 1²)) / 6 = 10 / 6. A y-residual case: displacements (0, 1),
     (0, 1), (0, −2), (3, 0) on x_max = 3, y_max = 2: d̄ = (3/4, 0), residuals x = (3/4, 3/4,
     3/4, 9/4), y = (1, 1, 2, 0): s = (2 · ((9/4)² + 1) + (9/4)² + (3/4)² + 4) / 8."""
-    from topocli.rerank.scoring import rapid_spatial_score
+    from topocli.methods.rerank.scoring import rapid_spatial_score
 
     q = np.array([[0, 0], [1, 0], [0, 1], [1, 1], [2, 0], [2, 1]])
     c = np.array([[1, 0], [2, 0], [1, 1], [2, 1], [0, 0], [0, 1]])
@@ -65,7 +65,7 @@ def test_rapid_spatial_score_matches_the_authors_code_on_mutual_matches():
     (3, 1) → (0, 1), (3, 2) → (0, 0); d̄ = (−1/11, 0); x_max = 3, y_max = 2:
     s = [8 ((21/11)² + 4) + (1/11)² + ((1/11)² + 4) + (1/11)²] / 12 = 7887 / 1452 ≈ 5.43182,
     which is also what the authors' code returns (QVPR_SPATIAL_SCORE)."""
-    from topocli.rerank.scoring import mutual_nearest_neighbours, rapid_spatial_score
+    from topocli.methods.rerank.scoring import mutual_nearest_neighbours, rapid_spatial_score
 
     q, c = _sgc_descriptors()
     i, j = mutual_nearest_neighbours(q, c)
@@ -86,7 +86,7 @@ def test_sgc_consistency_is_the_score_over_its_maximum_weighted_by_patch_size():
     for the _sgc_descriptors() candidate; patch size 2 (3 × 2 windows, maximum 5): 10 / 6 / 5 =
     1/3 for a candidate with the by-hand translation of the first test; a candidate equal to
     the query scores 1 on both. Weights (0.25, 0.75)."""
-    from topocli.rerank.verifier import GeometricVerifier, RerankConfig
+    from topocli.methods.rerank.verifier import GeometricVerifier, RerankConfig
 
     cfg = RerankConfig(patch_sizes=(1, 2), patch_weights=(0.25, 0.75), scorer="rapid")
     ver = GeometricVerifier(None, (6, 3, 4), 16.0, cfg)
@@ -404,7 +404,7 @@ def test_seqslam_contrast_enhancement_and_search_by_hand():
     a = 1/√2, b = 2/√3; (1, 0, 1, 0) to its negation. Frames (0,1,0,1), (1,0,1,0), (0,1,0,1),
     velocity 1, length 3, lines ending at reference i held at reference 0:
     S = (−a, b, −2b − a, a + 2b); scores −S, best reference 2 at 2b + a ≈ 3.0165."""
-    from topocli.temporal.seqslam import SeqConfig, SequenceMatcher, contrast_enhance
+    from topocli.methods.temporal.seqslam import SeqConfig, SequenceMatcher, contrast_enhance
 
     a, b = 1 / math.sqrt(2), 2 / math.sqrt(3)
     assert contrast_enhance(np.array([0.0, 1, 0, 1]), 2) == pytest.approx([-a, b, -b, a])
@@ -422,7 +422,7 @@ def test_seqslam_velocity_sweep_picks_the_smallest_sum():
     0 + 1 + 1 + 1 = 3, at v = 2 it sums 0; searching v ∈ {1, 2} scores it 0, the best.
     Velocity 0.5 rounds m · 0.5 half away from zero: m = 1 → 1 reference back, m = 2 → 1,
     m = 3 → 2."""
-    from topocli.temporal.seqslam import SeqConfig, SequenceMatcher
+    from topocli.methods.temporal.seqslam import SeqConfig, SequenceMatcher
 
     d = np.ones((4, 8))
     d[np.arange(4), [0, 2, 4, 6]] = 0.0
@@ -447,7 +447,7 @@ def test_seqslam_velocity_sweep_picks_the_smallest_sum():
 def test_seqslam_equals_an_independent_numpy_search(length, v_min, v_max, n_v, window, reverse):
     """The streaming search against _seq_ref (Eq. (3) enhancement and the velocity sweep
     written here by loops), on random difference matrices, at several frames."""
-    from topocli.temporal.seqslam import SeqConfig, SequenceMatcher
+    from topocli.methods.temporal.seqslam import SeqConfig, SequenceMatcher
 
     cfg = SeqConfig(length, v_min, v_max, n_v, window, reverse)
     v = np.array([v_min + k * (v_max - v_min) / max(n_v - 1, 1) for k in range(n_v)])

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from topocli.backend import create_backend
-from topocli.data.images import read_rgb
+from topocli.backends import create_backend
+from topocli.core.images import read_rgb
 from topocli.data.native import load_dataset
 from topocli.eval.pictures import GREEN, RED, is_correct, prediction_grid, timeline_plot
 from topocli.eval.runner import run_backend

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from topocli.backend import create_backend
-from topocli.data.images import write_rgb
+from topocli.backends import create_backend
+from topocli.core.images import write_rgb
 from topocli.data.model import Frame
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.localizers.place_classifier import (
+from topocli.methods.place_classifier import (
     PlaceClassifier,
     PlaceClassifierConfig,
     lightness_copies,
@@ -104,7 +104,7 @@ def test_random_crops_are_windows_of_the_image_resized_back():
 def test_augmentation_is_crops_then_lightness_copies_of_each_with_its_label():
     """§5.1.1 and the base class: every training image, ``augment`` random crops of it, and
     with ``hsv`` the four lightness copies of each of those, all with the image's label."""
-    from topocli.localizers.place_classifier import PlaceClassifierConfig, augmented
+    from topocli.methods.place_classifier import PlaceClassifierConfig, augmented
 
     imgs = [np.full((8, 8, 3), v, np.uint8) for v in (60, 120)]
     imgs[1][:4] = 10  # not flat, so crops differ from the image

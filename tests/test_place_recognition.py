@@ -9,9 +9,9 @@ import pytest
 from helpers import tree_digest as _digest
 from helpers import write_image as _image
 
+from topocli.core.errors import InputError
 from topocli.data.native import load_dataset
 from topocli.data.place_recognition import load_npy, split_loop_closures
-from topocli.errors import InputError
 from topocli.eval import metrics as M
 from topocli.eval.runner import env_metrics
 from topocli.graph.io import load_graph
@@ -298,7 +298,7 @@ def test_loop_import_malformed(cli, tmp_path):
 
 
 def test_frames_csv_rejects_match_past_the_graph(tiny_dataset):
-    from topocli.errors import DatasetError
+    from topocli.core.errors import DatasetError
 
     f = tiny_dataset / "envs" / "test-000" / "sequences" / "seq-000" / "frames.csv"
     lines = f.read_text().splitlines()

@@ -5,10 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from topocli.nn.netvlad import NetVLAD, kmeans_centroids
-from topocli.rerank.patches import patch_descriptors, patch_grid
-from topocli.rerank.scoring import fuse_scales, mutual_nearest_neighbours, rapid_spatial_score
-from topocli.rerank.verifier import GeometricVerifier, RerankConfig
+from topocli.methods.layers.netvlad import NetVLAD, kmeans_centroids
+from topocli.methods.layers.patches import patch_descriptors, patch_grid
+from topocli.methods.rerank.scoring import (
+    fuse_scales,
+    mutual_nearest_neighbours,
+    rapid_spatial_score,
+)
+from topocli.methods.rerank.verifier import GeometricVerifier, RerankConfig
 
 
 def _maps():
@@ -98,7 +102,7 @@ def test_patchnetvlad_backend_reranks_only_its_top_candidates(tiny_dataset):
     frame = ds.sets["test"][0].frame(0)
     pred = b.step(frame)
     assert set(pred.timings) == {"extract", "localize", "rerank"}
-    from topocli.backend import StageTimer
+    from topocli.api import StageTimer
 
     _, ids, glob = b.retrieve(frame, StageTimer())
     assert ids.tolist() == list(range(g.n_micro))  # a small map: every micro node searched
@@ -116,8 +120,8 @@ def test_patchnetvlad_backend_reranks_only_its_top_candidates(tiny_dataset):
 def test_batched_patch_descriptors_equal_one_map_at_a_time():
     import torch
 
-    from topocli.nn.netvlad import NetVLAD
-    from topocli.rerank.patches import patch_descriptors, patch_descriptors_batch
+    from topocli.methods.layers.netvlad import NetVLAD
+    from topocli.methods.layers.patches import patch_descriptors, patch_descriptors_batch
 
     torch.manual_seed(0)
     layer = NetVLAD(4, 8)
@@ -146,7 +150,7 @@ def test_every_patch_descriptor_is_netvlad_of_its_window():
 
 
 def test_patch_store_reuses_descriptors_of_the_same_model_and_maps_only():
-    from topocli.rerank.verifier import PatchStore
+    from topocli.methods.rerank.verifier import PatchStore
 
     base, shifted, unrelated = _maps()
     maps = np.stack([base, shifted, unrelated])
@@ -190,8 +194,8 @@ def test_patch_store_reuses_descriptors_of_the_same_model_and_maps_only():
 def test_flushing_denormals_does_not_leak_out_of_the_patch_path():
     import numpy as np
 
-    from topocli.nn.netvlad import NetVLAD
-    from topocli.rerank.patches import patch_descriptors
+    from topocli.methods.layers.netvlad import NetVLAD
+    from topocli.methods.layers.patches import patch_descriptors
 
     torch.manual_seed(0)
     patch_descriptors(NetVLAD(4, 8), torch.randn(8, 5, 5), (2,))
@@ -208,7 +212,7 @@ def test_patch_grid_steps_by_the_stride_and_centres_each_window():
 
 
 def test_reciprocal_rank_fusion_by_hand_with_the_papers_k_60():
-    from topocli.rerank.fusion import fuse_orders, reciprocal_rank_fusion
+    from topocli.methods.rerank.fusion import fuse_orders, reciprocal_rank_fusion
 
     # 10 is ranked (1, 4), 11 (2, 2), 12 (3, 1), 13 (4, 3): 10 beats 11 when
     # 1/(k+1) + 1/(k+4) > 2/(k+2), i.e. only for k < 2; 12 (1/(k+3) + 1/(k+1)) beats both
@@ -241,7 +245,7 @@ def test_reciprocal_rank_fusion_by_hand_with_the_papers_k_60():
 
 
 def test_reordered_scores_put_the_reranked_candidates_in_order_above_every_other_id():
-    from topocli.rerank.fusion import reordered_candidates, reordered_scores
+    from topocli.methods.rerank.fusion import reordered_candidates, reordered_scores
 
     scores = np.array([0.9, 0.5, 0.7, 0.1, 0.6], np.float32)
     # candidates 0, 2, 1 (retrieval's top 3), re-ranked 1, 0, 2: they take 0.9, 0.7, 0.5 in
@@ -262,7 +266,7 @@ def test_reordered_scores_put_the_reranked_candidates_in_order_above_every_other
 
 
 def test_ransac_score_by_hand():
-    from topocli.rerank.scoring import ransac_score
+    from topocli.methods.rerank.scoring import ransac_score
 
     # eight points moved by one homography (a translation) and one moved 2 px further: with a
     # 1-px threshold it is an outlier, with 5 px an inlier; integer pixel coordinates work
@@ -326,7 +330,7 @@ def test_verifier_prepares_every_map_once_in_blocks_and_from_float64(monkeypatch
         assert np.allclose(v.db[i][0], v.describe(maps[i])[0], atol=1e-5)
         assert not np.allclose(v.db[i][0], v.describe(maps[(i + 1) % 40])[0], atol=1e-3)
     # without a store, prepare takes no digest of the maps (bench times the cold cost)
-    from topocli.rerank.verifier import PatchStore
+    from topocli.methods.rerank.verifier import PatchStore
 
     def no_digest(*a):
         raise AssertionError("digest taken")
@@ -342,7 +346,7 @@ def test_verifier_prepares_every_map_once_in_blocks_and_from_float64(monkeypatch
 
 
 def test_verifier_passes_the_threshold_in_pixels_and_normalises_rapid_scores(monkeypatch):
-    import topocli.rerank.verifier as V
+    import topocli.methods.rerank.verifier as V
 
     layer, maps = _verifier_world()
     cfg = RerankConfig(patch_sizes=(2,), patch_weights=(1.0,), stride=2)
@@ -361,7 +365,7 @@ def test_verifier_passes_the_threshold_in_pixels_and_normalises_rapid_scores(mon
 
 
 def test_patch_store_budget_accounting_and_least_recently_used_eviction():
-    from topocli.rerank.verifier import PatchStore
+    from topocli.methods.rerank.verifier import PatchStore
 
     def entry(nbytes):
         return [[np.zeros(nbytes // 8)]]
@@ -386,7 +390,7 @@ def test_patch_store_budget_accounting_and_least_recently_used_eviction():
 
 
 def test_patch_store_keys_follow_the_pca_too():
-    from topocli.rerank.verifier import PatchStore
+    from topocli.methods.rerank.verifier import PatchStore
 
     layer, maps = _verifier_world()
     cfg = RerankConfig()
@@ -399,8 +403,8 @@ def test_patch_store_keys_follow_the_pca_too():
 
 
 def test_patch_cache_budget_reads_megabytes_from_the_environment(monkeypatch):
-    from topocli.errors import InputError
-    from topocli.rerank.verifier import patch_cache_budget
+    from topocli.core.errors import InputError
+    from topocli.methods.rerank.verifier import patch_cache_budget
 
     monkeypatch.delenv("TOPOCLI_PATCH_CACHE_MB", raising=False)
     assert patch_cache_budget() == 3072 * 2**20
@@ -420,8 +424,8 @@ def test_geometric_consistency_wires_its_descriptor_into_the_verifier(tiny_datas
     descriptor, the descriptor's WPCA and cell size reach the verifier with the re-ranking
     configuration given, and its consistency equals the verifier's on the same query."""
     from topocli.data.native import load_dataset
-    from topocli.nn.netvlad_retrieval import NetVLADConfig
-    from topocli.rerank.consistency import GeometricConsistency
+    from topocli.methods.rerank.consistency import GeometricConsistency
+    from topocli.methods.retrieval import NetVLADConfig
 
     ds = load_dataset(tiny_dataset)
     nv = NetVLADConfig(train=False, image_size=64, clusters=8, pca_dim=8, pca_min_ratio=0.1)
@@ -450,8 +454,8 @@ def test_geometric_consistency_wires_its_descriptor_into_the_verifier(tiny_datas
 
 def test_geometric_consistency_reports_training_progress(tiny_dataset):
     from topocli.data.native import load_dataset
-    from topocli.nn.netvlad_retrieval import NetVLADConfig
-    from topocli.rerank.consistency import GeometricConsistency
+    from topocli.methods.rerank.consistency import GeometricConsistency
+    from topocli.methods.retrieval import NetVLADConfig
 
     nv = NetVLADConfig(image_size=64, clusters=8, epochs=1)
     gc = GeometricConsistency(nv, RerankConfig())

@@ -1,5 +1,5 @@
 """Semantic scene graphs (topocli.features.scene_graph), the s2g place classifiers and the
-multi-view Bayes filter with reciprocal rank fusion (topocli.temporal.rrf)."""
+multi-view Bayes filter with reciprocal rank fusion (topocli.methods.temporal.rrf)."""
 
 import dataclasses
 import json
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from helpers import Replay, make_graph
 
-from topocli.backend import create_backend
-from topocli.data.images import write_semantics
+from topocli.backends import create_backend
+from topocli.core.images import write_semantics
 from topocli.data.model import Frame
 from topocli.features.scene_graph import (
     N_CODES,
@@ -24,8 +24,8 @@ from topocli.features.scene_graph import (
 )
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.temporal import RRFConfig, RRFLocalizer, reciprocal_ranks, rrf
-from topocli.temporal.rrf import MotionModel, relative_pose
+from topocli.methods.temporal import RRFConfig, RRFLocalizer, reciprocal_ranks, rrf
+from topocli.methods.temporal.rrf import MotionModel, relative_pose
 
 INDOOR = category_lookup("indoor")
 WALL, FLOOR, CEILING, DOOR, TABLE, PLANT, PICTURE = 1, 2, 3, 4, 5, 9, 11

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from topocli_sad import SadConfig, thumbnail
 
-from topocli.backend import create_backend
+from topocli.backends import create_backend
 from topocli.data.model import Frame
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare

@@ -9,7 +9,7 @@ import pytest
 import torch
 from helpers import make_graph
 
-from topocli.backend import Prediction
+from topocli.api import Prediction
 from topocli.data.native import load_dataset
 from topocli.search.index import MapIndex, SearchConfig, auto_nlist
 from topocli.sim.large import LatentMap, grid_graph
@@ -297,7 +297,7 @@ class _Peaked:
 def test_the_window_relocalises_when_a_place_outside_it_is_much_more_like_the_frame():
     from types import SimpleNamespace
 
-    from topocli.nn.subgraph import SubgraphStepper
+    from topocli.methods.subgraph import SubgraphStepper
 
     g = grid_graph(10, 1, views=1)  # a corridor of 10 places
     x = np.eye(10, dtype=np.float32)  # each place's feature points its own way
@@ -321,7 +321,7 @@ def test_the_window_relocalises_when_a_place_outside_it_is_much_more_like_the_fr
 
 
 def test_top_order_is_the_full_sort_s_first_k():
-    from topocli.backend import top_order
+    from topocli.api import top_order
 
     rng = np.random.default_rng(5)
     for trial in range(200):

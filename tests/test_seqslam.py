@@ -1,4 +1,4 @@
-"""SeqSLAM sequence matching (topocli.temporal): contrast enhancement, the streaming trajectory
+"""SeqSLAM sequence matching (topocli.methods.temporal): contrast enhancement, the streaming trajectory
 search, and the wrapper around any Localizer."""
 
 import math
@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from helpers import assert_history_matters, make_graph
 
-from topocli.backend import Localizer, Prediction, create_backend
+from topocli.api import Localizer, Prediction
+from topocli.backends import create_backend
 from topocli.data.model import Frame
 from topocli.data.native import load_dataset
 from topocli.eval.runner import run_backend
-from topocli.temporal import (
+from topocli.methods.temporal import (
     SeqConfig,
     SequenceLocalizer,
     SequenceMatcher,

@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 import torch
 from helpers import assert_checkpoint_reproduces, assert_history_matters, clear_depth
+from topocli_tcgat.model import DeformableCrossAttention, NoiseFilter, SharedFusionBlock, tc_gat
 from torch.nn import functional as F
-
-from topocli.nn.tcgat import DeformableCrossAttention, NoiseFilter, SharedFusionBlock, tc_gat
 
 
 def test_noise_filter_weights_lie_in_0_1_and_scale_the_depth_features():
@@ -123,7 +122,7 @@ def test_triplet_ranking_loss_matches_a_hand_computation():
     negative (0.5, 0.5): l(1.1 − 0.5) = 0.6. Second query (1, 1), positive (1, 1): 0;
     negatives (1, 1.2), (4, 4), (9, 9): l(0.1 − 0.04) = 0.06, 0, 0. Mean (0.6 + 0.06) / 2 =
     0.33."""
-    from topocli.nn.netvlad import triplet_ranking_loss
+    from topocli.methods.layers.netvlad import triplet_ranking_loss
 
     q = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
     pos = torch.tensor([[[1.0, 0.0], [0.0, 2.0]], [[1.0, 1.0], [1.0, 1.0]]])
@@ -135,7 +134,7 @@ def test_a_few_adam_steps_on_a_tiny_batch_lower_the_fusion_training_loss(one_thr
     """The shared fusion block and NetVLAD trained with the ranking loss on four tiny RGB / depth
     pairs (positives: the same depth, RGB with unit noise; negatives: the other pairs): 15 Adam
     steps at 1e-2 at least halve the loss."""
-    from topocli.nn.netvlad import NetVLAD, triplet_ranking_loss
+    from topocli.methods.layers.netvlad import NetVLAD, triplet_ranking_loss
 
     torch.manual_seed(0)
     block = SharedFusionBlock((4,), (4,), (1,), dim=8, heads=2, ratio=2)
@@ -175,8 +174,9 @@ FAST = {
 
 
 def test_depth_encoder_is_a_truncated_resnet18_on_one_channel():
+    from topocli_tcgat.model import DepthEncoder
+
     from topocli.features.backbones import ResNet
-    from topocli.nn.tcgat import DepthEncoder
 
     torch.manual_seed(4)
     enc = DepthEncoder()
@@ -196,8 +196,9 @@ def test_depth_encoder_is_a_truncated_resnet18_on_one_channel():
 
 
 def test_frozen_rgb_levels_compose_to_the_backbone_and_the_fusion_starts_as_rgb_only():
+    from topocli_tcgat.model import TCGATNet
+
     from topocli.features.backbones import create_backbone
-    from topocli.nn.tcgat import TCGATNet
 
     levels = ("block0", "block2", "block4", "block10")
     x, d = torch.randn(2, 3, 64, 64), torch.rand(2, 1, 64, 64)
@@ -239,7 +240,7 @@ def test_frozen_rgb_levels_compose_to_the_backbone_and_the_fusion_starts_as_rgb_
 
 @pytest.fixture(scope="module")
 def trained_tcgat(tiny_dataset_master, tmp_path_factory):
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
     from topocli.data.native import load_dataset
 
     ds = load_dataset(tiny_dataset_master)  # tcgat writes no feature cache into the dataset
@@ -251,7 +252,7 @@ def trained_tcgat(tiny_dataset_master, tmp_path_factory):
 
 
 def test_tcgat_trains_deterministically_and_its_checkpoint_predicts_the_same(trained_tcgat):
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     ds, b, report, out = trained_tcgat
     losses = [h["loss"] for h in report.history]
@@ -270,7 +271,7 @@ def test_tcgat_trains_deterministically_and_its_checkpoint_predicts_the_same(tra
 
 
 def test_tc_gat_refines_each_query_over_the_frames_before_it(trained_tcgat):
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     ds, b, _, out = trained_tcgat
     assert_history_matters(b, ds, temporal=True)

@@ -9,12 +9,18 @@ import numpy as np
 import pytest
 from helpers import Replay
 
+from topocli.core.errors import BackendError
 from topocli.data.model import Frame
-from topocli.errors import BackendError
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.temporal import RRFConfig, RRFLocalizer, SequenceLocalizer
-from topocli.temporal.rrf import MotionModel, fuse_views, reciprocal_ranks, relative_pose, rrf
-from topocli.temporal.seqslam import (
+from topocli.methods.temporal import RRFConfig, RRFLocalizer, SequenceLocalizer
+from topocli.methods.temporal.rrf import (
+    MotionModel,
+    fuse_views,
+    reciprocal_ranks,
+    relative_pose,
+    rrf,
+)
+from topocli.methods.temporal.seqslam import (
     SeqConfig,
     SequenceMatcher,
     contrast_enhance,

@@ -13,7 +13,7 @@ from helpers import SMALL_GRNN as SMALL
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 
 from topocli.data.native import load_dataset
-from topocli.nn.graph_localizer import validation_split
+from topocli.methods.graph_localizer import validation_split
 
 
 def test_decay_steps_follow_the_papers_shape():
@@ -146,7 +146,7 @@ def test_killed_just_after_an_epochs_state_lands_resumes_to_the_same_weights(
     """The state is one file: the instant after any epoch's rename is a consistent place to
     stop. (It was weights and record in two files renamed one after the other; a kill between
     them made the resumed run train that epoch twice, 1e-4 off an uninterrupted run.)"""
-    import topocli.nn.graph_localizer as gl
+    import topocli.methods.graph_localizer as gl
 
     ds = load_dataset(tiny_dataset)
     cfg = dict(SMALL, epochs=5, dropout=0.0)

@@ -4,9 +4,9 @@ Public API for backends and users: the graph model, the data model, the Localize
 the metric suite. Plugins import only from here and from the modules named in docs/writing-a-backend.md.
 """
 
-from topocli.backend import FitReport, Localizer, Prediction
+from topocli.api import FitReport, Localizer, Prediction
+from topocli.core.errors import TopocliError
 from topocli.data.model import Dataset, Environment, Frame, Sequence
-from topocli.errors import TopocliError
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
 
 __version__ = "0.1.0"

@@ -7,7 +7,7 @@ dataset): at each viewpoint the backend's scores of the view become the state �
 class-specific reciprocal-rank vector over the map's places (1 / rank of each place, a place
 scoring as its best view) — and, except at the last viewpoint, the planner picks an action, a
 forward move of 1 … ``actions`` times ``step`` metres along the route (the seed: 1–10 m). The
-views seen so far are fused by the S2G paper's Bayes filter (:func:`topocli.temporal.rrf.fuse_views`:
+views seen so far are fused by the S2G paper's Bayes filter (:func:`topocli.methods.temporal.rrf.fuse_views`:
 noise-free odometry motion, reciprocal rank fusion); the reward, given at the final viewpoint,
 is the reciprocal rank of the true place in that belief.
 
@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from topocli.temporal.rrf import MotionModel, fuse_views, reciprocal_ranks
+from topocli.methods.temporal.rrf import MotionModel, fuse_views, reciprocal_ranks
 
 
 @dataclass

@@ -5,7 +5,7 @@ descriptors of 16 × 16-pixel cells on a fixed grid of key points 8 pixels apart
 encoded by its linear distances to the N words (§5.2.2: "an histogram of linear distances to those N
 cluster points": per word, the mean distance of the image's descriptors to it, standardised over the
 training images), and a fully connected network with one or two hidden layers and leaky ReLU
-(§5.2.3), softmax over the places. Fitted in ``prepare`` (topocli.localizers.place_classifier).
+(§5.2.3), softmax over the places. Fitted in ``prepare`` (topocli.methods.place_classifier).
 
 Variants: Table 5.1's configurations — ``bovw`` (1,000 words, hidden 1,000 and 1,000),
 ``bovw:b`` (1,000; 1,000 and 500), ``bovw:c`` (1,200; 1,500 and 1,000) — ``bovw:h1`` (one
@@ -16,7 +16,7 @@ slope (0.01, PyTorch's), the optimiser (Adam 1e-3), batch 32, 30 epochs.
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "BoVWConfig", "BoVWLocalizer"]
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from torch import nn
 
-from topocli.localizers.place_classifier import PlaceClassifier, PlaceClassifierConfig
+from topocli.methods.place_classifier import PlaceClassifier, PlaceClassifierConfig
 from topocli_bovw import CARD
 
 ENCODINGS = ("distance", "hist")

@@ -6,7 +6,7 @@ A frozen backbone's stage map (VGG16 conv4 when VGG16 weights are given, the def
 backbone's stride-16 stage otherwise; 224² input as Table II) feeds the global-descriptor
 encoder (channel-adapting convolution, non-local block, max pooling: Ω) and the CSMG encoder
 (K = 4 learned centroids: similarity-masked node descriptors, node positions, nodes sorted by
-their share of the image: Φ), both in :mod:`topocli.nn.csmg`. Training is the cosine triplet
+their share of the image: Φ), both in :mod:`topocli_csmg.model`. Training is the cosine triplet
 loss of Eq. (9)-(10) with map views as anchors (the paper's satellite tiles) and flight frames
 as positives and negatives (its drone views). Retrieval is Alg. 1: the top-N micro nodes by Ω,
 re-scored by the cosine of the sorted, flattened node descriptors.
@@ -17,7 +17,7 @@ Variants — the ablation of the paper's Fig. 11: ``csmg:global`` (Ω only), ``c
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "CSMGConfig", "CSMGLocalizer"]
 

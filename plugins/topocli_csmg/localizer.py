@@ -9,16 +9,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from topocli.backend import FitReport, Localizer, Prediction, StageTimer, top_order
-from topocli.errors import BackendError
+from topocli.api import FitReport, Localizer, Prediction, StageTimer, top_order
+from topocli.core.errors import BackendError
 from topocli.features.input_size import InputSize
 from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
-from topocli.nn.csmg import CSMGNet, count_flops, csmg_loss
-from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
+from topocli.methods.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_csmg import CARD
+from topocli_csmg.model import CSMGNet, count_flops, csmg_loss
 
 __all__ = ["CSMGConfig", "CSMGLocalizer"]
 
@@ -43,7 +43,7 @@ class CSMGConfig(SearchConfig):
     retrieval: str = "graph"
     top_n: int = 10  # N of Alg. 1 (not stated in the paper)
     # Alg. 1 replaces the global order of the top N by the semi-global one ("replace"); "rrf"
-    # fuses the two orders by reciprocal rank (topocli.rerank.fusion), as patchnetvlad can
+    # fuses the two orders by reciprocal rank (topocli.methods.rerank.fusion), as patchnetvlad can
     fusion: str = "replace"
     beta: float = 0.5  # Eq. (10)
     margin: float = 0.1  # α of Eq. (9) (not stated in the paper)
@@ -171,7 +171,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     def _init_centroids(self, map_feats: np.ndarray, rng: np.random.Generator) -> None:
         """The K centroids start at k-means of the x_g vectors of the map views (NetVLAD's
         initialisation of its clusters); K = 1 is their normalised mean."""
-        from topocli.nn.netvlad import kmeans_centroids
+        from topocli.methods.layers.netvlad import kmeans_centroids
 
         with torch.no_grad():
             self.net.eval()
@@ -270,7 +270,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
         sums — labelled with that cosine; the title gives the Ω and semi-global cosines."""
         import cv2
 
-        from topocli.data.images import read_rgb
+        from topocli.core.images import read_rgb
 
         self.use_images_of(graph.view_path(0))
         feats = self.provider.for_paths([record.rgb, graph.view_path(int(micro))])

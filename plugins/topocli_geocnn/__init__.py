@@ -9,14 +9,14 @@ and dropout 0.1; the modified inception block — 1×1 then 3×3×8 on the left,
 the right, no pooling branch — whose two 14×14×8 outputs are stacked along the height
 (28×14×8); flatten (3,136), dropout, fully connected 200 with ReLU, softmax over the places.
 
-Fitted in ``prepare`` (topocli.localizers.place_classifier): the map's views, random crops and,
+Fitted in ``prepare`` (topocli.methods.place_classifier): the map's views, random crops and,
 with ``geocnn:hsv``, the thesis's lightness copies. Not stated by the thesis: the optimiser
 (Adam 1e-3), batch 32; 50 epochs, as its Fig. 6.4.
 """
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "GeoCNN", "GeoCNNConfig", "GeoCNNLocalizer"]
 

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from topocli.localizers.place_classifier import (
+from topocli.methods.place_classifier import (
     PlaceClassifier,
     PlaceClassifierConfig,
     to_square,

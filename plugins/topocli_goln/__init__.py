@@ -9,7 +9,7 @@ data as GRNN. Here, per frame and with no state between frames:
 
 - node attributes: each micro node's image features (MLF + PCA to 512, as GRNN's — the inputs
   the MAV paper's adaptation would share; GOLN's own object features are not available);
-- edge attributes: the geometry of each micro-graph edge (:func:`topocli.nn.gn.edge_geometry`);
+- edge attributes: the geometry of each micro-graph edge (:func:`topocli_goln.model.edge_geometry`);
 - global attribute: the current frame's features;
 - encode (one MLP each) → ``blocks`` full graph-network blocks with residual connections →
   a node decoder MLP → one logit per micro node → softmax over the graph.
@@ -22,13 +22,13 @@ paper reports it**: its Table I GOLN row equals, digit for digit, its own Table 
 MLF, TC and GC (Tr-T 0.64 / 0.84, Tr-A 0.49 / 0.72, Test 0.38 / 0.62, Test-Ph 0.43 / 0.72), i.e.
 the paper's GOLN is its GRNN spatial network (Alg. 1–3) on last-block features, per frame, with
 no re-ranking — ``network = "paper"`` builds exactly that (the GRNN network of
-``topocli.nn.grnn`` with ``temporal=False``), so that the comparison's GOLN row means what
+``topocli.methods.layers.grnn`` with ``temporal=False``), so that the comparison's GOLN row means what
 the paper's means.
 """
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "GOLNConfig", "GOLN", "GOLNLocalizer"]
 

@@ -9,11 +9,11 @@ import torch
 from torch import nn
 
 from topocli.features.extract import FeatureSpec
-from topocli.nn.gn import EDGE_FEATURES, EdgeSet, GNBlock, edge_geometry
-from topocli.nn.graph import MLP, GraphBatch
-from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
-from topocli.nn.grnn import GRNN
+from topocli.methods.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
+from topocli.methods.layers.graph import MLP, GraphBatch
+from topocli.methods.layers.grnn import GRNN
 from topocli_goln import CARD
+from topocli_goln.model import EDGE_FEATURES, EdgeSet, GNBlock, edge_geometry
 
 
 @dataclass

@@ -5,7 +5,7 @@ Per frame: multi-level features of the image (PCA to 512) enter a graph network 
 topological map (spatial correlation, Alg. 1–3), a GCN carries a graph state across frames
 (temporal correlation, Eq. 2), a linear layer and a softmax over all micro nodes give the node
 probabilities (Eq. 3), and the top-5 micro nodes are re-ranked by the probability times their
-geometric consistency with the frame (§III-B5: :class:`topocli.rerank.consistency.
+geometric consistency with the frame (§III-B5: :class:`topocli.methods.rerank.consistency.
 GeometricConsistency`, a component GRNN owns — its own NetVLAD descriptor, trained as in
 Patch-NetVLAD, and the patch verifier shared with ``patchnetvlad``).
 
@@ -16,7 +16,7 @@ Variants — the rows of Tables I and II:
   module), ``grnn:base`` (neither, no GC: Table II's first row), ``grnn:tc`` (TC only),
   ``grnn:mlf`` (MLF only).
 
-Training (§III-C2, the loop of :mod:`topocli.nn.graph_localizer` shared with ``goln`` and
+Training (§III-C2, the loop of :mod:`topocli.methods.graph_localizer` shared with ``goln`` and
 ``stgln``): cross-entropy on the ground-truth micro node of each frame, batches of 32 sequences
 (graphs of different sizes stacked block-diagonally, no padding) stepped with the state carried
 and truncated back-propagation every 8 frames, Adam with weight decay 0.001, learning rate
@@ -28,7 +28,7 @@ directory is set, and a rerun resumes from it.
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "GRNNConfig", "GRNNLocalizer"]
 

@@ -7,13 +7,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topocli.backend import Prediction, StageTimer, top_order
+from topocli.api import Prediction, StageTimer, top_order
 from topocli.features.extract import FeatureSpec
-from topocli.nn.graph_localizer import SUBGRAPH_FIELDS, GraphLocalizer, GraphTrainingConfig
-from topocli.nn.grnn import GRNN
-from topocli.nn.netvlad_retrieval import NetVLADConfig
-from topocli.rerank.consistency import GeometricConsistency
-from topocli.rerank.verifier import RerankConfig
+from topocli.methods.graph_localizer import SUBGRAPH_FIELDS, GraphLocalizer, GraphTrainingConfig
+from topocli.methods.layers.grnn import GRNN
+from topocli.methods.rerank.consistency import GeometricConsistency
+from topocli.methods.rerank.verifier import RerankConfig
+from topocli.methods.retrieval import NetVLADConfig
 from topocli_grnn import CARD
 
 

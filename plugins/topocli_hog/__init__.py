@@ -17,7 +17,7 @@ the query's descriptor and node i's, as VPR-Bench's ``perform_VPR``; every micro
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "HogConfig", "hog_descriptor", "HogLocalizer"]
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from topocli.backend import Localizer, Prediction, StageTimer
+from topocli.api import Localizer, Prediction, StageTimer
 from topocli.data.model import Frame
 from topocli.graph.model import TopoGraph
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap

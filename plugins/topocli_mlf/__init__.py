@@ -17,7 +17,7 @@ after the PCA.
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "MLFConfig", "MLFLocalizer"]
 

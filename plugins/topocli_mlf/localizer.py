@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topocli.backend import FitReport, Localizer, Prediction, StageTimer
-from topocli.errors import BackendError
+from topocli.api import FitReport, Localizer, Prediction, StageTimer
+from topocli.core.errors import BackendError
 from topocli.features.extract import FeatureSpec
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider

@@ -5,7 +5,7 @@ MAVs" §IV-B.
 Local descriptors are a backbone stage's feature map (default EfficientNet-Lite0 ``block10``,
 112-d at output stride 16, images scaled to a 640-pixel long side with their aspect ratio kept:
 a 30 × 40 map for 4:3 photographs), read from the shared feature cache. The NetVLAD
-layer (``topocli.nn.netvlad``) is initialised by k-means on local descriptors of the map images;
+layer (``topocli.methods.layers.netvlad``) is initialised by k-means on local descriptors of the map images;
 training follows the seed: graph node images are the database and flight frames the queries,
 with the weakly supervised triplet ranking loss and hard-negative mining (positives: the views of
 the ground-truth macro node; negatives: views of macro nodes more than ``neg_min_hops`` hops
@@ -21,7 +21,7 @@ an untrained ``netvlad`` does), ``netvlad:pca512`` / ``netvlad:pca128`` (PCA-whi
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "NetVLADConfig", "NetVLADLocalizer"]
 

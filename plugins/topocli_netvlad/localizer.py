@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
+from topocli.methods.retrieval import NetVLADBase, NetVLADConfig
 from topocli_netvlad import CARD
 
 __all__ = ["NetVLADConfig", "NetVLADLocalizer"]

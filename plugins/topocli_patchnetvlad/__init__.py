@@ -1,7 +1,7 @@
 """``patchnetvlad``: Patch-NetVLAD (Hausler et al., CVPR 2021) as the MAV paper's strongest
 baseline (Felicioni et al., "Vision-based Topological Localization for MAVs" §IV-B): NetVLAD
 retrieval, then the candidates re-ranked by geometric consistency of multi-scale patch-level NetVLAD
-descriptors (``topocli.rerank``).
+descriptors (``topocli.methods.rerank``).
 
 Variants as in §IV-B: ``patchnetvlad`` re-ranks every node image, ``patchnetvlad:5`` the NetVLAD
 top-5, ``patchnetvlad:s`` re-ranks every node image with rapid spatial scoring (no RANSAC);
@@ -9,12 +9,12 @@ top-5, ``patchnetvlad:s`` re-ranks every node image with rapid spatial scoring (
 node); ``:5-rrf`` and ``:s-rrf`` fuse the re-ranked order with NetVLAD's by reciprocal rank fusion
 instead of replacing it (``fusion=rrf`` on any variant). The WPCA (512 by default, the
 dimension of the paper's speed configuration) is fitted per map on patch-level descriptors
-unless the NetVLAD layer was trained (see :class:`~topocli.nn.netvlad_retrieval.NetVLADConfig`).
+unless the NetVLAD layer was trained (see :class:`~topocli.methods.retrieval.NetVLADConfig`).
 """
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "PatchNetVLADConfig", "PatchNetVLADLocalizer"]
 

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topocli.backend import Prediction, StageTimer, top_order
-from topocli.nn.netvlad_retrieval import NetVLADBase, NetVLADConfig
-from topocli.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
-from topocli.rerank.verifier import GeometricVerifier, RerankConfig
+from topocli.api import Prediction, StageTimer, top_order
+from topocli.methods.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
+from topocli.methods.rerank.verifier import GeometricVerifier, RerankConfig
+from topocli.methods.retrieval import NetVLADBase, NetVLADConfig
 from topocli.search.index import SEARCH_FIELDS
 from topocli_patchnetvlad import CARD
 

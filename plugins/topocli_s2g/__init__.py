@@ -24,7 +24,7 @@ The S2G paper's multi-view Bayes filter with reciprocal rank fusion is the ``+rr
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "S2GConfig", "S2GLocalizer"]
 

@@ -9,9 +9,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from topocli.backend import Localizer, Prediction, StageTimer
+from topocli.api import Localizer, Prediction, StageTimer
+from topocli.core.errors import BackendError
 from topocli.data.model import Frame
-from topocli.errors import BackendError
 from topocli.features.runtime import enable_determinism
 from topocli.features.scene_graph import (
     DESCRIPTORS,
@@ -27,7 +27,7 @@ from topocli.features.scene_graph import (
     node_features,
 )
 from topocli.graph.model import TopoGraph
-from topocli.localizers.place_classifier import random_crops
+from topocli.methods.place_classifier import random_crops
 from topocli_s2g import CARD
 
 __all__ = ["METHODS", "S2GConfig", "S2GLocalizer", "S2GNet", "crop_views"]
@@ -151,7 +151,7 @@ class S2GLocalizer(Localizer):
         if not c.segmenter:
             self.segmenter = None
         elif self.segmenter is None or str(self.segmenter.path) != c.segmenter:
-            from topocli.nn.local_model import Segmenter
+            from topocli.methods.layers.local_model import Segmenter
 
             self.segmenter = Segmenter(c.segmenter)
 

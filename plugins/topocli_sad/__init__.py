@@ -10,7 +10,7 @@ thumbnail; the ranking covers every micro node. It is the classical baseline row
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "SadConfig", "thumbnail", "SadLocalizer"]
 

@@ -16,13 +16,13 @@ diagonal, u constant over a graph): Σ_k T_k [x; u; x ⊙ u] W_k = Σ_k T_k x W_
 + (T_k x ⊙ u) W_k^p, so T_k x, T_k 1 and the x term are computed once per graph.
 
 What the papers leave open and we chose (``STGLNConfig``): hidden size 256, Chebyshev order
-K = 3 on the micro graph of :func:`topocli.nn.graph.micro_adjacency_scipy`, PCA to 256, dropout
+K = 3 on the micro graph of :func:`topocli.methods.layers.graph.micro_adjacency_scipy`, PCA to 256, dropout
 0.2, and the training of the MAV paper's §III-C2 (GRNN's).
 """
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "STGLNConfig", "STGLN", "STGLNLocalizer"]
 

@@ -9,10 +9,10 @@ import torch
 from torch import nn
 
 from topocli.features.extract import FeatureSpec
-from topocli.nn.graph import GraphBatch
-from topocli.nn.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
-from topocli.nn.recurrent import GConvLSTM, chebyshev_basis
+from topocli.methods.graph_localizer import GraphLocalizer, GraphTrainingConfig, PreparedModel
+from topocli.methods.layers.graph import GraphBatch
 from topocli_stgln import CARD
+from topocli_stgln.model import GConvLSTM, chebyshev_basis
 
 
 @dataclass

@@ -8,7 +8,7 @@ VGG16 weights are given; EfficientNet-Lite0's stages of the same output strides 
 depth branch a truncated ResNet-18 trained with the fusion modules and NetVLAD (K = 64) by the
 triplet loss with hard negatives; descriptors are PCA-reduced, and each query descriptor is
 refined by the TC-GAT over the frames before it (streaming) before retrieval over the map's
-micro-node views (:mod:`topocli.nn.tcgat`).
+micro-node views (:mod:`topocli_tcgat.model`).
 
 Variants — the rows of the paper's Table IV (and one more, NFM without SFFM):
 ``tcgat:rgb`` (RGB only), ``tcgat:add`` (RGB + depth, late addition), ``tcgat:nfm`` (late
@@ -18,7 +18,7 @@ addition of NFM-filtered depth), ``tcgat:sffm`` (NFM + SFFM, no graph attention)
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "TCGATConfig", "TCGATLocalizer"]
 

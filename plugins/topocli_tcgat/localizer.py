@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from topocli.backend import FitReport, Localizer, Prediction, StageTimer
-from topocli.errors import BackendError, InputError
+from topocli.api import FitReport, Localizer, Prediction, StageTimer
+from topocli.core.errors import BackendError, InputError
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
-from topocli.nn.local_model import LocalModel
-from topocli.nn.tcgat import TCGATNet, tc_gat
+from topocli.methods.layers.local_model import LocalModel
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_tcgat import CARD
+from topocli_tcgat.model import TCGATNet, tc_gat
 
 __all__ = ["DEFAULT_LEVELS", "DepthModel", "TCGATConfig", "TCGATLocalizer"]
 
@@ -99,7 +99,7 @@ class TCGATConfig(SearchConfig):
 
 
 class DepthModel(LocalModel):
-    """A user-supplied monocular depth network from a local file (:class:`topocli.nn.local_model.
+    """A user-supplied monocular depth network from a local file (:class:`topocli.methods.layers.local_model.
     LocalModel`: a ``torch.export`` ``.pt2`` or a TorchScript ``.pt``; load only files you
     trust): float N × 3 × H × W RGB in [0, 1] → N × 1 × H × W metres."""
 
@@ -185,7 +185,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
     def load_pairs(self, rgb_paths, depth_paths) -> tuple[np.ndarray, np.ndarray | None]:
         """The network's inputs for image files: S × S RGB (uint8) and scaled depth (float16),
         depth read from ``depth_paths`` or predicted by the depth model."""
-        from topocli.data.images import read_dataset_rgb, read_depth
+        from topocli.core.images import read_dataset_rgb, read_depth
 
         rgb = np.stack([self._rgb(read_dataset_rgb(p)) for p in rgb_paths])
         reads = self.uses_depth and self.depth_model is None
@@ -247,7 +247,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
 
     # -- training ---------------------------------------------------------------------------
     def fit(self, data, sets=("train",), progress=None) -> FitReport:
-        from topocli.nn.netvlad import triplet_ranking_loss
+        from topocli.methods.layers.netvlad import triplet_ranking_loss
 
         c = self.config
         torch.manual_seed(self.seed)
@@ -331,7 +331,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
     def _init_clusters(self, graphs, envs, rng) -> None:
         """NetVLAD's clusters start at k-means of the last level's local features of map views
         (at initialisation F_fusion = F_R, the depth paths starting at zero)."""
-        from topocli.nn.netvlad import kmeans_centroids
+        from topocli.methods.layers.netvlad import kmeans_centroids
 
         picks = []
         for env in envs:

@@ -2,7 +2,7 @@
 thesis (visual markers; BoVW, transfer-learned and pooling-free CNNs for scene recognition): a
 pretrained CNN frozen up to its last convolution, then one fully connected hidden layer of 250 ReLU
 units and a softmax over the places, trained on each map in ``prepare``
-(topocli.localizers.place_classifier: views, random crops, and with ``transfer:hsv`` the thesis's
+(topocli.methods.place_classifier: views, random crops, and with ``transfer:hsv`` the thesis's
 lightness copies).
 
 The thesis uses Inception V3 (2,048 pooled features); topocli ships EfficientNet-Lite0's
@@ -13,7 +13,7 @@ checkpoint. Not stated by the thesis: the optimiser (Adam 1e-3), batch 32, 30 ep
 
 from __future__ import annotations
 
-from topocli.backend import BackendCard, lazy_attributes
+from topocli.api import BackendCard, lazy_attributes
 
 __all__ = ["CARD", "TransferConfig", "TransferLocalizer"]
 

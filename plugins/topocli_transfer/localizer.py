@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from topocli.features.backbones import create_backbone, fold_batchnorm
-from topocli.localizers.place_classifier import (
+from topocli.methods.place_classifier import (
     PlaceClassifier,
     PlaceClassifierConfig,
     to_square,

@@ -18,9 +18,9 @@ from topocli.cli.common import (
     resolve_sets,
 )
 from topocli.cli.console import deprecated, info, out, progress_bar
+from topocli.core.errors import InputError
+from topocli.core.storage import atomic_directory, json_has_schema, write_json_atomic
 from topocli.data.native import load_dataset
-from topocli.errors import InputError
-from topocli.storage import atomic_directory, json_has_schema, write_json_atomic
 
 SCHEMA = "topocli.policy/1"
 
@@ -28,7 +28,7 @@ SCHEMA = "topocli.policy/1"
 def _routes(ds, spec, checkpoint, params, seed, sets):
     """{env id: (graph, [Route, …])} with the backend's scores of every frame of ``sets``."""
     from topocli.active import Route
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params)
     if backend.temporal:
@@ -87,7 +87,8 @@ def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, 
     from safetensors.numpy import save_file
 
     from topocli.active import ActiveConfig, Environment, train_planner
-    from topocli.backend import config_from_dict, validate_params, validate_spec
+    from topocli.api import config_from_dict
+    from topocli.backends import validate_params, validate_spec
 
     legacy = [c for c in config if "=" in c and not c.lower().endswith(".toml")]
     files = [Path(c) for c in config if c not in legacy]
@@ -105,7 +106,7 @@ def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, 
     cfg = config_from_dict(ActiveConfig, params_.pop("active", {}), "--param active")
     ds = load_dataset(dataset)
     split = resolve_sets(ds, [split])[0]
-    from topocli.storage import check_replaceable
+    from topocli.core.storage import check_replaceable
 
     check_replaceable(
         out_dir, overwrite, reading=(Path(ds.root),), command="active train", protect_data=True
@@ -153,7 +154,7 @@ def load_policy(path: Path) -> tuple[dict, dict]:
     pfile = path / "policy.json"
     if not is_policy(path):
         raise InputError(f"{pfile}: not a topocli policy (run `topocli active train` first)")
-    from topocli.storage import read_json
+    from topocli.core.storage import read_json
 
     doc = read_json(pfile, InputError, "policy")
     try:
@@ -173,9 +174,9 @@ def load_policy(path: Path) -> tuple[dict, dict]:
 def active_eval_cmd(dataset, policy_dir, split, out_path, overwrite, seed):
     """Top-1 accuracy of random actions (VPR) and of the planner (VPR + NBV) on --set."""
     from topocli.active import NNQ, ActiveConfig, Environment, evaluate
-    from topocli.backend import config_from_dict
+    from topocli.api import config_from_dict
+    from topocli.core.storage import check_replaceable_file
     from topocli.eval.metrics import paired_difference
-    from topocli.storage import check_replaceable_file
 
     if out_path is not None:
         check_replaceable_file(out_path, overwrite, (Path(dataset),))

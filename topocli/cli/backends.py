@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 from rich.table import Table
 
-from topocli.backend import backend_card, installed_backends
+from topocli.backends import backend_card, installed_backends
 from topocli.cli.console import out
 
 

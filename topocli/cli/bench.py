@@ -16,15 +16,15 @@ from topocli.cli.common import (
     split_list,
 )
 from topocli.cli.console import deprecated, info, out, summarise_written, written_files
-from topocli.errors import InputError
-from topocli.eval.bench import bench_backend, plot_bench
-from topocli.eval.compare import checkpoint_for
-from topocli.storage import (
+from topocli.core.errors import InputError
+from topocli.core.storage import (
     atomic_directory,
     check_replaceable,
     check_replaceable_file,
     write_json_atomic,
 )
+from topocli.eval.bench import bench_backend, plot_bench
+from topocli.eval.compare import checkpoint_for
 
 
 @click.command("bench")

@@ -8,9 +8,9 @@ import click
 
 from topocli.cli.common import OVERWRITE_HELP, plot_option, plot_target
 from topocli.cli.console import info, out
-from topocli.errors import InputError
+from topocli.core.errors import InputError
+from topocli.core.storage import atomic_directory
 from topocli.graph.io import save_graph
-from topocli.storage import atomic_directory
 
 
 def _band(value: str | None) -> tuple[float, float] | None:
@@ -124,7 +124,7 @@ def build_graph_cmd(
     reading = tuple(sources)
     with atomic_directory(out_dir, overwrite, reading, command="build-graph") as tmp:
         if voxels is not None:
-            from topocli.data.occupancy import load_occupancy
+            from topocli.core.occupancy import load_occupancy
             from topocli.graph.voxels import VoxelGraphParams, build_voxel_graph, occupancy_from_ply
 
             if not voxels.is_file():

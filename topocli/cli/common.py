@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from topocli.core.errors import InputError, closest
 from topocli.data.model import Dataset
-from topocli.errors import InputError, closest
 
 
 def split_list(value: str | None) -> list[str] | None:
@@ -238,7 +238,7 @@ def with_model_file(
     config has ``field``; an error when none has it. ``what`` names the file in errors."""
     import dataclasses
 
-    from topocli.backend import BackendSpec, backend_class
+    from topocli.backends import BackendSpec, backend_class
 
     if path is None:
         return params
@@ -277,7 +277,7 @@ def with_fusion(spec: str, fusion: str | None) -> str:
     label kept last; unchanged when it is wrapped so already or no fusion is asked."""
     import dataclasses
 
-    from topocli.backend import BackendSpec
+    from topocli.backends import BackendSpec
 
     parsed = BackendSpec.parse(spec)
     if not fusion or fusion in parsed.wrappers:

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import click
 
-from topocli.backend import MAX_DEPTH, TOP_K, installed_backends, validate_params, validate_spec
+from topocli.api import MAX_DEPTH, TOP_K
+from topocli.backends import installed_backends, validate_params, validate_spec
 from topocli.cli.common import (
     CONFIG_FILE_HELP,
     DEPTH_MODEL_HELP,
@@ -42,22 +43,9 @@ from topocli.cli.console import (
     summarise_written,
     written_files,
 )
-from topocli.data.native import load_dataset
-from topocli.errors import InputError, TopocliError
-from topocli.eval.compare import compare
-from topocli.eval.executors import EXECUTORS, make_executor
-from topocli.eval.predictions import append_predictions
-from topocli.eval.report import (
-    FORMATS,
-    load_results,
-    merge_results,
-    parse_switches,
-    plot_recall,
-    render,
-    select_backends,
-)
-from topocli.provenance import run_record
-from topocli.storage import (
+from topocli.core.errors import InputError, TopocliError
+from topocli.core.provenance import run_record
+from topocli.core.storage import (
     add_to_manifest,
     atomic_directory,
     check_replaceable,
@@ -65,6 +53,14 @@ from topocli.storage import (
     write_json_atomic,
     write_text_atomic,
 )
+from topocli.data.native import load_dataset
+from topocli.eval.compare import compare
+from topocli.eval.executors import EXECUTORS, make_executor
+from topocli.eval.plots import plot_recall
+from topocli.eval.predictions import append_predictions
+from topocli.eval.render import FORMATS, render
+from topocli.eval.results import load_results, merge_results, select_backends
+from topocli.eval.tables import parse_switches
 
 
 def print_tables(results: dict, fmt: str, switches=None, paired=None, recall_at=None) -> None:

@@ -111,7 +111,7 @@ def progress_bar(description: str, total: int):
 
 def written_files(folder: Path) -> list[str]:
     """The files under ``folder`` (relative), as a summary lists them."""
-    from topocli.storage import MANIFEST, files_under
+    from topocli.core.storage import MANIFEST, files_under
 
     return [f for f in files_under(Path(folder)) if f != MANIFEST]
 
@@ -121,7 +121,7 @@ def summarise_written(folder: Path, files: list[str], show: int = 6) -> None:
     count (the folder's manifest lists each)."""
     from collections import defaultdict
 
-    from topocli.storage import MANIFEST
+    from topocli.core.storage import MANIFEST
 
     groups: dict[str, list[str]] = defaultdict(list)
     for f in files:

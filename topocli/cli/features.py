@@ -10,7 +10,7 @@ from rich.table import Table
 
 from topocli.cli.common import join_lists, resolve_sets, split_list
 from topocli.cli.console import info, out, progress_bar
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 from topocli.features.backbones import BACKBONES
 
 
@@ -110,7 +110,7 @@ def extract_cmd(
 def check_cmd(images: tuple[Path, ...], backbone: str, weights: Path | None) -> None:
     """ImageNet top-5 for photos (default: scikit-image's cat and coffee), to confirm that
     weights and preprocessing are right."""
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
     from topocli.features.backbones import create_backbone
     from topocli.features.diagnostics import imagenet_top5
 
@@ -148,7 +148,7 @@ def flipcheck_cmd(images, dataset, limit, backbone, weights, stage) -> None:
     """Geometric invariance test (thesis §5.5.1): features of images vs. their mirror images."""
     import numpy as np
 
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
     from topocli.features.backbones import create_backbone
     from topocli.features.diagnostics import flip_difference
 

@@ -112,7 +112,7 @@ def plot_cmd(
     path: Path, out_path: Path, occupancy: Path | None, no_ids: bool, view_3d: bool
 ) -> None:
     """Write a top-down PNG: nodes coloured by kind, edges, ids, optional occupancy."""
-    from topocli.data.occupancy import load_occupancy
+    from topocli.core.occupancy import load_occupancy
     from topocli.graph.plot import plot_graph
 
     g = load_graph(path, check_files=False)

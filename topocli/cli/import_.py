@@ -92,7 +92,7 @@ def _query_option(dest: str, help_text: str):
 
 def _check_out(out: Path, overwrite: bool, *inputs: Path | None) -> None:
     """``--out`` checked before anything is read: never one of the inputs or inside them."""
-    from topocli.storage import check_replaceable
+    from topocli.core.storage import check_replaceable
 
     reading = tuple(Path(p) for p in inputs if p is not None)
     check_replaceable(out, overwrite, reading, command="import")
@@ -287,9 +287,9 @@ def export_group() -> None:
 def export_posed_cmd(dataset: Path, env_id: str, out: Path, overwrite: bool) -> None:
     """One environment as a posed folder: graph/, occupancy.npz, <seq>/poses.csv with images
     and ground-truth columns."""
+    from topocli.core.storage import check_replaceable
     from topocli.data.importers import export_posed
     from topocli.data.native import load_dataset
-    from topocli.storage import check_replaceable
 
     check_replaceable(out, overwrite, (dataset,), command="export")
 

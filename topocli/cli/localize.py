@@ -7,14 +7,8 @@ from pathlib import Path
 
 import click
 
-from topocli.backend import (
-    Localizer,
-    check_modalities,
-    create_backend,
-    effective_config,
-    validate_params,
-    validate_spec,
-)
+from topocli.api import Localizer, check_modalities
+from topocli.backends import create_backend, effective_config, validate_params, validate_spec
 from topocli.cli.common import (
     CONFIG_FILE_HELP,
     DEPTH_MODEL_HELP,
@@ -42,14 +36,15 @@ from topocli.cli.console import (
     summarise_written,
     written_files,
 )
+from topocli.core.errors import InputError
+from topocli.core.provenance import run_record
+from topocli.core.storage import atomic_directory, check_replaceable, write_json_atomic
 from topocli.data.native import load_dataset
-from topocli.errors import InputError
 from topocli.eval.compare import results_document, results_entry
 from topocli.eval.predictions import write_predictions
-from topocli.eval.report import render_rich, table_accuracy
+from topocli.eval.render import render_rich
 from topocli.eval.runner import run_backend
-from topocli.provenance import run_record
-from topocli.storage import atomic_directory, check_replaceable, write_json_atomic
+from topocli.eval.tables import table_accuracy
 
 
 @click.command("localize")

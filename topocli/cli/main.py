@@ -11,8 +11,8 @@ import traceback
 
 import click
 
-from topocli import __version__
-from topocli.errors import TopocliError
+from topocli.core.errors import TopocliError
+from topocli.core.version import __version__
 
 # Command name → (module under topocli.cli, attribute, one-line help). Modules are imported
 # only when their command runs, so ``--help`` and ``--version`` never import torch, faiss or
@@ -116,8 +116,8 @@ def normalise_argv(argv: list[str]) -> tuple[list[str], set[str]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from topocli import provenance
     from topocli.cli import console
+    from topocli.core import provenance
 
     argv = list(sys.argv[1:] if argv is None else argv)
     provenance.ARGV = ["topocli", *argv]

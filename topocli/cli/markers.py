@@ -11,7 +11,7 @@ from rich.table import Table
 
 from topocli.cli.console import info
 from topocli.cli.console import out as console
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 
 
 def detector_options(fn):
@@ -75,7 +75,7 @@ def markers_group() -> None:
 def make_cmd(marker_id: int, out: Path, px: int) -> None:
     """Write marker MARKER_ID (0–511) as a PNG: three concentric squares around a 3 × 3 id, the
     same drawing the simulator pastes with `simulate --markers`."""
-    from topocli.data.images import write_rgb
+    from topocli.core.images import write_rgb
     from topocli.markers import marker_image
 
     if out.suffix.lower() != ".png":
@@ -90,7 +90,7 @@ def make_cmd(marker_id: int, out: Path, px: int) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print JSON lines instead of a table.")
 def detect_cmd(images, fov_deg, focal_px, marker_size, max_distance, as_json) -> None:
     """Print every marker found in each image: id, distance, centre and corners."""
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
     from topocli.markers.detect import detect_markers
 
     cfg = _config(fov_deg, focal_px, marker_size, max_distance)

@@ -8,10 +8,10 @@ from pathlib import Path
 import click
 
 from topocli.cli.console import info, out, progress_bar
-from topocli.errors import InputError
+from topocli.core.errors import InputError
+from topocli.core.storage import atomic_directory
 from topocli.sim.indoor import INDOOR_PRESETS
 from topocli.sim.toy_dataset import TOY_PRESETS
-from topocli.storage import atomic_directory
 
 PRESETS = sorted(INDOOR_PRESETS) + sorted(TOY_PRESETS)
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from topocli.backend import create_backend, validate_params, validate_spec
+from topocli.backends import create_backend, validate_params, validate_spec
 from topocli.cli.common import (
     CONFIG_FILE_HELP,
     DEPTH_MODEL_HELP,
@@ -21,9 +21,9 @@ from topocli.cli.common import (
     with_depth_model,
 )
 from topocli.cli.console import deprecated, info, out, stage, summarise_written, written_files
+from topocli.core.provenance import run_record
+from topocli.core.storage import check_replaceable
 from topocli.data.native import load_dataset
-from topocli.provenance import run_record
-from topocli.storage import check_replaceable
 
 
 @click.command("train")

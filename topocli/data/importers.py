@@ -31,11 +31,12 @@ from typing import Any
 
 import numpy as np
 
-from topocli.data.images import check_image_sizes, read_depth, read_modality, write_depth
+from topocli.core.errors import InputError
+from topocli.core.images import check_image_sizes, read_depth, read_modality, write_depth
+from topocli.core.occupancy import load_occupancy
+from topocli.core.storage import atomic_directory, csv_rows
 from topocli.data.labels import label_pose, views_per_macro
 from topocli.data.native import DatasetWriter
-from topocli.data.occupancy import load_occupancy
-from topocli.errors import InputError
 from topocli.graph.io import load_graph, save_graph
 from topocli.graph.poses import (
     PoseRecord,
@@ -48,7 +49,6 @@ from topocli.graph.poses import (
     tum_stamps,
 )
 from topocli.graph.trajectory import TrajectoryGraphParams, build_trajectory_graph
-from topocli.storage import atomic_directory, csv_rows
 
 TUM_DEPTH_PER_M = 5000.0
 GT_COLS = ("gt_micro", "gt_macro")  # optional given ground truth in a pose CSV

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from topocli.core.freespace import segment_blocked
 from topocli.graph.model import TopoGraph
-from topocli.graph.voxels import segment_blocked
 
 
 def views_per_macro(graph: TopoGraph) -> list[np.ndarray]:

@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from topocli.data.images import read_dataset_rgb, read_depth, read_semantics
-from topocli.errors import DatasetError
+from topocli.core.errors import DatasetError
+from topocli.core.images import read_dataset_rgb, read_depth, read_semantics
 
 if TYPE_CHECKING:
-    from topocli.data.occupancy import Occupancy
+    from topocli.core.occupancy import Occupancy
     from topocli.graph.model import TopoGraph
 
 MODALITIES = ("rgb", "depth", "semantics", "pose")
@@ -288,7 +288,7 @@ class Environment:
     def occupancy(self) -> Occupancy | None:
         if self.occupancy_path is None:
             return None
-        from topocli.data.occupancy import load_occupancy
+        from topocli.core.occupancy import load_occupancy
 
         return load_occupancy(self.occupancy_path)
 

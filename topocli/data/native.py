@@ -23,9 +23,9 @@ import math
 from pathlib import Path
 from typing import Any
 
+from topocli.core.errors import DatasetError
+from topocli.core.storage import csv_rows, read_json, write_json_atomic, write_text_atomic
 from topocli.data.model import NO_GT, Dataset, Environment, FrameRecord, FrameTable, Sequence
-from topocli.errors import DatasetError
-from topocli.storage import csv_rows, read_json, write_json_atomic, write_text_atomic
 
 DATASET_SCHEMA = "topocli.dataset/1"
 FRAME_COLUMNS = [
@@ -341,7 +341,7 @@ class DatasetWriter:
 
     Writers put image files where :meth:`env_dir` / :meth:`sequence_dir` say, then register the
     graph and sequences here; ``finish`` writes dataset.json last so a dataset without it is
-    recognisably incomplete. Use inside :func:`topocli.storage.atomic_directory`.
+    recognisably incomplete. Use inside :func:`topocli.core.storage.atomic_directory`.
     """
 
     def __init__(

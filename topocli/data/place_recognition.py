@@ -30,13 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from topocli.data.images import check_image_sizes
+from topocli.core.errors import InputError
+from topocli.core.images import check_image_sizes
+from topocli.core.storage import atomic_directory, csv_rows
 from topocli.data.importers import copy_image
 from topocli.data.native import DatasetWriter
-from topocli.errors import InputError
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
-from topocli.storage import atomic_directory, csv_rows
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".tif", ".tiff", ".webp"})
 _UTM = re.compile(r"@(-?\d+(?:\.\d+)?)@(-?\d+(?:\.\d+)?)@")
@@ -392,7 +392,7 @@ def read_same_place_matrix(path: Path, n: int) -> np.ndarray:
     if path.suffix.lower() == ".npy":
         arr = load_npy(path)
     else:
-        from topocli.data.images import read_rgb
+        from topocli.core.images import read_rgb
 
         if not path.is_file():
             raise InputError(f"{path}: not found")

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.backend import create_backend
+from topocli.backends import create_backend
 from topocli.data.model import FrameRecord, Sequence
-from topocli.rerank.verifier import PATCH_STORE
+from topocli.methods.rerank.verifier import PATCH_STORE
 from topocli.sim.toy import Camera, make_world
 from topocli.sim.toy_dataset import write_flight, write_world_graph
 

@@ -9,17 +9,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from topocli.backend import (
-    TOP_K,
-    BackendSpec,
-    backend_class,
-    check_modalities,
-    create_backend,
-    effective_config,
-)
+from topocli.api import TOP_K, check_modalities
+from topocli.backends import BackendSpec, backend_class, create_backend, effective_config
+from topocli.core.errors import TopocliError
 from topocli.data.model import Dataset
 from topocli.data.native import dataset_fingerprint
-from topocli.errors import TopocliError
 from topocli.eval.executors import (
     BackendRecipe,
     FeatureJob,
@@ -31,7 +25,7 @@ from topocli.eval.executors import (
     failure,
     train_backend,
 )
-from topocli.eval.report import RESULTS_SCHEMA
+from topocli.eval.results import RESULTS_SCHEMA
 from topocli.eval.runner import (
     BackendRun,
     SequenceRun,

@@ -32,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from topocli.backend import TOP_K, BackendSpec, ranking_depth
-from topocli.errors import InputError
+from topocli.api import TOP_K, ranking_depth
+from topocli.backends import BackendSpec
+from topocli.core.errors import InputError
 
 EXECUTORS = ("local", "process", "ray")
 
@@ -97,7 +98,7 @@ def _dataset(root: str):
 
 
 def build_backend(recipe: BackendRecipe):
-    from topocli.backend import create_backend
+    from topocli.backends import create_backend
 
     b = create_backend(
         recipe.spec, checkpoint=recipe.checkpoint, seed=recipe.seed, params=recipe.params
@@ -120,7 +121,7 @@ def _worker_backend(recipe: BackendRecipe):
 def failure(exc: Exception) -> str:
     """A row's error as its results.json row says it: the message of an error the user can act
     on, else the internal error's type and text."""
-    from topocli.errors import TopocliError
+    from topocli.core.errors import TopocliError
 
     if isinstance(exc, TopocliError):
         return exc.message

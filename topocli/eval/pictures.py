@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from topocli.data.images import read_rgb
+from topocli.core.images import read_rgb
+from topocli.core.storage import write_bytes_atomic
 from topocli.data.model import Dataset
 from topocli.eval.runner import BackendRun, SequenceRun
-from topocli.storage import write_bytes_atomic
 
 GREEN = (40, 170, 60)
 RED = (210, 40, 40)
@@ -175,7 +175,7 @@ def write_explanations(
 ) -> list[Path]:
     """``backend.explain`` (the frame beside its top-1 map view) for ``n`` frames spread over
     the run, as ``out_dir/ENV-SEQ-FRAME.png``."""
-    from topocli.data.images import write_rgb
+    from topocli.core.images import write_rgb
 
     written, records = [], {}
     for s, i in spread_queries(run, n):

@@ -7,9 +7,9 @@ import csv
 import io
 from pathlib import Path
 
-from topocli.backend import TOP_K
+from topocli.api import TOP_K
+from topocli.core.storage import write_text_atomic
 from topocli.eval.runner import SequenceRun
-from topocli.storage import write_text_atomic
 
 
 def columns(depth: int = TOP_K) -> list[str]:

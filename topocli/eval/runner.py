@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from topocli.backend import TOP_K, Localizer, check_modalities, rank_depth
+from topocli.api import TOP_K, Localizer, check_modalities, rank_depth
 from topocli.data.model import Dataset, Sequence
 from topocli.eval import metrics as M
 from topocli.graph.model import TopoGraph

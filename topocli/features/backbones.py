@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

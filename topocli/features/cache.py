@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from topocli.core.storage import write_json_atomic, write_with_atomic
 from topocli.features.extract import FeatureExtractor
-from topocli.storage import write_json_atomic, write_with_atomic
 
 CACHE_DIR = ".topocli-cache/features"
 SHARD = 2048  # images per shard; TOPOCLI_CACHE_SHARD sets another (an interruption loses one)

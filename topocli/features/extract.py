@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 import torch
 
-from topocli.data.images import read_dataset_rgb
-from topocli.errors import DatasetError
+from topocli.core.errors import DatasetError
+from topocli.core.images import read_dataset_rgb
 from topocli.features.backbones import Backbone, create_backbone, fold_batchnorm
 
 

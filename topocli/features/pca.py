@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 
 
 def unit_rows(x: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from topocli.errors import BackendError
+from topocli.core.errors import BackendError
 from topocli.features.extract import FeatureSpec
 from topocli.features.input_size import InputSize
 from topocli.features.provider import FeatureProvider

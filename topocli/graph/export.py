@@ -6,8 +6,8 @@ import io
 import json
 from pathlib import Path
 
+from topocli.core.storage import write_bytes_atomic, write_text_atomic
 from topocli.graph.model import TopoGraph
-from topocli.storage import write_bytes_atomic, write_text_atomic
 
 EXPORT_FORMATS = ("graphml", "node-link")
 

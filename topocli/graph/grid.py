@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 from topocli.graph.model import Edge, MacroNode, TopoGraph
 from topocli.graph.poses import PoseRecord
 from topocli.graph.views import make_views, select_views

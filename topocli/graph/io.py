@@ -9,9 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from topocli.errors import GraphError
+from topocli.core.errors import GraphError
+from topocli.core.storage import read_json, write_json_atomic
 from topocli.graph.model import VIEW_MODALITIES, Edge, MacroNode, MicroNode, TopoGraph
-from topocli.storage import read_json, write_json_atomic
 
 GRAPH_SCHEMA = "topocli.graph/1"
 _VIEW_KEYS = {"rgb": "image", "depth": "depth", "semantics": "semantics"}

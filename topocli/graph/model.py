@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from topocli.errors import GraphError
+from topocli.core.errors import GraphError
 
 MACRO_KINDS = frozenset({"end", "corner", "branch", "waypoint", "region", "cell", "keyframe"})
 EDGE_KINDS = frozenset({"free-line", "odometry", "adjacent"})
@@ -299,7 +299,7 @@ class TopoGraph:
 
     def load_view(self, micro: int, modality: str = "rgb") -> np.ndarray:
         """Load one micro node's image (RGB uint8, depth float32 metres, semantics int32)."""
-        from topocli.data.images import read_modality
+        from topocli.core.images import read_modality
 
         return read_modality(self.view_path(micro, modality), modality)
 

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from topocli.core.storage import write_bytes_atomic
 from topocli.graph.model import TopoGraph
-from topocli.storage import write_bytes_atomic
 
 
 def save_png(fig, out: str | Path) -> Path:

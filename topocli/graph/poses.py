@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,7 @@ POSE_COLUMNS = (
 
 
 def read_pose_csv(path: Path) -> list[PoseRecord]:
-    from topocli.storage import csv_rows
+    from topocli.core.storage import csv_rows
 
     names, rows = csv_rows(path, ("x", "y", "z"), POSE_COLUMNS, InputError, "pose CSV")
     cols = set(names)

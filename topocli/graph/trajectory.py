@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 from topocli.graph.model import Edge, MacroNode, TopoGraph
 from topocli.graph.poses import PoseRecord
 from topocli.graph.views import make_views, select_views

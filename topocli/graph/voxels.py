@@ -44,8 +44,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from topocli.data.occupancy import Occupancy
-from topocli.errors import InputError
+from topocli.core.errors import InputError
+from topocli.core.freespace import NEIGHBOUR_OFFSETS, mask_graph, segment_blocked
+from topocli.core.occupancy import Occupancy
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
 
 _S26 = np.ones((3, 3, 3), dtype=bool)
@@ -71,17 +72,6 @@ class VoxelGraphParams:
             raise InputError("--views must be at least 1")
 
 
-_OFFSETS = np.array(
-    [
-        (dz, dy, dx)
-        for dz in (-1, 0, 1)
-        for dy in (-1, 0, 1)
-        for dx in (-1, 0, 1)
-        if (dz, dy, dx) > (0, 0, 0)
-    ]
-)
-
-
 def _neighbour_graph(coords: np.ndarray):
     """Sparse symmetric adjacency of 26-connected voxels (Euclidean step weights).
 
@@ -98,7 +88,7 @@ def _neighbour_graph(coords: np.ndarray):
     order = np.argsort(lin)
     slin = lin[order]
     rows, cols, ws = [], [], []
-    for off in _OFFSETS:
+    for off in NEIGHBOUR_OFFSETS:
         nb = np.ravel_multi_index((c + off).T, dims)
         pos = np.searchsorted(slin, nb)
         pos = np.minimum(pos, n - 1)
@@ -106,31 +96,6 @@ def _neighbour_graph(coords: np.ndarray):
         rows.append(np.flatnonzero(hit))
         cols.append(order[pos[hit]])
         ws.append(np.full(int(hit.sum()), float(np.linalg.norm(off))))
-    i, j, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(ws)
-    return coo_matrix(
-        (np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)
-    ).tocsr()
-
-
-def mask_graph(mask: np.ndarray, weight_of=None):
-    """26-neighbour graph of the True voxels of a dense mask (node k = k-th voxel of argwhere).
-
-    ``weight_of(i, j, step)`` maps node pairs and step lengths to edge costs (default: step).
-    """
-    idx = np.full(mask.shape, -1, dtype=np.int64)
-    n = int(mask.sum())
-    idx[mask] = np.arange(n)
-    rows, cols, ws = [], [], []
-    for off in _OFFSETS:
-        a = tuple(slice(max(0, -o), mask.shape[d] - max(0, o)) for d, o in enumerate(off))
-        b = tuple(slice(max(0, o), mask.shape[d] - max(0, -o)) for d, o in enumerate(off))
-        ia, ib = idx[a], idx[b]
-        both = (ia >= 0) & (ib >= 0)
-        i, j = ia[both], ib[both]
-        step = float(np.linalg.norm(off))
-        rows.append(i)
-        cols.append(j)
-        ws.append(weight_of(i, j, step) if weight_of else np.full(len(i), step))
     i, j, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(ws)
     return coo_matrix(
         (np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)
@@ -377,20 +342,6 @@ def _order_path(adj, members: np.ndarray) -> np.ndarray:
         if len(order) > len(members):
             break
     return np.array(order)
-
-
-def segment_blocked(
-    occ: np.ndarray, origin: np.ndarray, vs: float, a: np.ndarray, b: np.ndarray
-) -> bool:
-    """3D line traversal: sample the segment a→b (metres) at a quarter voxel; any occupied voxel blocks."""
-    n = max(2, int(math.ceil(np.linalg.norm(b - a) / (vs / 4))) + 1)
-    t = np.linspace(0.0, 1.0, n)[:, None]
-    pts = a[None, :] + t * (b - a)[None, :]
-    ijk = np.floor((pts - origin[None, :]) / vs).astype(np.int64)[:, ::-1]  # (z, y, x)
-    shape = np.array(occ.shape)
-    if np.any(ijk < 0) or np.any(ijk >= shape):
-        return True
-    return bool(occ[tuple(ijk.T)].any())
 
 
 def build_voxel_graph(

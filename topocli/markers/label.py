@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.errors import InputError
+from topocli.core.errors import InputError
 from topocli.markers.detect import DetectorConfig, MarkerTracker
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"})
@@ -46,7 +46,7 @@ def _natural_key(path: Path):
 
 def walk_frames(source: Path) -> Iterator[tuple[str, np.ndarray, Path | None]]:
     """(name, RGB image, file or None) of each frame of a walk, in order."""
-    from topocli.data.images import read_rgb
+    from topocli.core.images import read_rgb
 
     source = Path(source)
     if source.is_dir():
@@ -136,8 +136,8 @@ def write_labelled_walk(
     source: Path, out: Path, config: DetectorConfig | None = None, overwrite: bool = False
 ) -> list[LabelledFrame]:
     """Label the walk at ``source`` and write ``out`` (labels.csv + one folder per label)."""
-    from topocli.data.images import write_rgb
-    from topocli.storage import atomic_directory, write_json_atomic
+    from topocli.core.images import write_rgb
+    from topocli.core.storage import atomic_directory, write_json_atomic
 
     with atomic_directory(
         out, overwrite=overwrite, reading=(Path(source),), command="markers label"

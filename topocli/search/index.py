@@ -230,7 +230,7 @@ class MapIndex:
         end of a short list) and similarities, each row in :meth:`search`'s order. ``threads``:
         faiss's threads for an approximate search (the queries split among them; the same
         answers on any number)."""
-        from topocli.backend import top_order
+        from topocli.api import top_order
 
         q = np.asarray(q, dtype=np.float32).reshape(len(q), -1)
         if self.approximate:
@@ -250,7 +250,7 @@ class MapIndex:
         return out_ids, out_sims
 
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        from topocli.backend import top_order
+        from topocli.api import top_order
 
         ids, sims = self.candidates(q)
         order = top_order(ids, sims, k)
@@ -311,7 +311,7 @@ class SearchesMap:
         self.search = MapIndex(db, self.config, self.seed)
 
     def predict(self, q: np.ndarray, timer):
-        from topocli.backend import Prediction
+        from topocli.api import Prediction
 
         with timer("localize"):
             ids, sims = self.search.candidates(q)

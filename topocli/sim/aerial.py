@@ -27,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.data.images import write_rgb
+from topocli.core.images import write_rgb
+from topocli.core.storage import write_json_atomic
 from topocli.data.native import DatasetWriter, frame_row
 from topocli.graph.io import save_graph
 from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
 from topocli.graph.views import heading_bin
 from topocli.sim.pool import map_tasks, register_results
 from topocli.sim.scene import Part, Quad, SceneSpec
-from topocli.storage import write_json_atomic
 
 SATELLITE_ALTITUDE_M = 4000.0  # the near-orthographic reference camera
 DRONE_FOV_DEG = 60.0

@@ -18,12 +18,12 @@ import numpy as np
 from scipy import ndimage as ndi
 from scipy.sparse.csgraph import dijkstra
 
-from topocli.data.occupancy import Occupancy
+from topocli.core.occupancy import Occupancy
 
 
 class FlightPlanner:
     def __init__(self, occ: Occupancy, clearance: float = 0.35, wall_weight: float = 0.5):
-        from topocli.graph.voxels import mask_graph
+        from topocli.core.freespace import mask_graph
 
         self.occ = occ
         vs = occ.voxel_size

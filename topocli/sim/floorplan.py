@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from topocli.data.occupancy import Occupancy
+from topocli.core.occupancy import Occupancy
 from topocli.sim.maze import spanning_tree_with_loops
 
 

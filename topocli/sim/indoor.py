@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.data.images import write_frame_images
+from topocli.core.images import write_frame_images
+from topocli.core.storage import write_json_atomic
 from topocli.data.labels import label_pose, views_per_macro
 from topocli.data.native import DatasetWriter, frame_row
 from topocli.graph.io import save_graph
@@ -35,7 +36,6 @@ from topocli.sim.scene import (
     generate_scene,
     scene_occupancy,
 )
-from topocli.storage import write_json_atomic
 
 # Merge radius and edge length give the MAV paper's graph density (70 ± 10 micro nodes a scene,
 # §IV-A) on the footprints of topocli.sim.scene.STYLES.
@@ -365,9 +365,9 @@ def contact_sheet(dataset: Path, out: Path, style: str, n: int = 12, thumb: int 
     """A PNG grid of frames from the environments of one style, for people to look at."""
     import cv2
 
-    from topocli.data.images import encode_png, read_rgb
+    from topocli.core.images import encode_png, read_rgb
+    from topocli.core.storage import write_bytes_atomic
     from topocli.data.native import load_dataset
-    from topocli.storage import write_bytes_atomic
 
     ds = load_dataset(dataset, check_files=False)
     doc = json.loads((Path(dataset) / "dataset.json").read_text())

@@ -121,7 +121,7 @@ def write_large_dataset(
     backend reads poses, not pixels)."""
     from pathlib import Path
 
-    from topocli.data.images import write_rgb
+    from topocli.core.images import write_rgb
     from topocli.data.native import DatasetWriter, frame_row
     from topocli.graph.io import save_graph
 

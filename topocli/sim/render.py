@@ -55,7 +55,7 @@ class PybulletScene:
         self.close()
 
     def _load_texture(self, path: Path, img: np.ndarray) -> int:
-        from topocli.data.images import write_rgb
+        from topocli.core.images import write_rgb
 
         write_rgb(path, img)
         return self.p.loadTexture(str(path), physicsClientId=self.cid)

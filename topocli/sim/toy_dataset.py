@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from topocli.data.images import write_frame_images
+from topocli.core.images import write_frame_images
+from topocli.core.occupancy import Occupancy
 from topocli.data.native import DatasetWriter, frame_row
-from topocli.data.occupancy import Occupancy
 from topocli.graph.io import save_graph
 from topocli.graph.model import TopoGraph
 from topocli.sim.toy import (
