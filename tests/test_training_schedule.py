@@ -109,7 +109,7 @@ def test_a_state_saved_before_a_config_field_existed_still_resumes(tiny_dataset,
     part.work_dir = tmp_path / "w"
     part.fit(ds, ["train"])
     doc = _edit_state(
-        tmp_path / "w" / "grnn-train.safetensors", lambda d: d["config"].pop("tc_views")
+        tmp_path / "w" / "grnn-train.safetensors", lambda d: d["key"]["config"].pop("tc_views")
     )
     again = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=2)))
     again.work_dir = tmp_path / "w"
@@ -146,7 +146,7 @@ def test_killed_just_after_an_epochs_state_lands_resumes_to_the_same_weights(
     """The state is one file: the instant after any epoch's rename is a consistent place to
     stop. (It was weights and record in two files renamed one after the other; a kill between
     them made the resumed run train that epoch twice, 1e-4 off an uninterrupted run.)"""
-    import topocli.methods.graph_localizer as gl
+    import topocli.methods.training as gl
 
     ds = load_dataset(tiny_dataset)
     cfg = dict(SMALL, epochs=5, dropout=0.0)

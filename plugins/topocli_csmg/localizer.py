@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -16,6 +17,7 @@ from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.methods.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
+from topocli.methods.training import TrainingLoop, state_key
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_csmg import CARD
 from topocli_csmg.model import CSMGNet, count_flops, csmg_loss
@@ -138,8 +140,8 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
             raise BackendError("csmg: the training sets have no frames with ground truth")
         self._init_centroids(np.concatenate([f for _, f in maps.values()]), rng)
         opt = torch.optim.Adam(self.net.parameters(), lr=c.lr)
-        history = []
-        for epoch in range(c.epochs):
+
+        def train_epoch(epoch: int) -> dict:
             order = rng.permutation(len(anchors))[: c.anchors_per_epoch]
             total, n = 0.0, 0
             for s in range(0, len(order), c.batch_size):
@@ -147,9 +149,24 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
                 loss = self._step(batch, maps, frames, rng, opt)
                 total += loss * len(batch)
                 n += len(batch)
-            history.append({"epoch": epoch + 1, "loss": total / max(n, 1)})
-            if progress:
-                progress(f"csmg epoch {epoch + 1}/{c.epochs}: loss {total / max(n, 1):.4f}")
+            return {"loss": total / max(n, 1)}
+
+        key, defaults = state_key(
+            c, {"dataset": str(Path(data.root).resolve()), "anchors": len(anchors)}
+        )
+        loop = TrainingLoop(
+            "csmg",
+            self.net,
+            opt,
+            epochs=c.epochs,
+            seed=self.seed,
+            key=key,
+            defaults=defaults,
+            state_path=None if self.work_dir is None else self.work_dir / "csmg-train.safetensors",
+            rng=rng,
+            say=progress,
+        )
+        history = loop.run(train_epoch).history
         self.initialised = True
         self.train_info = {
             "environments": len(envs),

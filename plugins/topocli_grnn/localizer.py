@@ -97,7 +97,7 @@ class GRNNLocalizer(GraphLocalizer):
             return {"gc_seconds": 0.0}
         if progress and self.gc.needs_training:
             progress("grnn: training the geometric-consistency module's NetVLAD")
-        return {"gc_seconds": self.gc.fit(data, sets, progress)}
+        return {"gc_seconds": self.gc.fit(data, sets, progress, work_dir=self.work_dir)}
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:

@@ -28,6 +28,7 @@ from topocli.features.scene_graph import (
 )
 from topocli.graph.model import TopoGraph
 from topocli.methods.place_classifier import random_crops
+from topocli.methods.training import TrainingLoop
 from topocli_s2g import CARD
 
 __all__ = ["METHODS", "S2GConfig", "S2GLocalizer", "S2GNet", "crop_views"]
@@ -216,9 +217,10 @@ class S2GLocalizer(Localizer):
             self.net = S2GNet(d, c.hidden, c.layers, self.n_classes)
         opt = torch.optim.Adam(self.net.parameters(), lr=c.lr)
         y = torch.from_numpy(self.labels)
-        self.net.train()
-        for _ in range(c.epochs):
+
+        def train_epoch(epoch: int) -> dict:
             order = torch.randperm(len(data), generator=gen).numpy()
+            total = 0.0
             for start in range(0, len(order), c.batch):
                 idx = order[start : start + c.batch]
                 logits = self.net(*collate([data[j] for j in idx]))
@@ -226,6 +228,13 @@ class S2GLocalizer(Localizer):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+                total += float(loss.detach()) * len(idx)
+            return {"loss": total / max(len(order), 1)}
+
+        self.net.train()
+        # fitted per map in prepare: nothing to resume, the epochs' losses recorded
+        loop = TrainingLoop("s2g", self.net, opt, epochs=c.epochs, seed=self.seed, key={})
+        self.history = loop.run(train_epoch).history
         self.net.eval()
 
     def _fit_nbnn(self, samples: list[SceneGraph]) -> None:

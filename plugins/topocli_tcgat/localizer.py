@@ -16,6 +16,7 @@ from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
 from topocli.methods.layers.local_model import LocalModel
+from topocli.methods.training import TrainingLoop, state_key
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_tcgat import CARD
 from topocli_tcgat.model import TCGATNet, tc_gat
@@ -285,17 +286,28 @@ class TCGATLocalizer(SearchesMap, Localizer):
             opt = torch.optim.Adam(params, lr=c.lr, weight_decay=c.weight_decay)
         decay_after = max(1, round(c.epochs * c.lr_decay_at))
         sched = torch.optim.lr_scheduler.StepLR(opt, step_size=decay_after, gamma=c.lr_gamma)
-        history = []
-        for epoch in range(c.epochs):
-            te = time.perf_counter()
+
+        def train_epoch(epoch: int) -> dict:
             loss, n = self._epoch(graphs, queries, envs, rng, opt, triplet_ranking_loss)
-            sched.step()
-            history.append({"epoch": epoch + 1, "loss": loss, "triplets": n})
-            if progress:
-                progress(
-                    f"tcgat epoch {epoch + 1}/{c.epochs}: loss {loss:.4f} over {n} triplets "
-                    f"({time.perf_counter() - te:.0f} s)"
-                )
+            return {"loss": loss, "triplets": n}
+
+        key, defaults = state_key(
+            c, {"dataset": str(Path(data.root).resolve()), "environments": envs}
+        )
+        loop = TrainingLoop(
+            "tcgat",
+            self.net,
+            opt,
+            scheduler=sched,
+            epochs=c.epochs,
+            seed=self.seed,
+            key=key,
+            defaults=defaults,
+            state_path=None if self.work_dir is None else self.work_dir / "tcgat-train.safetensors",
+            rng=rng,
+            say=progress,
+        )
+        history = loop.run(train_epoch).history
         self._fit_pca(graphs, queries, envs, rng)
         self.initialised = True
         self.train_info = {

@@ -18,14 +18,13 @@ whose graphs are stacked block-diagonally (no padding), each sequence stepped fr
 frame to its last with the state carried and truncated back-propagation every ``window``
 frames, Adam with weight decay, a step learning-
 rate decay, a held-out tenth of the training *scenes* giving a validation MNA per epoch, and a resumable
-state (model, optimiser, scheduler, history) in ``work_dir`` saved after every epoch.
+state in ``work_dir`` saved after every epoch (the one training loop, topocli.methods.training).
 """
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
@@ -34,7 +33,6 @@ import torch
 
 from topocli.api import FitReport, Localizer, Prediction, StageTimer
 from topocli.core.errors import BackendError
-from topocli.core.storage import write_with_atomic
 from topocli.features.extract import FeatureSpec
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
@@ -42,6 +40,7 @@ from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
 from topocli.methods.layers.graph import GraphBatch
 from topocli.methods.subgraph import SubgraphStepper
+from topocli.methods.training import TrainingLoop, state_key
 
 
 class GraphModel(Protocol):
@@ -245,15 +244,26 @@ class GraphLocalizer(Localizer):
             )
         opt = torch.optim.Adam(self.model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c.decay_step, gamma=c.lr_decay)
-        history: list[dict] = []
-        self._data_key = {"dataset": str(Path(data.root).resolve()), "sequences": len(seqs)}
-        self._best: dict | None = None
-        start_epoch = self._resume(opt, sched, history)
+        key, defaults = state_key(
+            c, {"dataset": str(Path(data.root).resolve()), "sequences": len(seqs)}
+        )
+        loop = TrainingLoop(
+            self.name,
+            self.model,
+            opt,
+            scheduler=sched,
+            epochs=c.epochs,
+            seed=self.seed,
+            key=key,
+            defaults=defaults,
+            state_path=self._state_path(),
+            patience=c.patience,
+            keep_best=c.keep_best,
+            say=say,
+        )
         op_cache: dict = {}
-        for epoch in range(start_epoch, c.epochs):
-            if self._stopped(history):
-                break
-            te = time.perf_counter()
+
+        def train_epoch(epoch: int) -> dict:
             self.model.train()
             perm = np.random.default_rng(self.seed + epoch).permutation(train)
             total, count = 0.0, 0
@@ -270,36 +280,15 @@ class GraphLocalizer(Localizer):
                 )
                 total += total_b
                 count += count_b
-            rec = {
-                "epoch": epoch + 1,
-                "loss": total / max(count, 1),
-                "seconds": time.perf_counter() - te,
-                "lr": opt.param_groups[0]["lr"],  # the rate this epoch trained with
-            }
-            sched.step()
-            if len(val):
-                rec["val_mna"] = self._validate(
-                    [seqs[k] for k in val], [frames[k] for k in val], graphs, nodes, op_cache
-                )
-            history.append(rec)
-            if "val_mna" in rec and (self._best is None or rec["val_mna"] > self._best["val_mna"]):
-                self._best = {
-                    "epoch": rec["epoch"],
-                    "val_mna": rec["val_mna"],
-                    "state": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
-                }
-            extra = f", validation MNA {rec['val_mna']:.3f}" if "val_mna" in rec else ""
-            say(
-                f"{self.name} epoch {epoch + 1}/{c.epochs}: loss {rec['loss']:.4f}{extra} "
-                f"({rec['seconds']:.0f} s)"
+            return {"loss": total / max(count, 1)}
+
+        def validate() -> float:
+            return self._validate(
+                [seqs[k] for k in val], [frames[k] for k in val], graphs, nodes, op_cache
             )
-            self._save_state(opt, sched, history)
-        best_epoch = len(history)
-        if c.keep_best and self._best is not None:
-            self.model.load_state_dict(self._best["state"])
-            best_epoch = self._best["epoch"]
-            if best_epoch != len(history):
-                say(f"{self.name}: keeping epoch {best_epoch} (best validation MNA)")
+
+        run = loop.run(train_epoch, validate if len(val) else None)
+        history, best_epoch = run.history, run.final_epoch
         self.train_info = {
             "sequences": len(train),
             "validation_sequences": len(val),
@@ -314,17 +303,12 @@ class GraphLocalizer(Localizer):
             "epoch_seconds_total": float(sum(h["seconds"] for h in history)),
             **self.fit_extra(data, sets, progress),
         }
-        metrics = {"val_mna": self._best["val_mna"]} if self._best is not None else {}
         return FitReport(
-            epochs=len(history), seconds=time.perf_counter() - t0, history=history, metrics=metrics
+            epochs=len(history),
+            seconds=time.perf_counter() - t0,
+            history=history,
+            metrics=run.metrics,
         )
-
-    def _stopped(self, history: list[dict]) -> bool:
-        """Early stopping: ``patience`` epochs in a row without a better validation MNA."""
-        p = self.config.patience
-        if p is None or self._best is None:
-            return False
-        return len(history) - self._best["epoch"] >= p
 
     def _train_batch(self, chunk, seqs, graphs, nodes, frames, targets, opt, op_cache):
         """One batch of whole sequences, stepped frame by frame with the state carried along;
@@ -379,92 +363,12 @@ class GraphLocalizer(Localizer):
         self.model.train()
         return hits / max(n, 1)
 
-    # Resumable training state (model, optimiser, scheduler, history) in ``self.work_dir``,
-    # which ``topocli train`` sets; a state of another configuration or dataset is ignored.
-    # One file: the weights and the record of how far they got (epoch, history, scheduler) are
-    # renamed into place together. They were two files written one after the other; a kill
-    # between the two renames left epoch k+1's weights beside epoch k's record, and the resumed
-    # run trained epoch k+1 twice (a CI failure: weights off by 1e-4 from an uninterrupted run).
+    # The resumable training state (topocli.methods.training) lives in ``self.work_dir``,
+    # which ``topocli train`` sets.
     def _state_path(self) -> Path | None:
         if self.work_dir is None:
             return None
         return self.work_dir / f"{self.name}-train.safetensors"
-
-    def _save_state(self, opt, sched, history) -> None:
-        path = self._state_path()
-        if path is None:
-            return
-        from safetensors.torch import save_file
-
-        self.work_dir.mkdir(parents=True, exist_ok=True)
-        tensors = {
-            f"model.{k}": v.detach().contiguous() for k, v in self.model.state_dict().items()
-        }
-        osd = opt.state_dict()
-        for pid, st in osd["state"].items():
-            for name, v in st.items():
-                tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).contiguous()
-        if self._best is not None:
-            tensors.update({f"best.{k}": v.contiguous() for k, v in self._best["state"].items()})
-        doc = {
-            "best": None
-            if self._best is None
-            else {"epoch": self._best["epoch"], "val_mna": self._best["val_mna"]},
-            "config": asdict(self.config),
-            "seed": self.seed,
-            "data": self._data_key,
-            "epoch": len(history),
-            "history": history,
-            "scheduler": sched.state_dict(),
-        }  # the PCA is not stored: fit() refits it deterministically before resuming
-        meta = {"topocli_train_state": json.dumps(doc)}
-        write_with_atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
-
-    def _resume(self, opt, sched, history) -> int:
-        path = self._state_path()
-        if path is None or not path.is_file():
-            return 0
-        from safetensors import SafetensorError, safe_open
-        from safetensors.torch import load_file
-
-        try:
-            with safe_open(str(path), framework="pt") as fh:
-                doc = json.loads((fh.metadata() or {})["topocli_train_state"])
-        except (OSError, ValueError, KeyError, SafetensorError):
-            return 0  # not a state this version wrote (or damaged): start afresh
-        # Any configuration but the epoch count must match (a longer run may extend a shorter).
-        mine = {**asdict(self.config), "epochs": None}
-        theirs = {**doc.get("config", {}), "epochs": None}
-        # a field added since that state was saved counts as its default value there
-        defaults = asdict(type(self.config)())
-        for k in mine.keys() - theirs.keys():
-            theirs[k] = defaults[k]
-        same = (theirs, doc.get("seed"), doc.get("data"))
-        if same != (mine, self.seed, self._data_key):
-            return 0  # another configuration's state: start afresh
-        tensors = load_file(str(path))
-        self.model.load_state_dict(
-            {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
-        )
-        osd = opt.state_dict()
-        for pid in range(len(osd["param_groups"][0]["params"])):
-            st = {k.split(".", 2)[2]: v for k, v in tensors.items() if k.startswith(f"opt.{pid}.")}
-            if st:
-                osd["state"][pid] = st
-        opt.load_state_dict(osd)
-        sched.load_state_dict(doc["scheduler"])
-        # The scheduler's state does not set the optimiser's rate: do it (the decayed rate).
-        for group, lr in zip(opt.param_groups, sched.get_last_lr(), strict=True):
-            group["lr"] = lr
-        history.extend(doc["history"])
-        if doc.get("best"):
-            self._best = {
-                **doc["best"],
-                "state": {
-                    k.removeprefix("best."): v for k, v in tensors.items() if k.startswith("best.")
-                },
-            }
-        return int(doc["epoch"])
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:

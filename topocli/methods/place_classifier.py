@@ -24,6 +24,7 @@ from topocli.api import Localizer, Prediction, StageTimer
 from topocli.data.model import Frame
 from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
+from topocli.methods.training import TrainingLoop
 
 HSV_FACTORS = (0.2, 0.4, 1.4, 1.6)  # the thesis's lightness copies (§5.1.1)
 CLASSES = ("macro", "micro")
@@ -194,17 +195,25 @@ class PlaceClassifier(Localizer):
         c = self.config
         gen = torch.Generator().manual_seed(self.seed)
         opt = torch.optim.Adam([p for p in self.net.parameters() if p.requires_grad], lr=c.lr)
+
+        def train_epoch(epoch: int) -> dict:
+            order = torch.randperm(len(y), generator=gen).numpy()
+            total = 0.0
+            for start in range(0, len(order), c.batch):
+                idx = order[start : start + c.batch]
+                loss = nn.functional.cross_entropy(self.net(self.batch(x[idx])), y[idx])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(idx)
+            return {"loss": total / max(len(order), 1)}
+
         self.net.train()
         with torch.random.fork_rng(devices=[]):  # dropout's draws seeded too
             torch.manual_seed(self.seed + 1)
-            for _ in range(c.epochs):
-                order = torch.randperm(len(y), generator=gen).numpy()
-                for start in range(0, len(order), c.batch):
-                    idx = order[start : start + c.batch]
-                    loss = nn.functional.cross_entropy(self.net(self.batch(x[idx])), y[idx])
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
+            # fitted per map in prepare: nothing to resume, the epochs' losses recorded
+            loop = TrainingLoop(self.name, self.net, opt, epochs=c.epochs, seed=self.seed, key={})
+            self.history = loop.run(train_epoch).history
         self.net.eval()
 
     # -- the flip experiment (§5.5.2, §6.2.2) ----------------------------------------------

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.methods.layers.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
+from topocli.methods.training import TrainingLoop, state_key
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 
 
@@ -90,6 +92,9 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
     GeometricConsistency`) owns."""
 
     name = "netvlad"
+    # where fit() keeps its resumable training state (``topocli train`` sets it; GRNN passes
+    # its own for its consistency module's NetVLAD)
+    work_dir: Path | None = None
 
     def __init__(self, config: NetVLADConfig | None = None, seed: int = 0):
         self.config = config or NetVLADConfig()
@@ -184,11 +189,24 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
                 for e, macros, feats in queries
                 for m, f in zip(macros, feats, strict=True)
             ]
-            for epoch in range(self.config.epochs):
-                loss = self._epoch(db, flat, rng, opt)
-                history.append({"epoch": epoch + 1, "loss": loss})
-                if progress:
-                    progress(f"netvlad epoch {epoch + 1}/{self.config.epochs}: loss {loss:.4f}")
+            key, defaults = state_key(
+                self.config, {"dataset": str(Path(data.root).resolve()), "queries": len(flat)}
+            )
+            loop = TrainingLoop(
+                self.name,
+                self.layer,
+                opt,
+                epochs=self.config.epochs,
+                seed=self.seed,
+                key=key,
+                defaults=defaults,
+                state_path=None
+                if self.work_dir is None
+                else self.work_dir / f"{self.name}-train.safetensors",
+                rng=rng,
+                say=progress,
+            )
+            history = loop.run(lambda epoch: {"loss": self._epoch(db, flat, rng, opt)}).history
         if self.config.pca_dim:
             self._fit_pca(np.concatenate([f for _, f in db.values()]))
         self.train_info = {

@@ -13,6 +13,8 @@ given, and its weights live under ``gc.`` in the owner's checkpoint.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from topocli.graph.model import TopoGraph
@@ -30,8 +32,10 @@ class GeometricConsistency:
     def needs_training(self) -> bool:
         return self.descriptor.needs_training
 
-    def fit(self, data, sets, progress=None) -> float:
-        """Train (or fit) the descriptor on the training sets; seconds taken."""
+    def fit(self, data, sets, progress=None, work_dir: Path | None = None) -> float:
+        """Train (or fit) the descriptor on the training sets, its resumable state in
+        ``work_dir`` (when given); seconds taken."""
+        self.descriptor.work_dir = work_dir
         return self.descriptor.fit(data, sets, progress).seconds
 
     def prepare(self, graph: TopoGraph) -> None:
