@@ -23,10 +23,65 @@ from topocli.features.pca import PCAProjection, unit_rows
         ("256", InputSize("exact", hw=(256, 256))),
         (" Long:32 ", InputSize("long", long_side=32)),
         ("16x20", InputSize("exact", hw=(16, 20))),
+        (None, InputSize("native")),
     ],
 )
 def test_input_sizes_at_their_limits_parse(value, expect):
     assert InputSize.parse(value) == expect
+
+
+def test_one_input_size_type_for_every_backend_config():
+    """Every backend's image_size (and GRNN's gc_image_size) is an ``ImageSize``, parsed by
+    InputSize; a backend built around a fixed input says so for a policy it cannot take."""
+    import typing
+
+    from topocli.backends import backend_class, installed_backends
+    from topocli.features.input_size import ImageSize
+
+    fields = {}
+    for name in installed_backends():
+        hints = typing.get_type_hints(backend_class(name).Config)
+        for f in ("image_size", "gc_image_size"):
+            if f in hints:
+                fields[f"{name}.{f}"] = hints[f]
+    assert set(fields.values()) == {ImageSize}
+    assert sorted(fields) == [
+        "csmg.image_size", "goln.image_size", "grnn.gc_image_size", "grnn.image_size",
+        "mlf.image_size", "netvlad.image_size", "patchnetvlad.image_size",
+        "stgln.image_size", "tcgat.image_size", "transfer.image_size",
+    ]  # fmt: skip
+    fixed = InputSize.parse("long:640")
+    for who, native in (("grnn", True), ("tcgat", False)):
+        with pytest.raises(ValueError, match=f"image_size: {who} takes a fixed input size"):
+            fixed.fixed(who, native)
+    assert InputSize.parse(64).fixed("x") == 64  # the feature cache's key as before
+    assert InputSize.parse("48x64").fixed("x") == (48, 64)
+    assert InputSize.parse(None).fixed("x") is None
+    with pytest.raises(ValueError, match=r"\(N or 'HxW'\)$"):
+        InputSize.parse(None).fixed("tcgat", native=False)
+    assert InputSize.parse(None).resolve((37, 53)) == (37, 53)
+    assert InputSize.parse("256") is InputSize.parse("256")  # parsed once
+
+
+def test_backend_configs_refuse_a_size_they_cannot_take_by_name():
+    from topocli.backends import create_backend
+    from topocli.core.errors import BackendError
+
+    for name, who, value in (
+        ("grnn", "a graph localizer", "long:640"),
+        ("mlf", "mlf", "long:320"),
+        ("tcgat", "tcgat", None),
+    ):
+        with pytest.raises(BackendError, match=f"image_size: {who} takes a fixed input size"):
+            create_backend(name, params={name: {"image_size": value}})
+    b = create_backend("transfer", params={"transfer": {"image_size": "long:64"}})
+    images = [np.zeros((30, 40, 3), np.uint8), np.zeros((64, 64, 3), np.uint8)]
+    from topocli.methods.place_classifier import resize_images
+
+    out = resize_images(images, InputSize.parse(b.config.image_size))
+    # 30 × 40 at long:64: × 1.6 to 48 × 64, rounded to multiples of 32: 64 × 64
+    assert [im.shape[:2] for im in out] == [(64, 64), (64, 64)]
+    assert out[1] is images[1]  # already that size: as it is
 
 
 @pytest.mark.parametrize(

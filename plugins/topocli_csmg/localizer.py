@@ -12,7 +12,7 @@ import torch
 
 from topocli.api import FitReport, Localizer, Prediction, StageTimer, top_order
 from topocli.core.errors import BackendError
-from topocli.features.input_size import InputSize
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
@@ -35,7 +35,7 @@ class CSMGConfig(SearchConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None  # a local VGG16 (or other) checkpoint: backbone vgg16, stage conv4
     stage: str = ""  # "": conv4 for vgg16, block10 (stride 16) for the default backbone
-    image_size: int | str = 224  # Table II: 3 × 224 × 224 (resized, aspect not kept)
+    image_size: ImageSize = 224  # Table II: 3 × 224 × 224 (resized, aspect not kept)
     dim: int = 256  # D of the node descriptors and of x_g (the paper: NetVLAD's 256)
     clusters: int = 4  # K (the paper's choice; Fig. 6-7 sweep 1-16)
     kernel: int = 3  # the channel-adapting convolution (3 × 3: Table III's 1.3 M parameters)

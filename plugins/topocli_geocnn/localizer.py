@@ -11,7 +11,7 @@ from torch import nn
 from topocli.methods.place_classifier import (
     PlaceClassifier,
     PlaceClassifierConfig,
-    to_square,
+    resize_images,
 )
 from topocli_geocnn import CARD
 
@@ -66,7 +66,7 @@ class GeoCNNLocalizer(PlaceClassifier):
 
     def encode(self, images: list[np.ndarray]) -> np.ndarray:
         """The images at the thesis's 300 × 300, uint8 (converted per batch)."""
-        return np.stack(to_square(images, INPUT))
+        return np.stack(resize_images(images, INPUT))
 
     def batch(self, x: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float() / 255.0

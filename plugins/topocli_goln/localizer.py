@@ -88,7 +88,7 @@ class GOLNLocalizer(GraphLocalizer):
         c = self.config
         layers = ("last",) if c.network == "paper" else ("mlf",)
         return FeatureSpec(
-            backbone=c.backbone, weights=c.weights, layers=layers, image_size=c.image_size
+            backbone=c.backbone, weights=c.weights, layers=layers, image_size=c.feature_input()
         )
 
     def build_model(self) -> nn.Module:

@@ -9,6 +9,7 @@ import numpy as np
 
 from topocli.api import Prediction, StageTimer, top_order
 from topocli.features.extract import FeatureSpec
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.methods.graph_localizer import SUBGRAPH_FIELDS, GraphLocalizer, GraphTrainingConfig
 from topocli.methods.layers.grnn import GRNN
 from topocli.methods.rerank.consistency import GeometricConsistency
@@ -37,13 +38,14 @@ class GRNNConfig(GraphTrainingConfig):
     rerank_top: int = 5
     gc_backbone: str = "efficientnet-lite0"
     gc_stage: str = "block10"  # stride 16, as the NetVLAD / Patch-NetVLAD backends
-    gc_image_size: int | str = "long:640"
+    gc_image_size: ImageSize = "long:640"
     gc_pca_dim: int = 512
     gc_train: bool = True  # train the GC module's NetVLAD (as Patch-NetVLAD does) or k-means only
     gc_epochs: int = 8
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        InputSize.parse(self.gc_image_size)  # ValueError names the bad value
         if self.rerank not in ("gc", "sgc", "none"):
             raise ValueError("rerank must be 'gc', 'sgc' or 'none'")
         if self.tc_views not in ("heading", "place"):
@@ -84,7 +86,7 @@ class GRNNLocalizer(GraphLocalizer):
             backbone=c.backbone,
             weights=c.weights,
             layers=("mlf",) if c.mlf else ("last",),
-            image_size=c.image_size,
+            image_size=c.feature_input(),
         )
 
     def build_model(self) -> GRNN:

@@ -10,6 +10,7 @@ import numpy as np
 from topocli.api import FitReport, Localizer, Prediction, StageTimer
 from topocli.core.errors import BackendError
 from topocli.features.extract import FeatureSpec
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
 from topocli.graph.model import TopoGraph
@@ -21,7 +22,7 @@ from topocli_mlf import CARD
 class MLFConfig(SearchConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None
-    image_size: int | None = None  # None: the images' own size (as the graph localizers)
+    image_size: ImageSize = None  # N, "HxW" or None: the images' own size (as the graph localizers)
     mlf: bool = True  # every block (MLF); False: the last block only
     feature_dim: int = 512  # PCA output; 0: no PCA
     pca_on: str = "train"  # "train": the training graphs' node images (as GRNN); "map": each map
@@ -29,6 +30,7 @@ class MLFConfig(SearchConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        InputSize.parse(self.image_size).fixed("mlf")  # ValueError names a size it cannot take
         if self.pca_on not in ("train", "map"):
             raise ValueError("pca_on must be 'train' or 'map'")
         if self.normalize not in ("none", "l2"):
@@ -50,7 +52,7 @@ class MLFLocalizer(SearchesMap, Localizer):
                 backbone=c.backbone,
                 weights=c.weights,
                 layers=("mlf",) if c.mlf else ("last",),
-                image_size=c.image_size,
+                image_size=InputSize.parse(c.image_size).fixed("mlf"),
             )
         )
         self.pca: PCAProjection | None = None

@@ -79,7 +79,7 @@ class STGLNLocalizer(GraphLocalizer):
             weights=c.weights,
             layers=("last",),
             pool=1,
-            image_size=c.image_size,
+            image_size=c.feature_input(),
         )
 
     def build_model(self) -> STGLN:

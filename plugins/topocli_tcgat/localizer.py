@@ -12,6 +12,7 @@ import torch
 
 from topocli.api import FitReport, Localizer, Prediction, StageTimer
 from topocli.core.errors import BackendError, InputError
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
@@ -43,7 +44,7 @@ class TCGATConfig(SearchConfig):
     # a TorchScript monocular depth network (the paper: Monodepth2) for data without depth:
     # float N × 3 × H × W RGB in [0, 1] → N × 1 × H × W (or N × H × W) metres
     depth_model: str | None = None
-    image_size: int = 224  # §IV-A: RGB and depth resized to 224 × 224
+    image_size: ImageSize = 224  # §IV-A: RGB and depth resized to 224 × 224 (N or "HxW")
     depth_max: float = 10.0  # metres: the depth branch reads min(d / depth_max, 1); 0 = missing
     fusion: str = "sffm"  # none | add | nfm | sffm (TCGATNet.FUSIONS)
     dim: int = 256  # C' of the shared fusion block
@@ -89,8 +90,9 @@ class TCGATConfig(SearchConfig):
             raise ValueError("levels must name four stages, comma-separated")
         if not self.levels and self.backbone not in DEFAULT_LEVELS:
             raise ValueError(f"levels: no default for backbone {self.backbone}; name four stages")
-        if self.image_size < 16 or self.depth_max <= 0:
-            raise ValueError("image_size must be >= 16 and depth_max > 0")
+        InputSize.parse(self.image_size).fixed("tcgat", native=False)  # its levels' shapes
+        if self.depth_max <= 0:
+            raise ValueError("depth_max must be > 0")
         if not 0.0 <= self.theta <= 1.0 or self.eta <= 0 or self.window < 1:
             raise ValueError("theta must lie in [0, 1], eta > 0 and window >= 1")
         if min(self.batch_size, self.negatives, self.envs_per_epoch, self.queries_per_epoch) < 1:
@@ -135,7 +137,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
 
         c = self.config
         levels = tuple(c.levels.split(",")) if c.levels else DEFAULT_LEVELS[c.backbone]
-        self.hw = (c.image_size, c.image_size)
+        self.hw = InputSize.parse(c.image_size).hw
         torch.manual_seed(seed)
         backbone = create_backbone(c.backbone, c.weights)
         try:

@@ -9,10 +9,11 @@ import torch
 from torch import nn
 
 from topocli.features.backbones import create_backbone, fold_batchnorm
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.methods.place_classifier import (
     PlaceClassifier,
     PlaceClassifierConfig,
-    to_square,
+    resize_images,
 )
 from topocli_transfer import CARD
 
@@ -22,7 +23,7 @@ class TransferConfig(PlaceClassifierConfig):
     backbone: str = "efficientnet-lite0"
     weights: str | None = None
     hidden: int = 250  # the thesis's hidden layer
-    image_size: int | None = None  # resize to this square before the network (None: as given)
+    image_size: ImageSize = None  # resize before the network: N, "HxW", "long:L" (None: as given)
     feature_batch: int = 64
 
 
@@ -48,8 +49,7 @@ class TransferLocalizer(PlaceClassifier):
         features, the input of the thesis's trained layers)."""
         model = self._backbone()
         last = model.stage_names[-1]
-        if self.config.image_size is not None:
-            images = to_square(images, self.config.image_size)
+        images = resize_images(images, InputSize.parse(self.config.image_size))
         out = []
         bs = self.config.feature_batch
         for start in range(0, len(images), bs):

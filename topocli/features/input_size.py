@@ -12,17 +12,26 @@ the size is a policy resolved against the images it is applied to:
   render becomes 256² (16 × 16).
 - ``"HxW"`` — exactly H × W pixels (``"480x640"``: the reference's resize).
 - ``N`` (an int, or ``"N"``) — an N × N square (older checkpoints and configs).
+- ``None`` — the images' own size.
 
-Every image of one prepared map and its queries goes through the one size resolved from the
-map's first image, so all feature maps of a comparison share a shape.
+:data:`ImageSize` is the type of every backend config's ``image_size`` field (and GRNN's
+``gc_image_size``); :meth:`InputSize.parse` is the one parse of it (cached: a value is parsed
+once). A backend whose network input is set when it is built (the graph localizers, MLF,
+TC-GAT) takes a fixed size, :meth:`InputSize.fixed`; the others resolve the policy against the
+images: every image of one prepared map and its queries goes through the one size resolved
+from the map's first image (:meth:`InputSize.resolve`), so all feature maps of a comparison
+share a shape.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
 _MULTIPLE = 32
+
+ImageSize = int | str | None
 
 
 def _round(v: float) -> int:
@@ -31,14 +40,21 @@ def _round(v: float) -> int:
 
 @dataclass(frozen=True)
 class InputSize:
-    mode: str  # "long", "exact"
+    mode: str  # "long", "exact", "native"
     long_side: int = 0
     hw: tuple[int, int] = (0, 0)
     max_upscale: float = 2.0
 
     @classmethod
-    def parse(cls, value: int | str) -> InputSize:
-        """``"long:640"``, ``"480x640"``, ``256`` or ``"256"``; ValueError on anything else."""
+    def parse(cls, value: ImageSize) -> InputSize:
+        """``"long:640"``, ``"480x640"``, ``256``, ``"256"`` or ``None``; ValueError on anything
+        else."""
+        return _parse(cls, value)
+
+    @classmethod
+    def _parse(cls, value: ImageSize) -> InputSize:
+        if value is None:
+            return cls("native")
         if isinstance(value, bool):
             raise ValueError(f"image_size {value!r}: expected 'long:L', 'HxW' or an integer")
         if isinstance(value, int):
@@ -57,13 +73,32 @@ class InputSize:
                 raise ValueError(f"image_size {value!r}: at least 16 pixels a side")
             return cls("exact", hw=(h, w))
         if text.isdigit():
-            return cls.parse(int(text))
+            return cls._parse(int(text))
         raise ValueError(f"image_size {value!r}: expected 'long:L', 'HxW' or an integer")
+
+    def fixed(self, who: str, native: bool = True) -> int | tuple[int, int] | None:
+        """The input of a backend whose network input is set when it is built: N for an N × N
+        square, (H, W), or None for the images' own size (where ``native`` allows it); an
+        aspect-keeping policy is a ValueError naming ``who``."""
+        if self.mode == "exact":
+            h, w = self.hw
+            return h if h == w else (h, w)
+        if self.mode == "native" and native:
+            return None
+        allowed = "N or 'HxW'" + (", or none" if native else "")
+        raise ValueError(f"image_size: {who} takes a fixed input size ({allowed})")
 
     def resolve(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         """The network input (H, W) for images of size ``image_hw``."""
         if self.mode == "exact":
             return self.hw
+        if self.mode == "native":
+            return (int(image_hw[0]), int(image_hw[1]))
         h, w = image_hw
         scale = min(self.long_side / max(h, w), self.max_upscale)
         return _round(h * scale), _round(w * scale)
+
+
+@functools.lru_cache(maxsize=256, typed=True)
+def _parse(cls: type[InputSize], value: ImageSize) -> InputSize:
+    return cls._parse(value)

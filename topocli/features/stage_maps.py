@@ -12,7 +12,7 @@ import torch
 
 from topocli.core.errors import BackendError
 from topocli.features.extract import FeatureSpec
-from topocli.features.input_size import InputSize
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.provider import FeatureProvider
 
 
@@ -21,7 +21,7 @@ class StageMaps:
     ``input_hw`` and ``cell_px`` describe the current input size."""
 
     def setup_stage_maps(
-        self, backbone: str, weights: str | None, stage: str, image_size: int | str
+        self, backbone: str, weights: str | None, stage: str, image_size: ImageSize
     ) -> None:
         self.input_size = InputSize.parse(image_size)
         self._spec = FeatureSpec(backbone=backbone, weights=weights, layers=(stage,))

@@ -34,6 +34,7 @@ import torch
 from topocli.api import FitReport, Localizer, Prediction, StageTimer
 from topocli.core.errors import BackendError
 from topocli.features.extract import FeatureSpec
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
 from topocli.features.runtime import enable_determinism
@@ -59,7 +60,7 @@ class GraphTrainingConfig:
 
     backbone: str = "efficientnet-lite0"
     weights: str | None = None
-    image_size: int | None = None  # None: the images' own size
+    image_size: ImageSize = None  # N, "HxW" or None (the images' own size)
     feature_dim: int = 512  # PCA output
     # "none": the paper's features (neither normalised before nor after the PCA); "l2": each
     # feature vector L2-normalised before the PCA and again after it (a hypothesis, not the paper's)
@@ -87,6 +88,7 @@ class GraphTrainingConfig:
     lost_margin: float = 0.1
 
     def __post_init__(self) -> None:
+        self.feature_input()  # ValueError names a size the graph localizers cannot take
         if self.window < 1 or self.batch_sequences < 1:
             raise ValueError("window and batch_sequences must be >= 1")
         if self.epochs < 1 or (self.lr_step is not None and self.lr_step < 1):
@@ -99,6 +101,10 @@ class GraphTrainingConfig:
             raise ValueError("feature_norm must be 'none' or 'l2'")
         if self.subgraph_above < 0 or self.subgraph_hops < 1 or not 0 <= self.lost_below < 1:
             raise ValueError("subgraph_above >= 0, subgraph_hops >= 1, 0 <= lost_below < 1")
+
+    def feature_input(self) -> int | tuple[int, int] | None:
+        """The backbone's input (``FeatureSpec.image_size``): a fixed size or the images' own."""
+        return InputSize.parse(self.image_size).fixed("a graph localizer")
 
     @property
     def decay_step(self) -> int:

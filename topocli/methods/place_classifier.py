@@ -22,6 +22,7 @@ from torch import nn
 
 from topocli.api import Localizer, Prediction, StageTimer
 from topocli.data.model import Frame
+from topocli.features.input_size import InputSize
 from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
 from topocli.methods.training import TrainingLoop
@@ -69,16 +70,18 @@ def random_crops(
     return out
 
 
-def to_square(images: list[np.ndarray], side: int) -> list[np.ndarray]:
-    """The images resized to ``side`` × ``side`` (bilinear; those already that size as they are)."""
+def resize_images(images: list[np.ndarray], size: InputSize | int) -> list[np.ndarray]:
+    """The images resized to the input ``size`` resolves to for each (an int N: N × N;
+    bilinear; those already that size as they are)."""
     import cv2
 
-    return [
-        img
-        if img.shape[:2] == (side, side)
-        else cv2.resize(img, (side, side), interpolation=cv2.INTER_LINEAR)
-        for img in images
-    ]
+    size = InputSize.parse(size) if not isinstance(size, InputSize) else size
+    out = []
+    for img in images:
+        h, w = size.resolve(img.shape[:2])
+        same = img.shape[:2] == (h, w)
+        out.append(img if same else cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR))
+    return out
 
 
 def lightness_copies(img: np.ndarray, factors=HSV_FACTORS) -> list[np.ndarray]:

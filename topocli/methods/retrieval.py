@@ -23,7 +23,7 @@ import torch
 
 from topocli.api import FitReport, Localizer, Prediction, StageTimer
 from topocli.core.errors import BackendError
-from topocli.features.input_size import InputSize
+from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
@@ -41,7 +41,7 @@ class NetVLADConfig(SearchConfig):
     stage: str = "block10"
     # "long:L" (aspect kept, ≤ 2× upsampling), "HxW" or N (square): topocli.features.input_size;
     # long:640 gives 480 × 640 → a 30 × 40 map for 4:3 photographs, 256² → 16 × 16 for 128² renders
-    image_size: int | str = "long:640"
+    image_size: ImageSize = "long:640"
     clusters: int = 64  # K (NetVLAD: 64)
     alpha: float = 100.0  # soft-assignment sharpness of the k-means initialisation
     pca_dim: int = 0  # PCA-whitening to this many dimensions (0: none; Patch-NetVLAD 4096/512/128)
