@@ -71,6 +71,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
         [
             "tests/test_nn_contracts.py",
             "tests/test_place_classifiers.py",
+            "tests/test_training_loop.py",
             "tests/test_grnn.py",
             "tests/test_graph_baselines.py",
             "tests/test_csmg.py",
@@ -99,6 +100,8 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_csmg.py",
             "tests/test_tcgat.py",
             "tests/test_rerank.py",
+            "tests/test_training_loop.py",
+            "tests/test_nn_contracts.py",
             *BLOCKS,
         ],
     ),  # fmt: skip
