@@ -65,6 +65,7 @@ def hog_descriptor(rgb: np.ndarray, cfg: HogConfig) -> np.ndarray:
 
 class HogLocalizer(SearchesMap, Localizer):
     card = CARD
+    devices = frozenset({"cpu", "cuda", "mps"})  # numpy only: the CPU whatever the device
     Config = HogConfig
     inference_fields = SEARCH_FIELDS
 

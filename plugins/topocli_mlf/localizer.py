@@ -41,6 +41,7 @@ class MLFConfig(SearchConfig):
 
 class MLFLocalizer(SearchesMap, Localizer):
     card = CARD
+    devices = frozenset({"cpu", "cuda", "mps"})  # the backbone on the device, the rest numpy
     Config = MLFConfig
     inference_fields = SEARCH_FIELDS
 
@@ -53,7 +54,8 @@ class MLFLocalizer(SearchesMap, Localizer):
                 weights=c.weights,
                 layers=("mlf",) if c.mlf else ("last",),
                 image_size=InputSize.parse(c.image_size).fixed("mlf"),
-            )
+            ),
+            device=self.device,
         )
         self.pca: PCAProjection | None = None
         self._warm: dict = {}

@@ -48,6 +48,7 @@ def thumbnail(rgb: np.ndarray, cfg: SadConfig) -> np.ndarray:
 
 class SadLocalizer(Localizer):
     card = CARD
+    devices = frozenset({"cpu", "cuda", "mps"})  # numpy only: the CPU whatever the device
     Config = SadConfig
 
     def prepare(self, graph: TopoGraph) -> None:

@@ -150,6 +150,9 @@ class Localizer(abc.ABC):
     # Config fields that only change inference: variants differing only in these share one
     # training (``compare`` trains once and loads the weights into the others).
     inference_fields: ClassVar[frozenset[str]] = frozenset()
+    # The kinds of torch device the backend runs its work on (``--device``; ``cpu``, ``cuda``,
+    # ``mps``). A backend without torch runs on the CPU whatever the device and lists them all.
+    devices: ClassVar[frozenset[str]] = frozenset({"cpu"})
     # the plugin's BackendCard; when a class declares one, the attributes above come from it
     card: ClassVar[BackendCard | None] = None
     version: ClassVar[str] = "1"

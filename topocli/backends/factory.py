@@ -115,9 +115,13 @@ def create_backend(
     params: dict[str, dict[str, Any]] | None = None,
 ) -> Localizer:
     """Instantiate ``name[:variant][+wrapper]``, from a checkpoint when given, with the
-    ``params`` overrides that apply to it (see :func:`overrides_for`)."""
+    ``params`` overrides that apply to it (see :func:`overrides_for`), on ``device``: a torch
+    device (``cpu``, ``cuda:0``, ``mps``), or alternatives in order of preference separated by
+    ``|`` (``--device auto`` on a machine with a GPU is ``cuda:0|cpu``: the GPU for backends that
+    run on one, the CPU for the others)."""
     spec = BackendSpec.parse(spec)
     over = overrides_for(spec, params)
+    device = pick_device(backend_class(spec.name), device)
     obj = _create_base(spec, checkpoint, seed, device, over["backend"])
     for w in spec.wrappers:
         if w == "seq":
@@ -125,6 +129,19 @@ def create_backend(
         elif w == "rrf":
             obj = RRFLocalizer(obj, config_from_dict(RRFConfig, over[w], f"wrapper {w}"))
     return obj
+
+
+def pick_device(cls: type[Localizer], device: str) -> str:
+    """The first of the ``|``-separated devices whose kind ``cls`` runs on; a backend that
+    runs on none of them is refused by name (exit 2)."""
+    choices = [d.strip() for d in str(device).split("|") if d.strip()] or ["cpu"]
+    for d in choices:
+        if d.split(":", 1)[0] in cls.devices:
+            return d
+    raise BackendError(
+        f"backend {cls.name!r} runs on {', '.join(sorted(cls.devices))} only, not {device}",
+        hint="use --device cpu, or auto to take a GPU only for the backends that run on one",
+    )
 
 
 def effective_config(backend: Localizer) -> dict[str, Any]:

@@ -13,8 +13,10 @@ from topocli.cli.common import (
     CONFIG_FILE_HELP,
     OVERWRITE_HELP,
     PARAM_HELP,
+    device_option,
     gather_params,
     parse_overrides,
+    resolve_device_option,
     resolve_sets,
 )
 from topocli.cli.console import deprecated, info, out, progress_bar
@@ -25,12 +27,12 @@ from topocli.data.native import load_dataset
 SCHEMA = "topocli.policy/1"
 
 
-def _routes(ds, spec, checkpoint, params, seed, sets):
+def _routes(ds, spec, checkpoint, params, seed, sets, device="cpu"):
     """{env id: (graph, [Route, …])} with the backend's scores of every frame of ``sets``."""
     from topocli.active import Route
     from topocli.backends import create_backend
 
-    backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params)
+    backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params, device=device)
     if backend.temporal:
         raise InputError(
             f"--backend {spec}: active localisation plans from single views; {spec} keeps state "
@@ -82,8 +84,12 @@ def active_group() -> None:
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True)
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
-def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, overwrite, seed):
+@device_option
+def active_train_cmd(
+    dataset, spec, checkpoint, split, params, config, out_dir, overwrite, seed, device
+):
     """Learn a next-best-view planner on the flights of --set (one per environment)."""
+    device = resolve_device_option(device)
     from safetensors.numpy import save_file
 
     from topocli.active import ActiveConfig, Environment, train_planner
@@ -111,7 +117,7 @@ def active_train_cmd(dataset, spec, checkpoint, split, params, config, out_dir, 
     check_replaceable(
         out_dir, overwrite, reading=(Path(ds.root),), command="active train", protect_data=True
     )
-    envs = _routes(ds, spec, checkpoint, params_, seed, [split])
+    envs = _routes(ds, spec, checkpoint, params_, seed, [split], device)
     per_env = cfg.episodes
     info(f"active: {per_env} training episodes in each of {len(envs)} environments")
     arrays, meta = {}, {}
@@ -171,7 +177,8 @@ def load_policy(path: Path) -> tuple[dict, dict]:
 @click.option("--out", "out_path", type=click.Path(path_type=Path), default=None, help="JSON.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out file.")
 @click.option("--seed", type=int, default=0, show_default=True)
-def active_eval_cmd(dataset, policy_dir, split, out_path, overwrite, seed):
+@device_option
+def active_eval_cmd(dataset, policy_dir, split, out_path, overwrite, seed, device):
     """Top-1 accuracy of random actions (VPR) and of the planner (VPR + NBV) on --set."""
     from topocli.active import NNQ, ActiveConfig, Environment, evaluate
     from topocli.api import config_from_dict
@@ -184,7 +191,10 @@ def active_eval_cmd(dataset, policy_dir, split, out_path, overwrite, seed):
     cfg = config_from_dict(ActiveConfig, doc["config"], str(policy_dir / "policy.json"))
     ds = load_dataset(dataset)
     split = resolve_sets(ds, [split])[0]
-    envs = _routes(ds, doc["backend"], doc["checkpoint"], doc["params"], doc["seed"], [split])
+    device = resolve_device_option(device)
+    envs = _routes(
+        ds, doc["backend"], doc["checkpoint"], doc["params"], doc["seed"], [split], device
+    )
     missing = sorted(set(envs) - set(doc["environments"]))
     if missing:
         raise InputError(

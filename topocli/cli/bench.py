@@ -10,9 +10,11 @@ from rich.table import Table
 
 from topocli.cli.common import (
     OVERWRITE_HELP,
+    device_option,
     parse_checkpoints,
     plot_option,
     plot_target,
+    resolve_device_option,
     split_list,
 )
 from topocli.cli.console import deprecated, info, out, summarise_written, written_files
@@ -61,6 +63,7 @@ from topocli.eval.compare import checkpoint_for
 @plot_option("Also write latency.png (latency against map size) into --out.")
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
+@device_option
 def bench_cmd(
     specs: str,
     nodes: str,
@@ -73,8 +76,10 @@ def bench_cmd(
     plot: str | None,
     overwrite: bool,
     seed: int,
+    device: str,
 ) -> None:
     """Measure prepare and per-stage step latency (median, min, max over repeated runs)."""
+    device = resolve_device_option(device)
     try:
         sizes = [int(n) for n in split_list(nodes) or []]
     except ValueError:
@@ -113,6 +118,7 @@ def bench_cmd(
                 seed,
                 checkpoint_for(spec, per_spec) or (plain[0] if plain else None),
                 on_size=lambda m, spec=spec: info(f"bench: {spec} at {m} macro nodes"),
+                device=device,
             )
         )
     doc = results[0] if len(results) == 1 else {"schema": "topocli.bench-set/1", "results": results}

@@ -283,3 +283,23 @@ def with_fusion(spec: str, fusion: str | None) -> str:
     if not fusion or fusion in parsed.wrappers:
         return spec
     return str(dataclasses.replace(parsed, wrappers=(*parsed.wrappers, fusion)))
+
+
+DEVICE_HELP = (
+    "Torch device: auto (a GPU where there is one, for the backends that run on one), cpu, "
+    "cuda, cuda:N or mps."
+)
+
+
+def device_option(fn):
+    """``--device``, default auto."""
+    import click
+
+    return click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)(fn)
+
+
+def resolve_device_option(value: str) -> str:
+    """The ``--device`` value resolved against this machine (exit 2 for a device it lacks)."""
+    from topocli.features.runtime import resolve_device
+
+    return resolve_device(value)

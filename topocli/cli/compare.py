@@ -22,10 +22,12 @@ from topocli.cli.common import (
     RECALL_RADIUS_HELP,
     SEGMENTER_HELP,
     SET_HELP,
+    device_option,
     did_you_mean,
     gather_params,
     join_lists,
     parse_checkpoints,
+    resolve_device_option,
     resolve_sets,
     safe_name,
     split_list,
@@ -124,6 +126,7 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None, recall_at=
     help="A running Ray cluster to join (ray start --head prints it), e.g. 10.0.0.5:6379.",
 )
 @click.option("--seed", type=int, default=0, show_default=True)
+@device_option
 def compare_cmd(
     dataset: Path,
     backends: str | None,
@@ -146,8 +149,10 @@ def compare_cmd(
     jobs: int | None,
     address: str | None,
     seed: int,
+    device: str,
 ) -> None:
     """Compare backends on DATASET: Table I-style accuracy table and recall/latency table."""
+    device = resolve_device_option(device)
     started = time.time()
     if recall_radius is not None and recall_radius <= 0:
         raise InputError("--recall-radius must be positive")
@@ -215,6 +220,7 @@ def compare_cmd(
                 seq_runs, tmp / "predictions" / f"{safe_name(spec)}.csv"
             ),
             params=params_,
+            device=device,
             on_train=lambda spec: _training(spec, advance),
             on_train_progress=lambda msg: (info(str(msg)), advance.describe(str(msg))),
             depth=depth,

@@ -19,8 +19,10 @@ from topocli.cli.common import (
     RECALL_RADIUS_HELP,
     SEGMENTER_HELP,
     SET_HELP,
+    device_option,
     gather_params,
     join_lists,
+    resolve_device_option,
     resolve_sets,
     safe_name,
     with_depth_model,
@@ -86,6 +88,7 @@ from topocli.eval.tables import table_accuracy
 )
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
+@device_option
 def localize_cmd(
     spec: str,
     checkpoint: Path | None,
@@ -103,8 +106,10 @@ def localize_cmd(
     explain: int,
     overwrite: bool,
     seed: int,
+    device: str,
 ) -> None:
     """Localize every frame; write predictions and print metrics where ground truth exists."""
+    device = resolve_device_option(device)
     started = time.time()
     spec = with_fusion(spec, fusion)
     validate_spec(spec)
@@ -135,7 +140,7 @@ def localize_cmd(
     params_, from_file = gather_params(params, config)
     params_ = with_segmenter(with_depth_model(params_, [spec], depth_model), [spec], segmenter)
     params_ = validate_params(params_, [spec], optional=from_file)
-    backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params_)
+    backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params_, device=device)
     if explain and type(backend).explain is Localizer.explain:
         raise InputError(f"--explain: backend {spec!r} draws no explanation pictures")
     check_modalities(backend, ds.modalities(sequences=seqs), f"dataset {ds.root}")

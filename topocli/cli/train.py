@@ -14,9 +14,11 @@ from topocli.cli.common import (
     DEPTH_MODEL_HELP,
     OVERWRITE_HELP,
     PARAM_HELP,
+    device_option,
     gather_params,
     join_lists,
     parse_overrides,
+    resolve_device_option,
     resolve_sets,
     with_depth_model,
 )
@@ -46,6 +48,7 @@ from topocli.data.native import load_dataset
 @click.option("--depth-model", type=click.Path(path_type=Path), default=None, help=DEPTH_MODEL_HELP)
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP + " Never a dataset.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@device_option
 def train_cmd(
     spec: str,
     dataset: Path,
@@ -57,9 +60,11 @@ def train_cmd(
     depth_model: Path | None,
     overwrite: bool,
     seed: int,
+    device: str,
 ) -> None:
     """Train a backend on DATASET and write config.json + weights.safetensors to --out."""
     name = validate_spec(spec).name
+    device = resolve_device_option(device)
     params_, from_file = gather_params(params, config)
     if legacy_overrides:
         deprecated(
@@ -75,7 +80,7 @@ def train_cmd(
     check_replaceable(out_dir, overwrite, (Path(ds.root),), command="train", protect_data=True)
     sets = resolve_sets(ds, join_lists(train_sets) or ["train"], "--train-set")
     ds.sequences(sets)
-    backend = create_backend(spec, seed=seed, params=params_)
+    backend = create_backend(spec, seed=seed, params=params_, device=device)
     if not backend.trainable:
         backend.fit(ds, sets)  # raises the training-free message
     # Resumable training state beside the checkpoint: an interrupted run continues from it.

@@ -70,6 +70,7 @@ def bench_backend(
     checkpoint: str | None = None,
     prepare_repeats: int = 3,
     on_size: Callable[[int], None] | None = None,
+    device: str = "cpu",
 ) -> dict:
     sizes = []
     peak: float | None = None
@@ -78,7 +79,7 @@ def bench_backend(
             if on_size:
                 on_size(m)
             graph, seq = synthetic_environment(m, Path(tmp) / f"m{m}", image_size, frames, seed)
-            backend = create_backend(spec, checkpoint=checkpoint, seed=seed)
+            backend = create_backend(spec, checkpoint=checkpoint, seed=seed, device=device)
             if checkpoint is None:
                 backend.init_untrained()
             loaded = list(seq.frames(backend.modalities))

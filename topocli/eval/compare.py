@@ -149,6 +149,7 @@ def compare(
     on_prepare: Callable[[str, str], None] | None = None,
     on_prepared: Callable[[str, str], None] | None = None,
     depth: int = TOP_K,
+    device: str = "cpu",
 ) -> dict:
     """Run every backend; a backend that cannot run on this data becomes a row saying why.
 
@@ -176,7 +177,9 @@ def compare(
     rows = [_Row(spec, checkpoint_for(spec, checkpoints)) for spec in specs]
     for row in rows:  # each row's backend, built here (typos and bad settings fail fast)
         try:
-            row.backend = create_backend(row.spec, checkpoint=row.ckpt, seed=seed, params=params)
+            row.backend = create_backend(
+                row.spec, checkpoint=row.ckpt, seed=seed, params=params, device=device
+            )
             row.leaks = (
                 checkpoint_warnings(row.backend, dataset, sets, fingerprint) if row.ckpt else []
             )
@@ -323,7 +326,8 @@ class _Row:
 
 def _recipe(row: _Row, seed: int, params, state=None, info=None):
     key = f"{row.spec}|{row.ckpt}|{seed}|{id(state) if state is not None else ''}"
-    return BackendRecipe(key, row.spec, row.ckpt, seed, params, state, info)
+    device = row.backend.device  # the device the row's backend was built on
+    return BackendRecipe(key, row.spec, row.ckpt, seed, params, state, info, device)
 
 
 def _train(rows, dataset, ex, seed, params, on_train, on_train_progress) -> None:
@@ -386,15 +390,17 @@ def _extract_features(rows, dataset, seqs, ex) -> None:
         if r.error is not None:
             continue
         for p in r.backend.feature_providers(first):  # what the backend says it reads
-            specs.setdefault(repr(p.extractor.spec), (p.extractor.spec, p.extractor.batch_size))
+            specs.setdefault(
+                repr(p.extractor.spec), (p.extractor.spec, p.extractor.batch_size, p.device)
+            )
     groups = []
     for env_id in envs:
         g = dataset.environments[env_id].graph
         groups.append(tuple(str(g.view_path(i)) for i in range(g.n_micro)))
     groups += [tuple(str(rec.rgb) for rec in s.records) for s in seqs]
     jobs = [
-        FeatureJob(str(dataset.root), spec, bs, paths)
-        for spec, bs in specs.values()
+        FeatureJob(str(dataset.root), spec, bs, paths, dev)
+        for spec, bs, dev in specs.values()
         for paths in groups
         if paths
     ]

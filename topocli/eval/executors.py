@@ -51,6 +51,7 @@ class BackendRecipe:
     params: dict[str, dict] | None
     state: dict | None = field(default=None, hash=False, compare=False)  # trained weights
     train_info: dict | None = field(default=None, hash=False, compare=False)
+    device: str = "cpu"  # the torch device the row's backend runs on
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,7 @@ class FeatureJob:
     spec: Any  # topocli.features.extract.FeatureSpec
     batch_size: int
     paths: tuple[str, ...]
+    device: str = "cpu"
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,11 @@ def build_backend(recipe: BackendRecipe):
     from topocli.backends import create_backend
 
     b = create_backend(
-        recipe.spec, checkpoint=recipe.checkpoint, seed=recipe.seed, params=recipe.params
+        recipe.spec,
+        checkpoint=recipe.checkpoint,
+        seed=recipe.seed,
+        params=recipe.params,
+        device=recipe.device,
     )
     if recipe.state is not None:
         # writable copies: Ray hands arrays out read-only, and torch refuses to wrap those
@@ -147,7 +153,7 @@ def do_features(job: FeatureJob) -> int:
 
     from topocli.features.provider import FeatureProvider
 
-    provider = FeatureProvider(job.spec, batch_size=job.batch_size)
+    provider = FeatureProvider(job.spec, batch_size=job.batch_size, device=job.device)
     provider.for_paths([Path(p) for p in job.paths])
     return len(job.paths)
 

@@ -50,15 +50,16 @@ class Backbone(nn.Module):
         return [n for n, _ in self._stages]
 
     def preprocess(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """uint8 N × H × W × 3 RGB → float N × 3 × H × W, normalised for this backbone."""
+        """uint8 N × H × W × 3 RGB → float N × 3 × H × W, normalised for this backbone (on the
+        device of ``images`` when it is a tensor)."""
         x = torch.as_tensor(images)
         if x.ndim == 3:
             x = x[None]
         x = x.permute(0, 3, 1, 2).float()
         if self.input_mode == "tf":
             return (x - 127.5) / 127.5
-        mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0
-        std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0
+        mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1) * 255.0
+        std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1) * 255.0
         return (x - mean) / std
 
     def forward_stages(self, x: torch.Tensor, stages: Iterable[str]) -> dict[str, torch.Tensor]:

@@ -78,14 +78,21 @@ def set_threads() -> None:
 class FeatureExtractor:
     """Runs a backbone on uint8 RGB images and returns one float32 array per image."""
 
-    def __init__(self, spec: FeatureSpec, batch_size: int = 32, backbone: Backbone | None = None):
+    def __init__(
+        self,
+        spec: FeatureSpec,
+        batch_size: int = 32,
+        backbone: Backbone | None = None,
+        device: str = "cpu",
+    ):
         set_threads()
         self.spec = spec
         self.batch_size = batch_size
+        self.device = torch.device(device)
         model = copy.deepcopy(backbone) if backbone is not None else None
         model = model or create_backbone(spec.backbone, spec.weights)
         # inference only: batch norm folded into the convolutions (a copy; see fold_batchnorm)
-        self.model = fold_batchnorm(model.eval()).to(memory_format=torch.channels_last)
+        self.model = fold_batchnorm(model.eval()).to(self.device, memory_format=torch.channels_last)
         if spec.layers == ("mlf",):
             self.stages = self.model.block_stages()
         elif spec.layers == ("last",):
@@ -105,8 +112,10 @@ class FeatureExtractor:
 
     @torch.inference_mode()
     def forward(self, batch: np.ndarray, dtype: str = "float32") -> np.ndarray:
-        """N × H × W × 3 uint8 → N × D ``dtype`` (MLF vector, or the stage maps flattened)."""
-        x = self.model.preprocess(batch).contiguous(memory_format=torch.channels_last)
+        """N × H × W × 3 uint8 → N × D ``dtype`` (MLF vector, or the stage maps flattened),
+        computed on the extractor's device (the uint8 images go there, the features come back)."""
+        x = torch.as_tensor(batch).to(self.device)
+        x = self.model.preprocess(x).contiguous(memory_format=torch.channels_last)
         outs = self.model.forward_stages(x, self.stages)
         if self.spec.layers in (("mlf",), ("last",)):
             parts = [
@@ -115,14 +124,17 @@ class FeatureExtractor:
             ]
         else:
             parts = [outs[s].contiguous().flatten(1) for s in self.stages]
-        return torch.cat(parts, dim=1).to(getattr(torch, dtype)).numpy()
+        return torch.cat(parts, dim=1).to(getattr(torch, dtype)).cpu().numpy()
 
     def stage_shapes(self, size: int | tuple[int, int]) -> dict[str, tuple[int, ...]]:
         """Output shape (C, H, W) of each requested stage for a ``size``² or (H, W) input."""
         h, w = (size, size) if isinstance(size, int) else size
         with torch.inference_mode():
             outs = self.model.forward_stages(
-                self.model.preprocess(np.zeros((1, h, w, 3), np.uint8)), self.stages
+                self.model.preprocess(
+                    torch.zeros((1, h, w, 3), dtype=torch.uint8, device=self.device)
+                ),
+                self.stages,
             )
         return {s: tuple(v.shape[1:]) for s, v in outs.items()}
 

@@ -28,8 +28,11 @@ def dataset_root_of(directory: Path) -> Path | None:
 
 
 class FeatureProvider:
-    def __init__(self, spec: FeatureSpec, batch_size: int = 32, use_cache: bool = True):
-        self.extractor = FeatureExtractor(spec, batch_size=batch_size)
+    def __init__(
+        self, spec: FeatureSpec, batch_size: int = 32, use_cache: bool = True, device: str = "cpu"
+    ):
+        self.extractor = FeatureExtractor(spec, batch_size=batch_size, device=device)
+        self.device = device
         self.use_cache = use_cache
         self._caches: dict[Path, FeatureCache] = {}
 

@@ -21,11 +21,17 @@ class StageMaps:
     ``input_hw`` and ``cell_px`` describe the current input size."""
 
     def setup_stage_maps(
-        self, backbone: str, weights: str | None, stage: str, image_size: ImageSize
+        self,
+        backbone: str,
+        weights: str | None,
+        stage: str,
+        image_size: ImageSize,
+        device: str = "cpu",
     ) -> None:
         self.input_size = InputSize.parse(image_size)
         self._spec = FeatureSpec(backbone=backbone, weights=weights, layers=(stage,))
         self._providers: dict[tuple[int, int], FeatureProvider] = {}
+        self._device = device
         self.input_hw: tuple[int, int] | None = None
         self.use_input_size((64, 64))  # the stage's channels; every map resolves its own size
 
@@ -35,7 +41,8 @@ class StageMaps:
         if hw == self.input_hw:
             return
         if hw not in self._providers:
-            self._providers[hw] = FeatureProvider(dataclasses.replace(self._spec, image_size=hw))
+            spec = dataclasses.replace(self._spec, image_size=hw)
+            self._providers[hw] = FeatureProvider(spec, device=self._device)
         self.provider = self._providers[hw]
         self.input_hw = hw
         self.map_shape = self.provider.stage_shape(hw)

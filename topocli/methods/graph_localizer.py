@@ -161,7 +161,7 @@ class GraphLocalizer(Localizer):
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
         enable_determinism()
-        self.provider = FeatureProvider(self.feature_spec())
+        self.provider = FeatureProvider(self.feature_spec(), device=self.device)
         torch.manual_seed(seed)
         self.model = self.build_model()
         self.pca: PCAProjection | None = None

@@ -1,0 +1,103 @@
+"""``--device``: resolved once against the machine (a device it lacks is one line, exit 2),
+each backend built on the first device it runs on, and the CPU results unchanged."""
+
+import json
+
+import pytest
+import torch
+
+from topocli.api import Localizer
+from topocli.backends import backend_class, create_backend, installed_backends
+from topocli.backends.factory import pick_device
+from topocli.core.errors import BackendError, InputError
+from topocli.features.runtime import resolve_device
+
+pytestmark = pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without CUDA")
+
+
+def test_device_values_resolve_against_this_machine():
+    assert resolve_device("auto") == "cpu" and resolve_device(None) == "cpu"
+    assert resolve_device(" CPU ") == "cpu"
+    for value, message in (
+        ("cuda", "--device cuda: this machine has 0 CUDA devices"),
+        ("cuda:1", "--device cuda:1: this machine has 0 CUDA devices"),
+        ("gpu", "--device 'gpu': expected auto, cpu, cuda, cuda:N or mps"),
+        ("cuda:x", "--device 'cuda:x': expected auto, cpu, cuda, cuda:N or mps"),
+    ):
+        with pytest.raises(InputError) as e:
+            resolve_device(value)
+        assert e.value.message == message
+    if not torch.backends.mps.is_available():
+        with pytest.raises(InputError, match="no MPS device"):
+            resolve_device("mps")
+
+
+class _CpuOnly(Localizer):
+    name = "cpu-only"
+
+    def prepare(self, graph):  # pragma: no cover - never run
+        pass
+
+    def step(self, frame):  # pragma: no cover - never run
+        pass
+
+
+class _Anywhere(_CpuOnly):
+    name = "anywhere"
+    devices = frozenset({"cpu", "cuda", "mps"})
+
+
+def test_each_backend_takes_the_first_device_it_runs_on():
+    assert pick_device(_Anywhere, "cuda:0|cpu") == "cuda:0"
+    assert pick_device(_CpuOnly, "cuda:0|cpu") == "cpu"  # --device auto with a GPU
+    assert pick_device(_CpuOnly, "cpu") == "cpu"
+    with pytest.raises(BackendError) as e:
+        pick_device(_CpuOnly, "cuda:1")
+    assert e.value.message == "backend 'cpu-only' runs on cpu only, not cuda:1"
+    # every backend runs on the CPU; numpy-only ones and MLF on any device
+    runs_anywhere = {
+        n for n in installed_backends() if backend_class(n).devices >= {"cpu", "cuda", "mps"}
+    }
+    assert all("cpu" in backend_class(n).devices for n in installed_backends())
+    assert {"sad", "hog", "mlf"} <= runs_anywhere
+    assert create_backend("sad", device="cuda:0|cpu").device == "cuda:0"  # numpy: no torch
+
+
+@pytest.mark.parametrize("command", ["train", "localize", "compare", "bench"])
+def test_a_device_the_machine_lacks_is_one_line_and_exit_2(command, cli, tiny_dataset, tmp_path):
+    args = {
+        "train": ["train", "--backend", "netvlad", tiny_dataset, "--out", tmp_path / "o"],
+        "localize": ["localize", "--backend", "sad", tiny_dataset, "--out", tmp_path / "o"],
+        "compare": ["compare", tiny_dataset, "--backends", "sad", "--out", tmp_path / "o"],
+        "bench": ["bench", "--backend", "sad", "--out", tmp_path / "o"],
+    }[command]
+    r = cli(*args, "--device", "cuda:0")
+    assert r.code == 2, r
+    lines = [line for line in r.err.splitlines() if line.strip()]
+    assert "--device cuda:0: this machine has 0 CUDA devices" in lines[0]
+    assert "Traceback" not in r.err and not (tmp_path / "o").exists()
+
+
+def test_every_torch_command_takes_a_device(cli):
+    for args in (["train"], ["localize"], ["compare"], ["bench"], ["active", "train"],
+                 ["active", "eval"]):  # fmt: skip
+        r = cli(*args, "--help")
+        assert r.code == 0 and "--device" in r.out and "auto" in r.out, args
+
+
+def test_device_cpu_and_auto_give_todays_results(cli, tiny_dataset, tmp_path):
+    docs = {}
+    for name, extra in (
+        ("default", []),
+        ("cpu", ["--device", "cpu"]),
+        ("auto", ["--device", "auto"]),
+    ):
+        out = tmp_path / name
+        r = cli("compare", tiny_dataset, "--backends", "sad,mlf:map", "--out", out, *extra)
+        assert r.code == 0, r
+        doc = json.loads((out / "results.json").read_text())
+        docs[name] = [
+            (b["spec"], {s: v["metrics"] for s, v in b["sets"].items()}) for b in doc["backends"]
+        ]
+    assert docs["cpu"] == docs["default"] == docs["auto"]
+    assert [spec for spec, _ in docs["cpu"]] == ["sad", "mlf:map"]
