@@ -3,6 +3,7 @@ each backend built on the first device it runs on, and the CPU results unchanged
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -101,3 +102,28 @@ def test_device_cpu_and_auto_give_todays_results(cli, tiny_dataset, tmp_path):
         ]
     assert docs["cpu"] == docs["default"] == docs["auto"]
     assert [spec for spec, _ in docs["cpu"]] == ["sad", "mlf:map"]
+
+
+@pytest.mark.parametrize("name", ["grnn", "goln", "stgln"])
+def test_the_graph_localizers_make_every_tensor_on_the_device_of_their_inputs(name, tiny_dataset):
+    """With torch's default device set to ``meta``, a tensor made without naming its device
+    lands there and the first operation with the model's CPU tensors fails: training,
+    preparing and stepping must name the device of everything they make (what runs them on a
+    GPU). A dropped ``device=`` in ST-GLN's Chebyshev basis failed this."""
+    from helpers import SMALL_GRNN
+
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset)
+    params = {"grnn": dict(SMALL_GRNN, epochs=2)}.get(name, {"epochs": 2, "feature_dim": 16})
+    b = create_backend(name, params={name: params})
+    seq = ds.sequences(["test"])[0]
+    torch.set_default_device("meta")
+    try:
+        b.fit(ds, ["train"])
+        b.prepare(ds.environments[seq.env_id].graph)
+        preds = b.localize(seq)
+    finally:
+        torch.set_default_device("cpu")
+    assert len(preds) == len(seq) and all(np.isfinite(p.scores).all() for p in preds)
+    assert b.devices == {"cpu", "cuda", "mps"}

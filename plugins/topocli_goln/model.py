@@ -42,21 +42,22 @@ class EdgeSet:
     def of(cls, batch: GraphBatch) -> EdgeSet:
         if batch.adj_op is None:
             raise ValueError("EdgeSet needs a GraphBatch built with the 'adj' operator")
-        crow = batch.adj_op.crow_indices().numpy()
-        send = batch.adj_op.col_indices().numpy()
+        device = batch.adj_op.device  # built on the CPU, then moved where the batch is
+        crow = batch.adj_op.crow_indices().cpu().numpy()
+        send = batch.adj_op.col_indices().cpu().numpy()
         deg = np.diff(crow)
         recv = np.repeat(np.arange(len(deg)), deg)
         n, e = len(deg), len(send)
         w = (1.0 / np.maximum(deg, 1))[recv].astype(np.float32)
         mean = sparse.csr_matrix((w, (recv, np.arange(e))), shape=(n, e))
-        seg = batch.segment.numpy()[recv]
+        seg = batch.segment.cpu().numpy()[recv]
         counts = np.maximum(np.bincount(seg, minlength=batch.n_graphs), 1).astype(np.float32)
         return cls(
-            torch.from_numpy(recv.astype(np.int64)),
-            torch.from_numpy(send.astype(np.int64)),
-            sparse_to_torch(mean),
-            torch.from_numpy(seg.astype(np.int64)),
-            torch.from_numpy(counts),
+            torch.from_numpy(recv.astype(np.int64)).to(device),
+            torch.from_numpy(send.astype(np.int64)).to(device),
+            sparse_to_torch(mean).to(device),
+            torch.from_numpy(seg.astype(np.int64)).to(device),
+            torch.from_numpy(counts).to(device),
         )
 
     def segment_mean(self, e: torch.Tensor) -> torch.Tensor:

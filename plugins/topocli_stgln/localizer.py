@@ -43,7 +43,7 @@ class STGLN(nn.Module):
     def precompute(self, x: torch.Tensor, batch: GraphBatch) -> dict:
         lap = batch.cheb_op
         tx = chebyshev_basis(x, lap, self.k)
-        t1 = chebyshev_basis(torch.ones(x.shape[0], 1, dtype=x.dtype), lap, self.k)
+        t1 = chebyshev_basis(torch.ones(x.shape[0], 1, dtype=x.dtype, device=x.device), lap, self.k)
         wx, _, _ = self._weights()
         gx = sum(t @ w.T for t, w in zip(tx, wx, strict=True)) + self.lstm.conv_x.bias
         return {"gx": gx, "tx": torch.cat(tx, dim=1), "t1": torch.cat(t1, dim=1)}

@@ -155,6 +155,8 @@ class GraphLocalizer(Localizer):
     """Base of the learned graph localizers; subclasses give the features and the network."""
 
     trainable = True
+    # network, features and training on the device (GRNN's consistency module: the CPU)
+    devices = frozenset({"cpu", "cuda", "mps"})
     inference_fields = SUBGRAPH_FIELDS
     graph_ops: ClassVar[tuple[str, ...]] = ("mean", "gcn")  # GraphBatch operators the net uses
 
@@ -163,7 +165,7 @@ class GraphLocalizer(Localizer):
         enable_determinism()
         self.provider = FeatureProvider(self.feature_spec(), device=self.device)
         torch.manual_seed(seed)
-        self.model = self.build_model()
+        self.model = self.build_model().to(self.device)
         self.pca: PCAProjection | None = None
         self.prepared: Any = None
         self.windows: SubgraphStepper | None = None
@@ -197,7 +199,7 @@ class GraphLocalizer(Localizer):
         )
 
     def _batch(self, graphs: list[TopoGraph], cache: dict | None = None) -> GraphBatch:
-        return GraphBatch.of(graphs, cache, self.graph_ops)
+        return GraphBatch.of(graphs, cache, self.graph_ops).to(self.device)
 
     # -- training ---------------------------------------------------------------------------
     def fit(self, data, sets=("train",), progress=None) -> FitReport:
@@ -227,19 +229,22 @@ class GraphLocalizer(Localizer):
             )
             self.config = c = replace(c, feature_dim=len(node_stack))
             torch.manual_seed(self.seed)
-            self.model = self.build_model()
+            self.model = self.build_model().to(self.device)
         if c.feature_norm == "l2":
             node_stack = unit_rows(node_stack)
         self.pca = PCAProjection.fit(node_stack, c.feature_dim, seed=self.seed)
         del node_stack
-        nodes = {e: torch.from_numpy(self._project(f)) for e, f in raw_nodes.items()}
+        dev = self.device
+        nodes = {e: torch.from_numpy(self._project(f)).to(dev) for e, f in raw_nodes.items()}
         del raw_nodes
         say(f"{self.name}: features of {sum(len(s) for s in seqs)} training frames")
         frames = [
-            torch.from_numpy(self._project(self.provider.for_paths([r.rgb for r in s.records])))
+            torch.from_numpy(self._project(self.provider.for_paths([r.rgb for r in s.records]))).to(
+                dev
+            )
             for s in seqs
         ]
-        targets = [torch.tensor([r.gt_micro for r in s.records]) for s in seqs]
+        targets = [torch.tensor([r.gt_micro for r in s.records], device=dev) for s in seqs]
         # Hold out whole training scenes for validation.
         evaluated = {s.env_id for name, ss in data.sets.items() if name not in sets for s in ss}
         val, train, held = validation_split(seqs, evaluated, c.validation, rng)
@@ -323,7 +328,7 @@ class GraphLocalizer(Localizer):
         c = self.config
         batch = self._batch([graphs[seqs[k].env_id] for k in chunk], op_cache)
         x = torch.cat([nodes[seqs[k].env_id] for k in chunk])
-        offsets = torch.from_numpy(batch.offsets[:-1])
+        offsets = torch.from_numpy(batch.offsets[:-1]).to(self.device)
         lengths = [len(seqs[k]) for k in chunk]
         state, total, count = None, 0.0, 0
         for t0 in range(0, max(lengths), c.window):
@@ -336,9 +341,9 @@ class GraphLocalizer(Localizer):
                     [frames[k][min(t, n_k - 1)] for k, n_k in zip(chunk, lengths, strict=True)]
                 )
                 logp, state = self.model(x, u, batch, state, pre)
-                tgt = torch.tensor(
+                tgt = torch.stack(
                     [
-                        int(targets[k][t]) if t < n_k else -1
+                        targets[k][t] if t < n_k else targets[k].new_tensor(-1)
                         for k, n_k in zip(chunk, lengths, strict=True)
                     ]
                 )
@@ -382,7 +387,9 @@ class GraphLocalizer(Localizer):
             raise BackendError(
                 f"{self.name}: not trained (no PCA, no weights): run topocli train first"
             )
-        state = {f"{self.name}.{k}": v.detach().numpy() for k, v in self.model.state_dict().items()}
+        state = {
+            f"{self.name}.{k}": v.detach().cpu().numpy() for k, v in self.model.state_dict().items()
+        }
         state.update(self.pca.state_dict("pca."))
         return state
 
@@ -390,7 +397,7 @@ class GraphLocalizer(Localizer):
         dim = int(state["pca.components"].shape[0]) if "pca.components" in state else None
         if dim is not None and dim != self.config.feature_dim:  # fit() shrank the PCA
             self.config = replace(self.config, feature_dim=dim)
-            self.model = self.build_model()
+            self.model = self.build_model().to(self.device)
         prefix = f"{self.name}."
         self.model.load_state_dict(
             {
@@ -433,9 +440,11 @@ class GraphLocalizer(Localizer):
                 lambda sub, rows: self.model.prepare(rows, self._batch([sub])),
                 self.config,
                 self.seed,
+                self.device,
             )
         else:
-            self.prepared = self.model.prepare(torch.from_numpy(x), self._batch([graph]))
+            x_t = torch.from_numpy(x).to(self.device)
+            self.prepared = self.model.prepare(x_t, self._batch([graph]))
         self.reset()
 
     def reset(self) -> None:
@@ -457,12 +466,12 @@ class GraphLocalizer(Localizer):
         """Features and one step of the network: (the micro ids it ran on — every node, or a
         large map's window — and their probabilities)."""
         with timer("extract"):
-            u = torch.from_numpy(self.frame_features(frame))
+            u = torch.from_numpy(self.frame_features(frame)).to(self.device)
         with timer("localize"):
             if self.windows is not None:
                 return self.windows.step(u)
             logp, self._state = self.prepared.step(u, self._state)
-            return np.arange(self.graph.n_micro), logp.exp().numpy().astype(np.float64)
+            return np.arange(self.graph.n_micro), logp.exp().cpu().numpy().astype(np.float64)
 
     def step(self, frame) -> Prediction:
         timer = StageTimer()
@@ -498,7 +507,7 @@ class PreparedModel:
     def flops_per_step(self) -> int:
         """A step from a non-initial state (a recurrent network's state products included)."""
         if self._flops is None:
-            u = torch.zeros(1, self.x.shape[1])
+            u = torch.zeros(1, self.x.shape[1], device=self.x.device)
             _, state = self.step(u, None)
             self._flops = count_flops(self.step, u, state)
         return self._flops

@@ -36,11 +36,13 @@ class Window:
     """One prepared k-hop window: its micro ids in the full graph, each one's hop count from
     the centre, and the network's step."""
 
-    def __init__(self, micro: np.ndarray, depth: np.ndarray, prepared: Any, macros=()):
+    def __init__(
+        self, micro: np.ndarray, depth: np.ndarray, prepared: Any, macros=(), device="cpu"
+    ):
         self.micro = micro
         self.macros = frozenset(int(m) for m in macros)
         self.depth = depth
-        self.micro_t = torch.from_numpy(micro)
+        self.micro_t = torch.from_numpy(micro).to(device)
         self.prepared = prepared
 
 
@@ -48,15 +50,18 @@ class SubgraphStepper:
     """Steps ``prepare_fn``'s network on k-hop windows of ``graph`` (see the module docstring).
 
     ``prepare_fn(sub_graph, x_rows)`` prepares the network on a subgraph with the node features
-    ``x_rows`` (its rows of the full feature matrix ``x``).
+    ``x_rows`` (its rows of the full feature matrix ``x``, on ``device``).
     """
 
     CACHE = 64
 
-    def __init__(self, graph: TopoGraph, x: np.ndarray, prepare_fn, config, seed: int = 0):
+    def __init__(
+        self, graph: TopoGraph, x: np.ndarray, prepare_fn, config, seed: int = 0, device="cpu"
+    ):
         from topocli.search.index import MapIndex, SearchConfig
 
         self.graph, self.x, self.prepare_fn = graph, x, prepare_fn
+        self.device = torch.device(device)
         self.hops, self.lost_below = config.subgraph_hops, config.lost_below
         self.lost_margin = config.lost_margin
         self.xn = unit_rows(np.asarray(x, dtype=np.float32))
@@ -78,8 +83,8 @@ class SubgraphStepper:
             macros, hops = self.graph.within_hops(centre, self.hops)
             sub, micro = self.graph.subgraph(macros)
             depth = hops[np.searchsorted(macros, self.graph.macro_of[micro])]
-            prepared = self.prepare_fn(sub, torch.from_numpy(self.x[micro]))
-            win = Window(micro, depth, prepared, macros)
+            prepared = self.prepare_fn(sub, torch.from_numpy(self.x[micro]).to(self.device))
+            win = Window(micro, depth, prepared, macros, self.device)
             self._windows[centre] = win
             while len(self._windows) > self.CACHE:
                 self._windows.popitem(last=False)
@@ -90,7 +95,7 @@ class SubgraphStepper:
     def step(self, u: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """(the window's micro ids, their probabilities) for the frame features ``u`` (1 × d)."""
         self.steps += 1
-        q = unit_rows(u.numpy().reshape(1, -1))[0]
+        q = unit_rows(u.cpu().numpy().reshape(1, -1))[0]
         # the micro node most like the frame, map-wide: searched when the first frame or a lost
         # test needs it (every frame with the similarity test on, only on doubt without it)
         nearest = None if self.centre is not None and self.lost_margin < 0 else self._nearest(q)
@@ -130,7 +135,7 @@ class SubgraphStepper:
     def _step_on(self, win: Window, u: torch.Tensor) -> np.ndarray:
         logp, new = win.prepared.step(u, _gather(self.state, win.micro_t))
         self.state = _scatter(self.state, new, win.micro_t, self.graph.n_micro)
-        return logp.exp().numpy().astype(np.float64)
+        return logp.exp().cpu().numpy().astype(np.float64)
 
 
 def _gather(state: Any, rows: torch.Tensor) -> Any:
@@ -149,6 +154,6 @@ def _scatter(state: Any, new: Any, rows: torch.Tensor, n: int) -> Any:
         old = state if isinstance(state, tuple) else (None,) * len(new)
         return tuple(_scatter(o, s, rows, n) for o, s in zip(old, new, strict=True))
     if state is None:
-        state = torch.zeros((n, *new.shape[1:]), dtype=new.dtype)
+        state = torch.zeros((n, *new.shape[1:]), dtype=new.dtype, device=new.device)
     state.index_copy_(0, rows, new)
     return state

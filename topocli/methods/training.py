@@ -173,14 +173,16 @@ class TrainingLoop:
         from safetensors.torch import save_file
 
         tensors = {
-            f"model.{k}": v.detach().contiguous() for k, v in self.module.state_dict().items()
+            f"model.{k}": v.detach().cpu().contiguous() for k, v in self.module.state_dict().items()
         }
         for pid, st in self.opt.state_dict()["state"].items():
             for name, v in st.items():
                 if v is not None:
-                    tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).contiguous()
+                    tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).cpu().contiguous()
         if self._best is not None:
-            tensors.update({f"best.{k}": v.contiguous() for k, v in self._best["state"].items()})
+            tensors.update(
+                {f"best.{k}": v.cpu().contiguous() for k, v in self._best["state"].items()}
+            )
         tensors["torch_rng"] = torch.get_rng_state()
         meta = {STATE_KEY: json.dumps(self._record())}
         self.state_path.parent.mkdir(parents=True, exist_ok=True)

@@ -42,6 +42,7 @@ def sparse_to_torch(m: sparse.spmatrix) -> torch.Tensor:
             torch.from_numpy(m.indices.astype(np.int64)),
             torch.from_numpy(m.data),
             size=m.shape,
+            device="cpu",  # built on the CPU; GraphBatch.to moves a batch to its device
             check_invariants=False,
         )
 
@@ -170,7 +171,8 @@ OPERATORS = {
 
 def segment_mean(x: torch.Tensor, segment: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
     """len(counts) × D mean of the rows of x that share a segment index (counts: rows each)."""
-    out = torch.zeros(len(counts), x.shape[1], dtype=x.dtype).index_add_(0, segment, x)
+    out = torch.zeros(len(counts), x.shape[1], dtype=x.dtype, device=x.device)
+    out = out.index_add_(0, segment, x)
     return out / counts[:, None]
 
 
@@ -238,9 +240,31 @@ class GraphBatch:
             yaw,
         )
 
+    def to(self, device: str | torch.device) -> GraphBatch:
+        """The batch with its operators and per-node tensors on ``device`` (itself when they
+        are there already)."""
+        device = torch.device(device)
+        if self.segment.device == device:
+            return self
+
+        def move(t):
+            return None if t is None else t.to(device)
+
+        return GraphBatch(
+            move(self.mean_op),
+            move(self.gcn_op),
+            move(self.segment),
+            self.offsets,
+            self.macro_of,
+            move(self.adj_op),
+            move(self.cheb_op),
+            move(self.position),
+            move(self.yaw),
+        )
+
     def segment_mean(self, x: torch.Tensor) -> torch.Tensor:
         """G × D mean of each graph's rows."""
-        counts = torch.from_numpy(np.diff(self.offsets)).to(x.dtype)
+        counts = torch.from_numpy(np.diff(self.offsets)).to(x.device, x.dtype)
         return segment_mean(x, self.segment, counts)
 
     def memoized(self, key: str, build):
@@ -256,10 +280,10 @@ class GraphBatch:
 
     def log_softmax(self, logits: torch.Tensor) -> torch.Tensor:
         """Log-softmax of N node logits within each graph (softmax over that graph's nodes)."""
-        big = torch.full((self.n_graphs,), -torch.inf, dtype=logits.dtype)
+        big = torch.full((self.n_graphs,), -torch.inf, dtype=logits.dtype, device=logits.device)
         big = big.scatter_reduce(0, self.segment, logits.detach(), reduce="amax")
         shifted = logits - big[self.segment]
-        denom = torch.zeros(self.n_graphs, dtype=logits.dtype).index_add_(
+        denom = torch.zeros(self.n_graphs, dtype=logits.dtype, device=logits.device).index_add_(
             0, self.segment, shifted.exp()
         )
         return shifted - denom.log()[self.segment]
