@@ -266,3 +266,25 @@ def seeded_state_dict(shapes: dict[str, tuple[int, ...]], seed: int = 0) -> dict
             v = rng.normal(0.0, 0.1, shape)
         out[key] = v.astype(np.float32)
     return out
+
+
+class Killed(BaseException):
+    """A kill, as a test raises it (not an Exception: nothing under test catches it)."""
+
+
+def kill_after_writes(monkeypatch, n: int) -> list[str]:
+    """Make the training loop's n-th state write land, then kill the run (raise
+    :class:`Killed`); the names of the files written are returned as they come."""
+    import topocli.methods.training as training
+
+    real, calls = training.write_with_atomic, []
+
+    def dies(path, writer, **kw):
+        out = real(path, writer, **kw)
+        calls.append(Path(path).name)
+        if len(calls) == n:
+            raise Killed
+        return out
+
+    monkeypatch.setattr(training, "write_with_atomic", dies)
+    return calls

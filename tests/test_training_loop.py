@@ -2,21 +2,14 @@
 validation epoch kept, early stopping, the schedule's rate, and a resumable state in one file
 that a killed run of every trainable backend resumes to the weights of an uninterrupted run."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
-from helpers import SMALL_GRNN
+from helpers import SMALL_GRNN, Killed, kill_after_writes
 
-import topocli.methods.training as training
 from topocli.backends import create_backend
 from topocli.data.native import load_dataset
 from topocli.methods.training import TrainingLoop, state_key
-
-
-class _Killed(BaseException):
-    pass
 
 
 def _toy(tmp_path=None, epochs=4, **kw):
@@ -98,17 +91,8 @@ def test_a_killed_run_resumes_to_the_uninterrupted_weights_rate_and_draws(tmp_pa
 
     part, epoch, _ = _toy(tmp_path, epochs=5)
     part.sched = torch.optim.lr_scheduler.StepLR(part.opt, step_size=2, gamma=0.5)
-    real, calls = training.write_with_atomic, []
-
-    def dies_after_third(path, writer, **kw):
-        out = real(path, writer, **kw)
-        calls.append(1)
-        if len(calls) == 3:
-            raise _Killed
-        return out
-
-    monkeypatch.setattr(training, "write_with_atomic", dies_after_third)
-    with pytest.raises(_Killed):
+    kill_after_writes(monkeypatch, 3)
+    with pytest.raises(Killed):
         part.run(epoch)
     monkeypatch.undo()
     again, epoch, net = _toy(tmp_path, epochs=5)
@@ -196,19 +180,10 @@ def test_each_trainable_backend_killed_after_an_epoch_resumes_to_the_same_weight
     ref.fit(ds, ["train"])
     want = ref.state_dict()
 
-    real, calls = training.write_with_atomic, []
-
-    def dies_after_second(path, writer, **kw):
-        out = real(path, writer, **kw)
-        calls.append(Path(path).name)
-        if len(calls) == 2:
-            raise _Killed
-        return out
-
     part = create_backend(name, params=params, seed=0)
     part.work_dir = tmp_path / "w"
-    monkeypatch.setattr(training, "write_with_atomic", dies_after_second)
-    with pytest.raises(_Killed):
+    calls = kill_after_writes(monkeypatch, 2)
+    with pytest.raises(Killed):
         part.fit(ds, ["train"])
     monkeypatch.undo()
     assert calls == [f"{name}-train.safetensors"] * 2  # killed after epoch 2 of 3 landed

@@ -3,13 +3,13 @@ in proportion, validation on held-out *scenes*, early stopping, the best epoch k
 schedule recorded, and the decayed rate restored on resume."""
 
 import json
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 from helpers import SMALL_GRNN as SMALL
+from helpers import Killed, kill_after_writes
 from topocli_grnn import GRNNConfig, GRNNLocalizer
 
 from topocli.data.native import load_dataset
@@ -136,37 +136,22 @@ def _edit_state(path, edit) -> dict:
     return doc
 
 
-class _Killed(BaseException):
-    pass
-
-
 def test_killed_just_after_an_epochs_state_lands_resumes_to_the_same_weights(
     tiny_dataset, tmp_path, monkeypatch
 ):
     """The state is one file: the instant after any epoch's rename is a consistent place to
     stop. (It was weights and record in two files renamed one after the other; a kill between
     them made the resumed run train that epoch twice, 1e-4 off an uninterrupted run.)"""
-    import topocli.methods.training as gl
-
     ds = load_dataset(tiny_dataset)
     cfg = dict(SMALL, epochs=5, dropout=0.0)
     ref = GRNNLocalizer(GRNNConfig(**cfg))
     ref.fit(ds, ["train"])
     want = {k: v.clone() for k, v in ref.model.state_dict().items()}
 
-    real, calls = gl.write_with_atomic, []
-
-    def dies_after_third(path, writer, **kw):
-        out = real(path, writer, **kw)
-        calls.append(Path(path).name)
-        if len(calls) == 3:
-            raise _Killed
-        return out
-
-    monkeypatch.setattr(gl, "write_with_atomic", dies_after_third)
+    kill_after_writes(monkeypatch, 3)
     part = GRNNLocalizer(GRNNConfig(**cfg))
     part.work_dir = tmp_path / "w"
-    with pytest.raises(_Killed):
+    with pytest.raises(Killed):
         part.fit(ds, ["train"])
     monkeypatch.undo()
     assert sorted(p.name for p in (tmp_path / "w").iterdir()) == ["grnn-train.safetensors"]

@@ -17,7 +17,7 @@ from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.methods.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
-from topocli.methods.training import TrainingLoop, state_key
+from topocli.methods.training import TrainingLoop
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 from topocli_csmg import CARD
 from topocli_csmg.model import CSMGNet, count_flops, csmg_loss
@@ -151,21 +151,8 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
                 n += len(batch)
             return {"loss": total / max(n, 1)}
 
-        key, defaults = state_key(
-            c, {"dataset": str(Path(data.root).resolve()), "anchors": len(anchors)}
-        )
-        loop = TrainingLoop(
-            "csmg",
-            self.net,
-            opt,
-            epochs=c.epochs,
-            seed=self.seed,
-            key=key,
-            defaults=defaults,
-            state_path=None if self.work_dir is None else self.work_dir / "csmg-train.safetensors",
-            rng=rng,
-            say=progress,
-        )
+        data_key = {"dataset": str(Path(data.root).resolve()), "anchors": len(anchors)}
+        loop = TrainingLoop.for_backend(self, self.net, opt, data_key, rng=rng, say=progress)
         history = loop.run(train_epoch).history
         self.initialised = True
         self.train_info = {

@@ -28,7 +28,7 @@ from topocli.features.scene_graph import (
 )
 from topocli.graph.model import TopoGraph
 from topocli.methods.place_classifier import random_crops
-from topocli.methods.training import TrainingLoop
+from topocli.methods.training import TrainingLoop, minibatch_epoch
 from topocli_s2g import CARD
 
 __all__ = ["METHODS", "S2GConfig", "S2GLocalizer", "S2GNet", "crop_views"]
@@ -220,16 +220,14 @@ class S2GLocalizer(Localizer):
 
         def train_epoch(epoch: int) -> dict:
             order = torch.randperm(len(data), generator=gen).numpy()
-            total = 0.0
-            for start in range(0, len(order), c.batch):
-                idx = order[start : start + c.batch]
-                logits = self.net(*collate([data[j] for j in idx]))
-                loss = nn.functional.cross_entropy(logits, y[idx])
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(idx)
-            return {"loss": total / max(len(order), 1)}
+            return minibatch_epoch(
+                order,
+                c.batch,
+                lambda idx: nn.functional.cross_entropy(
+                    self.net(*collate([data[j] for j in idx])), y[idx]
+                ),
+                opt,
+            )
 
         self.net.train()
         # fitted per map in prepare: nothing to resume, the epochs' losses recorded

@@ -17,7 +17,7 @@ from topocli.features.input_size import InputSize
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
-from topocli.methods.training import TrainingLoop, state_key
+from topocli.methods.training import TrainingLoop
 from topocli.search.index import SEARCH_FIELDS, SearchesMap
 from topocli_tcgat import CARD
 from topocli_tcgat.config import DEFAULT_LEVELS, TCGATConfig
@@ -199,21 +199,9 @@ class TCGATLocalizer(SearchesMap, Localizer):
             loss, n = self._epoch(graphs, queries, envs, rng, opt, triplet_ranking_loss)
             return {"loss": loss, "triplets": n}
 
-        key, defaults = state_key(
-            c, {"dataset": str(Path(data.root).resolve()), "environments": envs}
-        )
-        loop = TrainingLoop(
-            "tcgat",
-            self.net,
-            opt,
-            scheduler=sched,
-            epochs=c.epochs,
-            seed=self.seed,
-            key=key,
-            defaults=defaults,
-            state_path=None if self.work_dir is None else self.work_dir / "tcgat-train.safetensors",
-            rng=rng,
-            say=progress,
+        data_key = {"dataset": str(Path(data.root).resolve()), "environments": envs}
+        loop = TrainingLoop.for_backend(
+            self, self.net, opt, data_key, scheduler=sched, rng=rng, say=progress
         )
         history = loop.run(train_epoch).history
         self._fit_pca(graphs, queries, envs, rng)

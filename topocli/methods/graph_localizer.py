@@ -41,7 +41,7 @@ from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
 from topocli.methods.layers.graph import GraphBatch
 from topocli.methods.subgraph import SubgraphStepper
-from topocli.methods.training import TrainingLoop, state_key
+from topocli.methods.training import TrainingLoop
 
 
 class GraphModel(Protocol):
@@ -255,19 +255,13 @@ class GraphLocalizer(Localizer):
             )
         opt = torch.optim.Adam(self.model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c.decay_step, gamma=c.lr_decay)
-        key, defaults = state_key(
-            c, {"dataset": str(Path(data.root).resolve()), "sequences": len(seqs)}
-        )
-        loop = TrainingLoop(
-            self.name,
+        data_key = {"dataset": str(Path(data.root).resolve()), "sequences": len(seqs)}
+        loop = TrainingLoop.for_backend(
+            self,
             self.model,
             opt,
+            data_key,
             scheduler=sched,
-            epochs=c.epochs,
-            seed=self.seed,
-            key=key,
-            defaults=defaults,
-            state_path=self._state_path(),
             patience=c.patience,
             keep_best=c.keep_best,
             say=say,
@@ -373,13 +367,6 @@ class GraphLocalizer(Localizer):
                     n += 1
         self.model.train()
         return hits / max(n, 1)
-
-    # The resumable training state (topocli.methods.training) lives in ``self.work_dir``,
-    # which ``topocli train`` sets.
-    def _state_path(self) -> Path | None:
-        if self.work_dir is None:
-            return None
-        return self.work_dir / f"{self.name}-train.safetensors"
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:

@@ -25,7 +25,7 @@ from topocli.data.model import Frame
 from topocli.features.input_size import InputSize
 from topocli.features.runtime import enable_determinism
 from topocli.graph.model import TopoGraph
-from topocli.methods.training import TrainingLoop
+from topocli.methods.training import TrainingLoop, minibatch_epoch
 
 HSV_FACTORS = (0.2, 0.4, 1.4, 1.6)  # the thesis's lightness copies (§5.1.1)
 CLASSES = ("macro", "micro")
@@ -201,15 +201,12 @@ class PlaceClassifier(Localizer):
 
         def train_epoch(epoch: int) -> dict:
             order = torch.randperm(len(y), generator=gen).numpy()
-            total = 0.0
-            for start in range(0, len(order), c.batch):
-                idx = order[start : start + c.batch]
-                loss = nn.functional.cross_entropy(self.net(self.batch(x[idx])), y[idx])
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(idx)
-            return {"loss": total / max(len(order), 1)}
+            return minibatch_epoch(
+                order,
+                c.batch,
+                lambda idx: nn.functional.cross_entropy(self.net(self.batch(x[idx])), y[idx]),
+                opt,
+            )
 
         self.net.train()
         with torch.random.fork_rng(devices=[]):  # dropout's draws seeded too

@@ -28,7 +28,7 @@ from topocli.features.runtime import enable_determinism
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.methods.layers.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
-from topocli.methods.training import TrainingLoop, state_key
+from topocli.methods.training import TrainingLoop
 from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 
 
@@ -189,23 +189,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
                 for e, macros, feats in queries
                 for m, f in zip(macros, feats, strict=True)
             ]
-            key, defaults = state_key(
-                self.config, {"dataset": str(Path(data.root).resolve()), "queries": len(flat)}
-            )
-            loop = TrainingLoop(
-                self.name,
-                self.layer,
-                opt,
-                epochs=self.config.epochs,
-                seed=self.seed,
-                key=key,
-                defaults=defaults,
-                state_path=None
-                if self.work_dir is None
-                else self.work_dir / f"{self.name}-train.safetensors",
-                rng=rng,
-                say=progress,
-            )
+            data_key = {"dataset": str(Path(data.root).resolve()), "queries": len(flat)}
+            loop = TrainingLoop.for_backend(self, self.layer, opt, data_key, rng=rng, say=progress)
             history = loop.run(lambda epoch: {"loss": self._epoch(db, flat, rng, opt)}).history
         if self.config.pca_dim:
             self._fit_pca(np.concatenate([f for _, f in db.values()]))

@@ -91,6 +91,32 @@ class TrainingLoop:
         self.history: list[dict[str, Any]] = []
         self._best: dict[str, Any] | None = None  # epoch, metric value, weights
 
+    @classmethod
+    def for_backend(
+        cls,
+        backend: Any,
+        module: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        data: dict[str, Any],
+        **kw: Any,
+    ) -> TrainingLoop:
+        """The loop of a backend's ``fit``: named, seeded and keyed by the backend (its config
+        and ``data``, what it trains on), its state in the backend's ``work_dir`` (set by
+        ``topocli train``; none otherwise), its epochs the config's unless given."""
+        key, defaults = state_key(backend.config, data)
+        work_dir = backend.work_dir
+        kw.setdefault("epochs", backend.config.epochs)
+        return cls(
+            backend.name,
+            module,
+            optimizer,
+            seed=backend.seed,
+            key=key,
+            defaults=defaults,
+            state_path=None if work_dir is None else work_dir / f"{backend.name}-train.safetensors",
+            **kw,
+        )
+
     # -- the loop ---------------------------------------------------------------------------
     def run(
         self,
@@ -247,6 +273,22 @@ class TrainingLoop:
                 },
             }
         return int(doc["epoch"])
+
+
+def minibatch_epoch(
+    order: np.ndarray, batch_size: int, loss_of: Callable[[np.ndarray], torch.Tensor], opt
+) -> dict[str, float]:
+    """One epoch of optimiser steps over ``order`` in batches (``loss_of(indices)`` is a batch's
+    mean loss): the record with the epoch's mean loss over its samples."""
+    total = 0.0
+    for start in range(0, len(order), batch_size):
+        idx = order[start : start + batch_size]
+        loss = loss_of(idx)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        total += float(loss.detach()) * len(idx)
+    return {"loss": total / max(len(order), 1)}
 
 
 def state_key(config: Any, data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
