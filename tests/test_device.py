@@ -104,8 +104,19 @@ def test_device_cpu_and_auto_give_todays_results(cli, tiny_dataset, tmp_path):
     assert [spec for spec, _ in docs["cpu"]] == ["sad", "mlf:map"]
 
 
-@pytest.mark.parametrize("name", ["grnn", "goln", "stgln"])
-def test_the_graph_localizers_make_every_tensor_on_the_device_of_their_inputs(name, tiny_dataset):
+NETVLAD = {"image_size": 64, "stage": "block10", "clusters": 8, "epochs": 2,
+           "queries_per_epoch": 40, "negatives": 4}  # fmt: skip
+ON_DEVICE = {
+    "grnn": None,
+    "goln": {"epochs": 2, "feature_dim": 16},
+    "stgln": {"epochs": 2, "feature_dim": 16},
+    "netvlad": NETVLAD,
+    "patchnetvlad": {**NETVLAD, "pca_dim": 16, "pca_samples": 400},
+}
+
+
+@pytest.mark.parametrize("name", sorted(ON_DEVICE))
+def test_backends_on_the_device_make_every_tensor_on_the_device_of_their_inputs(name, tiny_dataset):
     """With torch's default device set to ``meta``, a tensor made without naming its device
     lands there and the first operation with the model's CPU tensors fails: training,
     preparing and stepping must name the device of everything they make (what runs them on a
@@ -115,7 +126,7 @@ def test_the_graph_localizers_make_every_tensor_on_the_device_of_their_inputs(na
     from topocli.data.native import load_dataset
 
     ds = load_dataset(tiny_dataset)
-    params = {"grnn": dict(SMALL_GRNN, epochs=2)}.get(name, {"epochs": 2, "feature_dim": 16})
+    params = ON_DEVICE[name] or dict(SMALL_GRNN, epochs=2)
     b = create_backend(name, params={name: params})
     seq = ds.sequences(["test"])[0]
     torch.set_default_device("meta")

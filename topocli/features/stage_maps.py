@@ -70,7 +70,8 @@ class StageMaps:
         return self.input_hw[1] / self.map_shape[2]
 
     def _maps(self, feats: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(feats).reshape(-1, *self.map_shape)
+        """Flattened stage maps as N × C × H × W on the backend's device."""
+        return torch.as_tensor(feats, device="cpu").reshape(-1, *self.map_shape).to(self._device)
 
     def warm(self, seq) -> None:
         """Extract (or read from the cache) the stage maps of a recorded sequence in batches."""

@@ -95,6 +95,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
     # where fit() keeps its resumable training state (``topocli train`` sets it; GRNN passes
     # its own for its consistency module's NetVLAD)
     work_dir: Path | None = None
+    device = "cpu"  # the torch device (a NetVLADBase's is the backend's)
 
     def __init__(self, config: NetVLADConfig | None = None, seed: int = 0):
         self.config = config or NetVLADConfig()
@@ -105,10 +106,10 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
     def _setup(self) -> None:
         enable_determinism()
         c = self.config
-        self.setup_stage_maps(c.backbone, c.weights, c.stage, c.image_size)
+        self.setup_stage_maps(c.backbone, c.weights, c.stage, c.image_size, self.device)
         with torch.random.fork_rng(devices=[]):  # seeded: a checkpoint's bytes follow --seed
             torch.manual_seed(self.seed)
-            self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha)
+            self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha).to(self.device)
         self.initialised = False  # clusters (and WPCA) learnt in fit() or loaded
         self.pca_mean: np.ndarray | None = None
         self.pca_proj: np.ndarray | None = None
@@ -126,7 +127,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         self.layer.eval()
         out = np.concatenate(
             [
-                self.layer(self._maps(feats[s : s + batch])).numpy()
+                self.layer(self._maps(feats[s : s + batch])).cpu().numpy()
                 for s in range(0, len(feats), batch)
             ]
         )
@@ -140,7 +141,12 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
     def _init_clusters(self, db_feats: np.ndarray, mark: bool = True) -> None:
         rng = np.random.default_rng(self.seed)
         local = (
-            self._maps(db_feats).flatten(2).transpose(1, 2).reshape(-1, self.map_shape[0]).numpy()
+            self._maps(db_feats)
+            .flatten(2)
+            .transpose(1, 2)
+            .reshape(-1, self.map_shape[0])
+            .cpu()
+            .numpy()
         )
         pick = rng.choice(
             len(local), size=min(len(local), self.config.kmeans_descriptors), replace=False
@@ -314,7 +320,9 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
-        state = {f"netvlad.{k}": v.detach().numpy() for k, v in self.layer.state_dict().items()}
+        state = {
+            f"netvlad.{k}": v.detach().cpu().numpy() for k, v in self.layer.state_dict().items()
+        }
         if self.pca_proj is not None:
             state.update({"pca.mean": self.pca_mean, "pca.projection": self.pca_proj})
         return state
@@ -406,6 +414,7 @@ class NetVLADBase(NetVLADDescriptor, Localizer):
     temporal = False
     trainable = True
     Config = NetVLADConfig
+    devices = frozenset({"cpu", "cuda", "mps"})
     inference_fields = SEARCH_FIELDS
 
     def __init__(self, config=None, *, device="cpu", seed=0):

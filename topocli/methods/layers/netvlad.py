@@ -45,7 +45,7 @@ class NetVLAD(nn.Module):
         self.centroids = nn.Parameter(torch.rand(num_clusters, dim))
 
     def init_from_centroids(self, centroids: np.ndarray) -> None:
-        c = torch.as_tensor(centroids, dtype=torch.float32)
+        c = torch.as_tensor(centroids, dtype=torch.float32, device=self.centroids.device)
         c = F.normalize(c, dim=1)
         with torch.no_grad():
             self.centroids.copy_(c)

@@ -91,8 +91,8 @@ def patch_descriptors_batch(
     out: list[list[np.ndarray]] = [[] for _ in range(b)]
     proj = shift = None
     if pca_proj is not None:  # torch, not numpy's BLAS (see PCAProjection.transform)
-        proj = torch.from_numpy(pca_proj)
-        shift = torch.from_numpy(pca_mean)[None] @ proj  # (v − μ)W = vW − μW
+        proj = torch.from_numpy(pca_proj).to(fmaps.device)
+        shift = torch.from_numpy(pca_mean).to(fmaps.device)[None] @ proj  # (v − μ)W = vW − μW
     with flush_denormals():
         a_all = F.softmax(layer.conv(x), dim=1)  # B × K × H × W
         for p in sizes:
@@ -118,7 +118,7 @@ def patch_descriptors_batch(
                 v = (v * (intra / total)).reshape(n * n_patch, k * d)
                 if proj is not None:
                     v = F.normalize(v @ proj - shift, dim=1)
-                v = v.reshape(n, n_patch, -1).numpy()
+                v = v.reshape(n, n_patch, -1).cpu().numpy()
                 for i in range(n):
                     out[c0 + i].append(np.ascontiguousarray(v[i], dtype=np.float32))
     return out

@@ -156,8 +156,12 @@ class GeometricVerifier:
 
     def describe(self, fmap: np.ndarray) -> list[np.ndarray]:
         return patch_descriptors(
-            self.layer, torch.as_tensor(fmap), self.cfg.patch_sizes, self.cfg.stride, *self.pca
+            self.layer, self._on_device(fmap), self.cfg.patch_sizes, self.cfg.stride, *self.pca
         )
+
+    def _on_device(self, maps: np.ndarray) -> torch.Tensor:
+        """Stage maps as a tensor where the NetVLAD layer's weights are."""
+        return torch.as_tensor(maps, device="cpu").to(self.layer.centroids.device)
 
     def prepare(self, maps: np.ndarray, store: PatchStore | None = PATCH_STORE) -> None:
         """Patch descriptors of every candidate (micro-node) map, computed once per graph and
@@ -175,7 +179,7 @@ class GeometricVerifier:
             self.db.extend(
                 patch_descriptors_batch(
                     self.layer,
-                    torch.as_tensor(maps[s : s + 32]),
+                    self._on_device(maps[s : s + 32]),
                     self.cfg.patch_sizes,
                     self.cfg.stride,
                     *self.pca,
