@@ -36,7 +36,7 @@ def tree(tmp_path_factory):
 def test_the_code_keeps_every_contract(tree):
     r = _lint(tree)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "Contracts: 5 kept, 0 broken." in r.stdout
+    assert "Contracts: 6 kept, 0 broken." in r.stdout
 
 
 def test_no_contract_lists_exceptions():
@@ -45,7 +45,7 @@ def test_no_contract_lists_exceptions():
 
     doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
     contracts = doc["tool"]["importlinter"]["contracts"]
-    assert len(contracts) == 5
+    assert len(contracts) == 6
     assert [c["name"] for c in contracts if c.get("ignored_imports")] == []
 
 
@@ -66,12 +66,27 @@ def test_an_upward_import_breaks_the_layers_contract(tree):
         plugin.write_text(plugin_text)
         layer.write_text(layer_text)
     assert r.returncode == 1
-    assert "Contracts: 2 kept, 3 broken." in r.stdout
+    # the plugins' contract breaks too: through graph.model they now reach topocli.eval
+    assert "Contracts: 2 kept, 4 broken." in r.stdout
     assert "topocli.methods.layers is not allowed to import topocli.methods.retrieval:" in r.stdout
     assert "- topocli.methods.layers.netvlad -> topocli.methods.retrieval" in r.stdout
     assert "topocli.graph is not allowed to import topocli.eval:" in r.stdout
     assert "- topocli.graph.model -> topocli.eval.metrics" in r.stdout
     assert "topocli_sad is not allowed to import topocli_hog:" in r.stdout
+
+
+def test_a_plugin_reaching_for_the_factory_breaks_the_plugins_contract(tree):
+    plugin = tree / "plugins" / "topocli_sad" / "localizer.py"
+    text = plugin.read_text()
+    plugin.write_text(text + "\nfrom topocli.backends import create_backend  # noqa: E402\n")
+    try:
+        r = _lint(tree)
+    finally:
+        plugin.write_text(text)
+    assert r.returncode == 1
+    assert "Contracts: 5 kept, 1 broken." in r.stdout
+    assert "topocli_sad is not allowed to import topocli.backends:" in r.stdout
+    assert "topocli_sad.localizer -> topocli.backends (l." in r.stdout
 
 
 def _private_imports(root: Path) -> list[str]:
