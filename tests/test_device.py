@@ -112,6 +112,7 @@ ON_DEVICE = {
     "stgln": {"epochs": 2, "feature_dim": 16},
     "netvlad": NETVLAD,
     "patchnetvlad": {**NETVLAD, "pca_dim": 16, "pca_samples": 400},
+    "csmg": {"epochs": 2, "anchors_per_epoch": 16, "batch_size": 8, "image_size": 64},
 }
 
 

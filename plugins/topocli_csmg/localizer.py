@@ -78,6 +78,7 @@ class CSMGConfig(SearchConfig):
 
 class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     card = CARD
+    devices = frozenset({"cpu", "cuda", "mps"})
     Config = CSMGConfig
     inference_fields = SEARCH_FIELDS | {"retrieval", "top_n", "fusion"}
 
@@ -86,13 +87,14 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
         enable_determinism()
         c = self.config
         stage = c.stage or DEFAULT_STAGES.get(c.backbone, DEFAULT_STAGE)
-        self.setup_stage_maps(c.backbone, c.weights, stage, c.image_size)
+        self.setup_stage_maps(c.backbone, c.weights, stage, c.image_size, self.device)
         nominal = self.input_size.resolve((224, 224))
         stride = nominal[1] / self.provider.stage_shape(nominal)[2]
         # x_g at output stride 16 whatever the cut (conv4: stride 8, pooled by 2; Table IV)
         self.pool = max(1, round(16 / stride))
         torch.manual_seed(seed)
         self.net = CSMGNet(self.map_shape[0], c.dim, c.clusters, c.kernel, self.pool, c.intra_norm)
+        self.net.to(self.device)
         self.initialised = False
 
     # -- descriptors ------------------------------------------------------------------------
@@ -103,8 +105,8 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
         om, fs = [], []
         for s in range(0, len(feats), batch):
             o, g = self.net(self._maps(feats[s : s + batch]))
-            om.append(o.numpy())
-            fs.append(g.f.numpy())
+            om.append(o.cpu().numpy())
+            fs.append(g.f.cpu().numpy())
         return np.concatenate(om), np.concatenate(fs)
 
     # -- training ---------------------------------------------------------------------------
@@ -183,7 +185,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
                 self.net.encoder(self._maps(map_feats[s : s + 64])).flatten(2).transpose(1, 2)
                 for s in range(0, len(map_feats), 64)
             ]
-        x = torch.cat(xs).reshape(-1, self.config.dim).numpy()
+        x = torch.cat(xs).reshape(-1, self.config.dim).cpu().numpy()
         x = x[rng.choice(len(x), size=min(len(x), self.config.kmeans_descriptors), replace=False)]
         if self.config.clusters == 1:
             cents = x.mean(axis=0, keepdims=True)
@@ -227,7 +229,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
             sim += (1 - c.beta) * torch.einsum(
                 "bd,bpd->bp", ag.f, pg.f.reshape(b, c.negative_pool, -1)
             )
-            hard = torch.argsort(-sim, dim=1, stable=True)[:, : c.negatives].numpy()
+            hard = torch.argsort(-sim, dim=1, stable=True)[:, : c.negatives].cpu().numpy()
         n_feats = np.concatenate([pools[k][hard[k]] for k in range(b)])
         self.net.train()
         x = self._maps(np.concatenate([np.stack(a_feats), np.concatenate(p_feats), n_feats]))
@@ -259,7 +261,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     def flops_per_step(self) -> int | None:
         if not hasattr(self, "db_omega"):
             return None
-        head = count_flops(self.net, torch.zeros(1, *self.map_shape))
+        head = count_flops(self.net, torch.zeros(1, *self.map_shape, device=self.device))
         return (
             head
             + 2 * self.db_omega.size

@@ -79,7 +79,10 @@ class CSMGEncoder(nn.Module):
     def init_from_centroids(self, centroids: np.ndarray) -> None:
         with torch.no_grad():
             self.centroids.copy_(
-                F.normalize(torch.as_tensor(centroids, dtype=torch.float32), dim=1)
+                F.normalize(
+                    torch.as_tensor(centroids, dtype=torch.float32, device=self.centroids.device),
+                    dim=1,
+                )
             )
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
