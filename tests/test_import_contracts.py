@@ -49,22 +49,27 @@ def test_no_contract_lists_exceptions():
     assert [c["name"] for c in contracts if c.get("ignored_imports")] == []
 
 
-def test_an_upward_import_breaks_the_layers_contract(tree):
-    model = tree / "topocli" / "graph" / "model.py"
-    text = model.read_text()
-    model.write_text(text + "\nfrom topocli.eval import metrics  # noqa: E402\n")
-    plugin = tree / "plugins" / "topocli_sad" / "__init__.py"
-    plugin_text = plugin.read_text()
-    plugin.write_text(plugin_text + "\nimport topocli_hog  # noqa: E402\n")
-    layer = tree / "topocli" / "methods" / "layers" / "netvlad.py"
-    layer_text = layer.read_text()
-    layer.write_text(layer_text + "\nfrom topocli.methods import retrieval  # noqa: E402\n")
+def _lint_with(tree: Path, added: dict[str, str]) -> subprocess.CompletedProcess:
+    """``lint-imports`` with a line appended to some files of the tree (put back after)."""
+    texts = {path: (tree / path).read_text() for path in added}
     try:
-        r = _lint(tree)
+        for path, line in added.items():
+            (tree / path).write_text(texts[path] + f"\n{line}  # noqa: E402\n")
+        return _lint(tree)
     finally:
-        model.write_text(text)
-        plugin.write_text(plugin_text)
-        layer.write_text(layer_text)
+        for path, text in texts.items():
+            (tree / path).write_text(text)
+
+
+def test_an_upward_import_breaks_the_layers_contract(tree):
+    r = _lint_with(
+        tree,
+        {
+            "topocli/graph/model.py": "from topocli.eval import metrics",
+            "plugins/topocli_sad/__init__.py": "import topocli_hog",
+            "topocli/methods/layers/netvlad.py": "from topocli.methods import retrieval",
+        },
+    )
     assert r.returncode == 1
     # the plugins' contract breaks too: through graph.model they now reach topocli.eval
     assert "Contracts: 2 kept, 4 broken." in r.stdout
@@ -76,13 +81,8 @@ def test_an_upward_import_breaks_the_layers_contract(tree):
 
 
 def test_a_plugin_reaching_for_the_factory_breaks_the_plugins_contract(tree):
-    plugin = tree / "plugins" / "topocli_sad" / "localizer.py"
-    text = plugin.read_text()
-    plugin.write_text(text + "\nfrom topocli.backends import create_backend  # noqa: E402\n")
-    try:
-        r = _lint(tree)
-    finally:
-        plugin.write_text(text)
+    added = {"plugins/topocli_sad/localizer.py": "from topocli.backends import create_backend"}
+    r = _lint_with(tree, added)
     assert r.returncode == 1
     assert "Contracts: 5 kept, 1 broken." in r.stdout
     assert "topocli_sad is not allowed to import topocli.backends:" in r.stdout

@@ -230,9 +230,8 @@ class S2GLocalizer(Localizer):
             )
 
         self.net.train()
-        # fitted per map in prepare: nothing to resume, the epochs' losses recorded
-        loop = TrainingLoop("s2g", self.net, opt, epochs=c.epochs, seed=self.seed, key={})
-        self.history = loop.run(train_epoch).history
+        # fitted per map in prepare: nothing to resume
+        TrainingLoop("s2g", self.net, opt, epochs=c.epochs, seed=self.seed, key={}).run(train_epoch)
         self.net.eval()
 
     def _fit_nbnn(self, samples: list[SceneGraph]) -> None:

@@ -121,8 +121,8 @@ def create_backend(
     run on one, the CPU for the others)."""
     spec = BackendSpec.parse(spec)
     over = overrides_for(spec, params)
-    device = pick_device(backend_class(spec.name), device)
-    obj = _create_base(spec, checkpoint, seed, device, over["backend"])
+    cls = backend_class(spec.name)
+    obj = _create_base(cls, spec, checkpoint, seed, pick_device(cls, device), over["backend"])
     for w in spec.wrappers:
         if w == "seq":
             obj = SequenceLocalizer(obj, config_from_dict(SeqConfig, over[w], f"wrapper {w}"))
@@ -151,6 +151,7 @@ def effective_config(backend: Localizer) -> dict[str, Any]:
 
 
 def _create_base(
+    cls: type[Localizer],
     spec: BackendSpec,
     checkpoint: str | Path | None,
     seed: int,
@@ -158,7 +159,6 @@ def _create_base(
     overrides: dict[str, Any],
 ) -> Localizer:
     variant = spec.variant
-    cls = backend_class(spec.name)
     if checkpoint is not None and overrides:
         learned = sorted(set(overrides) - cls.inference_fields)
         if learned:

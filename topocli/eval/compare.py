@@ -391,7 +391,8 @@ def _extract_features(rows, dataset, seqs, ex) -> None:
             continue
         for p in r.backend.feature_providers(first):  # what the backend says it reads
             specs.setdefault(
-                repr(p.extractor.spec), (p.extractor.spec, p.extractor.batch_size, p.device)
+                repr(p.extractor.spec),
+                (p.extractor.spec, p.extractor.batch_size, str(p.extractor.device)),
             )
     groups = []
     for env_id in envs:

@@ -46,13 +46,10 @@ class InputSize:
     max_upscale: float = 2.0
 
     @classmethod
+    @functools.lru_cache(maxsize=256, typed=True)  # noqa: B019 - a few values, kept for good
     def parse(cls, value: ImageSize) -> InputSize:
         """``"long:640"``, ``"480x640"``, ``256``, ``"256"`` or ``None``; ValueError on anything
         else."""
-        return _parse(cls, value)
-
-    @classmethod
-    def _parse(cls, value: ImageSize) -> InputSize:
         if value is None:
             return cls("native")
         if isinstance(value, bool):
@@ -73,7 +70,7 @@ class InputSize:
                 raise ValueError(f"image_size {value!r}: at least 16 pixels a side")
             return cls("exact", hw=(h, w))
         if text.isdigit():
-            return cls._parse(int(text))
+            return cls.parse(int(text))
         raise ValueError(f"image_size {value!r}: expected 'long:L', 'HxW' or an integer")
 
     def fixed(self, who: str, native: bool = True) -> int | tuple[int, int] | None:
@@ -97,8 +94,3 @@ class InputSize:
         h, w = image_hw
         scale = min(self.long_side / max(h, w), self.max_upscale)
         return _round(h * scale), _round(w * scale)
-
-
-@functools.lru_cache(maxsize=256, typed=True)
-def _parse(cls: type[InputSize], value: ImageSize) -> InputSize:
-    return cls._parse(value)

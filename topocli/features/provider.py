@@ -32,7 +32,6 @@ class FeatureProvider:
         self, spec: FeatureSpec, batch_size: int = 32, use_cache: bool = True, device: str = "cpu"
     ):
         self.extractor = FeatureExtractor(spec, batch_size=batch_size, device=device)
-        self.device = device
         self.use_cache = use_cache
         self._caches: dict[Path, FeatureCache] = {}
 

@@ -211,9 +211,10 @@ class PlaceClassifier(Localizer):
         self.net.train()
         with torch.random.fork_rng(devices=[]):  # dropout's draws seeded too
             torch.manual_seed(self.seed + 1)
-            # fitted per map in prepare: nothing to resume, the epochs' losses recorded
-            loop = TrainingLoop(self.name, self.net, opt, epochs=c.epochs, seed=self.seed, key={})
-            self.history = loop.run(train_epoch).history
+            # fitted per map in prepare: nothing to resume
+            TrainingLoop(self.name, self.net, opt, epochs=c.epochs, seed=self.seed, key={}).run(
+                train_epoch
+            )
         self.net.eval()
 
     # -- the flip experiment (§5.5.2, §6.2.2) ----------------------------------------------
