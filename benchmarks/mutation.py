@@ -139,8 +139,10 @@ def scratch(
     if code_from is not None:  # the whole tree of that revision: its code under its tests
         src = d / ".tree"
         src.mkdir()
-        _extract(code_from, ["topocli", "plugins", "tests"], src)
+        _extract(code_from, ["topocli", "plugins", "tests", "benchmarks"], src)
     shutil.copytree(src / "topocli", d / "topocli", ignore=ignore)
+    # some tests load a benchmark script (the thesis split); mutmut runs them from mutants/
+    shutil.copytree(src / "benchmarks", d / "benchmarks", ignore=ignore)
     plugins = sorted(p.name for p in (src / "plugins").iterdir() if p.is_dir())
     for name in plugins:
         shutil.copytree(src / "plugins" / name, d / name, ignore=ignore)
@@ -158,6 +160,7 @@ def scratch(
         "pytest_add_cli_args": ["-p", "no:randomly", "-q", "-x"],
         "process_isolation": "forkserver",
         "use_git_change_detection": False,
+        "also_copy": ["benchmarks"],
         "timeout_multiplier": 5.0,
     }
     text = (ROOT / "pyproject.toml").read_text() + "\n[tool.mutmut]\n"

@@ -113,6 +113,21 @@ ON_DEVICE = {
     "netvlad": NETVLAD,
     "patchnetvlad": {**NETVLAD, "pca_dim": 16, "pca_samples": 400},
     "csmg": {"epochs": 2, "anchors_per_epoch": 16, "batch_size": 8, "image_size": 64},
+    "tcgat": {
+        "image_size": 32,
+        "pca_dim": 16,
+        "pca_samples": 200,
+        "epochs": 2,
+        "clusters": 8,
+        "dim": 32,
+        "envs_per_epoch": 2,
+        "queries_per_epoch": 24,
+        "window": 3,
+    },
+    "s2g": {"method": "gcn", "epochs": 2},
+    "bovw": {"epochs": 2, "augment": 1},
+    "transfer": {"epochs": 2, "augment": 1},
+    "geocnn": {"epochs": 2, "augment": 1},
 }
 
 
@@ -132,7 +147,8 @@ def test_backends_on_the_device_make_every_tensor_on_the_device_of_their_inputs(
     seq = ds.sequences(["test"])[0]
     torch.set_default_device("meta")
     try:
-        b.fit(ds, ["train"])
+        if b.trainable:
+            b.fit(ds, ["train"])
         b.prepare(ds.environments[seq.env_id].graph)
         preds = b.localize(seq)
     finally:

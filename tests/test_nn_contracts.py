@@ -392,6 +392,7 @@ def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
 
     monkeypatch.setattr(nr, "triplet_ranking_loss", stub)
     opt = torch.optim.SGD(d.layer.parameters(), lr=0.0)
-    loss = d._epoch({"e": (g, feats)}, flat, np.random.default_rng(1), opt)
-    assert sorted(b for b, *_ in seen) == [1, 2, 2] and loss == pytest.approx(1.8)
+    rec = d._epoch({"e": (g, feats)}, flat, np.random.default_rng(1), opt)
+    assert sorted(b for b, *_ in seen) == [1, 2, 2] and rec["loss"] == pytest.approx(1.8)
+    assert rec["samples"] == 5  # the query of place 2 makes no triplet
     assert all(p == 2 and n == 2 and m == d.config.margin for _, p, n, m in seen)

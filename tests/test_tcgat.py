@@ -259,7 +259,7 @@ def test_tcgat_trains_deterministically_and_its_checkpoint_predicts_the_same(tra
     # NetVLAD's ranking loss on unit descriptors: each of the M hinges lies in [0, 4 + margin]
     bound = b.config.negatives * (4.0 + b.config.margin)
     assert len(losses) == 2 and all(0.0 < x < bound for x in losses), losses
-    assert report.history[0]["triplets"] > 0
+    assert report.history[0]["samples"] > 0
     again = create_backend("tcgat", params={"tcgat": FAST}, seed=0)
     assert [h["loss"] for h in again.fit(ds).history] == losses  # seeded
     info = b.train_info

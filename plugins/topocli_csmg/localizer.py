@@ -151,7 +151,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
                 loss = self._step(batch, maps, frames, rng, opt)
                 total += loss * len(batch)
                 n += len(batch)
-            return {"loss": total / max(n, 1)}
+            return {"loss": total / max(n, 1), "samples": n}
 
         data_key = {"dataset": str(Path(data.root).resolve()), "anchors": len(anchors)}
         loop = TrainingLoop.for_backend(self, self.net, opt, data_key, rng=rng, say=progress)

@@ -69,7 +69,9 @@ class GeoCNNLocalizer(PlaceClassifier):
         return np.stack(resize_images(images, INPUT))
 
     def batch(self, x: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float() / 255.0
+        # uint8 crosses to the device, the conversion happens there
+        x = torch.from_numpy(np.ascontiguousarray(x)).to(self.device)
+        return x.permute(0, 3, 1, 2).float() / 255.0
 
     def make_net(self, d_in: int, n_classes: int) -> nn.Module:
         return GeoCNN(n_classes, self.config.hidden, self.config.dropout)

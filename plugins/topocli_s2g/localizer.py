@@ -96,13 +96,15 @@ class S2GNet(nn.Module):
         h = x
         for lin in self.convs:
             h = torch.relu(lin(h.index_add(0, dst, h[src])))
-        pooled = torch.zeros(n_graphs, h.shape[1], dtype=h.dtype).index_add_(0, graph_of, h)
+        pooled = torch.zeros(n_graphs, h.shape[1], dtype=h.dtype, device=h.device)
+        pooled = pooled.index_add_(0, graph_of, h)
         counts = torch.bincount(graph_of, minlength=n_graphs).clamp(min=1).unsqueeze(1)
         return self.out(pooled / counts)  # a graph without nodes reads zeros: the bias alone
 
 
-def collate(graphs: list[tuple[np.ndarray, np.ndarray]]):
-    """(x, edges both ways, graph index per node, n graphs) of a batch of (features, edges)."""
+def collate(graphs: list[tuple[np.ndarray, np.ndarray]], device="cpu"):
+    """(x, edges both ways, graph index per node, n graphs) of a batch of (features, edges), the
+    tensors on ``device``."""
     xs, srcs, dsts, owner = [], [], [], []
     offset = 0
     for g, (x, e) in enumerate(graphs):
@@ -116,7 +118,8 @@ def collate(graphs: list[tuple[np.ndarray, np.ndarray]]):
     x = torch.from_numpy(np.concatenate(xs) if offset else np.zeros((0, d), np.float32))
     cat = np.concatenate if srcs else (lambda _: np.zeros(0, dtype=np.int64))
     edges = torch.from_numpy(np.stack([cat(srcs), cat(dsts)]).astype(np.int64))
-    return x, edges, torch.from_numpy(np.concatenate(owner)), len(graphs)
+    owner = torch.from_numpy(np.concatenate(owner) if owner else np.zeros(0, np.int64))
+    return x.to(device), edges.to(device), owner.to(device), len(graphs)
 
 
 @dataclass
@@ -136,6 +139,8 @@ class S2GLocalizer(Localizer):
     Config = S2GConfig
     # Nothing is learned across maps: every field is an inference setting.
     inference_fields = frozenset(f for f in S2GConfig.__dataclass_fields__)
+    # the GCN, its training and a segmenter on the device; scene graphs, k-NN and NBNN in numpy
+    devices = frozenset({"cpu", "cuda", "mps"})
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
@@ -154,7 +159,7 @@ class S2GLocalizer(Localizer):
         elif self.segmenter is None or str(self.segmenter.path) != c.segmenter:
             from topocli.methods.layers.local_model import Segmenter
 
-            self.segmenter = Segmenter(c.segmenter)
+            self.segmenter = Segmenter(c.segmenter, self.device)
 
     # -- scene graphs ----------------------------------------------------------------------
     def scene_graph(self, classes: np.ndarray) -> SceneGraph:
@@ -212,19 +217,21 @@ class S2GLocalizer(Localizer):
         c = self.config
         gen = torch.Generator().manual_seed(self.seed)
         d = feature_dim(c.descriptor)
-        with torch.random.fork_rng(devices=[]):  # seeded weights, the global stream untouched
+        # seeded weights made on the CPU (the same on any device), the global stream untouched
+        with torch.random.fork_rng(devices=[]), torch.device("cpu"):
             torch.manual_seed(self.seed)
             self.net = S2GNet(d, c.hidden, c.layers, self.n_classes)
+        self.net.to(self.device)
         opt = torch.optim.Adam(self.net.parameters(), lr=c.lr)
-        y = torch.from_numpy(self.labels)
+        y = torch.from_numpy(self.labels).to(self.device)
 
         def train_epoch(epoch: int) -> dict:
-            order = torch.randperm(len(data), generator=gen).numpy()
+            order = torch.randperm(len(data), generator=gen, device="cpu").numpy()
             return minibatch_epoch(
                 order,
                 c.batch,
                 lambda idx: nn.functional.cross_entropy(
-                    self.net(*collate([data[j] for j in idx])), y[idx]
+                    self.net(*collate([data[j] for j in idx], self.device)), y[idx]
                 ),
                 opt,
             )
@@ -252,8 +259,8 @@ class S2GLocalizer(Localizer):
         c = self.config
         if c.method == "gcn":
             with torch.no_grad():
-                logits = self.net(*collate([self._arrays(sg)]))[0]
-            return torch.log_softmax(logits, dim=0).numpy()
+                logits = self.net(*collate([self._arrays(sg)], self.device))[0]
+            return torch.log_softmax(logits, dim=0).cpu().numpy()
         if c.method == "knn":
             return self._knn(self._histogram(sg))
         return self._nbnn(node_features(sg, c.descriptor))

@@ -15,8 +15,8 @@ class DepthModel(LocalModel):
     LocalModel`: a ``torch.export`` ``.pt2`` or a TorchScript ``.pt``; load only files you
     trust): float N × 3 × H × W RGB in [0, 1] → N × 1 × H × W metres."""
 
-    def __init__(self, path: str | Path):
-        super().__init__(path, "depth model")
+    def __init__(self, path: str | Path, device: str = "cpu"):
+        super().__init__(path, "depth model", device)
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         """N × H × W × 3 uint8 → N × H × W float32 metres."""
@@ -29,4 +29,4 @@ class DepthModel(LocalModel):
                 f"returned {tuple(y.shape)} for {n} images of {h} × {w}; expected N × 1 × H × W "
                 "metres"
             )
-        return y.float().numpy()
+        return y.float().cpu().numpy()

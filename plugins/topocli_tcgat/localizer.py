@@ -35,6 +35,9 @@ class TCGATLocalizer(SearchesMap, Localizer):
     # the depth model too: a network trained on measured depth run on estimated depth is the
     # paper's Table V
     inference_fields = SEARCH_FIELDS | {"aggregation", "window", "theta", "eta", "depth_model"}
+    # the network, its training, the depth model and the map's descriptors on the device; PCA,
+    # search and the per-step TC-GAT window (a few hundred numbers) on the CPU
+    devices = frozenset({"cpu", "cuda", "mps"})
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
@@ -57,6 +60,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
                 self.net.depth.load_resnet18(load_state_file(c.depth_weights))
             except ValueError as exc:
                 raise InputError(f"{c.depth_weights}: {exc}") from None
+        self.net.to(self.device)
         self.depth_model = None
         self.reconfigured()
         self.pca: PCAProjection | None = None
@@ -71,7 +75,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
         if not c.depth_model:
             self.depth_model = None
         elif self.depth_model is None or self.depth_model.path != Path(c.depth_model):
-            self.depth_model = DepthModel(c.depth_model)
+            self.depth_model = DepthModel(c.depth_model, self.device)
 
     # -- images -----------------------------------------------------------------------------
     def _rgb(self, img: np.ndarray) -> np.ndarray:
@@ -125,9 +129,11 @@ class TCGATLocalizer(SearchesMap, Localizer):
         return self.config.fusion != "none"
 
     def _tensors(self, rgb: np.ndarray, depth: np.ndarray | None):
-        x = self.net.rgb.backbone.preprocess(rgb)
-        d = None if depth is None else torch.from_numpy(depth.astype(np.float32))[:, None]
-        return x, d
+        # uint8 and float16 cross to the device, the conversions happen there
+        x = self.net.rgb.backbone.preprocess(torch.from_numpy(rgb).to(self.device))
+        if depth is None:
+            return x, None
+        return x, torch.from_numpy(depth).to(self.device).float()[:, None]
 
     # -- descriptors ------------------------------------------------------------------------
     @torch.no_grad()
@@ -137,7 +143,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
         out = []
         for s in range(0, len(rgb), batch):
             d = None if depth is None else depth[s : s + batch]
-            out.append(self.net(*self._tensors(rgb[s : s + batch], d)).numpy())
+            out.append(self.net(*self._tensors(rgb[s : s + batch], d)).cpu().numpy())
         return np.concatenate(out).astype(np.float32)
 
     def project(self, v: np.ndarray) -> np.ndarray:
@@ -197,7 +203,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
 
         def train_epoch(epoch: int) -> dict:
             loss, n = self._epoch(graphs, queries, envs, rng, opt, triplet_ranking_loss)
-            return {"loss": loss, "triplets": n}
+            return {"loss": loss, "samples": n}  # triplets
 
         data_key = {"dataset": str(Path(data.root).resolve()), "environments": envs}
         loop = TrainingLoop.for_backend(
@@ -253,7 +259,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
             for s in range(0, len(rgb), 32):
                 d = None if depth is None else depth[s : s + 32]
                 f = self.net.local_features(*self._tensors(rgb[s : s + 32], d))
-                feats.append(f.flatten(2).transpose(1, 2).reshape(-1, f.shape[1]).numpy())
+                feats.append(f.flatten(2).transpose(1, 2).reshape(-1, f.shape[1]).cpu().numpy())
         x = np.concatenate(feats)
         x = x[rng.choice(len(x), size=min(len(x), self.config.kmeans_descriptors), replace=False)]
         self.net.netvlad.init_from_centroids(
@@ -440,7 +446,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
                 self._hist_v = (self._hist_v + [v])[-c.window :]
                 self._hist_t = (self._hist_t + [float(frame.t)])[-c.window :]
                 nodes = torch.from_numpy(np.stack(self._hist_v))
-                times = torch.tensor(self._hist_t, dtype=torch.float64)
+                times = torch.tensor(self._hist_t, dtype=torch.float64, device="cpu")
                 q = tc_gat(nodes, times, c.theta, c.eta, use_time=c.aggregation == "tcgat")
                 v = q[-1].numpy()
         return self.predict(v, timer)

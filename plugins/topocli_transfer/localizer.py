@@ -39,7 +39,9 @@ class TransferLocalizer(PlaceClassifier):
     def _backbone(self):
         key = (self.config.backbone, self.config.weights)
         if self._model_key != key:
-            self._model = fold_batchnorm(create_backbone(*key).eval())
+            with torch.device("cpu"):  # loaded on the CPU, then moved
+                model = fold_batchnorm(create_backbone(*key).eval())
+            self._model = model.to(self.device)
             self._model_key = key
         return self._model
 
@@ -53,9 +55,11 @@ class TransferLocalizer(PlaceClassifier):
         out = []
         bs = self.config.feature_batch
         for start in range(0, len(images), bs):
-            x = model.preprocess(np.stack(images[start : start + bs]))
+            x = model.preprocess(
+                torch.from_numpy(np.stack(images[start : start + bs])).to(self.device)
+            )
             fmap = model.forward_stages(x, [last])[last]
-            out.append(nn.functional.adaptive_avg_pool2d(fmap, 1).flatten(1).numpy())
+            out.append(nn.functional.adaptive_avg_pool2d(fmap, 1).flatten(1).cpu().numpy())
         return np.concatenate(out).astype(np.float32)
 
     def make_net(self, d_in: int, n_classes: int) -> nn.Module:

@@ -10,7 +10,9 @@ from rich.table import Table
 
 from topocli.cli.common import (
     OVERWRITE_HELP,
+    PARAM_HELP,
     device_option,
+    gather_params,
     parse_checkpoints,
     plot_option,
     plot_target,
@@ -25,7 +27,7 @@ from topocli.core.storage import (
     check_replaceable_file,
     write_json_atomic,
 )
-from topocli.eval.bench import bench_backend, plot_bench
+from topocli.eval.bench import TRAIN_WORKLOAD, bench_backend, bench_training, plot_bench
 from topocli.eval.compare import checkpoint_for
 
 
@@ -63,6 +65,27 @@ from topocli.eval.compare import checkpoint_for
 @plot_option("Also write latency.png (latency against map size) into --out.")
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--train",
+    is_flag=True,
+    help="Measure training instead: samples/s, epoch seconds and the share of the same-run "
+    f"matmul peak a training epoch reaches, on the fixed {TRAIN_WORKLOAD!r} workload or --data.",
+)
+@click.option(
+    "--data",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="With --train: the dataset to train on (e.g. the default benchmark) instead of the "
+    "fixed workload.",
+)
+@click.option(
+    "--epochs",
+    type=click.IntRange(1),
+    default=2,
+    show_default=True,
+    help="With --train: timed epochs (one more is run to count FLOPs).",
+)
+@click.option("--param", "params", multiple=True, help=PARAM_HELP)
 @device_option
 def bench_cmd(
     specs: str,
@@ -76,10 +99,20 @@ def bench_cmd(
     plot: str | None,
     overwrite: bool,
     seed: int,
+    train: bool,
+    data: Path | None,
+    epochs: int,
+    params: tuple[str, ...],
     device: str,
 ) -> None:
-    """Measure prepare and per-stage step latency (median, min, max over repeated runs)."""
+    """Measure prepare and per-stage step latency (median, min, max over repeated runs), or
+    with --train the training throughput of each backend."""
     device = resolve_device_option(device)
+    if train:
+        _bench_training(specs, data, epochs, params, seed, device, fmt, out_path, overwrite)
+        return
+    if data is not None or params:
+        raise InputError("--data and --param go with --train")
     try:
         sizes = [int(n) for n in split_list(nodes) or []]
     except ValueError:
@@ -201,6 +234,59 @@ def bench_cmd(
                 ]
             t.add_row(str(size["macro_nodes"]), str(size["micro_nodes"]), *cells)
         out.print(t)
+
+
+def _bench_training(specs, data, epochs, params, seed, device, fmt, out_path, overwrite) -> None:
+    from topocli.backends import backend_class, validate_params, validate_spec
+    from topocli.backends.spec import BackendSpec
+    from topocli.data.native import load_dataset
+
+    chosen = split_list(specs) or []
+    if not chosen:
+        raise InputError(f"--backend {specs!r}: no backend named")
+    for spec in chosen:
+        validate_spec(spec)
+        if not backend_class(BackendSpec.parse(spec).name).trainable:
+            raise InputError(f"--train: backend {spec!r} is training-free")
+    if data is not None:
+        load_dataset(data)  # a bad dataset is one line before any work
+    params_ = validate_params(gather_params(params, None)[0], chosen)
+    if out_path is not None:
+        check_replaceable(out_path, overwrite, command="bench")
+    results = []
+    for spec in chosen:
+        info(f"bench --train: {spec} on {data or 'workload:' + TRAIN_WORKLOAD}")
+        results.append(bench_training(spec, data, epochs, params_, seed, device))
+    doc = results[0] if len(results) == 1 else {"schema": "topocli.bench-set/1", "results": results}
+    if out_path is not None:
+        with atomic_directory(out_path, overwrite, command="bench") as tmp:
+            write_json_atomic(tmp / "bench.json", doc)
+            written = written_files(tmp)
+        summarise_written(out_path, written)
+    if fmt == "json":
+        click.echo(json.dumps(doc, indent=2))
+        return
+    first = results[0]
+    t = Table(
+        title=f"training on {first['data']}, {epochs} timed epochs, {first['device']}, "
+        f"{first['machine']['torch_threads']} torch threads, matmul peak "
+        f"{first['matmul_peak_gflops']:.0f} GFLOP/s",
+        title_justify="left",
+    )
+    for col in ("backend", "samples/s", "epoch [s]", "setup [s]", "GFLOP\nper sample",
+                "GFLOP/s", "% of peak"):  # fmt: skip
+        t.add_column(col, justify="left" if col == "backend" else "right")
+    for r in results:
+        t.add_row(
+            r["backend"],
+            f"{r['samples_per_s']:.1f}",
+            f"{r['epoch_s']:.2f}",
+            f"{r['setup_s']:.1f}",
+            f"{r['gflop_per_sample']:.3f}",
+            f"{r['train_gflops']:.1f}",
+            f"{100 * r['peak_fraction']:.1f} %",
+        )
+    out.print(t)
 
 
 COMMANDS = [bench_cmd]

@@ -14,6 +14,7 @@ import platform
 import tempfile
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -195,6 +196,87 @@ def rerank_cost(backend, verifier, frame, candidates: int = 20, repeats: int = 3
         out[name] = best / len(cand) * 1e3
     verifier.cfg = cfg
     return out
+
+
+TRAIN_SCHEMA = "topocli.bench-train/1"
+TRAIN_WORKLOAD = "toy"  # the fixed small workload: the toy preset, seed 0 (360 training frames)
+
+
+def training_workload(directory: Path, seed: int = 0) -> Path:
+    """The training benchmark's fixed small workload, written under ``directory``: the toy
+    preset (three training worlds of 12–16 places, two flights of 60 frames each, 64² images)."""
+    from topocli.sim.toy_dataset import generate_toy_dataset
+
+    out = directory / "workload"
+    generate_toy_dataset(out, TRAIN_WORKLOAD, seed=seed)
+    return out
+
+
+def bench_training(
+    spec: str,
+    data: str | Path | None = None,
+    epochs: int = 2,
+    params: dict[str, dict] | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    sets: tuple[str, ...] = ("train",),
+) -> dict:
+    """Training throughput of one backend: ``fit`` on ``data`` (default: the fixed small
+    workload, :func:`training_workload`) for ``epochs`` timed epochs and one more counted by
+    torch's FLOP counter (``torch.utils.flop_counter``: every matmul and convolution, forward
+    and backward, untimed). Reports samples a second (each backend's epoch records how many
+    samples it trained on: frames, triplets, anchors), epoch seconds, the setup before the
+    first epoch (features, clusters), and the GFLOP/s the timed epochs reach against the
+    dense-matmul peak measured in the same run."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from topocli.backends.spec import BackendSpec
+    from topocli.data.native import load_dataset
+    from topocli.methods.training import around_each_epoch
+
+    name = BackendSpec.parse(spec).name
+    counter = FlopCounterMode(display=False)
+    peak_before = matmul_peak_gflops()
+    with tempfile.TemporaryDirectory(prefix="topocli-bench-train-") as tmp:
+        root = Path(data) if data is not None else training_workload(Path(tmp), seed)
+        ds = load_dataset(root)
+        over = {k: dict(v) for k, v in (params or {}).items()}
+        over.setdefault(name, {})["epochs"] = epochs + 1
+        backend = create_backend(spec, params=over, seed=seed, device=device)
+        with around_each_epoch(lambda e: counter if e == epochs else nullcontext()):
+            report = backend.fit(ds, list(sets))
+    history = report.history
+    if len(history) < epochs + 1:
+        raise ValueError(f"{spec}: stopped after {len(history)} epochs, before the counted one")
+    timed, counted = history[:epochs], history[epochs]
+    samples = sum(r["samples"] for r in timed)
+    seconds = sum(r["seconds"] for r in timed)
+    flop_per_sample = counter.get_total_flops() / max(counted["samples"], 1)
+    rate = samples / seconds
+    # the better of two readings around the training: one taken while the machine was busy
+    # with something else would flatter the fraction
+    peak = max(peak_before, matmul_peak_gflops())
+    gflops = flop_per_sample * rate / 1e9
+    return {
+        "schema": TRAIN_SCHEMA,
+        "backend": spec,
+        "data": "workload:" + TRAIN_WORKLOAD if data is None else str(data),
+        "device": device,
+        "epochs": [{k: r[k] for k in ("epoch", "loss", "samples", "seconds")} for r in timed],
+        "samples_per_s": rate,
+        "epoch_s": seconds / epochs,
+        "setup_s": report.seconds - sum(r["seconds"] for r in history),
+        "gflop_per_sample": flop_per_sample / 1e9,
+        "train_gflops": gflops,
+        "matmul_peak_gflops": peak,
+        "peak_fraction": gflops / peak,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "platform": platform.platform(),
+        },
+    }
 
 
 def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:

@@ -52,7 +52,8 @@ class Backbone(nn.Module):
     def preprocess(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
         """uint8 N × H × W × 3 RGB → float N × 3 × H × W, normalised for this backbone (on the
         device of ``images`` when it is a tensor)."""
-        x = torch.as_tensor(images)
+        # a tensor stays where it is (as_tensor would move it to torch's default device)
+        x = images if isinstance(images, torch.Tensor) else torch.as_tensor(images, device="cpu")
         if x.ndim == 3:
             x = x[None]
         x = x.permute(0, 3, 1, 2).float()

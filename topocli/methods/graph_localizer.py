@@ -244,7 +244,8 @@ class GraphLocalizer(Localizer):
             )
             for s in seqs
         ]
-        targets = [torch.tensor([r.gt_micro for r in s.records], device=dev) for s in seqs]
+        # on the host: which frames count in the loss is known without asking the device
+        targets = [np.array([r.gt_micro for r in s.records], dtype=np.int64) for s in seqs]
         # Hold out whole training scenes for validation.
         evaluated = {s.env_id for name, ss in data.sets.items() if name not in sets for s in ss}
         val, train, held = validation_split(seqs, evaluated, c.validation, rng)
@@ -285,7 +286,7 @@ class GraphLocalizer(Localizer):
                 )
                 total += total_b
                 count += count_b
-            return {"loss": total / max(count, 1)}
+            return {"loss": total / max(count, 1), "samples": count}
 
         def validate() -> float:
             return self._validate(
@@ -322,29 +323,30 @@ class GraphLocalizer(Localizer):
         c = self.config
         batch = self._batch([graphs[seqs[k].env_id] for k in chunk], op_cache)
         x = torch.cat([nodes[seqs[k].env_id] for k in chunk])
-        offsets = torch.from_numpy(batch.offsets[:-1]).to(self.device)
-        lengths = [len(seqs[k]) for k in chunk]
+        lengths = np.array([len(seqs[k]) for k in chunk])
+        # the batch's frames and targets as time × sequence, gathered once: a sequence that has
+        # ended repeats its last frame without a target (its graph stays in the batch, it no
+        # longer contributes to the loss)
+        steps = int(lengths.max())
+        u_all = torch.stack(
+            [frames[k][torch.arange(steps, device=self.device).clamp(max=int(n_k) - 1)]
+             for k, n_k in zip(chunk, lengths, strict=True)],
+            dim=1,
+        )  # fmt: skip
+        tgt = np.full((steps, len(chunk)), -1, dtype=np.int64)
+        for j, k in enumerate(chunk):
+            tgt[: lengths[j], j] = targets[k]
         state, total, count = None, 0.0, 0
-        for t0 in range(0, max(lengths), c.window):
+        for t0 in range(0, steps, c.window):
             pre = self.model.precompute(x, batch)  # frame-independent, once per window
             loss, n = 0.0, 0
-            for t in range(t0, min(t0 + c.window, max(lengths))):
-                # a sequence that has ended repeats its last frame without a target: its graph
-                # stays in the batch, it no longer contributes to the loss
-                u = torch.stack(
-                    [frames[k][min(t, n_k - 1)] for k, n_k in zip(chunk, lengths, strict=True)]
-                )
-                logp, state = self.model(x, u, batch, state, pre)
-                tgt = torch.stack(
-                    [
-                        targets[k][t] if t < n_k else targets[k].new_tensor(-1)
-                        for k, n_k in zip(chunk, lengths, strict=True)
-                    ]
-                )
-                ok = tgt >= 0
-                if ok.any():
-                    loss = loss - logp[(offsets + tgt.clamp(min=0))[ok]].sum()
-                    n += int(ok.sum())
+            for t in range(t0, min(t0 + c.window, steps)):
+                logp, state = self.model(x, u_all[t], batch, state, pre)
+                ok = np.flatnonzero(tgt[t] >= 0)
+                if len(ok):
+                    pick = torch.from_numpy(batch.offsets[ok] + tgt[t, ok]).to(self.device)
+                    loss = loss - logp[pick].sum()
+                    n += len(ok)
             if n:
                 opt.zero_grad()
                 (loss / n).backward()

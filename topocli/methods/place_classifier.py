@@ -126,6 +126,9 @@ class PlaceClassifier(Localizer):
 
     # Nothing is learned across maps: every field is an inference setting (no checkpoint).
     inference_fields: frozenset[str] = frozenset()
+    # the network, its training and its input batches on the device; the encodings (dense SIFT
+    # histograms, pooled features, small images) are made on the CPU or by the backbone there
+    devices = frozenset({"cpu", "cuda", "mps"})
 
     def __init_subclass__(cls, **kw) -> None:
         super().__init_subclass__(**kw)
@@ -150,8 +153,8 @@ class PlaceClassifier(Localizer):
         raise NotImplementedError
 
     def batch(self, x: np.ndarray) -> torch.Tensor:
-        """A batch of encoded inputs as the network's input tensor."""
-        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+        """A batch of encoded inputs as the network's input tensor (on the backend's device)."""
+        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(self.device)
 
     def make_net(self, d_in: int, n_classes: int) -> nn.Module:
         raise NotImplementedError
@@ -177,10 +180,12 @@ class PlaceClassifier(Localizer):
 
     def _fit_classes(self, x: np.ndarray, y: np.ndarray, n_classes: int) -> None:
         self.n_classes, self.samples = n_classes, len(y)
-        with torch.random.fork_rng(devices=[]):
+        # made on the CPU from its seeded generator, then moved: the same weights on any device
+        with torch.random.fork_rng(devices=[]), torch.device("cpu"):
             torch.manual_seed(self.seed)
             self.net = self.make_net(int(np.prod(x.shape[1:])), n_classes)
-        self._train(x, torch.from_numpy(y))
+        self.net.to(self.device)
+        self._train(x, torch.from_numpy(y).to(self.device))
 
     def fit_images(self, images: list[np.ndarray], labels, n_classes: int) -> None:
         """Fit on any labelled images (classes 0 … ``n_classes`` − 1), augmented as a map's
@@ -200,7 +205,7 @@ class PlaceClassifier(Localizer):
         opt = torch.optim.Adam([p for p in self.net.parameters() if p.requires_grad], lr=c.lr)
 
         def train_epoch(epoch: int) -> dict:
-            order = torch.randperm(len(y), generator=gen).numpy()
+            order = torch.randperm(len(y), generator=gen, device="cpu").numpy()
             return minibatch_epoch(
                 order,
                 c.batch,
@@ -258,7 +263,7 @@ class PlaceClassifier(Localizer):
     def log_probs(self, x: np.ndarray) -> np.ndarray:
         """N × classes log-probabilities of encoded inputs."""
         with torch.no_grad():
-            return torch.log_softmax(self.net(self.batch(x)), dim=1).numpy()
+            return torch.log_softmax(self.net(self.batch(x)), dim=1).cpu().numpy()
 
     def class_scores(self, images: list[np.ndarray]) -> np.ndarray:
         """N × classes log-probabilities of images."""

@@ -197,7 +197,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
             ]
             data_key = {"dataset": str(Path(data.root).resolve()), "queries": len(flat)}
             loop = TrainingLoop.for_backend(self, self.layer, opt, data_key, rng=rng, say=progress)
-            history = loop.run(lambda epoch: {"loss": self._epoch(db, flat, rng, opt)}).history
+            history = loop.run(lambda epoch: self._epoch(db, flat, rng, opt)).history
         if self.config.pca_dim:
             self._fit_pca(np.concatenate([f for _, f in db.values()]))
         self.train_info = {
@@ -210,7 +210,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         }
         return FitReport(epochs=len(history), seconds=time.perf_counter() - t0, history=history)
 
-    def _epoch(self, db, flat, rng, opt) -> float:
+    def _epoch(self, db, flat, rng, opt) -> dict[str, float]:
+        """One epoch of triplet training: the record of its mean loss and its triplets."""
         c = self.config
         pick = rng.choice(len(flat), size=min(len(flat), c.queries_per_epoch), replace=False)
         desc = {e: self.describe(f) for e, (_, f) in db.items()}
@@ -238,7 +239,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
             opt.step()
             total += loss.item() * len(chunk)
             n += len(chunk)
-        return total / max(n, 1)
+        return {"loss": total / max(n, 1), "samples": n}
 
     def mine_triplets(
         self, db, flat, pick, desc, qdesc

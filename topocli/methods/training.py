@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +28,23 @@ import torch
 from topocli.core.storage import write_with_atomic
 
 STATE_KEY = "topocli_train_state"
+
+# what every epoch of the loops run inside :func:`around_each_epoch` runs in
+_AROUND_EPOCH: ContextVar[Callable[[int], AbstractContextManager] | None] = ContextVar(
+    "topocli_around_epoch", default=None
+)
+
+
+@contextmanager
+def around_each_epoch(wrap: Callable[[int], AbstractContextManager]) -> Iterator[None]:
+    """Run each epoch (0-based ``epoch``) of the training loops started inside this block in
+    the context manager ``wrap(epoch)`` returns: how ``topocli bench --train`` counts the
+    FLOPs of one epoch without touching a backend's code."""
+    token = _AROUND_EPOCH.set(wrap)
+    try:
+        yield
+    finally:
+        _AROUND_EPOCH.reset(token)
 
 
 @dataclass
@@ -126,11 +145,13 @@ class TrainingLoop:
         """``train_epoch(epoch)`` (0-based) trains one epoch and returns its record (at least
         ``loss``); ``validate()`` is called after each epoch when given."""
         start = self.resume()
+        wrap = _AROUND_EPOCH.get() or (lambda epoch: nullcontext())
         for epoch in range(start, self.epochs):
             if self.stopped():
                 break
             t0 = time.perf_counter()
-            out = train_epoch(epoch)  # sets the module's train / eval modes itself
+            with wrap(epoch):
+                out = train_epoch(epoch)  # sets the module's train / eval modes itself
             rec = {"epoch": epoch + 1, "loss": float(out.pop("loss"))}
             rec["seconds"] = time.perf_counter() - t0
             rec["lr"] = self.opt.param_groups[0]["lr"]  # the rate this epoch trained with
@@ -279,7 +300,7 @@ def minibatch_epoch(
     order: np.ndarray, batch_size: int, loss_of: Callable[[np.ndarray], torch.Tensor], opt
 ) -> dict[str, float]:
     """One epoch of optimiser steps over ``order`` in batches (``loss_of(indices)`` is a batch's
-    mean loss): the record with the epoch's mean loss over its samples."""
+    mean loss): the record with the epoch's mean loss over its samples and their number."""
     total = 0.0
     for start in range(0, len(order), batch_size):
         idx = order[start : start + batch_size]
@@ -288,7 +309,7 @@ def minibatch_epoch(
         loss.backward()
         opt.step()
         total += float(loss.detach()) * len(idx)
-    return {"loss": total / max(len(order), 1)}
+    return {"loss": total / max(len(order), 1), "samples": len(order)}
 
 
 def state_key(config: Any, data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
