@@ -118,7 +118,11 @@ def _extract(rev: str, paths: list[str], into: Path) -> None:
 
 
 def scratch(
-    group: str, tests_from: str | None = None, resume: bool = False, code_from: str | None = None
+    group: str,
+    tests_from: str | None = None,
+    resume: bool = False,
+    code_from: str | None = None,
+    timeout_multiplier: float = 5.0,
 ) -> Path:
     """A copy of the package with the plugins at its top level and mutmut's settings; with
     ``tests_from``, the tests of that git revision (the score before a change of the tests);
@@ -129,6 +133,7 @@ def scratch(
     rev = code_from or tests_from
     d = WORK / (group if rev is None else f"{group}@{rev}")
     if resume and (d / "pyproject.toml").is_file():
+        _set_multiplier(d / "pyproject.toml", timeout_multiplier)
         return d
     only, tests = GROUPS[group]
     if d.exists():
@@ -161,12 +166,21 @@ def scratch(
         "process_isolation": "forkserver",
         "use_git_change_detection": False,
         "also_copy": ["benchmarks"],
-        "timeout_multiplier": 5.0,
+        "timeout_multiplier": timeout_multiplier,
     }
     text = (ROOT / "pyproject.toml").read_text() + "\n[tool.mutmut]\n"
     text += "".join(f"{k} = {json.dumps(v)}\n" for k, v in settings.items())
     (d / "pyproject.toml").write_text(text)
     return d
+
+
+def _set_multiplier(path: Path, value: float) -> None:
+    """A resumed run takes the multiplier given now (a busy machine needs a larger one)."""
+    lines = [
+        f"timeout_multiplier = {json.dumps(value)}" if ln.startswith("timeout_multiplier =") else ln
+        for ln in path.read_text().splitlines()
+    ]
+    path.write_text("\n".join(lines) + "\n")
 
 
 def scores(d: Path) -> dict[str, Counter]:
@@ -203,11 +217,18 @@ def main() -> None:
     ap.add_argument(
         "--resume", action="store_true", help="go on with an interrupted run's copy and results"
     )
+    ap.add_argument(
+        "--timeout-multiplier",
+        type=float,
+        default=5.0,
+        help="a mutant times out after this many times its tests' own time (CPU; half of it "
+        "in wall time): raise it where other work shares the machine",
+    )
     args = ap.parse_args()
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     all_scores: dict[str, Counter] = {}
     for group in args.groups.split(","):
-        d = scratch(group, args.tests_from, args.resume, args.at)
+        d = scratch(group, args.tests_from, args.resume, args.at, args.timeout_multiplier)
         # one thread per child: two children on two cores, no oversubscription
         env = {
             **os.environ,

@@ -79,6 +79,6 @@ def test_bench_train_on_the_command_line(cli, tiny_dataset, tmp_path):
     r = cli("bench", "--train", "--backend", "sad", "--data", tiny_dataset)
     assert r.code == 2 and "--train: backend 'sad' is training-free" in r.err
     r = cli("bench", "--backend", "sad", "--data", tiny_dataset)
-    assert r.code == 2 and "--data and --param go with --train" in r.err
+    assert r.code == 2 and "--data goes with --train" in r.err
     r = cli("bench", "--train", "--backend", "netvlad", "--data", tmp_path / "nowhere")
     assert r.code == 2 and "nowhere" in r.err and "Traceback" not in r.err

@@ -13,7 +13,12 @@ import torch
 from topocli.api import FitReport, Localizer, Prediction, StageTimer, top_order
 from topocli.core.errors import BackendError
 from topocli.features.input_size import ImageSize, InputSize
-from topocli.features.runtime import enable_determinism
+from topocli.features.runtime import (
+    autocast,
+    check_precision,
+    check_training_precision,
+    enable_determinism,
+)
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.methods.rerank.fusion import FUSIONS, fuse_orders, reordered_candidates
@@ -60,9 +65,13 @@ class CSMGConfig(SearchConfig):
     neg_min_hops: int = 3
     anchors_per_epoch: int = 2000
     kmeans_descriptors: int = 20_000  # x_g vectors of the map views for the centroids' k-means
+    # mixed precision of the backbone, the network and its training (--precision): fp32, bf16,
+    # fp16 (inference only); a checkpoint runs at any precision
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        check_precision(self.precision)
         if self.fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {', '.join(FUSIONS)}")
         if self.retrieval not in RETRIEVALS:
@@ -80,14 +89,14 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     card = CARD
     devices = frozenset({"cpu", "cuda", "mps"})
     Config = CSMGConfig
-    inference_fields = SEARCH_FIELDS | {"retrieval", "top_n", "fusion"}
+    inference_fields = SEARCH_FIELDS | {"retrieval", "top_n", "fusion", "precision"}
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)
         enable_determinism()
         c = self.config
         stage = c.stage or DEFAULT_STAGES.get(c.backbone, DEFAULT_STAGE)
-        self.setup_stage_maps(c.backbone, c.weights, stage, c.image_size, self.device)
+        self.setup_stage_maps(c.backbone, c.weights, stage, c.image_size, self.device, c.precision)
         nominal = self.input_size.resolve((224, 224))
         stride = nominal[1] / self.provider.stage_shape(nominal)[2]
         # x_g at output stride 16 whatever the cut (conv4: stride 8, pooled by 2; Table IV)
@@ -104,14 +113,16 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
         self.net.eval()
         om, fs = [], []
         for s in range(0, len(feats), batch):
-            o, g = self.net(self._maps(feats[s : s + batch]))
-            om.append(o.cpu().numpy())
-            fs.append(g.f.cpu().numpy())
+            with autocast(self.device, self.config.precision):
+                o, g = self.net(self._maps(feats[s : s + batch]))
+            om.append(o.float().cpu().numpy())
+            fs.append(g.f.float().cpu().numpy())
         return np.concatenate(om), np.concatenate(fs)
 
     # -- training ---------------------------------------------------------------------------
     def fit(self, data, sets=("train",), progress=None) -> FitReport:
         c = self.config
+        check_training_precision(self.name, c.precision)
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         t0 = time.perf_counter()
@@ -221,7 +232,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
             return 0.0
         b = len(a_feats)
         # hard negatives under the current network: Eq. (10)'s mix of the two cosines
-        with torch.no_grad():
+        with torch.no_grad(), autocast(self.device, c.precision):
             self.net.eval()
             ao, ag = self.net(self._maps(np.stack(a_feats)))
             po, pg = self.net(self._maps(np.concatenate(pools)))
@@ -233,13 +244,14 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
         n_feats = np.concatenate([pools[k][hard[k]] for k in range(b)])
         self.net.train()
         x = self._maps(np.concatenate([np.stack(a_feats), np.concatenate(p_feats), n_feats]))
-        omega, graph = self.net(x)
         P, M = c.positives, c.negatives
 
         def split(t: torch.Tensor):
             return t[:b], t[b : b + b * P].reshape(b, P, -1), t[b + b * P :].reshape(b, M, -1)
 
-        loss = csmg_loss(split(omega), split(graph.f), c.beta, c.margin)
+        with autocast(self.device, c.precision):
+            omega, graph = self.net(x)
+            loss = csmg_loss(split(omega), split(graph.f), c.beta, c.margin).float()
         opt.zero_grad()
         loss.backward()
         opt.step()

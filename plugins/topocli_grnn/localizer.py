@@ -55,7 +55,7 @@ class GRNNConfig(GraphTrainingConfig):
 class GRNNLocalizer(GraphLocalizer):
     card = CARD
     Config = GRNNConfig
-    inference_fields = SUBGRAPH_FIELDS | {"rerank", "rerank_top"}
+    inference_fields = SUBGRAPH_FIELDS | {"rerank", "rerank_top", "precision"}
 
     @property
     def graph_ops(self) -> tuple[str, ...]:

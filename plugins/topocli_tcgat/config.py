@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from topocli.features.input_size import ImageSize, InputSize
+from topocli.features.runtime import check_precision
 from topocli.search.index import SearchConfig
 from topocli_tcgat.model import TCGATNet
 
@@ -60,9 +61,13 @@ class TCGATConfig(SearchConfig):
     envs_per_epoch: int = 8  # training environments whose maps are mined in one epoch
     queries_per_epoch: int = 480
     batch_size: int = 8  # queries per step (each with its positive and negatives)
+    # mixed precision of both branches and their training (--precision): fp32, bf16, fp16
+    # (inference only); a checkpoint runs at any precision
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        check_precision(self.precision)
         if self.fusion not in TCGATNet.FUSIONS:
             raise ValueError(f"fusion must be one of {', '.join(TCGATNet.FUSIONS)}")
         if self.aggregation not in AGGREGATIONS:

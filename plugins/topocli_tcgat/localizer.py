@@ -15,7 +15,7 @@ from topocli.api import FitReport, Localizer, Prediction, StageTimer
 from topocli.core.errors import BackendError, InputError
 from topocli.features.input_size import InputSize
 from topocli.features.pca import PCAProjection, unit_rows
-from topocli.features.runtime import enable_determinism
+from topocli.features.runtime import autocast, check_training_precision, enable_determinism
 from topocli.graph.model import TopoGraph
 from topocli.methods.training import TrainingLoop
 from topocli.search.index import SEARCH_FIELDS, SearchesMap
@@ -34,7 +34,14 @@ class TCGATLocalizer(SearchesMap, Localizer):
     Config = TCGATConfig
     # the depth model too: a network trained on measured depth run on estimated depth is the
     # paper's Table V
-    inference_fields = SEARCH_FIELDS | {"aggregation", "window", "theta", "eta", "depth_model"}
+    inference_fields = SEARCH_FIELDS | {
+        "aggregation",
+        "window",
+        "theta",
+        "eta",
+        "depth_model",
+        "precision",
+    }
     # the network, its training, the depth model and the map's descriptors on the device; PCA,
     # search and the per-step TC-GAT window (a few hundred numbers) on the CPU
     devices = frozenset({"cpu", "cuda", "mps"})
@@ -143,7 +150,9 @@ class TCGATLocalizer(SearchesMap, Localizer):
         out = []
         for s in range(0, len(rgb), batch):
             d = None if depth is None else depth[s : s + batch]
-            out.append(self.net(*self._tensors(rgb[s : s + batch], d)).cpu().numpy())
+            with autocast(self.device, self.config.precision):
+                v = self.net(*self._tensors(rgb[s : s + batch], d))
+            out.append(v.float().cpu().numpy())
         return np.concatenate(out).astype(np.float32)
 
     def project(self, v: np.ndarray) -> np.ndarray:
@@ -165,6 +174,7 @@ class TCGATLocalizer(SearchesMap, Localizer):
         from topocli.methods.layers.netvlad import triplet_ranking_loss
 
         c = self.config
+        check_training_precision(self.name, c.precision)
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         t0 = time.perf_counter()
@@ -315,7 +325,9 @@ class TCGATLocalizer(SearchesMap, Localizer):
                     [np.stack([t[0][1] for t in chunk]), np.stack([t[1][1] for t in chunk])]
                     + [t[2][1] for t in chunk]
                 )
-            v = self.net(*self._tensors(rgb, depth))
+            with autocast(self.device, c.precision):
+                v = self.net(*self._tensors(rgb, depth))
+            v = v.float()
             loss = loss_fn(v[:b], v[b : 2 * b, None], v[2 * b :].reshape(b, m, -1), c.margin)
             opt.zero_grad()
             loss.backward()

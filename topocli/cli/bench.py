@@ -16,8 +16,10 @@ from topocli.cli.common import (
     parse_checkpoints,
     plot_option,
     plot_target,
+    precision_option,
     resolve_device_option,
     split_list,
+    with_precision,
 )
 from topocli.cli.console import deprecated, info, out, summarise_written, written_files
 from topocli.core.errors import InputError
@@ -87,6 +89,7 @@ from topocli.eval.compare import checkpoint_for
 )
 @click.option("--param", "params", multiple=True, help=PARAM_HELP)
 @device_option
+@precision_option
 def bench_cmd(
     specs: str,
     nodes: str,
@@ -104,15 +107,24 @@ def bench_cmd(
     epochs: int,
     params: tuple[str, ...],
     device: str,
+    precision: str,
 ) -> None:
     """Measure prepare and per-stage step latency (median, min, max over repeated runs), or
     with --train the training throughput of each backend."""
     device = resolve_device_option(device)
+    from topocli.backends import validate_params
+
+    chosen = split_list(specs) or []
+    if not chosen:
+        raise InputError(f"--backend {specs!r}: no backend named")
+    params_ = validate_params(
+        with_precision(gather_params(params, None)[0], chosen, precision), chosen
+    )
     if train:
-        _bench_training(specs, data, epochs, params, seed, device, fmt, out_path, overwrite)
+        _bench_training(chosen, data, epochs, params_, seed, device, fmt, out_path, overwrite)
         return
-    if data is not None or params:
-        raise InputError("--data and --param go with --train")
+    if data is not None:
+        raise InputError("--data goes with --train")
     try:
         sizes = [int(n) for n in split_list(nodes) or []]
     except ValueError:
@@ -137,9 +149,6 @@ def bench_cmd(
         raise InputError(f"{plain[0]}: checkpoint directory not found")
     per_spec = parse_checkpoints(tuple(v for v in checkpoints if "=" in v))
     results = []
-    chosen = split_list(specs)
-    if not chosen:
-        raise InputError(f"--backend {specs!r}: no backend named")
     for spec in chosen:
         results.append(
             bench_backend(
@@ -152,6 +161,7 @@ def bench_cmd(
                 checkpoint_for(spec, per_spec) or (plain[0] if plain else None),
                 on_size=lambda m, spec=spec: info(f"bench: {spec} at {m} macro nodes"),
                 device=device,
+                params=params_,
             )
         )
     doc = results[0] if len(results) == 1 else {"schema": "topocli.bench-set/1", "results": results}
@@ -236,21 +246,17 @@ def bench_cmd(
         out.print(t)
 
 
-def _bench_training(specs, data, epochs, params, seed, device, fmt, out_path, overwrite) -> None:
-    from topocli.backends import backend_class, validate_params, validate_spec
+def _bench_training(chosen, data, epochs, params_, seed, device, fmt, out_path, overwrite) -> None:
+    from topocli.backends import backend_class, validate_spec
     from topocli.backends.spec import BackendSpec
     from topocli.data.native import load_dataset
 
-    chosen = split_list(specs) or []
-    if not chosen:
-        raise InputError(f"--backend {specs!r}: no backend named")
     for spec in chosen:
         validate_spec(spec)
         if not backend_class(BackendSpec.parse(spec).name).trainable:
             raise InputError(f"--train: backend {spec!r} is training-free")
     if data is not None:
         load_dataset(data)  # a bad dataset is one line before any work
-    params_ = validate_params(gather_params(params, None)[0], chosen)
     if out_path is not None:
         check_replaceable(out_path, overwrite, command="bench")
     results = []

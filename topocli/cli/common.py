@@ -285,6 +285,53 @@ def with_fusion(spec: str, fusion: str | None) -> str:
     return str(dataclasses.replace(parsed, wrappers=(*parsed.wrappers, fusion)))
 
 
+PRECISION_HELP = (
+    "Mixed precision of the backends that support it (netvlad, patchnetvlad, grnn, goln, "
+    "stgln, csmg, tcgat): fp32 (results as ever), bf16, or fp16 (inference only); the others "
+    "run in fp32."
+)
+
+
+def precision_option(fn):
+    """``--precision``, default fp32."""
+    import click
+
+    return click.option(
+        "--precision",
+        type=click.Choice(["fp32", "bf16", "fp16"]),
+        default="fp32",
+        show_default=True,
+        help=PRECISION_HELP,
+    )(fn)
+
+
+def with_precision(params: dict[str, dict], specs: list[str], precision: str) -> dict[str, dict]:
+    """``--precision P`` as ``--param NAME.precision=P`` for every backend among ``specs``
+    whose config has the field (a ``--param`` of its own wins); fp32 changes nothing, and a
+    precision none of them supports is an error."""
+    import dataclasses
+
+    from topocli.backends import BackendSpec, backend_class
+
+    if precision == "fp32":
+        return params
+    names = sorted(
+        {
+            name
+            for name in (BackendSpec.parse(s).name for s in specs)
+            if dataclasses.is_dataclass(cfg := backend_class(name).Config)
+            and "precision" in {f.name for f in dataclasses.fields(cfg)}
+        }
+    )
+    if not names:
+        raise InputError(f"--precision {precision}: none of {', '.join(specs)} runs in another "
+                         "precision than fp32")  # fmt: skip
+    out = {k: dict(v) for k, v in params.items()}
+    for name in names:
+        out.setdefault(name, {}).setdefault("precision", precision)
+    return out
+
+
 DEVICE_HELP = (
     "Torch device: auto (a GPU where there is one, for the backends that run on one), cpu, "
     "cuda, cuda:N or mps."

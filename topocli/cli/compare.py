@@ -27,12 +27,14 @@ from topocli.cli.common import (
     gather_params,
     join_lists,
     parse_checkpoints,
+    precision_option,
     resolve_device_option,
     resolve_sets,
     safe_name,
     split_list,
     with_depth_model,
     with_fusion,
+    with_precision,
     with_segmenter,
 )
 from topocli.cli.console import (
@@ -127,6 +129,7 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None, recall_at=
 )
 @click.option("--seed", type=int, default=0, show_default=True)
 @device_option
+@precision_option
 def compare_cmd(
     dataset: Path,
     backends: str | None,
@@ -150,6 +153,7 @@ def compare_cmd(
     address: str | None,
     seed: int,
     device: str,
+    precision: str,
 ) -> None:
     """Compare backends on DATASET: Table I-style accuracy table and recall/latency table."""
     device = resolve_device_option(device)
@@ -179,6 +183,7 @@ def compare_cmd(
             )
     params_, from_file = gather_params(params, config)
     params_ = with_segmenter(with_depth_model(params_, specs, depth_model), specs, segmenter)
+    params_ = with_precision(params_, specs, precision)
     params_ = validate_params(params_, specs, optional=from_file)
     ckpts = parse_checkpoints(checkpoints)
     for key in ckpts:

@@ -22,11 +22,13 @@ from topocli.cli.common import (
     device_option,
     gather_params,
     join_lists,
+    precision_option,
     resolve_device_option,
     resolve_sets,
     safe_name,
     with_depth_model,
     with_fusion,
+    with_precision,
     with_segmenter,
 )
 from topocli.cli.console import (
@@ -89,6 +91,7 @@ from topocli.eval.tables import table_accuracy
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--seed", type=int, default=0, show_default=True)
 @device_option
+@precision_option
 def localize_cmd(
     spec: str,
     checkpoint: Path | None,
@@ -107,6 +110,7 @@ def localize_cmd(
     overwrite: bool,
     seed: int,
     device: str,
+    precision: str,
 ) -> None:
     """Localize every frame; write predictions and print metrics where ground truth exists."""
     device = resolve_device_option(device)
@@ -139,6 +143,7 @@ def localize_cmd(
     check_replaceable(out_dir, overwrite, reading, command="localize", protect_data=True)
     params_, from_file = gather_params(params, config)
     params_ = with_segmenter(with_depth_model(params_, [spec], depth_model), [spec], segmenter)
+    params_ = with_precision(params_, [spec], precision)
     params_ = validate_params(params_, [spec], optional=from_file)
     backend = create_backend(spec, checkpoint=checkpoint, seed=seed, params=params_, device=device)
     if explain and type(backend).explain is Localizer.explain:

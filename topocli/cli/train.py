@@ -18,9 +18,11 @@ from topocli.cli.common import (
     gather_params,
     join_lists,
     parse_overrides,
+    precision_option,
     resolve_device_option,
     resolve_sets,
     with_depth_model,
+    with_precision,
 )
 from topocli.cli.console import deprecated, info, out, stage, summarise_written, written_files
 from topocli.core.provenance import run_record
@@ -49,6 +51,7 @@ from topocli.data.native import load_dataset
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP + " Never a dataset.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @device_option
+@precision_option
 def train_cmd(
     spec: str,
     dataset: Path,
@@ -61,6 +64,7 @@ def train_cmd(
     overwrite: bool,
     seed: int,
     device: str,
+    precision: str,
 ) -> None:
     """Train a backend on DATASET and write config.json + weights.safetensors to --out."""
     name = validate_spec(spec).name
@@ -73,7 +77,7 @@ def train_cmd(
             "release"
         )
         params_.setdefault(name, {}).update(parse_overrides(legacy_overrides, "--set"))
-    params_ = with_depth_model(params_, [spec], depth_model)
+    params_ = with_precision(with_depth_model(params_, [spec], depth_model), [spec], precision)
     params_ = validate_params(params_, [spec], optional=from_file)
     ds = load_dataset(dataset)
     # before hours of training, not after: --out may be replaced only if it is a checkpoint

@@ -72,6 +72,7 @@ def bench_backend(
     prepare_repeats: int = 3,
     on_size: Callable[[int], None] | None = None,
     device: str = "cpu",
+    params: dict[str, dict] | None = None,
 ) -> dict:
     sizes = []
     peak: float | None = None
@@ -80,7 +81,9 @@ def bench_backend(
             if on_size:
                 on_size(m)
             graph, seq = synthetic_environment(m, Path(tmp) / f"m{m}", image_size, frames, seed)
-            backend = create_backend(spec, checkpoint=checkpoint, seed=seed, device=device)
+            backend = create_backend(
+                spec, checkpoint=checkpoint, seed=seed, device=device, params=params
+            )
             if checkpoint is None:
                 backend.init_untrained()
             loaded = list(seq.frames(backend.modalities))

@@ -55,6 +55,9 @@ class FeatureCache:
         self.extractor = extractor
         self.dtype = dtype
         key_doc = {**extractor.spec.as_dict(), "weights_id": extractor.weights_id, "dtype": dtype}
+        precision = getattr(extractor, "precision", "fp32")
+        if precision != "fp32":  # fp32 keys as before mixed precision existed
+            key_doc["precision"] = precision
         self.key = hashlib.sha256(json.dumps(key_doc, sort_keys=True).encode()).hexdigest()[:16]
         self.dir = self.root / CACHE_DIR / f"{extractor.spec.backbone}-{self.key}"
         self.key_doc = key_doc

@@ -28,6 +28,7 @@ import torch
 from topocli.core.errors import DatasetError
 from topocli.core.images import read_dataset_rgb
 from topocli.features.backbones import Backbone, create_backbone, fold_batchnorm
+from topocli.features.runtime import autocast, check_precision
 
 
 @dataclass(frozen=True)
@@ -84,11 +85,13 @@ class FeatureExtractor:
         batch_size: int = 32,
         backbone: Backbone | None = None,
         device: str = "cpu",
+        precision: str = "fp32",
     ):
         set_threads()
         self.spec = spec
         self.batch_size = batch_size
         self.device = torch.device(device)
+        self.precision = check_precision(precision)
         model = copy.deepcopy(backbone) if backbone is not None else None
         model = model or create_backbone(spec.backbone, spec.weights)
         # inference only: batch norm folded into the convolutions (a copy; see fold_batchnorm)
@@ -113,10 +116,12 @@ class FeatureExtractor:
     @torch.inference_mode()
     def forward(self, batch: np.ndarray, dtype: str = "float32") -> np.ndarray:
         """N × H × W × 3 uint8 → N × D ``dtype`` (MLF vector, or the stage maps flattened),
-        computed on the extractor's device (the uint8 images go there, the features come back)."""
+        computed on the extractor's device (the uint8 images go there, the features come back)
+        at the extractor's precision (fp32: exactly as without mixed precision)."""
         x = torch.as_tensor(batch).to(self.device)
         x = self.model.preprocess(x).contiguous(memory_format=torch.channels_last)
-        outs = self.model.forward_stages(x, self.stages)
+        with autocast(self.device, self.precision):
+            outs = self.model.forward_stages(x, self.stages)
         if self.spec.layers in (("mlf",), ("last",)):
             parts = [
                 torch.nn.functional.adaptive_avg_pool2d(outs[s], self.spec.pool).flatten(1)

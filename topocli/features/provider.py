@@ -29,9 +29,16 @@ def dataset_root_of(directory: Path) -> Path | None:
 
 class FeatureProvider:
     def __init__(
-        self, spec: FeatureSpec, batch_size: int = 32, use_cache: bool = True, device: str = "cpu"
+        self,
+        spec: FeatureSpec,
+        batch_size: int = 32,
+        use_cache: bool = True,
+        device: str = "cpu",
+        precision: str = "fp32",
     ):
-        self.extractor = FeatureExtractor(spec, batch_size=batch_size, device=device)
+        self.extractor = FeatureExtractor(
+            spec, batch_size=batch_size, device=device, precision=precision
+        )
         self.use_cache = use_cache
         self._caches: dict[Path, FeatureCache] = {}
 

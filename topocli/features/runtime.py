@@ -1,5 +1,5 @@
-"""Process-wide torch settings that every torch-based backend applies when it is built, and the
-device a `--device` value names."""
+"""Process-wide torch settings that every torch-based backend applies when it is built, the
+device a `--device` value names, and the mixed precision a `--precision` value names."""
 
 import torch
 
@@ -54,3 +54,38 @@ def resolve_device(text: str | None = "auto") -> str:
             hint="use --device cpu, or auto to take a GPU where there is one",
         )
     return f"cuda:{k}"
+
+
+PRECISIONS = ("fp32", "bf16", "fp16")
+
+
+def check_precision(value: str) -> str:
+    """``value`` if it names a precision (``fp32``, ``bf16``, ``fp16``), else a ValueError for
+    the config field."""
+    if value not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {value!r}")
+    return value
+
+
+def check_training_precision(name: str, precision: str) -> None:
+    """fp16 is for inference only: training in fp16 needs loss scaling, which no backend's
+    training does (bf16, with fp32's range, trains without it)."""
+    from topocli.core.errors import BackendError
+
+    if precision == "fp16":
+        raise BackendError(
+            f"{name}: training in fp16 needs loss scaling; train in bf16 or fp32 "
+            "(a model trained in either runs in fp16)"
+        )
+
+
+def autocast(device: str | torch.device, precision: str):
+    """The mixed-precision context of ``precision`` on ``device`` (torch's autocast: matmuls
+    and convolutions in bf16 or fp16, reductions and losses in fp32); for fp32 a context that
+    does nothing, so that fp32 results are exactly those without it."""
+    from contextlib import nullcontext
+
+    if precision == "fp32":
+        return nullcontext()
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    return torch.autocast(device_type=torch.device(device).type, dtype=dtype)

@@ -27,11 +27,13 @@ class StageMaps:
         stage: str,
         image_size: ImageSize,
         device: str = "cpu",
+        precision: str = "fp32",
     ) -> None:
         self.input_size = InputSize.parse(image_size)
         self._spec = FeatureSpec(backbone=backbone, weights=weights, layers=(stage,))
         self._providers: dict[tuple[int, int], FeatureProvider] = {}
         self._device = device
+        self._precision = precision
         self.input_hw: tuple[int, int] | None = None
         self.use_input_size((64, 64))  # the stage's channels; every map resolves its own size
 
@@ -42,7 +44,9 @@ class StageMaps:
             return
         if hw not in self._providers:
             spec = dataclasses.replace(self._spec, image_size=hw)
-            self._providers[hw] = FeatureProvider(spec, device=self._device)
+            self._providers[hw] = FeatureProvider(
+                spec, device=self._device, precision=self._precision
+            )
         self.provider = self._providers[hw]
         self.input_hw = hw
         self.map_shape = self.provider.stage_shape(hw)

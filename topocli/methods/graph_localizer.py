@@ -37,7 +37,12 @@ from topocli.features.extract import FeatureSpec
 from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.pca import PCAProjection, unit_rows
 from topocli.features.provider import FeatureProvider
-from topocli.features.runtime import enable_determinism
+from topocli.features.runtime import (
+    autocast,
+    check_precision,
+    check_training_precision,
+    enable_determinism,
+)
 from topocli.graph.model import TopoGraph
 from topocli.methods.layers.graph import GraphBatch
 from topocli.methods.subgraph import SubgraphStepper
@@ -86,9 +91,13 @@ class GraphTrainingConfig:
     subgraph_hops: int = 4
     lost_below: float = 0.05
     lost_margin: float = 0.1
+    # mixed precision of the backbone, the network and its training (--precision): fp32, bf16,
+    # fp16 (inference only); a checkpoint runs at any precision
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         self.feature_input()  # ValueError names a size the graph localizers cannot take
+        check_precision(self.precision)
         if self.window < 1 or self.batch_sequences < 1:
             raise ValueError("window and batch_sequences must be >= 1")
         if self.epochs < 1 or (self.lr_step is not None and self.lr_step < 1):
@@ -157,13 +166,15 @@ class GraphLocalizer(Localizer):
     trainable = True
     # network, features and training on the device (GRNN's consistency module: the CPU)
     devices = frozenset({"cpu", "cuda", "mps"})
-    inference_fields = SUBGRAPH_FIELDS
+    inference_fields = SUBGRAPH_FIELDS | {"precision"}
     graph_ops: ClassVar[tuple[str, ...]] = ("mean", "gcn")  # GraphBatch operators the net uses
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
         enable_determinism()
-        self.provider = FeatureProvider(self.feature_spec(), device=self.device)
+        self.provider = FeatureProvider(
+            self.feature_spec(), device=self.device, precision=self.config.precision
+        )
         torch.manual_seed(seed)
         self.model = self.build_model().to(self.device)
         self.pca: PCAProjection | None = None
@@ -204,6 +215,7 @@ class GraphLocalizer(Localizer):
     # -- training ---------------------------------------------------------------------------
     def fit(self, data, sets=("train",), progress=None) -> FitReport:
         c = self.config
+        check_training_precision(self.name, c.precision)
         t0 = time.perf_counter()
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
@@ -341,7 +353,9 @@ class GraphLocalizer(Localizer):
             pre = self.model.precompute(x, batch)  # frame-independent, once per window
             loss, n = 0.0, 0
             for t in range(t0, min(t0 + c.window, steps)):
-                logp, state = self.model(x, u_all[t], batch, state, pre)
+                with autocast(self.device, c.precision):
+                    logp, state = self.model(x, u_all[t], batch, state, pre)
+                logp = logp.float()
                 ok = np.flatnonzero(tgt[t] >= 0)
                 if len(ok):
                     pick = torch.from_numpy(batch.offsets[ok] + tgt[t, ok]).to(self.device)

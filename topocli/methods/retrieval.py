@@ -24,7 +24,12 @@ import torch
 from topocli.api import FitReport, Localizer, Prediction, StageTimer
 from topocli.core.errors import BackendError
 from topocli.features.input_size import ImageSize, InputSize
-from topocli.features.runtime import enable_determinism
+from topocli.features.runtime import (
+    autocast,
+    check_precision,
+    check_training_precision,
+    enable_determinism,
+)
 from topocli.features.stage_maps import StageMaps
 from topocli.graph.model import TopoGraph
 from topocli.methods.layers.netvlad import NetVLAD, kmeans_centroids, triplet_ranking_loss
@@ -65,9 +70,13 @@ class NetVLADConfig(SearchConfig):
     negatives: int = 10  # hardest negatives per query (NetVLAD: 10)
     neg_min_hops: int = 3  # negatives lie more than 2 hops from the ground-truth node
     queries_per_epoch: int = 2000  # sampled training frames per epoch
+    # mixed precision of the backbone, the network and its training (--precision): fp32, bf16,
+    # fp16 (inference only); a checkpoint runs at any precision
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        check_precision(self.precision)
         if self.clusters < 2:
             raise ValueError("clusters must be >= 2")
         if self.fit_on not in ("map", "train"):
@@ -106,7 +115,9 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
     def _setup(self) -> None:
         enable_determinism()
         c = self.config
-        self.setup_stage_maps(c.backbone, c.weights, c.stage, c.image_size, self.device)
+        self.setup_stage_maps(
+            c.backbone, c.weights, c.stage, c.image_size, self.device, c.precision
+        )
         with torch.random.fork_rng(devices=[]):  # seeded: a checkpoint's bytes follow --seed
             torch.manual_seed(self.seed)
             self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha).to(self.device)
@@ -125,12 +136,13 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
     def describe(self, feats: np.ndarray, batch: int = 256) -> np.ndarray:
         """NetVLAD (then PCA-whitened, L2-normalised) descriptors of flattened stage maps."""
         self.layer.eval()
-        out = np.concatenate(
-            [
-                self.layer(self._maps(feats[s : s + batch])).cpu().numpy()
-                for s in range(0, len(feats), batch)
-            ]
-        )
+        with autocast(self.device, self.config.precision):
+            out = np.concatenate(
+                [
+                    self.layer(self._maps(feats[s : s + batch])).float().cpu().numpy()
+                    for s in range(0, len(feats), batch)
+                ]
+            )
         if self.pca_proj is not None:  # in torch: see PCAProjection.transform
             t = (torch.from_numpy(out) - torch.from_numpy(self.pca_mean)) @ torch.from_numpy(
                 self.pca_proj
@@ -158,6 +170,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
 
     # -- training ---------------------------------------------------------------------------
     def fit(self, data, sets=("train",), progress=None) -> FitReport:
+        if self.config.train:
+            check_training_precision(self.name, self.config.precision)
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         t0 = time.perf_counter()
@@ -226,14 +240,13 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         for s in range(0, len(triplets), c.batch_size):
             chunk = triplets[s : s + c.batch_size]
             npos = min(len(t[1]) for t in chunk)
-            qs = self.layer(self._maps(np.stack([t[0] for t in chunk])))
-            ps = self.layer(self._maps(np.concatenate([t[1][:npos] for t in chunk]))).reshape(
-                len(chunk), npos, -1
-            )
-            ns = self.layer(self._maps(np.concatenate([t[2] for t in chunk]))).reshape(
-                len(chunk), c.negatives, -1
-            )
-            loss = triplet_ranking_loss(qs, ps, ns, c.margin)
+            with autocast(self.device, c.precision):
+                qs = self.layer(self._maps(np.stack([t[0] for t in chunk])))
+                ps = self.layer(self._maps(np.concatenate([t[1][:npos] for t in chunk])))
+                ns = self.layer(self._maps(np.concatenate([t[2] for t in chunk])))
+            ps = ps.float().reshape(len(chunk), npos, -1)
+            ns = ns.float().reshape(len(chunk), c.negatives, -1)
+            loss = triplet_ranking_loss(qs.float(), ps, ns, c.margin)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -388,7 +401,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
 
         c = self.config
         h = hashlib.blake2b(digest_size=20)
-        fields = (c.backbone, c.weights, c.stage, c.clusters, c.alpha, c.kmeans_descriptors)
+        fields = (c.backbone, c.weights, c.stage, c.clusters, c.alpha, c.kmeans_descriptors,
+                  c.precision)  # fmt: skip
         pca = (c.pca_dim, c.pca_patch, c.pca_samples, c.pca_min_ratio) if c.pca_dim else ()
         h.update(repr((fields, pca, self.seed, self.input_hw, feats.shape)).encode())
         h.update(np.ascontiguousarray(feats).tobytes())
@@ -416,7 +430,7 @@ class NetVLADBase(NetVLADDescriptor, Localizer):
     trainable = True
     Config = NetVLADConfig
     devices = frozenset({"cpu", "cuda", "mps"})
-    inference_fields = SEARCH_FIELDS
+    inference_fields = SEARCH_FIELDS | {"precision"}
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)

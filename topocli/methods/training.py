@@ -6,7 +6,7 @@ A backend hands it the module it trains, the optimiser (and scheduler), and a fu
 trains one epoch; the loop times the epochs, records each one's loss, rate and seconds, keeps
 the best weights, logs, and after every epoch writes the state a killed run resumes from:
 model, optimiser, scheduler, best weights, the backend's numpy generator and torch's global
-generator, with the record of how far it got, renamed into place as one file
+generator (and, training on a GPU, that device's generator), with the record of how far it got, renamed into place as one file
 (``work_dir/NAME-train.safetensors``). A state of another configuration, seed or dataset, or
 a file this version did not write, is ignored and training starts afresh.
 """
@@ -231,9 +231,17 @@ class TrainingLoop:
                 {f"best.{k}": v.cpu().contiguous() for k, v in self._best["state"].items()}
             )
         tensors["torch_rng"] = torch.get_rng_state()
+        cuda = self._cuda_device()
+        if cuda is not None:  # dropout on a GPU draws from that device's generator
+            tensors["cuda_rng"] = torch.cuda.get_rng_state(cuda)
         meta = {STATE_KEY: json.dumps(self._record())}
         self.state_path.parent.mkdir(parents=True, exist_ok=True)
         write_with_atomic(self.state_path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+
+    def _cuda_device(self) -> torch.device | None:
+        """The CUDA device the module trains on, or None (CPU, MPS, no parameters)."""
+        p = next(iter(self.module.parameters()), None)
+        return p.device if p is not None and p.device.type == "cuda" else None
 
     def _their_key(self, doc: dict[str, Any]) -> dict[str, Any]:
         # a state of the graph localizers' earlier loop kept config and data at the top level
@@ -285,6 +293,9 @@ class TrainingLoop:
             self.rng.bit_generator.state = doc["rng"]
         if "torch_rng" in tensors:
             torch.set_rng_state(tensors["torch_rng"])
+        cuda = self._cuda_device()
+        if cuda is not None and "cuda_rng" in tensors:
+            torch.cuda.set_rng_state(tensors["cuda_rng"], cuda)
         self.history.extend(doc["history"])
         if doc.get("best"):
             self._best = {
