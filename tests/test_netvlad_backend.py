@@ -59,6 +59,53 @@ def test_training_lowers_the_ranking_loss_and_checkpoints_round_trip(
     assert np.allclose(b.step(f).scores, back.step(f).scores, atol=1e-5)
 
 
+def test_what_a_training_and_a_training_free_fit_record(tiny_dataset, small_netvlad):
+    ds = load_dataset(tiny_dataset)
+    b = small_netvlad(epochs=1, lr=3e-4, pca_dim=8, pca_samples=400)
+    report = b.fit(ds, ["train"])
+    assert report.epochs == len(report.history) == 1 and report.seconds > 0
+    assert report.history[0]["lr"] == 3e-4  # the configured rate, not Adam's default
+    # every training frame is a query with negatives (24 in the tiny world's one flight)
+    assert report.history[0]["samples"] == 24
+    assert b.train_info == {
+        "queries": 24,
+        "environments": 1,
+        "mode": "triplet",
+        "fit_on": "train",
+        "input_hw": [64, 64],
+        # WPCA samples: the map's 32 views, and the one window of each 4 × 4 stage map
+        "pca": {"dim": 8, "samples": 64},
+    }
+    assert b.pca_proj.shape == (8 * 112, 8)  # WPCA fitted on the training maps
+    free = small_netvlad(train=False)
+    report = free.fit(ds, ["train"])
+    assert report.epochs == 0 and report.history == [] and report.seconds >= 0
+    assert free.train_info == {"mode": "kmeans", "fit_on": "map", "environments": 0}
+    assert free.initialised is False  # fitted on each map in prepare
+
+
+def test_a_training_state_resumes_on_its_dataset_only(tiny_dataset, tmp_path, small_netvlad):
+    from topocli.sim.toy_dataset import generate_toy_dataset
+
+    ds = load_dataset(tiny_dataset)
+    a = small_netvlad(epochs=2)
+    a.work_dir = tmp_path / "work"
+    first = a.fit(ds, ["train"]).history
+    # a longer run on the same data resumes after the two epochs it finds
+    b = small_netvlad(epochs=3)
+    b.work_dir = tmp_path / "work"
+    resumed = b.fit(ds, ["train"]).history
+    assert len(resumed) == 3 and resumed[:2] == first
+    # on another dataset the state is not this run's: three fresh epochs
+    generate_toy_dataset(tmp_path / "other", "tiny", seed=1)
+    other = load_dataset(tmp_path / "other")
+    c = small_netvlad(epochs=3)
+    c.work_dir = tmp_path / "work"
+    history = c.fit(other, ["train"]).history
+    fresh = small_netvlad(epochs=1).fit(other, ["train"]).history
+    assert history[0]["loss"] == pytest.approx(fresh[0]["loss"]) != first[0]["loss"]
+
+
 def test_netvlad_beats_sad_on_the_tiny_world(tiny_dataset):
     from dataclasses import dataclass
 

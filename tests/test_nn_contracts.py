@@ -386,8 +386,11 @@ def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
     flat = [("e", m, feats[2 * m]) for m in (0, 1, 3, 4, 0, 2)]  # place 2: no negative
     seen = []
 
+    batches = []
+
     def stub(qs, ps, ns, margin):
         seen.append((len(qs), ps.shape[1], ns.shape[1], margin))
+        batches.append((qs.detach(), ps.detach(), ns.detach()))
         return qs.sum() * 0 + float(len(qs))
 
     monkeypatch.setattr(nr, "triplet_ranking_loss", stub)
@@ -396,3 +399,18 @@ def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
     assert sorted(b for b, *_ in seen) == [1, 2, 2] and rec["loss"] == pytest.approx(1.8)
     assert rec["samples"] == 5  # the query of place 2 makes no triplet
     assert all(p == 2 and n == 2 and m == d.config.margin for _, p, n, m in seen)
+    # each query's positives are its own place's two views, its negatives views 3 or more hops
+    # away (lr 0: the layer is what it was, so every descriptor can be recomputed)
+    with torch.no_grad():
+        views = d.layer(d._maps(feats))
+    hops = g.hop_distances[:, g.macro_of]
+    places = []
+    for qs, ps, ns in batches:
+        for q, p, n in zip(qs, ps, ns, strict=True):
+            (m,) = [m for m in range(5) if torch.allclose(q, views[2 * m], atol=1e-6)]
+            places.append(m)
+            assert torch.allclose(p, views[2 * m : 2 * m + 2], atol=1e-6)
+            for row in n:
+                (v,) = [v for v in range(10) if torch.allclose(row, views[v], atol=1e-6)]
+                assert hops[m, v] >= 3
+    assert sorted(places) == [0, 0, 1, 3, 4]
