@@ -333,3 +333,25 @@ def test_top_order_is_the_full_sort_s_first_k():
         full = np.lexsort((ids, -s))
         for k in (0, 1, 5, n, n + 3):
             assert np.array_equal(top_order(ids, s, k), full[:k]), (trial, k)
+
+
+def test_a_window_state_is_gathered_and_written_back_row_by_row():
+    """The state outside a window is kept as it was; rows never set are zeros; LSTM states
+    (tuples) go element by element; dtype and device follow the window's state."""
+    from topocli.methods.subgraph import _gather, _scatter
+
+    rows = torch.tensor([1, 3])
+    new = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64)
+    fresh = _scatter(None, new, rows, 4)
+    assert fresh.dtype == torch.float64 and fresh.device == new.device
+    assert fresh.tolist() == [[0, 0], [1, 2], [0, 0], [3, 4]]
+    old = torch.arange(8.0, dtype=torch.float64).reshape(4, 2)
+    kept = _scatter(old.clone(), new * 10, rows, 4)
+    assert kept.tolist() == [[0, 1], [10, 20], [4, 5], [30, 40]]
+    h, c = _scatter((old.clone(), None), (new, new * 2), rows, 4)
+    assert h.tolist() == [[0, 1], [1, 2], [4, 5], [3, 4]]
+    assert c.tolist() == [[0, 0], [2, 4], [0, 0], [6, 8]]
+    assert _scatter(old, None, rows, 4) is None and _gather(None, rows) is None
+    assert _gather(old, rows).tolist() == [[2, 3], [6, 7]]
+    g = _gather((old, old + 1), torch.tensor([2]))
+    assert [t.tolist() for t in g] == [[[4, 5]], [[5, 6]]]

@@ -77,6 +77,30 @@ def test_best_epoch_kept_schedule_recorded_and_decayed_rate_resumed(tiny_dataset
         assert torch.allclose(v, again.model.state_dict()[k], atol=1e-6), k
 
 
+def test_the_validation_mna_is_the_place_accuracy_on_the_held_out_scene(tiny_dataset):
+    """The per-epoch validation number is what localizing the held-out scene's sequences gives:
+    the share of their frames with ground truth whose top-1 micro node lies in the right
+    place, with the state carried from frame to frame (the best epoch's weights are kept, so
+    the final model scores the best value)."""
+    ds = load_dataset(tiny_dataset)
+    sets = ["train", "tr-a"]
+    loc = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=3, lr=3e-3, validation=0.5)))
+    report = loc.fit(ds, sets)
+    (held,) = loc.train_info["validation_environments"]
+    hits = n = 0
+    for seq in ds.sequences(sets):
+        if seq.env_id != held:
+            continue
+        graph = ds.environments[held].graph
+        loc.prepare(graph)
+        for pred, rec in zip(loc.localize(seq), seq.records, strict=True):
+            if rec.gt_macro >= 0:
+                hits += int(graph.macro_of[pred.ranking[0]] == rec.gt_macro)
+                n += 1
+    assert n > 0 and 0 < hits < n
+    assert report.metrics["val_mna"] == pytest.approx(hits / n)
+
+
 def test_patience_stops_early(tiny_dataset):
     ds = load_dataset(tiny_dataset)
     cfg = GRNNConfig(**dict(SMALL, epochs=30, lr=0.0, validation=0.5, patience=2))
