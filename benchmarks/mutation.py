@@ -82,6 +82,10 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_training_schedule.py",
             "tests/test_scale.py",
             "tests/test_s2g.py",
+            "tests/test_rerank.py",  # the patch grid and descriptors live in methods.layers
+            "tests/test_device.py",
+            "tests/test_precision.py",
+            "tests/test_bench_train.py",
             *BLOCKS,
         ],
     ),  # fmt: skip

@@ -197,6 +197,38 @@ def test_flip_experiment_counts_correct_tricked_and_missed_as_the_thesis(tmp_pat
     assert (only["correct"], only["tricked"], only["missed"]) == (1.0, 0.0, 0.0)
 
 
+class _Recorder(_ViewCoder):
+    """Records every image it encodes; encodes each as the side of its green band."""
+
+    def __init__(self, config):
+        super().__init__("mirror-only", config)
+        self.seen: list[list[np.ndarray]] = []
+
+    def encode(self, images):
+        self.seen.append([np.array(img) for img in images])
+        return super().encode(images)
+
+
+def test_the_flip_experiment_trains_on_mirror_images_of_a_seeded_half(tmp_path, one_thread):
+    g = _banded_map(tmp_path)
+    cfg = PlaceClassifierConfig(augment=0, epochs=5, lr=0.05, batch=32)
+    runs = []
+    for _ in range(2):
+        rec = _Recorder(cfg)
+        out = rec.flip_experiment(g)
+        train, test = rec.seen[0], rec.seen[1]
+        originals = train[:16]
+        assert len(train) == 16 + 8 and len(test) == 8 and rec.n_classes == out["classes"] == 5
+        for img in train[16:] + test:  # each a left-right mirror of one original view
+            assert img[:, 12:, 1].min() == 255 and img[:, :4, 1].max() == 0  # the band moved
+            assert any(np.array_equal(img, o[:, ::-1]) for o in originals)
+        # the two halves are disjoint and make up every mirrored view
+        keys = {img.tobytes() for img in train[16:]} | {img.tobytes() for img in test}
+        assert len(keys) == 16
+        runs.append([img.tobytes() for img in train[16:]])
+    assert runs[0] == runs[1]  # the halves follow the seed
+
+
 def test_dense_sift_takes_a_fixed_grid_of_cells():
     from topocli_bovw.localizer import dense_sift
 
