@@ -29,7 +29,7 @@ demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview
 	$(BIN)/topocli compare demo/data --backends $(DEMO_BACKENDS) \
 		--param patchnetvlad.train=false --param grnn.gc_train=false $(DEMO_BRIEF) \
-		--out demo/results --overwrite --plot --grids 8
+		--out demo/results --overwrite --plot --grids 8 --html
 
 test: $(STAMP)
 	$(BIN)/ruff check .

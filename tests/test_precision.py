@@ -88,3 +88,17 @@ def test_precision_on_the_command_line(cli, tiny_dataset, tmp_path):
             "--out", tmp_path / "t")  # fmt: skip
     assert r.code != 0 and "training in fp16 needs loss scaling" in r.err
     assert "Traceback" not in r.err and not (tmp_path / "t").exists()
+
+
+def test_a_checkpoint_runs_at_another_precision(tiny_dataset, tmp_path):
+    from helpers import SMALL_GRNN
+
+    ds = load_dataset(tiny_dataset)
+    for name, params in (("netvlad", NETVLAD), ("grnn", dict(SMALL_GRNN, epochs=1))):
+        b = create_backend(name, params={name: params})
+        b.fit(ds, ["train"])
+        b.save(tmp_path / name)
+        back = create_backend(name, checkpoint=tmp_path / name,
+                              params={name: {"precision": "bf16"}})  # fmt: skip
+        assert back.config.precision == "bf16"
+        assert back.provider.extractor.precision == "bf16", name  # the features too

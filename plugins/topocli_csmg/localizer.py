@@ -91,6 +91,9 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     Config = CSMGConfig
     inference_fields = SEARCH_FIELDS | {"retrieval", "top_n", "fusion", "precision"}
 
+    def reconfigured(self) -> None:
+        self.set_precision(self.config.precision)
+
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)
         enable_determinism()

@@ -60,16 +60,31 @@ def default_eval_sets(ds: Dataset) -> list[str]:
 
 
 def parse_checkpoints(values: tuple[str, ...]) -> dict[str, str]:
-    """``--checkpoint SPEC=DIR`` (repeatable) → {spec: dir}."""
+    """``--checkpoint SPEC=DIR`` (repeatable) → {spec: dir}; DIR may be ``models:NAME``, a
+    model of the collection (topocli.api.collection)."""
     out = {}
     for v in values:
         spec, sep, path = v.partition("=")
         if not sep or not spec or not path:
             raise InputError(f"--checkpoint {v!r}: expected BACKEND=DIR")
-        if not Path(path).is_dir():
+        if path.startswith("models:"):
+            _check_model(spec, path)
+        elif not Path(path).is_dir():
             raise InputError(f"{path}: checkpoint directory not found")
         out[spec] = path
     return out
+
+
+def _check_model(spec: str, ref: str) -> None:
+    """A collection model's card against the installed backend, before any work (one line)."""
+    from topocli.api.collection import check_card
+    from topocli.backends import BackendSpec, backend_class
+    from topocli.core.errors import BackendError
+
+    try:
+        check_card(ref, backend_class(BackendSpec.parse(spec).name))
+    except BackendError as exc:
+        raise InputError(exc.message, hint=exc.hint) from None
 
 
 def safe_name(spec: str) -> str:

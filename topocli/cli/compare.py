@@ -107,6 +107,13 @@ def print_tables(results: dict, fmt: str, switches=None, paired=None, recall_at=
 @click.option("--segmenter", type=click.Path(path_type=Path), default=None, help=SEGMENTER_HELP)
 @click.option("--fusion", type=click.Choice(["rrf"]), default=None, help=FUSION_HELP)
 @click.option("--grids", type=click.IntRange(min=0), default=0, help=GRIDS_HELP)
+@click.option(
+    "--html",
+    is_flag=True,
+    help="Also write report.html into --out: one self-contained page with the tables, curves, "
+    "prediction grids and timelines, each row's config and model card, and the command line "
+    "(readable offline).",
+)
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP + " Never a dataset.")
 @click.option(
     "--executor",
@@ -147,6 +154,7 @@ def compare_cmd(
     segmenter: Path | None,
     fusion: str | None,
     grids: int,
+    html: bool,
     overwrite: bool,
     executor: str,
     jobs: int | None,
@@ -247,6 +255,8 @@ def compare_cmd(
         write_text_atomic(tmp / "tables.md", render_md_tables(results))
         if plot:
             plot_recall(results, tmp / "recall.png")
+        if html:
+            _write_report(results, tmp, ckpts)
         keep_log(tmp)
         written = written_files(tmp)
     print_tables(results, fmt, recall_at=at)
@@ -257,6 +267,20 @@ def compare_cmd(
             f"{len(failed)} of {len(specs)} rows failed: {', '.join(failed)} "
             f"(their errors are in the table and in {out_dir}/results.json)"
         )
+
+
+def _write_report(results: dict, folder: Path, ckpts: dict[str, str]) -> None:
+    from topocli.api.collection import is_model_ref, model_dir
+    from topocli.core.storage import read_json
+    from topocli.eval.compare import checkpoint_for
+    from topocli.eval.report_html import render_report
+
+    cards = {}
+    for b in results["backends"]:
+        ref = checkpoint_for(b["spec"], ckpts)
+        if is_model_ref(ref):
+            cards[b["spec"]] = read_json(model_dir(ref) / "card.json", InputError, "model card")
+    write_text_atomic(folder / "report.html", render_report(results, folder, cards))
 
 
 def _training(spec: str, advance) -> None:

@@ -29,6 +29,7 @@ COMMANDS = {
     "import": ("import_", "import_group", "Convert recordings into a topocli dataset."),
     "localize": ("localize", "localize_cmd", "Localize every frame of a dataset's sequences."),
     "markers": ("markers", "markers_group", "ID markers: make, detect, label a walk."),
+    "models": ("models", "models_group", "The model collection: list, verify, add."),
     "report": ("compare", "report_cmd", "Re-render the tables of a results.json."),
     "simulate": ("simulate", "simulate_cmd", "Generate worlds, graphs and flights."),
     "train": ("train", "train_cmd", "Train a backend and write a checkpoint."),

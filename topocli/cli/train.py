@@ -99,6 +99,8 @@ def train_cmd(
         "dataset_fingerprint": dataset_fingerprint(ds.root),
         "sets": sets,
         "epochs": report.epochs,
+        # every epoch's record (loss, rate, seconds, validation): the learning curve
+        "history": backend.train_info.get("history", report.history),
         "seconds": report.seconds,  # this run's wall time (a resumed run: since the resume)
         "params": params_,
         **({"config_file": str(config)} if config is not None else {}),

@@ -42,6 +42,14 @@ class FeatureProvider:
         self.use_cache = use_cache
         self._caches: dict[Path, FeatureCache] = {}
 
+    def set_precision(self, precision: str) -> None:
+        """Extract at ``precision`` from now on (its features cached apart)."""
+        from topocli.features.runtime import check_precision
+
+        if precision != self.extractor.precision:
+            self.extractor.precision = check_precision(precision)
+            self._caches.clear()
+
     def _cache(self, root: Path) -> FeatureCache:
         if root not in self._caches:
             self._caches[root] = FeatureCache(root, self.extractor)

@@ -37,6 +37,12 @@ class StageMaps:
         self.input_hw: tuple[int, int] | None = None
         self.use_input_size((64, 64))  # the stage's channels; every map resolves its own size
 
+    def set_precision(self, precision: str) -> None:
+        """Extract stage maps at ``precision`` from now on (a checkpoint run at another one)."""
+        self._precision = precision
+        for provider in self._providers.values():
+            provider.set_precision(precision)
+
     def use_input_size(self, hw: tuple[int, int]) -> None:
         """Switch the provider and map shape to network input ``hw`` (providers kept per size)."""
         hw = (int(hw[0]), int(hw[1]))

@@ -169,6 +169,9 @@ class GraphLocalizer(Localizer):
     inference_fields = SUBGRAPH_FIELDS | {"precision"}
     graph_ops: ClassVar[tuple[str, ...]] = ("mean", "gcn")  # GraphBatch operators the net uses
 
+    def reconfigured(self) -> None:
+        self.provider.set_precision(self.config.precision)
+
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
         enable_determinism()

@@ -432,6 +432,9 @@ class NetVLADBase(NetVLADDescriptor, Localizer):
     devices = frozenset({"cpu", "cuda", "mps"})
     inference_fields = SEARCH_FIELDS | {"precision"}
 
+    def reconfigured(self) -> None:
+        self.set_precision(self.config.precision)
+
     def __init__(self, config=None, *, device="cpu", seed=0):
         Localizer.__init__(self, config, device=device, seed=seed)
         self._setup()
