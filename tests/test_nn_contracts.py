@@ -34,6 +34,21 @@ class _IdsFloat(torch.nn.Module):
         return (x[:, 0] * 255).round() % 5 + 0.4
 
 
+class _IdsFloatChannel(torch.nn.Module):
+    """Float ids N × 1 × H × W, 0.6 above the red value modulo 5: rounded up, not truncated."""
+
+    def forward(self, x):
+        return (x[:, :1] * 255).round() % 5 + 0.6
+
+
+class _TwoScores(torch.nn.Module):
+    """Scores of two classes: the red value's parity."""
+
+    def forward(self, x):
+        r = (x[:, :1] * 255).round().long() % 2
+        return torch.cat([(r == k).float() for k in range(2)], dim=1)
+
+
 class _Pair(torch.nn.Module):
     def forward(self, x):
         return ((x[:, 0] * 255).round() % 5).long(), x
@@ -62,6 +77,12 @@ def test_a_segmenter_reads_scores_ids_with_or_without_a_channel_and_floats(tmp_p
     for k, module in enumerate([_Ids(), _IdsChannel(), _IdsFloat()]):
         out = Segmenter(_script(tmp_path, module, f"ids{k}.pt"))(rgb)
         assert out.dtype == np.int32 and np.array_equal(out, red % 5), k
+    # a float id map with a channel is rounded (not an argmax over its one channel)
+    out = Segmenter(_script(tmp_path, _IdsFloatChannel(), "idsf.pt"))(rgb)
+    assert np.array_equal(out, red % 5 + 1)
+    # two classes' scores are scores too
+    out = Segmenter(_script(tmp_path, _TwoScores(), "two.pt"))(rgb)
+    assert np.array_equal(out, red % 2)
 
 
 def test_a_model_returning_several_outputs_gives_its_first(tmp_path):

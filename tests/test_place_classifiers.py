@@ -229,6 +229,37 @@ def test_the_flip_experiment_trains_on_mirror_images_of_a_seeded_half(tmp_path, 
     assert runs[0] == runs[1]  # the halves follow the seed
 
 
+def test_lightness_copies_scale_the_value_channel_and_keep_black_black():
+    from topocli.methods.place_classifier import HSV_FACTORS, lightness_copies
+
+    img = np.zeros((2, 2, 3), np.uint8)
+    img[0, 0] = (200, 100, 50)  # V = 200
+    copies = lightness_copies(img)
+    assert len(copies) == len(HSV_FACTORS) == 4
+    for f, c in zip(HSV_FACTORS, copies, strict=True):
+        assert c[1:, :].max() == 0 and c[0, 1].max() == 0  # black stays black
+        assert abs(int(c[0, 0].max()) - min(255.0, 200 * f)) <= 1  # V' = min(255, V · f)
+
+
+def test_every_place_classifier_setting_is_an_inference_setting():
+    from topocli.backends import backend_class
+
+    for name in ("bovw", "transfer", "geocnn"):
+        cls = backend_class(name)
+        fields = set(cls.Config.__dataclass_fields__)
+        assert cls.inference_fields == fields and "epochs" in fields, name
+
+
+def test_fit_images_takes_labels_in_range_only(one_thread):
+    cfg = PlaceClassifierConfig(augment=0, epochs=1)
+    imgs = [np.full((8, 8, 3), 10 * k, np.uint8) for k in range(3)]
+    loc = _ViewCoder("mirror-blind", cfg)
+    loc.fit_images(imgs, [1, 1, 1], 3)  # one class used of three: fine
+    assert loc.n_classes == 3 and loc.fit_seconds > 0
+    with pytest.raises(ValueError, match=r"labels must lie in 0 … 2$"):
+        loc.fit_images(imgs, [0, 1, 3], 3)
+
+
 def test_dense_sift_takes_a_fixed_grid_of_cells():
     from topocli_bovw.localizer import dense_sift
 
