@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from topocli.backends import create_backend
 from topocli.data.native import load_dataset
@@ -104,6 +105,57 @@ def test_a_training_state_resumes_on_its_dataset_only(tiny_dataset, tmp_path, sm
     history = c.fit(other, ["train"]).history
     fresh = small_netvlad(epochs=1).fit(other, ["train"]).history
     assert history[0]["loss"] == pytest.approx(fresh[0]["loss"]) != first[0]["loss"]
+
+
+def test_clusters_start_at_kmeans_of_the_maps_local_descriptors():
+    """Every cell of every stage map is one of four directions: k-means of the local
+    descriptors (each cell's C-vector) finds them, and the layer's centroids are them."""
+    from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
+
+    b = NetVLADLocalizer(NetVLADConfig(**{**SMALL, "clusters": 4, "train": False}), seed=3)
+    c, h, w = b.map_shape
+    rng = np.random.default_rng(0)
+    dirs = np.linalg.qr(rng.standard_normal((c, 4)))[0].T.astype(np.float32)  # 4 × C
+    maps = dirs[rng.integers(0, 4, (20, h, w))]  # N × H × W × C: a direction per cell
+    feats = np.ascontiguousarray(maps.transpose(0, 3, 1, 2)).reshape(20, -1)
+    b._init_clusters(feats)
+    got = b.layer.centroids.detach().numpy()
+    assert np.allclose(np.sort(np.abs(got @ dirs.T).max(1)), 1.0, atol=1e-4)
+    assert sorted(np.abs(got @ dirs.T).argmax(1).tolist()) == [0, 1, 2, 3]
+
+
+def test_a_checkpoint_keeps_its_wpca(tiny_dataset, small_netvlad, tmp_path):
+    ds = load_dataset(tiny_dataset)
+    b = small_netvlad(epochs=1, pca_dim=8, pca_samples=400)
+    b.fit(ds, ["train"])
+    b.save(tmp_path / "ck")
+    back = create_backend("netvlad", checkpoint=tmp_path / "ck")
+    assert back.pca_proj is not None and np.array_equal(back.pca_proj, b.pca_proj)
+    g = ds.environments["test-000"].graph
+    feats = b.provider.for_paths([g.view_path(i) for i in range(4)])
+    assert back.describe(feats).shape == (4, 8)
+    assert np.allclose(back.describe(feats), b.describe(feats), atol=1e-6)
+
+
+def test_a_map_fitted_again_gets_its_own_clusters_back(tiny_dataset, small_netvlad):
+    """The per-map fits are reused across backends of a process: the stored fit must be a
+    copy, not a view of the layer that the next map's fit overwrites."""
+    ds = load_dataset(tiny_dataset)
+    a, other = ds.environments["test-000"].graph, ds.environments["train-000"].graph
+    b = small_netvlad(train=False)
+    b.prepare(a)
+    first = b.layer.centroids.detach().clone()
+    b.prepare(other)
+    assert not torch.equal(first, b.layer.centroids)
+    b.prepare(a)
+    assert torch.equal(first, b.layer.centroids)
+
+
+def test_the_backend_is_built_on_the_device_it_is_given():
+    from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
+
+    b = NetVLADLocalizer(NetVLADConfig(**SMALL), device="meta", seed=0)
+    assert b.device == "meta" and b.layer.centroids.device.type == "meta"
 
 
 def test_netvlad_beats_sad_on_the_tiny_world(tiny_dataset):
