@@ -144,6 +144,28 @@ def test_micro_adjacency_and_scaled_laplacian():
     assert np.linalg.eigvalsh(lap).min() >= -1 - 1e-6  # spectrum of L − I lies in [−1, 1]
 
 
+def test_the_micro_graph_is_symmetric_where_nearest_headings_are_not():
+    """Place 0 has views at yaw 0 and π, place 1 one view at yaw 0.1. From place 0 both views'
+    nearest heading at place 1 is its one view; from place 1, the nearest heading at place 0 is
+    the view at 0. The edge (0 at π, 1) exists one way only, and the micro graph keeps it."""
+    import math
+
+    from topocli.graph.model import Edge, MacroNode, MicroNode, TopoGraph
+
+    g = TopoGraph(
+        [
+            MacroNode(id=0, position=(0.0, 0.0, 0.0), kind="keyframe",
+                      views=[MicroNode(id=0, macro=0, yaw=0.0),
+                             MicroNode(id=1, macro=0, yaw=math.pi)]),
+            MacroNode(id=1, position=(1.0, 0.0, 0.0), kind="keyframe",
+                      views=[MicroNode(id=2, macro=1, yaw=0.1)]),
+        ],
+        [Edge(0, 1, 1.0)],
+    )  # fmt: skip
+    # views 0 and 1 of one place are joined; both join view 2; symmetric, binary
+    assert micro_adjacency_scipy(g).toarray().tolist() == [[0, 1, 1], [1, 0, 1], [1, 1, 0]]
+
+
 def _batch(graphs, ops):
     return GraphBatch.of(graphs, ops=ops)
 
