@@ -500,6 +500,11 @@ def test_prepared_step_equals_the_network_and_counts_flops(model):
     f_small = prep.flops_per_step()
     f_big = model.prepare(torch.randn(big.n_micro, 16), _batch([big], ops)).flops_per_step()
     assert 0 < f_small < f_big  # work grows with the graph
+    # a step from a state: ST-GLN's first step (no state) skips its state's products
+    from topocli.methods.graph_localizer import count_flops
+
+    first = count_flops(prep.step, torch.zeros(1, 16), None)
+    assert (f_small > first) if isinstance(model, STGLN) else (f_small == first)
 
 
 def test_stgln_state_matters_and_reset_clears_it_goln_has_none(tiny_dataset):
