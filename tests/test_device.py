@@ -155,3 +155,23 @@ def test_backends_on_the_device_make_every_tensor_on_the_device_of_their_inputs(
         torch.set_default_device("cpu")
     assert len(preds) == len(seq) and all(np.isfinite(p.scores).all() for p in preds)
     assert b.devices == {"cpu", "cuda", "mps"}
+
+
+@pytest.mark.parametrize("name", ["netvlad", "grnn", "csmg", "tcgat"])
+def test_a_checkpoint_trained_on_one_device_loads_on_another(name, tiny_dataset, tmp_path):
+    """Trained on the CPU, loaded onto another device (``meta`` here: what a GPU would be):
+    every parameter of the loaded network is on that device, the checkpoint's arrays moved
+    there."""
+    from helpers import SMALL_GRNN
+
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset)
+    params = ON_DEVICE.get(name) or dict(SMALL_GRNN, epochs=1)
+    b = create_backend(name, params={name: params})
+    b.fit(ds, ["train"])
+    b.save(tmp_path / "ck")
+    back = backend_class(name).load(tmp_path / "ck", device="meta")
+    net = {"netvlad": "layer", "grnn": "model", "csmg": "net", "tcgat": "net"}[name]
+    devices = {p.device.type for p in getattr(back, net).parameters()}
+    assert back.device == "meta" and devices == {"meta"}
