@@ -435,3 +435,13 @@ def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
                 (v,) = [v for v in range(10) if torch.allclose(row, views[v], atol=1e-6)]
                 assert hops[m, v] >= 3
     assert sorted(places) == [0, 0, 1, 3, 4]
+
+
+@pytest.mark.parametrize("name", ["grnn", "goln", "stgln"])
+def test_an_untrained_graph_localizer_has_no_checkpoint_to_write(name, tmp_path):
+    from topocli.backends import create_backend
+
+    with pytest.raises(BackendError) as e:
+        create_backend(name).save(tmp_path / "ck")
+    assert e.value.message == f"{name}: not trained (no PCA, no weights): run topocli train first"
+    assert not (tmp_path / "ck").exists()
