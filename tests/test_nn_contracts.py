@@ -377,15 +377,30 @@ def test_wpca_samples_are_every_global_descriptor_then_a_seeded_share_of_each_ma
     assert x.shape == (23, glob.shape[1])
     assert np.array_equal(x[:20], glob)  # every map image's global descriptor first
     # then (23 − 20) // 20 → at least one window per map, in map order, until 23 rows
-    (patches,) = next(iter(patch_descriptors_batch(d.layer, d._maps(feats[:1]), (2,))))
-    assert any(np.allclose(x[20], p, atol=1e-6) for p in patches)
+    windows_of = [
+        next(iter(patch_descriptors_batch(d.layer, d._maps(feats[k : k + 1]), (2,))))[0]
+        for k in range(20)
+    ]
+
+    def of_map(row, k):
+        return any(np.allclose(row, p, atol=1e-6) for p in windows_of[k])
+
+    # one window of map 0, one of map 1, one of map 2
+    assert [of_map(x[20 + k], k) for k in range(3)] == [True, True, True]
     assert np.array_equal(NetVLADDescriptor(cfg, seed=5).pca_samples(feats), x)  # seeded
     more = NetVLADDescriptor(replace(cfg, pca_samples=20 + 20 * 3), seed=5).pca_samples(feats)
     assert len(more) == 80  # (80 − 20) // 20 = 3 windows of each map, map after map
-    for k in range(3):
-        (windows,) = next(iter(patch_descriptors_batch(d.layer, d._maps(feats[k : k + 1]), (2,))))
-        for row in more[20 + 3 * k : 23 + 3 * k]:
-            assert any(np.allclose(row, p, atol=1e-6) for p in windows), k
+    for k in range(20):  # every map, past the batches of 16 maps
+        rows = more[20 + 3 * k : 23 + 3 * k]
+        assert all(of_map(row, k) for row in rows), k
+        assert len({r.tobytes() for r in rows}) == 3, k  # drawn without replacement
+    # asking for more windows than a map has: each map gives all of its windows once
+    n_win = len(windows_of[0])
+    every = NetVLADDescriptor(replace(cfg, pca_samples=10**6), seed=5).pca_samples(feats)
+    assert len(every) == 20 + 20 * n_win
+    # one map: all the budget past its global descriptor goes to its windows
+    one = NetVLADDescriptor(replace(cfg, pca_samples=1 + n_win - 1), seed=5).pca_samples(feats[:1])
+    assert len(one) == n_win and all(of_map(row, 0) for row in one[1:])
 
 
 def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
