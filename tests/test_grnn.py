@@ -320,3 +320,20 @@ def test_a_variant_applied_to_a_checkpoint_changes_the_gc_scorer(tiny_dataset, t
     fresh.prepare(g)
     for a, b in zip(runs["grnn:sgc"], fresh.localize(seq), strict=True):
         assert np.array_equal(a, b.scores)
+
+
+def test_a_grnn_without_the_temporal_gcn_counts_no_state_product():
+    """Without TC (Table II's rows without it) a step has no GCN over the previous state: the
+    d² product per node drops out of the FLOP count."""
+    from helpers import make_graph
+
+    from topocli.methods.layers.graph import GraphBatch
+    from topocli.methods.layers.grnn import GRNN, PreparedGraph
+
+    g = make_graph(3, [(0, 1), (1, 2)], views=2)
+    x = torch.randn(g.n_micro, 16)
+    counts = {}
+    for temporal in (True, False):
+        model = GRNN(d=16, hidden=32, phi_v_out=8, temporal=temporal).eval()
+        counts[temporal] = PreparedGraph(model, x, GraphBatch.of([g])).flops_per_step()
+    assert counts[True] - counts[False] == 2 * g.n_micro * 16 * 16

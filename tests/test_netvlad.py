@@ -52,3 +52,31 @@ def test_triplet_ranking_loss():
     assert triplet_ranking_loss(q, pos, far).item() == pytest.approx(0.0)
     # Best positive at squared distance 0.02; negative at 0.0025 -> 0.02 + 0.1 - 0.0025.
     assert triplet_ranking_loss(q, pos, near).item() == pytest.approx(0.1175, abs=1e-6)
+
+
+def test_the_assignment_starts_as_the_papers_kmeans_initialisation():
+    """w_k = 2α ĉ_k and b_k = −α‖ĉ_k‖² = −α for the unit-norm centroids ĉ_k, so that
+    w_kᵀx + b_k = −α‖x − ĉ_k‖² + const for unit x: the soft assignment of the nearest centroid."""
+    from topocli.methods.layers.netvlad import NetVLAD
+
+    layer = NetVLAD(num_clusters=3, dim=4, alpha=10.0)
+    c = np.array([[3.0, 0, 0, 0], [0, 2.0, 0, 0], [1.0, 1.0, 0, 0]], np.float32)
+    layer.init_from_centroids(c)
+    unit = c / np.linalg.norm(c, axis=1, keepdims=True)
+    assert np.allclose(layer.centroids.detach().numpy(), unit)
+    assert np.allclose(layer.conv.weight.detach().numpy()[:, :, 0, 0], 20.0 * unit)
+    assert np.allclose(layer.conv.bias.detach().numpy(), [-10.0, -10.0, -10.0])
+
+
+def test_kmeans_clusters_directions_whatever_the_lengths():
+    """Descriptors are L2-normalised before k-means: three directions at lengths 1 to 100 give
+    three unit centroids along them."""
+    from topocli.methods.layers.netvlad import kmeans_centroids
+
+    rng = np.random.default_rng(0)
+    dirs = np.eye(3, 5, dtype=np.float32)
+    x = np.concatenate([dirs[k] * rng.uniform(1, 100, (50, 1)) for k in range(3)])
+    x += rng.normal(0, 0.01, x.shape).astype(np.float32)
+    c = kmeans_centroids(x, 3, seed=1)
+    assert np.allclose(np.linalg.norm(c, axis=1), 1.0, atol=1e-3)
+    assert sorted(np.abs(c @ dirs.T).argmax(1).tolist()) == [0, 1, 2]

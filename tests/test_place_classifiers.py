@@ -260,6 +260,20 @@ def test_fit_images_takes_labels_in_range_only(one_thread):
         loc.fit_images(imgs, [0, 1, 3], 3)
 
 
+def test_with_micro_classes_every_view_is_its_own_class(tmp_path, one_thread):
+    from topocli.data.model import Frame
+
+    g = _banded_map(tmp_path)
+    cfg = PlaceClassifierConfig(classes="micro", augment=0, epochs=150, lr=0.05, batch=32)
+    loc = _ViewCoder("mirror-blind", cfg)
+    loc.prepare(g)
+    assert loc.n_classes == 16
+    for k in range(16):
+        pred = loc.step(Frame(rgb=g.load_view(k)))
+        assert pred.scores.shape == (16,) and pred.ranking[0] == k, k
+        assert set(pred.timings) == {"extract", "localize"}
+
+
 def test_dense_sift_takes_a_fixed_grid_of_cells():
     from topocli_bovw.localizer import dense_sift
 
