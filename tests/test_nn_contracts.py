@@ -143,6 +143,14 @@ def test_unreadable_or_failing_models_are_named_with_their_cause(tmp_path):
     assert str(m.fail("is odd")) == f"{tmp_path / 'm.pt'}: the depth model is odd"
 
 
+def test_a_failure_is_named_by_the_first_line_of_its_message():
+    from topocli.methods.layers.local_model import _first_line
+
+    assert _first_line(RuntimeError("  bad input\nsecond line")) == "bad input"
+    assert _first_line(ValueError("")) == "ValueError"  # no message: the exception's type
+    assert _first_line(OSError("x" * 200)) == "x" * 160  # at most 160 characters
+
+
 # -- the graph localizers' training settings -----------------------------------------------
 def test_graph_training_settings_refuse_each_bad_value_and_allow_their_limits():
     from topocli.methods.graph_localizer import GraphTrainingConfig as C
