@@ -187,7 +187,13 @@ def test_a_window_as_large_as_the_graph_steps_exactly_like_the_full_graph(tiny_d
         assert np.array_equal(a.ranking, w.ranking)
         assert np.allclose(a.scores, w.scores, atol=1e-6)
     info = windowed.search_info()
-    assert info["relocalisations"] == 1 and info["steps"] == 8  # the first frame only
+    assert info == {
+        "subgraph_hops": 1000,
+        "macro_nodes": graph.n_macro,
+        "relocalisations": 1,
+        "steps": 8,
+    }  # re-localised on the first frame only
+    assert set(w.timings) >= {"extract", "localize"} and set(a.timings) >= {"extract", "localize"}
 
 
 def test_a_small_window_scores_only_its_nodes_and_relocalises_when_lost(tiny_dataset):
