@@ -259,6 +259,23 @@ def test_netvlad_mines_its_own_places_views_and_the_hardest_far_views_by_hand():
     assert k == 0 and neg.tolist() == [9, 8, 9, 8, 9, 8]  # only place 4 is 4 hops from 0
 
 
+def test_tied_negatives_are_taken_in_index_order_on_a_large_map():
+    """Forty-one views 3 or more hops from the query's place, their similarities 0.2, 0.9, 0.5,
+    0.9, … by view id: the hardest ten are the first ten of the 0.9 ties in index order
+    (numpy's default sort is not stable past 16 items)."""
+    from helpers import make_graph
+
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
+
+    g = make_graph(44, [(i, i + 1) for i in range(43)])
+    sim = np.array([[0.2, 0.9, 0.5, 0.9][i % 4] for i in range(44)])
+    desc = {"e": np.stack([sim, np.sqrt(1 - sim**2)], axis=1)}
+    d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8))
+    ((_, _, neg),) = d.mine_triplets({"e": (g, None)}, [("e", 0, None)], np.array([0]), desc,
+                                     np.array([[1.0, 0.0]]))  # fmt: skip
+    assert neg.tolist() == [3, 5, 7, 9, 11, 13, 15, 17, 19, 21]
+
+
 def test_wpca_whitens_with_enough_samples_and_says_why_it_falls_back(monkeypatch, caplog):
     """Patch-NetVLAD's WPCA: the principal axes scaled by 1 / √variance, so the training
     samples' projections have unit variance on every axis. It needs pca_min_ratio samples per
