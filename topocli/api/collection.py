@@ -5,7 +5,7 @@ grnn=models:grnn-80``). ``TOPOCLI_MODELS=DIR`` points at another collection (a l
 
 A model is a folder ``NAME/`` with the checkpoint's ``config.json``, its weights in float16
 (``weights.safetensors``: half the bytes; read back as float32) and ``card.json``: the backend,
-its config, the data it was trained on (preset, seed, fingerprint), the schedule, the epochs
+its config, the data it was trained on (name, fingerprint, preset), the schedule, the epochs
 run, the validation curve, the project commit that trained it, the wall time, the weights'
 sha256 and size, and the results row it produced.
 """

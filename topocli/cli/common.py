@@ -246,20 +246,13 @@ FUSION_HELP = (
 )
 
 
-def with_model_file(
-    params: dict[str, dict], specs: list[str], path: Path | None, field: str, flag: str, what: str
-) -> dict[str, dict]:
-    """``FLAG FILE`` as ``--param NAME.FIELD=FILE`` for every backend among ``specs`` whose
-    config has ``field``; an error when none has it. ``what`` names the file in errors."""
+def backends_with_field(specs: list[str], field: str) -> list[str]:
+    """The names of the backends among ``specs`` whose config has ``field``, sorted."""
     import dataclasses
 
     from topocli.backends import BackendSpec, backend_class
 
-    if path is None:
-        return params
-    if not path.is_file():
-        raise InputError(f"{path}: {what} file not found")
-    names = sorted(
+    return sorted(
         {
             name
             for name in (BackendSpec.parse(s).name for s in specs)
@@ -267,6 +260,18 @@ def with_model_file(
             and field in {f.name for f in dataclasses.fields(cfg)}
         }
     )
+
+
+def with_model_file(
+    params: dict[str, dict], specs: list[str], path: Path | None, field: str, flag: str, what: str
+) -> dict[str, dict]:
+    """``FLAG FILE`` as ``--param NAME.FIELD=FILE`` for every backend among ``specs`` whose
+    config has ``field``; an error when none has it. ``what`` names the file in errors."""
+    if path is None:
+        return params
+    if not path.is_file():
+        raise InputError(f"{path}: {what} file not found")
+    names = backends_with_field(specs, field)
     if not names:
         raise InputError(f"{flag}: none of {', '.join(specs)} reads a {what}")
     out = {k: dict(v) for k, v in params.items()}
@@ -324,20 +329,9 @@ def with_precision(params: dict[str, dict], specs: list[str], precision: str) ->
     """``--precision P`` as ``--param NAME.precision=P`` for every backend among ``specs``
     whose config has the field (a ``--param`` of its own wins); fp32 changes nothing, and a
     precision none of them supports is an error."""
-    import dataclasses
-
-    from topocli.backends import BackendSpec, backend_class
-
     if precision == "fp32":
         return params
-    names = sorted(
-        {
-            name
-            for name in (BackendSpec.parse(s).name for s in specs)
-            if dataclasses.is_dataclass(cfg := backend_class(name).Config)
-            and "precision" in {f.name for f in dataclasses.fields(cfg)}
-        }
-    )
+    names = backends_with_field(specs, "precision")
     if not names:
         raise InputError(f"--precision {precision}: none of {', '.join(specs)} runs in another "
                          "precision than fp32")  # fmt: skip

@@ -65,16 +65,15 @@ def list_cmd(fmt: str = "rich") -> None:
 def verify_cmd() -> None:
     """Check every model: its card, its weights' sha256, and that it loads into the
     installed backend. Exit 1 when any fails."""
-    from topocli.api.collection import PREFIX, cards, check_card
-    from topocli.backends import backend_class, create_backend
+    from topocli.api.collection import PREFIX, cards
+    from topocli.backends import create_backend
     from topocli.core.errors import TopocliError
 
     failed = 0
     found = cards()
     for card in found:
         ref = PREFIX + card["name"]
-        try:
-            check_card(ref, backend_class(card["backend"]))
+        try:  # loading a models:NAME checks its card first (topocli.api.checkpoint)
             create_backend(card.get("spec", card["backend"]), checkpoint=ref)
             w = card.get("weights", {})
             click.echo(
@@ -96,7 +95,7 @@ def verify_cmd() -> None:
     type=click.Path(path_type=Path),
     default=None,
     help="A compare results.json: the card records this model's row (its metrics per set) "
-    "and the dataset's fingerprint.",
+    "and the fingerprint of the dataset it was compared on.",
 )
 @click.option("--row", default=None, help="The row of --results (default: the backend's spec).")
 @click.option("--data-preset", default=None, help="The simulator preset of the training data.")
@@ -124,7 +123,7 @@ def add_cmd(
         raise InputError(f"{checkpoint}: not a checkpoint directory (no config.json)")
     doc = read_json(checkpoint / "config.json", InputError, "checkpoint config")
     extra: dict = {
-        "data": {"preset": data_preset, "seed": doc.get("train", {}).get("data_seed")},
+        "data": {"preset": data_preset},  # its name and fingerprint: the training record's
         "commit": git_commit(),
         "wall_seconds": wall_seconds,
     }
@@ -138,7 +137,7 @@ def add_cmd(
             s: {k: v.get("mean") for k, v in d.get("metrics", {}).items()}
             for s, d in rows[want].get("sets", {}).items()
         }
-        extra["data"]["fingerprint"] = res.get("dataset", {}).get("fingerprint")
+        extra["results_dataset_fingerprint"] = res.get("dataset", {}).get("fingerprint")
     path = add_model(name, checkpoint, extra, collection_root(), overwrite)
     click.echo(f"added models:{name} ({path})")
 
