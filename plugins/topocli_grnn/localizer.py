@@ -42,6 +42,10 @@ class GRNNConfig(GraphTrainingConfig):
     gc_pca_dim: int = 512
     gc_train: bool = True  # train the GC module's NetVLAD (as Patch-NetVLAD does) or k-means only
     gc_epochs: int = 8
+    # an authors' NetVLAD model for the GC module (Patch-NetVLAD's checkpoints, pytorch-NetVlad's,
+    # hloc's .mat: topocli.features.published), used as published: no GC training, and the
+    # GRNN checkpoint stores no GC weights (they stay in this file)
+    gc_weights: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -55,7 +59,7 @@ class GRNNConfig(GraphTrainingConfig):
 class GRNNLocalizer(GraphLocalizer):
     card = CARD
     Config = GRNNConfig
-    inference_fields = SUBGRAPH_FIELDS | {"rerank", "rerank_top", "precision"}
+    inference_fields = SUBGRAPH_FIELDS | {"rerank", "rerank_top", "precision", "gc_weights"}
 
     @property
     def graph_ops(self) -> tuple[str, ...]:
@@ -72,6 +76,7 @@ class GRNNLocalizer(GraphLocalizer):
                 train=c.gc_train,
                 epochs=c.gc_epochs,
                 backbone=c.gc_backbone,
+                weights=c.gc_weights,
             ),
             self._rerank_config(),
             seed=seed,
@@ -95,7 +100,7 @@ class GRNNLocalizer(GraphLocalizer):
 
     def fit_extra(self, data, sets, progress) -> dict:
         c = self.config
-        if c.rerank == "none" and not c.gc_train:
+        if (c.rerank == "none" and not c.gc_train) or not self.gc.needs_training:
             return {"gc_seconds": 0.0}
         if progress and self.gc.needs_training:
             progress("grnn: training the geometric-consistency module's NetVLAD")
@@ -104,13 +109,14 @@ class GRNNLocalizer(GraphLocalizer):
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
         state = super().state_dict()
-        state.update({f"gc.{k}": v for k, v in self.gc.state_dict().items()})
+        if self.gc.descriptor.published is None:  # published GC weights stay in their file
+            state.update({f"gc.{k}": v for k, v in self.gc.state_dict().items()})
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         super().load_state_dict(state)
         gc = {k.removeprefix("gc."): v for k, v in state.items() if k.startswith("gc.")}
-        if gc:
+        if gc and self.gc.descriptor.published is None:  # gc_weights given: the file's instead
             self.gc.load_state_dict(gc)
 
     # -- inference --------------------------------------------------------------------------

@@ -57,7 +57,7 @@ class PatchNetVLADLocalizer(NetVLADBase):
         cell_px = self.cell_px
         rc = RerankConfig(c.patch_sizes, c.patch_weights, c.patch_stride, c.scorer)
         self.verifier = GeometricVerifier(
-            self.layer, self.map_shape, cell_px, rc, self.pca_mean, self.pca_proj
+            self.layer, self.map_shape, cell_px, rc, self.pca_mean, self.pca_proj, self.pca_bias
         )
         self.verifier.prepare(self.db_maps.reshape(-1, *self.map_shape))
 

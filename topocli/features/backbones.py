@@ -34,7 +34,10 @@ class Backbone(nn.Module):
     """A feature extractor with named stages, run in order."""
 
     name: str = ""
-    input_mode: str = "imagenet"  # "imagenet" (mean/std) or "tf" ((x - 127.5) / 127.5)
+    # "imagenet" (mean / std), "tf" ((x − 127.5) / 127.5) or "mean" (x − pixel_mean, on 0–255)
+    input_mode: str = "imagenet"
+    pixel_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    features_only: bool = False  # loaded without its classifier (a NetVLAD encoder)
     weights_id: str = "random"
 
     def __init__(self) -> None:
@@ -59,6 +62,8 @@ class Backbone(nn.Module):
         x = x.permute(0, 3, 1, 2).float()
         if self.input_mode == "tf":
             return (x - 127.5) / 127.5
+        if self.input_mode == "mean":  # MATLAB NetVLAD: 0–255 minus the mean colour, no scaling
+            return x - torch.tensor(self.pixel_mean, device=x.device).view(1, 3, 1, 1)
         mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1) * 255.0
         std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1) * 255.0
         return (x - mean) / std
@@ -387,22 +392,52 @@ def _weights_fingerprint(path: Path) -> str:
 
 def load_state_file(path: str | Path) -> dict[str, torch.Tensor]:
     """A state dict from safetensors or a third-party ``.pth`` (``weights_only=True``, no pickle code)."""
+    from topocli.features.published import load_torch_file
+
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: weights file not found")
-    try:
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
 
+        try:
             return load_file(str(path))
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is the user's input problem
-        raise InputError(f"{path}: cannot read weights ({type(exc).__name__}: {exc})") from None
+        except Exception as exc:  # noqa: BLE001 - any unreadable file is the user's input problem
+            raise InputError(f"{path}: cannot read weights ({type(exc).__name__}: {exc})") from None
+    state = load_torch_file(path)
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     if not isinstance(state, dict):
         raise InputError(f"{path}: not a state dict")
     return {k.removeprefix("module."): v for k, v in state.items()}
+
+
+def _load_weights(model: Backbone, name: str, weights: Path) -> None:
+    """A backbone state dict, or the encoder of an authors' NetVLAD checkpoint
+    (topocli.features.published: VGG16 cut after conv5_3, so the classifier stays unset)."""
+    from topocli.features.published import read_published_netvlad
+
+    published = None if weights.suffix == ".safetensors" else read_published_netvlad(weights)
+    if published is not None:
+        if name != "vgg16":
+            raise InputError(
+                f"{weights}: a VGG16 NetVLAD checkpoint ({published.layout} layout), not a {name} "
+                "backbone"
+            )
+        model.load_state_dict(published.backbone, strict=False)  # all of features.*
+        model.features_only = True  # stages up to conv5_3; no ImageNet classifier
+        if published.pixel_mean is not None:
+            model.input_mode, model.pixel_mean = "mean", published.pixel_mean
+        return
+    state = load_state_file(weights)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[0]
+        raise InputError(
+            f"{weights}: does not match {name} ({first}); nor is it a NetVLAD checkpoint of "
+            "the Patch-NetVLAD, pytorch-NetVlad or hloc layout"
+        ) from None
 
 
 def create_backbone(name: str, weights: str | Path | None = None) -> Backbone:
@@ -428,11 +463,6 @@ def create_backbone(name: str, weights: str | Path | None = None) -> Backbone:
         )
         model.weights_id = "random-seed0"
     else:
-        state = load_state_file(weights)
-        try:
-            model.load_state_dict(state, strict=True)
-        except RuntimeError as exc:
-            first = str(exc).splitlines()[0]
-            raise InputError(f"{weights}: does not match {name} ({first})") from None
+        _load_weights(model, name, Path(weights))
         model.weights_id = _weights_fingerprint(Path(weights))
     return model.eval()

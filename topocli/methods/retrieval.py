@@ -40,7 +40,10 @@ from topocli.search.index import SEARCH_FIELDS, SearchConfig, SearchesMap
 @dataclass
 class NetVLADConfig(SearchConfig):
     backbone: str = "efficientnet-lite0"
-    weights: str | None = None  # local backbone checkpoint (resnet / vgg16)
+    # a local backbone checkpoint (resnet / vgg16), or an authors' NetVLAD model (Patch-NetVLAD's
+    # Pittsburgh / Mapillary checkpoints, pytorch-NetVlad's, hloc's .mat): then its VGG16
+    # conv5_3, clusters and WPCA are used as published, with no training and no per-map fit
+    weights: str | None = None
     # local descriptors: this stage's feature map; block10 is Lite0's last stride-16 stage
     # (112-d), the counterpart of VGG16 conv5 in NetVLAD / Patch-NetVLAD
     stage: str = "block10"
@@ -86,6 +89,34 @@ class NetVLADConfig(SearchConfig):
         InputSize.parse(self.image_size)  # ValueError names the bad value
 
 
+def published_model(c: NetVLADConfig):
+    """The authors' NetVLAD model ``c.weights`` names (topocli.features.published), or None
+    when there is none or it is a plain backbone checkpoint."""
+    if not c.weights:
+        return None
+    from topocli.features.published import read_published_netvlad
+
+    return read_published_netvlad(c.weights)
+
+
+def adopt_published(c: NetVLADConfig, m) -> NetVLADConfig:
+    """``c`` with the published model's backbone, cut, clusters and WPCA size (the defaults give
+    way; another backbone or stage asked for explicitly is an error), training off."""
+    import dataclasses
+
+    defaults = NetVLADConfig()
+    for field, want in (("backbone", "vgg16"), ("stage", "conv5_3")):
+        have = getattr(c, field)
+        if have not in (want, getattr(defaults, field)):
+            raise BackendError(
+                f"{m.path}: a VGG16 conv5_3 NetVLAD model ({m.describe()}); {field}={have} "
+                "cannot use it"
+            )
+    return dataclasses.replace(
+        c, backbone="vgg16", stage="conv5_3", clusters=m.clusters, pca_dim=m.pca_dim, train=False
+    )
+
+
 # Training-free fits (clusters + WPCA) of recently prepared maps, by a digest of the map and the
 # settings that shape the fit (see NetVLADBase._fit_on_map); insertion order = age.
 _MAP_FITS: dict[str, tuple[dict[str, np.ndarray], dict]] = {}
@@ -114,6 +145,9 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
 
     def _setup(self) -> None:
         enable_determinism()
+        self.published = published_model(self.config)
+        if self.published is not None:
+            self.config = adopt_published(self.config, self.published)
         c = self.config
         self.setup_stage_maps(
             c.backbone, c.weights, c.stage, c.image_size, self.device, c.precision
@@ -124,11 +158,33 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         self.initialised = False  # clusters (and WPCA) learnt in fit() or loaded
         self.pca_mean: np.ndarray | None = None
         self.pca_proj: np.ndarray | None = None
+        self.pca_bias: np.ndarray | None = None  # a published WPCA's (Wx + b); ours: none
         self.pca_info: dict = {}
+        if self.published is not None:
+            self._use_published(self.published)
+
+    def _use_published(self, m) -> None:
+        """The published model's NetVLAD layer and WPCA (y = W v + b, then L2), frozen."""
+        dev = self.layer.centroids.device
+        with torch.no_grad():
+            self.layer.centroids.copy_(torch.from_numpy(m.centroids).to(dev))
+            self.layer.conv.weight.copy_(torch.from_numpy(m.assign_weight)[:, :, None, None])
+            bias = m.assign_bias if m.assign_bias is not None else np.zeros(m.clusters, np.float32)
+            self.layer.conv.bias.copy_(torch.from_numpy(bias).to(dev))
+        if m.wpca_weight is not None:
+            kd = m.wpca_weight.shape[1]
+            self.pca_mean = np.zeros(kd, np.float32)
+            self.pca_proj = np.ascontiguousarray(m.wpca_weight.T, dtype=np.float32)
+            self.pca_bias = np.zeros(m.pca_dim, np.float32) if m.wpca_bias is None else m.wpca_bias
+            self.pca_info = {"dim": m.pca_dim, "published": True}
+        self.initialised = True
+        self.train_info = {"mode": "published", "weights": str(m.path), "layout": m.layout}
 
     @property
     def needs_training(self) -> bool:
-        # training-free and fitted per map in prepare: fit() has nothing to learn
+        # training-free and fitted per map in prepare, or published: fit() has nothing to learn
+        if self.published is not None:
+            return False
         return self.config.train or self.config.fit_on == "train"
 
     # -- descriptors ------------------------------------------------------------------------
@@ -147,6 +203,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
             t = (torch.from_numpy(out) - torch.from_numpy(self.pca_mean)) @ torch.from_numpy(
                 self.pca_proj
             )
+            if self.pca_bias is not None:
+                t = t + torch.from_numpy(self.pca_bias)
             out = torch.nn.functional.normalize(t, dim=1, eps=1e-12).numpy()
         return out.astype(np.float32)
 
@@ -170,6 +228,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
 
     # -- training ---------------------------------------------------------------------------
     def fit(self, data, sets=("train",), progress=None) -> FitReport:
+        if self.published is not None:  # the authors' trained model: nothing to learn
+            return FitReport(epochs=0, seconds=0.0)
         if self.config.train:
             check_training_precision(self.name, self.config.precision)
         torch.manual_seed(self.seed)
@@ -339,6 +399,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         }
         if self.pca_proj is not None:
             state.update({"pca.mean": self.pca_mean, "pca.projection": self.pca_proj})
+        if self.pca_bias is not None:
+            state["pca.bias"] = self.pca_bias
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
@@ -351,8 +413,9 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         )
         if "pca.mean" in state:
             self.pca_mean, self.pca_proj = state["pca.mean"], state["pca.projection"]
+        self.pca_bias = state.get("pca.bias")
         # a training-free checkpoint fitted per map carries no clusters worth keeping
-        self.initialised = self.config.train or self.config.fit_on == "train"
+        self.initialised = self.needs_training or self.published is not None
 
     # -- inference --------------------------------------------------------------------------
     def prepare(self, graph: TopoGraph) -> None:

@@ -38,10 +38,12 @@ def patch_descriptors(
     stride: int = 1,
     pca_mean: np.ndarray | None = None,
     pca_proj: np.ndarray | None = None,
+    pca_bias: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """For one D × H × W map: per patch size, a P × d float32 array of patch descriptors
     (windows larger than the map are clipped to the map)."""
-    return patch_descriptors_batch(layer, fmap[None], sizes, stride, pca_mean, pca_proj)[0]
+    batch = patch_descriptors_batch(layer, fmap[None], sizes, stride, pca_mean, pca_proj, pca_bias)
+    return batch[0]
 
 
 @contextlib.contextmanager
@@ -70,6 +72,7 @@ def patch_descriptors_batch(
     stride: int = 1,
     pca_mean: np.ndarray | None = None,
     pca_proj: np.ndarray | None = None,
+    pca_bias: np.ndarray | None = None,
     budget_bytes: int = 256 * 2**20,
 ) -> list[list[np.ndarray]]:
     """:func:`patch_descriptors` of B maps (B × D × H × W) at once.
@@ -93,6 +96,8 @@ def patch_descriptors_batch(
     if pca_proj is not None:  # torch, not numpy's BLAS (see PCAProjection.transform)
         proj = torch.from_numpy(pca_proj).to(fmaps.device)
         shift = torch.from_numpy(pca_mean).to(fmaps.device)[None] @ proj  # (v − μ)W = vW − μW
+        if pca_bias is not None:  # a published WPCA: W v + b
+            shift = shift - torch.from_numpy(pca_bias).to(fmaps.device)[None]
     with flush_denormals():
         a_all = F.softmax(layer.conv(x), dim=1)  # B × K × H × W
         for p in sizes:

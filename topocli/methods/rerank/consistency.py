@@ -42,7 +42,7 @@ class GeometricConsistency:
         d = self.descriptor
         d.prepare(graph)
         self.verifier = GeometricVerifier(
-            d.layer, d.map_shape, d.cell_px, self.rerank, d.pca_mean, d.pca_proj
+            d.layer, d.map_shape, d.cell_px, self.rerank, d.pca_mean, d.pca_proj, d.pca_bias
         )
         self.verifier.prepare(d.db_maps.reshape(-1, *d.map_shape))
 

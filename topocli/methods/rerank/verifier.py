@@ -143,12 +143,13 @@ class GeometricVerifier:
         cfg: RerankConfig,
         pca_mean: np.ndarray | None = None,
         pca_proj: np.ndarray | None = None,
+        pca_bias: np.ndarray | None = None,
     ):
         if len(cfg.patch_sizes) != len(cfg.patch_weights):
             raise ValueError("one weight per patch size")
         if cfg.scorer not in ("ransac", "rapid"):
             raise ValueError("scorer must be 'ransac' or 'rapid'")
-        self.layer, self.cfg, self.pca = layer, cfg, (pca_mean, pca_proj)
+        self.layer, self.cfg, self.pca = layer, cfg, (pca_mean, pca_proj, pca_bias)
         _, h, w = map_shape
         self.grids = [patch_grid(h, w, min(p, h, w), cfg.stride, cell_px) for p in cfg.patch_sizes]
         self.cell_px = cell_px
