@@ -902,10 +902,6 @@ def _vpr_cases():
             images(lambda s: _gray(np.uint16, channels=3)(s / "query" / "q0.png")),
         ),
         "vpr-ref-truncated": ("truncated image", images(lambda s: _cut(s / "ref" / "img1.png"))),
-        "vpr-ref-mixed-sizes": (
-            "the reference folder's others",
-            images(lambda s: _gray(np.uint8, size=48, channels=3)(s / "ref" / "img1.png")),
-        ),
     }
 
 
@@ -966,10 +962,6 @@ def _loop_cases():
             frames(lambda f: [p.unlink() for p in f.iterdir()]),
         ),
         "loops-frame-truncated": ("truncated image", frames(lambda f: _cut(f / "f2.png"))),
-        "loops-frame-mixed-sizes": (
-            "the frame folder's others",
-            frames(lambda f: _gray(np.uint8, size=48, channels=3)(f / "f2.png")),
-        ),
     }
 
 

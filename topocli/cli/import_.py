@@ -132,8 +132,9 @@ def _run(layout, walks, map_walk, out_dir, name, graph_dir, occupancy, overwrite
 
 @click.group("import")
 def import_group() -> None:
-    """Convert recordings (posed folders, TUM RGB-D, two-traversal VPR, loop closures) into a
-    topocli dataset."""
+    """Convert recordings (posed folders, TUM RGB-D, two-traversal VPR, loop closures) and the
+    field's place-recognition layouts (gmberton folders, Patch-NetVLAD files, Mapillary SLS,
+    Pittsburgh dbStruct, aligned traversals, unlabelled pairs) into a topocli dataset."""
 
 
 @import_group.command("posed")
@@ -147,7 +148,9 @@ def import_group() -> None:
 @_query_option("query_csvs", "Pose CSV of a query walk (repeatable).")
 @_common
 def posed_cmd(map_csv, query_csvs, out, name, graph_dir, occupancy, overwrite, **kw) -> None:
-    """Walks given as pose CSVs: t, x, y, z, yaw (or qx, qy, qz, qw), image[, depth, semantics]."""
+    """Walks as pose CSVs (t, x, y, z, yaw or quaternion, image).
+
+    Columns t, x, y, z, yaw (or qx, qy, qz, qw), image[, depth, semantics]."""
     _check_out(out, overwrite, map_csv and map_csv.parent, *[q.parent for q in query_csvs])
     map_walk = read_posed_walk(map_csv) if map_csv else None
     walks = [read_posed_walk(q) for q in query_csvs]
@@ -168,7 +171,9 @@ def posed_cmd(map_csv, query_csvs, out, name, graph_dir, occupancy, overwrite, *
 )
 @_common
 def tum_cmd(map_dir, query_dirs, max_dt, out, name, graph_dir, occupancy, overwrite, **kw) -> None:
-    """TUM RGB-D folders (rgb.txt, depth.txt, groundtruth.txt; depth 5000 units per metre)."""
+    """TUM RGB-D folders (rgb.txt, depth.txt, groundtruth.txt).
+
+    Depth in 5000 units per metre."""
     _check_out(out, overwrite, map_dir, *query_dirs)
     map_walk = read_tum_walk(map_dir, max_dt) if map_dir else None
     walks = [read_tum_walk(q, max_dt) for q in query_dirs]
@@ -223,7 +228,10 @@ def vpr_cmd(
     ref_dir, query_dir, gt, pairs, ref_positions, query_positions, utm_from_names, radius_m,
     tolerance_frames, recall_radius, out, name, group, query_set, overwrite,
 ) -> None:  # fmt: skip
-    """Two traversals (reference + query folders) with per-query true matches."""
+    """Two traversals (VPR-Bench: map, query, true matches).
+
+    Reference and query folders with per-query true matches: a VPR-Bench .npy, a Q × R matrix,
+    a CSV of pairs, or positions with a radius."""
     from topocli.data.place_recognition import import_vpr
 
     _check_out(out, overwrite, ref_dir, query_dir)
@@ -263,7 +271,9 @@ def vpr_cmd(
 )
 @_pr_common
 def loops_cmd(frames_dir, matrix, min_gap, out, name, group, query_set, overwrite) -> None:
-    """One traversal with loop closures: first visits become the map, revisits the queries."""
+    """One traversal with loop closures (first visits = map).
+
+    First visits to each place become the map, revisits the queries."""
     from topocli.data.place_recognition import import_loops
 
     _check_out(out, overwrite, frames_dir)
@@ -271,6 +281,126 @@ def loops_cmd(frames_dir, matrix, min_gap, out, name, group, query_set, overwrit
     rec = import_loops(
         frames_dir, matrix, out, name or out.name, min_gap, group, query_set, overwrite
     )
+    _report_pr(rec, out)
+
+
+_RADIUS = click.option(
+    "--radius-m", type=float, default=None,
+    help="m: database images this close to a query match it (default: the layout's).",
+)  # fmt: skip
+
+
+@import_group.command("folders")
+@click.argument("root", type=_PATH)
+@_RADIUS
+@_pr_common
+def folders_cmd(root, radius_m, out, name, group, query_set, overwrite) -> None:
+    """gmberton folders (database/, queries/, UTM in names), 25 m.
+
+    ROOT/database and ROOT/queries (or ROOT/images/test/…), positions as @easting@northing@ in
+    the file names; a query matches the database images within --radius-m (25)."""
+    from topocli.data.vpr_layouts import import_folders
+
+    _check_out(out, overwrite, root)
+    rec = import_folders(root, out, name or out.name, radius_m, group, query_set, overwrite)
+    _report_pr(rec, out)
+
+
+@import_group.command("pnv")
+@click.option("--root", type=_PATH, required=True, help="Folder the image lists are relative to.")
+@click.option("--index", type=_PATH, required=True, help="Database image list (one path a line).")
+@click.option("--query", type=_PATH, required=True, help="Query image list.")
+@click.option("--gt", type=_PATH, required=True, help=".npz with utmDb, utmQ, posDistThr.")
+@_RADIUS
+@_pr_common
+def pnv_cmd(root, index, query, gt, radius_m, out, name, group, query_set, overwrite) -> None:
+    """Patch-NetVLAD dataset files (image lists, .npz of UTM).
+
+    The index and query lists (paths relative to --root) and the .npz with utmDb, utmQ and
+    posDistThr (the radius, unless --radius-m)."""
+    from topocli.data.vpr_layouts import import_pnv
+
+    _check_out(out, overwrite, root, index.parent, query.parent, gt.parent)
+    rec = import_pnv(
+        root, index, query, gt, out, name or out.name, radius_m, group, query_set, overwrite
+    )
+    _report_pr(rec, out)
+
+
+@import_group.command("msls")
+@click.argument("root", type=_PATH)
+@click.option(
+    "--city", required=True, help="City folder (under ROOT, ROOT/train_val or ROOT/test)."
+)
+@click.option("--panoramas", is_flag=True, help="Keep panoramas (MSLS leaves them out).")
+@_RADIUS
+@_pr_common
+def msls_cmd(root, city, panoramas, radius_m, out, name, group, query_set, overwrite) -> None:
+    """Mapillary SLS, one city (database/, query/), 25 m.
+
+    CITY/database and CITY/query, each with images/KEY.jpg, postprocessed.csv (key, easting,
+    northing) and raw.csv (pano: panoramas are left out unless --panoramas)."""
+    from topocli.data.vpr_layouts import import_msls
+
+    _check_out(out, overwrite, root)
+    rec = import_msls(
+        root, city, out, name or out.name, radius_m, panoramas, group, query_set, overwrite
+    )
+    _report_pr(rec, out)
+
+
+@import_group.command("pitts")
+@click.option("--mat", type=_PATH, required=True, help="dbStruct .mat (Pittsburgh, Tokyo 24/7).")
+@click.option("--root", "db_root", type=_PATH, required=True, help="Folder of dbImageFns.")
+@click.option(
+    "--query-root", type=_PATH, default=None, help="Folder of qImageFns (default --root)."
+)
+@_RADIUS
+@_pr_common
+def pitts_cmd(mat, db_root, query_root, radius_m, out, name, group, query_set, overwrite) -> None:
+    """Pittsburgh / Tokyo dbStruct .mat (names, UTM).
+
+    dbImageFns, utmDb, qImageFns, utmQ and posDistThr (the radius, unless --radius-m)."""
+    from topocli.data.vpr_layouts import import_pitts
+
+    _check_out(out, overwrite, mat.parent, db_root, query_root)
+    rec = import_pitts(
+        mat, db_root, out, name or out.name, query_root, radius_m, group, query_set, overwrite
+    )
+    _report_pr(rec, out)
+
+
+@import_group.command("aligned")
+@click.option("--map", "ref_dir", type=_PATH, required=True, help="Reference traversal folder.")
+@click.option("--query", "query_dir", type=_PATH, required=True, help="Query traversal folder.")
+@click.option(
+    "--tolerance-frames", type=int, default=0, show_default=True,
+    help="Query i also matches references within ±N frames of i.",
+)  # fmt: skip
+@_pr_common
+def aligned_cmd(ref_dir, query_dir, tolerance_frames, out, name, group, query_set, overwrite):
+    """Aligned traversals (Nordland, Gardens Point), frame i = i.
+
+    Query frame i matches map frame i, and those within ±--tolerance-frames."""
+    from topocli.data.vpr_layouts import import_aligned
+
+    _check_out(out, overwrite, ref_dir, query_dir)
+    rec = import_aligned(
+        ref_dir, query_dir, out, name or out.name, tolerance_frames, group, query_set, overwrite
+    )
+    _report_pr(rec, out)
+
+
+@import_group.command("pair")
+@click.option("--map", "ref_dir", type=_PATH, required=True, help="Reference image folder.")
+@click.option("--query", "query_dir", type=_PATH, required=True, help="Query image folder.")
+@_pr_common
+def pair_cmd(ref_dir, query_dir, out, name, group, query_set, overwrite) -> None:
+    """Two unlabelled folders: predictions only, no metrics."""
+    from topocli.data.vpr_layouts import import_pair
+
+    _check_out(out, overwrite, ref_dir, query_dir)
+    rec = import_pair(ref_dir, query_dir, out, name or out.name, group, query_set, overwrite)
     _report_pr(rec, out)
 
 

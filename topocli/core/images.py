@@ -89,6 +89,17 @@ def read_semantics(path: str | Path) -> np.ndarray:
     return img.astype(np.int32)
 
 
+def image_sizes(paths: list[Path]) -> dict[tuple[int, int], int]:
+    """Every image decodes whole as 8-bit colour (the first that does not is the error); how
+    many images have each size (H, W). Backends resize through their input-size policy, so
+    a set of several sizes is fine."""
+    sizes: dict[tuple[int, int], int] = {}
+    for path in paths:
+        hw = tuple(int(v) for v in read_dataset_rgb(path).shape[:2])
+        sizes[hw] = sizes.get(hw, 0) + 1
+    return sizes
+
+
 def check_image_sizes(paths: list[Path], whose: str) -> tuple[int, int] | None:
     """Every image decodes whole as 8-bit colour and all have one size (H, W), returned; an
     error names the first that does not (``whose``: e.g. "the walk's" → "the walk's others")."""

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from topocli.core.errors import InputError
-from topocli.core.images import check_image_sizes
+from topocli.core.images import image_sizes
 from topocli.core.storage import atomic_directory, csv_rows
 from topocli.data.importers import copy_image
 from topocli.data.native import DatasetWriter
@@ -166,28 +166,54 @@ def matches_from_pairs(path: Path, queries: list[Path], refs: list[Path]) -> lis
 
 def positions_from_csv(path: Path, images: list[Path]) -> np.ndarray:
     """N × 3 positions from a CSV with ``image`` (file name or index) and ``x, y`` (metres, e.g.
-    UTM easting/northing) and optional ``z``; every image needs one."""
+    UTM easting/northing) and optional ``z``, or ``lat, lon`` (WGS84 degrees, converted once to
+    UTM metres: :func:`positions_from_latlon`); every image needs one."""
     if not path.is_file():
         raise InputError(f"{path}: not found")
     names = {p.name: k for k, p in enumerate(images)}
     pos = np.full((len(images), 3), np.nan)
-    cols, rows = csv_rows(path, (), ("image", "x", "y", "z"), InputError, "positions CSV")
-    if not {"image", "x", "y"} <= set(cols):
-        raise InputError(f"{path}: needs a header with columns 'image', 'x', 'y' [, 'z']")
+    cols, rows = csv_rows(
+        path, (), ("image", "x", "y", "z", "lat", "lon"), InputError, "positions CSV"
+    )
+    latlon = {"lat", "lon"} <= set(cols) and not {"x", "y"} <= set(cols)
+    if not ({"image", "x", "y"} <= set(cols) or latlon and "image" in cols):
+        raise InputError(
+            f"{path}: needs a header with columns 'image', 'x', 'y' [, 'z'] or 'image', 'lat', 'lon'"
+        )
+    keys = ("lat", "lon") if latlon else ("x", "y")
     for lineno, row in enumerate(rows, start=2):
         where = f"{path}:{lineno}"
         k = names.get(row["image"])
         k = k if k is not None else _index(row["image"], len(images), where, "image")
         try:
-            pos[k] = [float(row["x"]), float(row["y"]), float(row.get("z") or 0.0)]
+            pos[k] = [float(row[keys[0]]), float(row[keys[1]]), float(row.get("z") or 0.0)]
         except ValueError:
-            raise InputError(f"{where}: x, y, z must be numbers") from None
+            raise InputError(f"{where}: {', '.join(keys)} must be numbers") from None
     missing = np.flatnonzero(~np.isfinite(pos).all(axis=1))
     if len(missing):
         raise InputError(
             f"{path}: no position for {images[missing[0]].name} ({len(missing)} images)"
         )
+    if latlon:
+        return positions_from_latlon(pos[:, 0], pos[:, 1], str(path))
     return pos
+
+
+def positions_from_latlon(lat: np.ndarray, lon: np.ndarray, where: str) -> np.ndarray:
+    """N × 3 UTM metres (easting, northing, 0) of WGS84 latitudes / longitudes, all in the zone
+    of the first point (a route spans one zone; distances stay metric across its edge)."""
+    import utm
+
+    lat, lon = np.asarray(lat, float), np.asarray(lon, float)
+    bad = ~(np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= 84) & (np.abs(lon) <= 180))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise InputError(
+            f"{where}: position {k} is not a latitude / longitude ({lat[k]}, {lon[k]})"
+        )
+    _, _, zone, letter = utm.from_latlon(float(lat[0]), float(lon[0]))
+    e, n, _, _ = utm.from_latlon(lat, lon, force_zone_number=zone, force_zone_letter=letter)
+    return np.stack([e, n, np.zeros_like(e)], axis=1)
 
 
 def positions_from_names(images: list[Path]) -> np.ndarray:
@@ -329,7 +355,12 @@ def write_place_recognition(
         raise InputError("--group must be >= 1")
     env, seq = "env-000", "seq-000"
     no_match = sum(1 for m in query.matches if not m)
+    # every image must decode; several sizes are fine (each backend resizes to its input
+    # policy), and said in the record
+    sizes = image_sizes([*map_images, *query.images])
     record = {**record, "group": group, "queries": len(query.images), "no_match_queries": no_match}
+    if len(sizes) > 1:
+        record["image_sizes"] = {f"{w}x{h}": n for (h, w), n in sorted(sizes.items())}
     with atomic_directory(out, overwrite=overwrite, command="import") as tmp:
         writer = DatasetWriter(tmp, name, recall_radius_m=recall_radius)
         gdir = writer.env_dir(env) / "graph"
@@ -455,8 +486,6 @@ def import_vpr(
         raise InputError("positions as ground truth need --radius-m (metres, > 0)")
     refs = list_images(ref_dir, "reference")
     queries = list_images(query_dir, "query")
-    check_image_sizes(refs, "the reference folder's")
-    check_image_sizes(queries, "the query folder's")
     r_pos = q_pos = None
     if positions is not None:
         r_pos = positions_from_csv(positions[0], refs)
@@ -517,7 +546,6 @@ def import_loops(
     if min_gap < 1:
         raise InputError("--min-gap must be >= 1")
     frames = list_images(frames_dir, "frame")
-    check_image_sizes(frames, "the frame folder's")
     same = read_same_place_matrix(matrix, len(frames))
     is_map, matches = split_loop_closures(same, min_gap)
     map_idx = np.flatnonzero(is_map)
