@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from topocli.api.collection import check_card, is_model_ref, resolve
+from topocli.api.collection import check_card, dequantize, is_model_ref, resolve
 from topocli.api.config import config_from_dict
 from topocli.core.errors import BackendError
 from topocli.core.storage import atomic_directory, read_json, write_json_atomic
@@ -87,7 +87,9 @@ def load_checkpoint(cls: type[Localizer], path: str | Path, device: str = "cpu")
         state = load_file(str(wfile))
     except (SafetensorError, OSError) as exc:
         raise BackendError(f"{wfile}: unreadable weights ({exc})") from None
-    # weights stored in float16 (the model collection's) are read back as float32
+    # weights stored in float16 (the model collection's) are read back as float32, its int8
+    # blocks dequantized
+    state = dequantize(state)
     state = {k: v.astype(np.float32) if v.dtype == np.float16 else v for k, v in state.items()}
     try:
         obj.load_state_dict(state)

@@ -100,6 +100,11 @@ def verify_cmd() -> None:
 @click.option("--row", default=None, help="The row of --results (default: the backend's spec).")
 @click.option("--data-preset", default=None, help="The simulator preset of the training data.")
 @click.option("--wall-seconds", type=float, default=None, help="The training's wall time.")
+@click.option(
+    "--commit",
+    default=None,
+    help="The project commit that trained it (default: the checkpoint's record, else this one).",
+)
 @click.option("--overwrite", is_flag=True)
 def add_cmd(
     name: str,
@@ -108,6 +113,7 @@ def add_cmd(
     row: str | None,
     data_preset: str | None,
     wall_seconds: float | None,
+    commit: str | None,
     overwrite: bool,
 ) -> None:
     """Add a checkpoint directory to the collection as NAME (weights stored in float16)."""
@@ -124,7 +130,7 @@ def add_cmd(
     doc = read_json(checkpoint / "config.json", InputError, "checkpoint config")
     extra: dict = {
         "data": {"preset": data_preset},  # its name and fingerprint: the training record's
-        "commit": git_commit(),
+        "commit": commit or (doc.get("train") or {}).get("commit") or git_commit(),
         "wall_seconds": wall_seconds,
     }
     if results is not None:

@@ -25,7 +25,7 @@ from topocli.cli.common import (
     with_precision,
 )
 from topocli.cli.console import deprecated, info, out, stage, summarise_written, written_files
-from topocli.core.provenance import run_record
+from topocli.core.provenance import git_commit, run_record
 from topocli.core.storage import check_replaceable
 from topocli.data.native import load_dataset
 
@@ -85,6 +85,7 @@ def train_cmd(
     sets = resolve_sets(ds, join_lists(train_sets) or ["train"], "--train-set")
     ds.sequences(sets)
     backend = create_backend(spec, seed=seed, params=params_, device=device)
+    commit = git_commit()  # the checkout that trains it (a model card records it)
     if not backend.trainable:
         backend.fit(ds, sets)  # raises the training-free message
     # Resumable training state beside the checkpoint: an interrupted run continues from it.
@@ -105,6 +106,7 @@ def train_cmd(
         "params": params_,
         **({"config_file": str(config)} if config is not None else {}),
         "argv": run_record(time.time())["argv"],
+        "commit": commit,
     }
     backend.save(out_dir, metrics=report.metrics)
     shutil.rmtree(backend.work_dir, ignore_errors=True)
