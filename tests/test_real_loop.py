@@ -96,3 +96,19 @@ def test_real_loop_full_patch_reranking_gives_the_reported_numbers(loop_dataset,
     got = _counts(cli, loop_dataset, tmp_path / "res", PINNED_RERANK)
     assert not _within_one_query(got, PINNED_RERANK)
     assert min(v[0] for v in got.values()) >= PINNED["netvlad:kmeans-pca512"][0] - 1
+
+
+# sequence matching on the loop's revisits (a route driven twice): +seq's defaults (no contrast
+# enhancement, 10 frames: a quarter of the 40 map images) against OpenSeqSLAM's enhancement
+PINNED_SEQ = {"netvlad:kmeans+seq": (44, 44), "hog+seq": (34, 43)}
+
+
+def test_real_loop_sequence_matching_helps_with_its_defaults(loop_dataset, tmp_path, cli):
+    got = _counts(cli, loop_dataset, tmp_path / "seq", PINNED_SEQ)
+    assert not _within_one_query(got, PINNED_SEQ)
+    assert got["netvlad:kmeans+seq"][0] > PINNED["netvlad:kmeans"][0]  # 44 against 42
+    assert got["hog+seq"][0] > PINNED["hog"][0] + 5
+    # OpenSeqSLAM's contrast enhancement over 10 references gives the gain back on this map
+    ce = _counts(cli, loop_dataset, tmp_path / "ce", ["netvlad:kmeans+seq"], "--param",
+                 "seq.window=10")  # fmt: skip
+    assert ce["netvlad:kmeans+seq"][0] <= got["netvlad:kmeans+seq"][0] - 2

@@ -63,7 +63,8 @@ def brute_force(d: np.ndarray, cfg: SeqConfig) -> np.ndarray:
         best = math.inf
         for v in velocities_by_hand(cfg):
             total = 0.0
-            for m in range(min(t + 1, cfg.length)):
+            length = cfg.length if cfg.length is not None else min(10, max(2, n // 4))
+            for m in range(min(t + 1, length)):
                 back = int(math.copysign(math.floor(abs(v) * m + 0.5), v))
                 total += enhanced[t - m][min(max(i - back, 0), n - 1)]
             best = min(best, total)

@@ -34,20 +34,26 @@ STD_FLOOR = 1e-12  # a flat window (all differences equal) enhances to 0, not to
 
 @dataclass
 class SeqConfig:
-    """Sequence-matching settings. ``length``, ``v_min``, ``n_velocities`` and ``window`` are
-    OpenSeqSLAM's defaults (Sünderhauf et al., ``defaultParameters.m``: ds = 10, vmin = 0.8,
-    vmax = 1.2 in steps of 0.1, contrast-enhancement R = 10); ``v_max`` = 1.25 = 1 / 0.8 makes
-    the range symmetric in speed ratio."""
+    """Sequence-matching settings. ``v_min`` and ``n_velocities`` are OpenSeqSLAM's defaults
+    (Sünderhauf et al., ``defaultParameters.m``: vmin = 0.8, vmax = 1.2 in steps of 0.1);
+    ``v_max`` = 1.25 = 1 / 0.8 makes the range symmetric in speed ratio. Two defaults differ
+    from OpenSeqSLAM's, measured on routes driven twice (docs/backends/seq.md): the local
+    contrast enhancement (its R = 10) is off, ``window`` = 0 — on a 40-reference real loop it
+    turned a gain into a loss at every length and image size (netvlad:kmeans R@1 0.909 → 0.864
+    with it, → 1.000 without) and never helped on 400-frame simulated traversals; and the
+    length follows the map: 10 frames (its ds), but at most a quarter of the map's references
+    (``length=None``: min(10, max(2, n // 4))), since lines longer than the stretch of route a
+    revisit covers cost strong backends recall (L 15 and 20 on that loop: 0.977, 0.932)."""
 
-    length: int = 10  # L: frames per sequence, the current one included (SeqSLAM's ds)
+    length: int | None = None  # L: frames per sequence, current one included; None: the rule
     v_min: float = 0.8  # slowest velocity searched, references per frame
     v_max: float = 1.25  # fastest velocity searched
     n_velocities: int = 5  # velocities evenly spaced over [v_min, v_max]
-    window: int = 10  # contrast-enhancement window in references; 0 disables it
+    window: int = 0  # contrast-enhancement window in references (SeqSLAM's R: 10); 0: off
     reverse: bool = False  # also search negative velocities (a route traversed backwards)
 
     def __post_init__(self) -> None:
-        if self.length < 1:
+        if self.length is not None and self.length < 1:
             raise ValueError("length must be >= 1")
         if not 0 <= self.v_min <= self.v_max:
             raise ValueError("velocities must satisfy 0 <= v_min <= v_max")
@@ -57,6 +63,13 @@ class SeqConfig:
             raise ValueError("one velocity needs v_min == v_max")
         if self.window < 0 or self.window == 1:
             raise ValueError("window must be 0 (off) or >= 2")
+
+    def length_for(self, n_refs: int) -> int:
+        """The sequence length on a map of ``n_refs`` references: ``length``, or by default
+        10 frames but at most a quarter of the references (and at least 2)."""
+        if self.length is not None:
+            return self.length
+        return min(10, max(2, n_refs // 4))
 
     def velocities(self) -> np.ndarray:
         """The searched velocities, references per frame (negated copies with ``reverse``)."""
@@ -122,16 +135,29 @@ class SequenceMatcher:
 
     def __init__(self, config: SeqConfig | None = None):
         self.config = config if config is not None else SeqConfig()
+        self._n: int | None = None  # the map's reference count the offsets are made for
+        self._offsets = np.zeros((0, 0), np.int64)
+        self._frames: deque[np.ndarray] = deque()
+
+    @property
+    def length(self) -> int | None:
+        """The sequence length in use (set by the first vector pushed: it follows the map)."""
+        return None if self._n is None else self._frames.maxlen
+
+    def _setup(self, n: int) -> None:
+        length = self.config.length_for(n)
         v = self.config.velocities()
-        m = np.arange(self.config.length)
+        m = np.arange(length)
         # offsets[j, m]: how many references behind the end the line at velocity j is m frames back
         self._offsets = (np.sign(v)[:, None] * np.floor(np.abs(v)[:, None] * m + 0.5)).astype(
             np.int64
         )
-        self._frames: deque[np.ndarray] = deque(maxlen=self.config.length)
+        self._frames = deque(maxlen=length)
+        self._n = n
 
     def reset(self) -> None:
         self._frames.clear()
+        self._n = None
 
     def push(self, d: np.ndarray) -> np.ndarray:
         d = np.asarray(d, dtype=np.float64)
@@ -142,6 +168,8 @@ class SequenceMatcher:
                 f"difference vector has {d.size} references, earlier frames had "
                 f"{self._frames[-1].size}: reset() between maps"
             )
+        if self._n != d.size:
+            self._setup(d.size)
         self._frames.append(contrast_enhance(d, self.config.window))
         n = d.size
         refs = np.arange(n)
