@@ -13,22 +13,27 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-# Every installed backend in one table. The graph localizers train on the demo's six training
-# scenes with a brief schedule (10 epochs at 1e-3 instead of the paper's 1e-4, the default);
-# GRNN's GC module and Patch-NetVLAD fit their clusters and WPCA per map instead of training;
-# CSMG trains 10 epochs (its paper's rate, 1e-3, is the default). The thesis's place classifiers
-# fit on each map with fewer crops (bovw, transfer: 5 a view; geocnn, trained from scratch at
-# 300 x 300: none, 6 epochs).
-DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad,netvlad:kmeans-pca512,patchnetvlad:5,csmg,tcgat,s2g,s2g+rrf,bovw,transfer,geocnn,goln,stgln,grnn
-DEMO_BRIEF := $(foreach b,grnn goln stgln,--param $(b).epochs=10 --param $(b).lr=0.001) --param csmg.epochs=10 \
-	--param tcgat.image_size=128 --param tcgat.epochs=2 --param tcgat.queries_per_epoch=240 \
-	--param tcgat.pca_dim=256 --param bovw.augment=5 --param transfer.augment=5 \
-	--param geocnn.augment=0 --param geocnn.epochs=6
+# Every installed backend in one table, on the demo world (not the collection's training data)'s
+# evaluation sets. The trained rows come from the model collection (topocli/collection, trained
+# on the default benchmark by benchmarks/train_collection.sh): NetVLAD and GRNN w/ GC
+# (grnn:l2xu); GOLN, ST-GLN (10 epochs at 1e-3), CSMG and TC-GAT, until their models are in the
+# collection, train briefly on the demo's six training scenes. GRNN's GC module and
+# Patch-NetVLAD fit their clusters and WPCA per map; the thesis's place classifiers fit on each
+# map with few crops (bovw, transfer: 2 a view; geocnn, from scratch at 300 x 300: none,
+# 4 epochs). The train-everything run of the demo world is benchmarks/demo_full.sh (22 minutes).
+DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad@trained,netvlad:kmeans-pca512,patchnetvlad:5,csmg,tcgat,s2g,s2g+rrf,bovw,transfer,geocnn,goln,stgln,grnn:l2xu
+DEMO_SETS := test,test-ph,test-night,test-season,test-shift
+DEMO_MODELS := --checkpoint netvlad@trained=models:netvlad --checkpoint grnn:l2xu=models:grnn-l2xu
+DEMO_BRIEF := $(foreach b,goln stgln,--param $(b).epochs=10 --param $(b).lr=0.001) \
+	--param csmg.epochs=5 \
+	--param tcgat.image_size=128 --param tcgat.epochs=1 --param tcgat.queries_per_epoch=240 \
+	--param tcgat.pca_dim=256 --param bovw.augment=2 --param transfer.augment=2 \
+	--param geocnn.augment=0 --param geocnn.epochs=4
 
 demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview
-	$(BIN)/topocli compare demo/data --backends $(DEMO_BACKENDS) \
-		--param patchnetvlad.train=false --param grnn.gc_train=false $(DEMO_BRIEF) \
+	$(BIN)/topocli compare demo/data --set $(DEMO_SETS) --backends $(DEMO_BACKENDS) \
+		$(DEMO_MODELS) --param patchnetvlad.train=false $(DEMO_BRIEF) \
 		--out demo/results --overwrite --plot --grids 8 --html
 
 test: $(STAMP)

@@ -133,7 +133,9 @@ def test_the_demo_lists_every_installed_backend():
 
     makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
     listed = re.search(r"^DEMO_BACKENDS := (\S+)$", makefile, re.M).group(1).split(",")
-    names = {spec.split(":")[0].split("+")[0] for spec in listed}
+    from topocli.backends import BackendSpec
+
+    names = {BackendSpec.parse(spec).name for spec in listed}
     plugins = {ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)}
     assert names == plugins, plugins ^ names
 
@@ -230,3 +232,24 @@ def test_a_rows_recorded_settings_are_its_backends_then_each_wrappers_under_its_
     inner = b.inner.inner
     assert doc == {**asdict(inner.config), "seq": asdict(b.inner.config), "rrf": asdict(b.config)}
     assert doc["patch"] == 0 and effective_config(inner) == asdict(inner.config)
+
+
+def test_the_demo_takes_its_trained_rows_from_models_in_the_collection():
+    """Every ``--checkpoint ROW=models:NAME`` of `make demo` names a model of the bundled
+    collection whose card fits the installed backend and whose weights' sha256 is the card's."""
+    import re
+    from pathlib import Path
+
+    from topocli.api.collection import BUNDLED, check_card
+    from topocli.backends import BackendSpec, backend_class
+
+    makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
+    refs = re.findall(r"--checkpoint (\S+)=(models:[a-z0-9._-]+)", makefile)
+    listed = re.search(r"^DEMO_BACKENDS := (\S+)$", makefile, re.M).group(1).split(",")
+    assert refs and {row for row, _ in refs} <= set(listed)
+    for row, ref in refs:
+        assert (BUNDLED / ref.split(":", 1)[1] / "card.json").is_file(), ref
+        card = check_card(ref, backend_class(BackendSpec.parse(row).name))
+        assert card["spec"] == BackendSpec.parse(row).base, (row, card["spec"])
+    # a checkpoint given for a backend's name would reach its other variants' rows too
+    assert all(BackendSpec.parse(row).label or ":" in row for row, _ in refs)

@@ -3,6 +3,7 @@ no output: every file kind against every way it can disagree with itself or the 
 
 import csv
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -1022,3 +1023,151 @@ def test_a_results_file_nested_too_deeply_is_one_clear_line(cli, tmp_path):
     f.write_text("[" * 200_000 + "]" * 200_000)
     r = cli("report", f)
     _assert_one_clear_line(r, "nested", f, "nested too deeply", tmp_path / "none")
+
+
+def _layout_cases():
+    """The field's layouts (import folders|pnv|msls|pitts|aligned|pair): a valid small example
+    of each, broken one way; every case names a file under the source folder."""
+    import numpy as np
+    from helpers import write_image as _image
+
+    def folders(edit):
+        def make(s):
+            for k in range(3):
+                _image(s / "database" / f"@{584000 + 10 * k}.00@4477000.00@d{k}.png")
+            _image(s / "queries" / "@584001.00@4477001.00@q0.png")
+            edit(s)
+            return ["folders", s]
+
+        return make
+
+    def pnv(edit_lists=None, npz=None):
+        def make(s):
+            for k in range(3):
+                _image(s / "db" / f"{k}.png")
+            _image(s / "q" / "0.png")
+            _csv(s / "index.txt", "".join(f"db/{k}.png\n" for k in range(3)))
+            _csv(s / "query.txt", "q/0.png\n")
+            if edit_lists:
+                edit_lists(s)
+            (npz or (lambda p: np.savez(p, utmDb=np.zeros((3, 2)), utmQ=np.zeros((1, 2)))))(
+                s / "gt.npz"
+            )
+            return ["pnv", "--root", s, "--index", s / "index.txt", "--query", s / "query.txt",
+                    "--gt", s / "gt.npz"]  # fmt: skip
+
+        return make
+
+    def msls(edit):
+        def make(s):
+            for side in ("database", "query"):
+                _image(s / "cph" / side / "images" / f"{side}0.png")
+                (s / "cph" / side / "images" / f"{side}0.png").rename(
+                    s / "cph" / side / "images" / f"{side}0.jpg"
+                )
+                _csv(s / "cph" / side / "postprocessed.csv", f"key,easting,northing\n{side}0,1,2\n")
+            edit(s / "cph")
+            return ["msls", s, "--city", "cph"]
+
+        return make
+
+    def pitts(edit):
+        def make(s):
+            from scipy.io import savemat
+
+            _image(s / "db" / "0.png")
+            _image(s / "q" / "0.png")
+            st = {"dbImageFns": np.array(["db/0.png"], dtype=object), "utmDb": np.zeros((2, 1)),
+                  "qImageFns": np.array(["q/0.png"], dtype=object), "utmQ": np.zeros((2, 1)),
+                  "posDistThr": 25}  # fmt: skip
+            edit(st)
+            savemat(str(s / "db.mat"), {"dbStruct": st})
+            return ["pitts", "--mat", s / "db.mat", "--root", s]
+
+        return make
+
+    def aligned(n_query, cmd="aligned"):
+        def make(s):
+            for k in range(3):
+                _image(s / "a" / f"{k}.png")
+            for k in range(n_query):
+                _image(s / "b" / f"{k}.png")
+            return [cmd, "--map", s / "a", "--query", s / "b"]
+
+        return make
+
+    def latlon(s):
+        for k in range(2):
+            _image(s / "ref" / f"r{k}.png")
+        _image(s / "query" / "q0.png")
+        _csv(s / "r.csv", "image,lat,lon\nr0.png,55.6,12.5\nr1.png,55.6,12.6\n")
+        _csv(s / "q.csv", "image,lat,lon\nq0.png,95.0,12.5\n")
+        return ["vpr", "--map", s / "ref", "--query", s / "query", "--map-positions", s / "r.csv",
+                "--query-positions", s / "q.csv", "--radius-m", "10"]  # fmt: skip
+
+    return {
+        "folders-no-database": (
+            "no database folder",
+            folders(lambda s: shutil.rmtree(s / "database")),
+        ),
+        "folders-name-without-utm": (
+            "has no @easting@northing@",
+            folders(lambda s: _image(s / "queries" / "plain.png")),
+        ),
+        "pnv-listed-image-missing": (
+            "listed image(s) not under",
+            pnv(lambda s: _csv(s / "query.txt", "q/nope.png\n")),
+        ),
+        "pnv-npz-without-utmq": (
+            "no 'utmQ' array",
+            pnv(npz=lambda p: np.savez(p, utmDb=np.zeros((3, 2)))),
+        ),
+        "pnv-npz-wrong-count": (
+            "expected 3 × 2",
+            pnv(npz=lambda p: np.savez(p, utmDb=np.zeros((2, 2)), utmQ=np.zeros((1, 2)))),
+        ),
+        "pnv-npz-junk": ("not a readable .npz", pnv(npz=lambda p: p.write_bytes(b"junk"))),
+        "msls-no-postprocessed": (
+            "postprocessed.csv: not found",
+            msls(lambda c: (c / "query" / "postprocessed.csv").unlink()),
+        ),
+        "msls-easting-text": (
+            "easting and northing must be numbers",
+            msls(
+                lambda c: _csv(
+                    c / "query" / "postprocessed.csv", "key,easting,northing\nquery0,x,2\n"
+                )
+            ),  # fmt: skip
+        ),
+        "msls-image-missing": (
+            "not in",
+            msls(lambda c: (c / "database" / "images" / "database0.jpg").unlink()),
+        ),
+        "pitts-not-a-dbstruct": (
+            "not a Pittsburgh / Tokyo dbStruct",
+            pitts(lambda st: st.pop("utmQ")),
+        ),
+        "pitts-image-missing": (
+            "image(s) not under",
+            pitts(lambda st: st.update(qImageFns=np.array(["q/9.png"], dtype=object))),
+        ),
+        "aligned-lengths-differ": ("2 query images for 3", aligned(2)),
+        "pair-no-query-images": ("has no images", aligned(0, "pair")),
+        "vpr-latitude-out-of-range": ("is not a latitude / longitude", latlon),
+    }
+
+
+LAYOUT_CASES = _layout_cases()
+
+
+@pytest.mark.parametrize("name", sorted(LAYOUT_CASES))
+def test_malformed_field_layout_import_is_one_clear_line(name, cli, tmp_path):
+    needle, args_of = LAYOUT_CASES[name]
+    src = tmp_path / "src"
+    src.mkdir()
+    if name == "pair-no-query-images":
+        (src / "b").mkdir()
+    args = args_of(src)
+    out = tmp_path / "ds"
+    r = cli("import", *args, "--out", out)
+    _assert_one_clear_line(r, name, src, needle, out)
