@@ -251,5 +251,9 @@ def test_the_demo_takes_its_trained_rows_from_models_in_the_collection():
         assert (BUNDLED / ref.split(":", 1)[1] / "card.json").is_file(), ref
         card = check_card(ref, backend_class(BackendSpec.parse(row).name))
         assert card["spec"] == BackendSpec.parse(row).base, (row, card["spec"])
-    # a checkpoint given for a backend's name would reach its other variants' rows too
-    assert all(BackendSpec.parse(row).label or ":" in row for row, _ in refs)
+    # a checkpoint given for a backend's bare name reaches every row of that backend: only
+    # where the demo has no other row of it
+    names = [BackendSpec.parse(spec).name for spec in listed]
+    for row, _ in refs:
+        spec = BackendSpec.parse(row)
+        assert spec.label or spec.variant or names.count(spec.name) == 1, row
