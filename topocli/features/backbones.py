@@ -417,7 +417,7 @@ def _load_weights(model: Backbone, name: str, weights: Path) -> None:
     (topocli.features.published: VGG16 cut after conv5_3, so the classifier stays unset)."""
     from topocli.features.published import read_published_netvlad
 
-    published = None if weights.suffix == ".safetensors" else read_published_netvlad(weights)
+    published = read_published_netvlad(weights)  # None for safetensors and plain state dicts
     if published is not None:
         if name != "vgg16":
             raise InputError(

@@ -174,7 +174,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         if m.wpca_weight is not None:
             kd = m.wpca_weight.shape[1]
             self.pca_mean = np.zeros(kd, np.float32)
-            self.pca_proj = np.ascontiguousarray(m.wpca_weight.T, dtype=np.float32)
+            self.pca_proj = m.wpca_weight.T  # a view: the published 4096 × 32,768 is 512 MB
             self.pca_bias = np.zeros(m.pca_dim, np.float32) if m.wpca_bias is None else m.wpca_bias
             self.pca_info = {"dim": m.pca_dim, "published": True}
         self.initialised = True
