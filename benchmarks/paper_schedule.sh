@@ -15,15 +15,8 @@ set -euo pipefail
 DATA=${1:-data/default}
 RUNS=${2:-runs/paper}
 T=${TOPOCLI:-topocli}
-mkdir -p "$RUNS"
-[ -f "$DATA/dataset.json" ] || $T simulate --preset default --out "$DATA" --seed 0
-
-train() {  # backend, out name, extra arguments
-  local backend=$1 out=$2; shift 2
-  if [ ! -f "$RUNS/$out/config.json" ]; then
-    $T train --backend "$backend" "$DATA" --out "$RUNS/$out" "$@" 2>&1 | tee -a "$RUNS/$out.log"
-  fi
-}
+# shellcheck source=train_lib.sh
+source "$(dirname "$0")/train_lib.sh"
 train grnn grnn-80 --param grnn.epochs=80 --param grnn.gc_train=false
 train tcgat tcgat-256 --param tcgat.image_size=256 --param tcgat.pca_dim=0 --param tcgat.epochs=60
 

@@ -11,16 +11,8 @@ set -euo pipefail
 DATA=${1:-data/default}
 RUNS=${2:-runs/tables}
 T=${TOPOCLI:-topocli}
-mkdir -p "$RUNS"
-[ -f "$DATA/dataset.json" ] || $T simulate --preset default --out "$DATA" --seed 0
-
-train() {  # backend, out name, extra --set args
-  local backend=$1 out=$2; shift 2
-  if [ ! -f "$RUNS/$out/config.json" ]; then
-    $T train --backend "$backend" "$DATA" --out "$RUNS/$out" "$@" 2>&1 \
-      | tee -a "$RUNS/$out.log"
-  fi
-}
+# shellcheck source=train_lib.sh
+source "$(dirname "$0")/train_lib.sh"
 # GRNN's GC module fits its clusters and WPCA per map (gc_train=false), as the training-free
 # Patch-NetVLAD rows do, instead of a second NetVLAD training on 40,000 frames
 G="--set gc_train=false"

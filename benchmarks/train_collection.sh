@@ -4,8 +4,9 @@
 # docs/results.md's Table I, compared on its Test and Test-Ph sets, and added with a model card
 # that records that row. Resumable: re-run after an interruption; a finished training is kept,
 # an unfinished one continues from its last finished epoch, a model already in the collection is
-# skipped. On 2 cores (features cached by an earlier run): grnn:l2xu about 20 min, netvlad
-# about 30, stgln and goln about 20 each, csmg and tcgat about 45 each.
+# skipped. Measured on 2 cores with the features cached by an earlier run: grnn:l2xu 1,352 s,
+# netvlad 758 s, stgln 2,447 s beside other jobs; csmg and tcgat extract their own features
+# first (tens of minutes each).
 #
 #   bash benchmarks/train_collection.sh [DATA=data/default] [RUNS=runs/collection] [NAMES...]
 set -euo pipefail
@@ -13,8 +14,8 @@ DATA=${1:-data/default}
 RUNS=${2:-runs/collection}
 shift $(( $# < 2 ? $# : 2 ))
 T=${TOPOCLI:-topocli}
-mkdir -p "$RUNS"
-[ -f "$DATA/dataset.json" ] || $T simulate --preset default --out "$DATA" --seed 0
+# shellcheck source=train_lib.sh
+source "$(dirname "$0")/train_lib.sh"
 
 # name, backend spec, training arguments (the Table I protocol of each row)
 MODELS=(
@@ -32,11 +33,9 @@ for entry in "${MODELS[@]}"; do
   wanted "$name" "$@" || continue
   if [ -f "$RUNS/$name.done" ]; then echo "models:$name is in the collection"; continue; fi
   run="$RUNS/$name"
-  if [ ! -f "$run/config.json" ]; then
-    # shellcheck disable=SC2086
-    $T train --backend "$spec" "$DATA" --out "$run" $args 2>&1 | tee -a "$RUNS/$name.log"
-  fi
-  # stored first (float16), then its card's row: the stored model compared on Test and Test-Ph
+  # shellcheck disable=SC2086
+  train "$spec" "$name" $args
+  # stored first (float16; int8 blocks for large matrices), then its card's row: the stored model compared on Test and Test-Ph
   # (with GC where the backend re-ranks: grnn's default row is w/ GC)
   $T models add "$name" --checkpoint "$run" --data-preset default --overwrite
   $T compare "$DATA" --set test,test-ph --backends "$spec" --checkpoint "$spec=models:$name" \
