@@ -213,6 +213,45 @@ def test_another_backbone_asked_for_is_refused(published):
         create_backbone("resnet18", published["hloc"])
 
 
+def _counting_loads(monkeypatch) -> list[str]:
+    import topocli.features.published as pub
+
+    seen: list[str] = []
+    real = pub.load_torch_file
+
+    def counted(path):
+        seen.append(Path(path).name)
+        return real(path)
+
+    monkeypatch.setattr(pub, "load_torch_file", counted)
+    return seen
+
+
+def test_a_published_file_is_read_once_and_not_kept_after_set_up(published, images, monkeypatch):
+    import topocli.features.published as pub
+
+    seen = _counting_loads(monkeypatch)
+    nv, _ = _descriptor(published["patchnetvlad"], images)  # the set-up size, then the images'
+    nv.use_input_size((H + 32, W + 32))  # another map size: a copy of the built backbone
+    assert seen == ["patchnetvlad.pth.tar"]
+    assert pub._LAST == {}  # nothing of the 512 MB kind stays once the localizer is gone
+    assert nv.published.backbone == {} and nv.pca_proj is not None  # the encoder is the model's
+
+
+def test_a_plain_backbone_checkpoint_is_read_once(tmp_path, monkeypatch):
+    import topocli.features.published as pub
+
+    state = create_backbone("resnet18").state_dict()  # seeded random weights, a warning
+    torch.save({"state_dict": state}, tmp_path / "r18.pth")
+    seen = _counting_loads(monkeypatch)
+    cfg = NetVLADConfig(backbone="resnet18", stage="layer3", weights=str(tmp_path / "r18.pth"))
+    nv = NetVLADDescriptor(cfg)
+    nv.use_input_size((96, 128))
+    assert seen == ["r18.pth"] and pub._LAST == {} and nv.published is None
+    got = nv._backbone.state_dict()  # (the extractor folds batch norm into its copy)
+    assert torch.equal(got["conv1.weight"], state["conv1.weight"])  # the file's weights are used
+
+
 def test_grnn_gc_module_uses_the_published_model_and_does_not_store_it(published, monkeypatch):
     from topocli.backends import create_backend
     from topocli.methods.graph_localizer import GraphLocalizer

@@ -402,6 +402,32 @@ def test_patch_store_keys_follow_the_pca_too():
     assert k != PatchStore.key(layer, (None, None), cfg, maps)
 
 
+def test_a_large_read_only_pca_is_digested_once_and_its_layout_counts(monkeypatch):
+    import topocli.methods.rerank.verifier as v
+
+    layer, maps = _verifier_world()
+    cfg = RerankConfig()
+    big = np.random.default_rng(0).standard_normal((512, 1024)).astype(np.float32)  # 2 MB
+    big.setflags(write=False)  # as a published WPCA is held
+    proj = big.T  # a read-only, Fortran-ordered view, as the descriptor keeps it
+    k = v.PatchStore.key(layer, (None, proj), cfg, maps)
+    calls = []
+    real = v._update
+    monkeypatch.setattr(v, "_update", lambda h, a: (calls.append(a.nbytes), real(h, a)))
+    assert v.PatchStore.key(layer, (None, proj), cfg, maps) == k  # another map of one model
+    assert big.nbytes not in calls  # the 2 MB projection was not digested again
+    monkeypatch.undo()
+    # a writeable copy in the same memory order is digested afresh, to the same key
+    assert v.PatchStore.key(layer, (None, np.array(proj, order="F")), cfg, maps) == k
+    assert v.PatchStore.key(layer, (None, big), cfg, maps) != k  # its transpose is not
+    changed = np.array(proj, order="F")
+    changed[0, 0] += 1
+    assert v.PatchStore.key(layer, (None, changed), cfg, maps) != k
+    key = id(proj)
+    del proj
+    assert key not in v._FROZEN  # the entry goes with its array
+
+
 def test_patch_cache_budget_reads_megabytes_from_the_environment(monkeypatch):
     from topocli.core.errors import InputError
     from topocli.methods.rerank.verifier import patch_cache_budget

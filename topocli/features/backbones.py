@@ -392,7 +392,7 @@ def _weights_fingerprint(path: Path) -> str:
 
 def load_state_file(path: str | Path) -> dict[str, torch.Tensor]:
     """A state dict from safetensors or a third-party ``.pth`` (``weights_only=True``, no pickle code)."""
-    from topocli.features.published import load_torch_file
+    from topocli.features.published import torch_object
 
     path = Path(path)
     if not path.is_file():
@@ -404,7 +404,7 @@ def load_state_file(path: str | Path) -> dict[str, torch.Tensor]:
             return load_file(str(path))
         except Exception as exc:  # noqa: BLE001 - any unreadable file is the user's input problem
             raise InputError(f"{path}: cannot read weights ({type(exc).__name__}: {exc})") from None
-    state = load_torch_file(path)
+    state = torch_object(path)  # read once: the published-model check just read it
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     if not isinstance(state, dict):
@@ -463,6 +463,11 @@ def create_backbone(name: str, weights: str | Path | None = None) -> Backbone:
         )
         model.weights_id = "random-seed0"
     else:
-        _load_weights(model, name, Path(weights))
+        from topocli.features.published import release
+
+        try:
+            _load_weights(model, name, Path(weights))
+        finally:
+            release()  # the model holds its weights now: the file's parsed copy goes
         model.weights_id = _weights_fingerprint(Path(weights))
     return model.eval()

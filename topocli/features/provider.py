@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from topocli.features.backbones import Backbone
 from topocli.features.cache import FeatureCache
 from topocli.features.extract import FeatureExtractor, FeatureSpec
 
@@ -35,9 +36,10 @@ class FeatureProvider:
         use_cache: bool = True,
         device: str = "cpu",
         precision: str = "fp32",
+        backbone: Backbone | None = None,
     ):
         self.extractor = FeatureExtractor(
-            spec, batch_size=batch_size, device=device, precision=precision
+            spec, batch_size=batch_size, backbone=backbone, device=device, precision=precision
         )
         self.use_cache = use_cache
         self._caches: dict[Path, FeatureCache] = {}

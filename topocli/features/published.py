@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -67,21 +66,46 @@ def read_published_netvlad(path: str | Path) -> PublishedNetVLAD | None:
     """The NetVLAD model in ``path`` in one of :data:`LAYOUTS`, or None when the file is not a
     NetVLAD checkpoint (e.g. a plain backbone state dict). A NetVLAD checkpoint whose parts do
     not fit (a missing encoder layer, shapes that disagree) is an InputError naming the file."""
+    return _read(path)[0]
+
+
+# The last file read, so that a localizer's set-up (which asks whether its weights are a
+# published model, then builds the backbone from them) reads it once: one entry, keyed by path,
+# size and modification time, and emptied by :func:`release` once the backbone is built, so a
+# 512 MB published WPCA lives only as long as the localizer that holds it.
+_LAST: dict[tuple[str, int, int], tuple[PublishedNetVLAD | None, object]] = {}
+
+
+def _read(path: str | Path) -> tuple[PublishedNetVLAD | None, object]:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: weights file not found")
     st = p.stat()
-    return _read(str(p.resolve()), st.st_size, st.st_mtime_ns)
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _LAST:
+        _LAST.clear()
+        if p.suffix.lower() == ".mat":
+            _LAST[key] = (_from_mat(p), None)
+        elif p.suffix.lower() == ".safetensors":
+            _LAST[key] = (None, None)
+        else:
+            obj = load_torch_file(p)
+            _LAST[key] = (_from_torch(p, obj), obj)
+    return _LAST[key]
 
 
-@lru_cache(maxsize=2)  # the backbone and the NetVLAD layer read one file once
-def _read(path: str, size: int, mtime: int) -> PublishedNetVLAD | None:
+def torch_object(path: str | Path):
+    """What a torch file holds (``weights_only``), taken from the last read when it was this
+    file, so that a plain backbone checkpoint is read once at set-up."""
     p = Path(path)
-    if p.suffix.lower() == ".mat":
-        return _from_mat(p)
-    if p.suffix.lower() == ".safetensors":
-        return None
-    return _from_torch(p, load_torch_file(p))
+    st = p.stat()
+    hit = _LAST.get((str(p.resolve()), st.st_size, st.st_mtime_ns))
+    return hit[1] if hit is not None and hit[1] is not None else load_torch_file(p)
+
+
+def release() -> None:
+    """Forget the last file read (called once a backbone holds its weights)."""
+    _LAST.clear()
 
 
 @contextlib.contextmanager
@@ -230,4 +254,7 @@ def _checked(m: PublishedNetVLAD) -> PublishedNetVLAD:
         problems.append(f"a WPCA bias of shape {m.wpca_bias.shape}")
     if problems:
         raise InputError(f"{m.path}: a NetVLAD checkpoint ({m.layout} layout) with {problems[0]}")
+    for a in (m.assign_weight, m.assign_bias, m.centroids, m.wpca_weight, m.wpca_bias):
+        if a is not None:  # frozen as published (the re-ranker digests a read-only WPCA once)
+            a.setflags(write=False)
     return m

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from topocli.core.errors import BackendError
+from topocli.features.backbones import create_backbone
 from topocli.features.extract import FeatureSpec
 from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.provider import FeatureProvider
@@ -31,6 +32,8 @@ class StageMaps:
     ) -> None:
         self.input_size = InputSize.parse(image_size)
         self._spec = FeatureSpec(backbone=backbone, weights=weights, layers=(stage,))
+        # built once, copied by each input size's extractor: the weights file is read once
+        self._backbone = create_backbone(backbone, weights)
         self._providers: dict[tuple[int, int], FeatureProvider] = {}
         self._device = device
         self._precision = precision
@@ -51,7 +54,7 @@ class StageMaps:
         if hw not in self._providers:
             spec = dataclasses.replace(self._spec, image_size=hw)
             self._providers[hw] = FeatureProvider(
-                spec, device=self._device, precision=self._precision
+                spec, device=self._device, precision=self._precision, backbone=self._backbone
             )
         self.provider = self._providers[hw]
         self.input_hw = hw

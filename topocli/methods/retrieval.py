@@ -13,6 +13,7 @@ with faiss, optionally after PCA-whitening.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -152,6 +153,8 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
         self.setup_stage_maps(
             c.backbone, c.weights, c.stage, c.image_size, self.device, c.precision
         )
+        if self.published is not None:  # the backbone holds the encoder now: keep the rest
+            self.published = dataclasses.replace(self.published, backbone={})
         with torch.random.fork_rng(devices=[]):  # seeded: a checkpoint's bytes follow --seed
             torch.manual_seed(self.seed)
             self.layer = NetVLAD(c.clusters, self.map_shape[0], alpha=c.alpha).to(self.device)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -31,6 +32,39 @@ class RerankConfig:
     ransac_threshold_cells: float = 1.5  # reprojection threshold: 1.5 × stride, in feature cells
 
 
+def _update(h, a: np.ndarray) -> None:
+    """Feed an array's values (and its shape, dtype and memory order) to a digest without a copy
+    where it is contiguous."""
+    h.update(repr((a.shape, str(a.dtype))).encode())
+    if a.flags.c_contiguous:
+        h.update(memoryview(a).cast("B"))
+    elif a.flags.f_contiguous:  # e.g. the transposed view of a published WPCA
+        h.update(b"F")
+        h.update(memoryview(a.T).cast("B"))
+    else:
+        h.update(np.ascontiguousarray(a).tobytes())
+
+
+# digests of large read-only arrays by identity, computed once for all maps: a published WPCA
+# (512 MB at 4096-d), frozen when read (topocli.features.published); a weak reference drops the
+# entry when its array goes, so a new array that reuses the id is digested afresh
+_FROZEN: dict[int, tuple[weakref.ref, bytes]] = {}
+
+
+def _array_digest(a: np.ndarray) -> bytes:
+    if a.flags.writeable or a.nbytes < 1 << 20:
+        h = hashlib.blake2b(digest_size=20)
+        _update(h, a)
+        return h.digest()
+    hit = _FROZEN.get(id(a))
+    if hit is None or hit[0]() is not a:
+        h = hashlib.blake2b(digest_size=20)
+        _update(h, a)
+        key = id(a)
+        _FROZEN[key] = hit = (weakref.ref(a, lambda _: _FROZEN.pop(key, None)), h.digest())
+    return hit[1]
+
+
 class PatchStore:
     """Patch descriptors of prepared maps, kept in memory across backends of one process.
 
@@ -54,11 +88,11 @@ class PatchStore:
         h = hashlib.blake2b(digest_size=20)
         for name, t in sorted(layer.state_dict().items()):
             h.update(name.encode())
-            h.update(np.ascontiguousarray(t.detach().numpy()).tobytes())
+            _update(h, t.detach().cpu().numpy())
         for a in pca:
-            h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+            h.update(b"-" if a is None else _array_digest(a))
         h.update(repr((cfg.patch_sizes, cfg.stride, maps.shape, str(maps.dtype))).encode())
-        h.update(maps.tobytes())  # C-contiguous: prepare made it so
+        _update(h, maps)
         return h.hexdigest()
 
     @property
