@@ -175,3 +175,20 @@ def test_a_checkpoint_trained_on_one_device_loads_on_another(name, tiny_dataset,
     net = {"netvlad": "layer", "grnn": "model", "csmg": "net", "tcgat": "net"}[name]
     devices = {p.device.type for p in getattr(back, net).parameters()}
     assert back.device == "meta" and devices == {"meta"}
+
+
+def test_the_extractor_stages_decoded_images_on_the_cpu_whatever_the_default_device():
+    """Decoded images become a CPU tensor, then move to the extractor's device: with torch's
+    default device elsewhere (``meta`` here) features still come back. An extraction on the
+    calling thread (one decoding thread, as under mutation testing) failed this."""
+    from topocli.features.extract import FeatureExtractor, FeatureSpec
+
+    fx = FeatureExtractor(FeatureSpec(backbone="resnet18", layers=("layer3",), image_size=(64, 64)))
+    batch = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    want = fx.forward(batch)
+    torch.set_default_device("meta")
+    try:
+        got = fx.forward(batch)
+    finally:
+        torch.set_default_device("cpu")
+    np.testing.assert_array_equal(got, want)

@@ -118,7 +118,7 @@ class FeatureExtractor:
         """N × H × W × 3 uint8 → N × D ``dtype`` (MLF vector, or the stage maps flattened),
         computed on the extractor's device (the uint8 images go there, the features come back)
         at the extractor's precision (fp32: exactly as without mixed precision)."""
-        x = torch.as_tensor(batch).to(self.device)
+        x = torch.as_tensor(batch, device="cpu").to(self.device)  # decoded on the CPU
         x = self.model.preprocess(x).contiguous(memory_format=torch.channels_last)
         with autocast(self.device, self.precision):
             outs = self.model.forward_stages(x, self.stages)

@@ -225,7 +225,7 @@ class TrainingLoop:
         for pid, st in self.opt.state_dict()["state"].items():
             for name, v in st.items():
                 if v is not None:
-                    tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).cpu().contiguous()
+                    tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v, device="cpu").contiguous()
         if self._best is not None:
             tensors.update(
                 {f"best.{k}": v.cpu().contiguous() for k, v in self._best["state"].items()}
