@@ -14,12 +14,13 @@ from typing import Any
 from topocli.eval.tables import format_cell, tables_for
 
 STYLE = """
-body { font: 14px/1.45 system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222 }
+body { font: 14px/1.45 system-ui, sans-serif; margin: 2em auto; max-width: 1400px; color: #222 }
 h1 { font-size: 1.5em } h2 { font-size: 1.2em; margin-top: 2em; border-bottom: 1px solid #ccc }
 table { border-collapse: collapse; margin: 0.5em 0 1.5em } caption { text-align: left;
   font-weight: 600; padding: 0.3em 0 }
 th, td { border: 1px solid #ddd; padding: 0.25em 0.6em; text-align: right }
-th:first-child, td:first-child { text-align: left } td.note { color: #b00; text-align: left }
+td { white-space: nowrap } th:first-child, td:first-child { text-align: left }
+td.note { color: #b00; text-align: left; white-space: normal }
 img { max-width: 100%; border: 1px solid #eee } figure { margin: 1em 0 }
 figcaption { color: #555 } pre { background: #f6f6f6; padding: 0.6em; overflow-x: auto }
 details { margin: 0.4em 0 } summary { cursor: pointer; font-weight: 600 }
