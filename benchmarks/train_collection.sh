@@ -21,6 +21,7 @@ source "$(dirname "$0")/train_lib.sh"
 MODELS=(
   "grnn-l2xu|grnn:l2xu|--param grnn.epochs=4 --param grnn.gc_train=false"
   "netvlad|netvlad|"
+  "patchnetvlad|patchnetvlad:5|"
   "stgln|stgln|--param stgln.epochs=4"
   "goln|goln|--param goln.epochs=4"
   "csmg|csmg|"
