@@ -21,7 +21,9 @@ from pathlib import Path
 def screenshot(report: Path, out: Path, width: int, height: int) -> None:
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
-        sys.exit("report_picture: headless Chromium is not installed (Debian: apt install chromium)")
+        sys.exit(
+            "report_picture: headless Chromium is not installed (Debian: apt install chromium)"
+        )
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "shot.png"
         subprocess.run(

@@ -111,7 +111,7 @@ ON_DEVICE = {
     "goln": {"epochs": 2, "feature_dim": 16},
     "stgln": {"epochs": 2, "feature_dim": 16},
     "netvlad": NETVLAD,
-    "patchnetvlad": {**NETVLAD, "pca_dim": 16, "pca_samples": 400},
+    "patchnetvlad": {**NETVLAD, "pca_dim": 16, "pca_samples": 400, "min_map_side": 0},
     "csmg": {"epochs": 2, "anchors_per_epoch": 16, "batch_size": 8, "image_size": 64},
     "tcgat": {
         "image_size": 32,

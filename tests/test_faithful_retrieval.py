@@ -101,6 +101,8 @@ def test_training_free_results_do_not_depend_on_environment_order(tiny_dataset, 
     envs = sorted({s.env_id for s in ds.sequences(["test", "tr-a"])})
     assert len(envs) >= 2
     params = {spec: {**SMALL, "train": False, "pca_dim": 16}}
+    if spec.startswith("patchnetvlad"):
+        params[spec]["min_map_side"] = 0  # re-rank the tiny maps too
     seqs = ds.sequences(["test", "tr-a"])
     runs = {}
 

@@ -26,7 +26,7 @@ SPECS = ["sad", "hog", "mlf", "netvlad:kmeans", "netvlad:kmeans-pca512", "patchn
          "bovw", "transfer", "geocnn", "sad+seq"]  # fmt: skip
 BRIEF = {"epochs": 10, "lr": 1e-3, "feature_dim": 32}
 PARAMS = {
-    "patchnetvlad": {"train": False},
+    "patchnetvlad": {"train": False, "min_map_side": 0},  # the re-ranker itself, on tiny maps
     "grnn": {**BRIEF, "gc_train": False},
     "goln": BRIEF,
     "stgln": BRIEF,

@@ -96,12 +96,14 @@ def test_patchnetvlad_backend_reranks_only_its_top_candidates(tiny_dataset):
         rerank_top=5,
         patch_sizes=(2, 3),
         patch_weights=(0.5, 0.5),
+        min_map_side=0,  # the tiny map's 4 × 4 cells re-ranked all the same
     )
     b = PatchNetVLADLocalizer(cfg)
     b.prepare(g)
     frame = ds.sets["test"][0].frame(0)
     pred = b.step(frame)
     assert set(pred.timings) == {"extract", "localize", "rerank"}
+    assert b.search_info()["rerank"] == "on"
     from topocli.api import StageTimer
 
     _, ids, glob = b.retrieve(frame, StageTimer())
@@ -115,6 +117,39 @@ def test_patchnetvlad_backend_reranks_only_its_top_candidates(tiny_dataset):
         pred.ranking[5:].tolist()
         == [i for i in np.argsort(-glob, kind="stable") if i not in top5][: len(pred.ranking) - 5]
     )
+
+
+def test_patchnetvlad_keeps_the_retrieval_order_on_maps_below_min_map_side(tiny_dataset):
+    """Below ``min_map_side`` cells on the map's shorter side (the default 24; the tiny maps
+    have 4 × 4) no patch descriptor is computed and every prediction is the retrieval's own,
+    timings without a re-ranking stage; the results row's search entry says why. At the
+    threshold itself the map is re-ranked."""
+    from topocli_patchnetvlad import PatchNetVLADConfig, PatchNetVLADLocalizer
+
+    from topocli.api import StageTimer
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset)
+    g = ds.environments["test-000"].graph
+    small = {"image_size": 64, "stage": "block10", "clusters": 8, "train": False, "pca_dim": 0}
+    assert PatchNetVLADConfig().min_map_side == 24
+    b = PatchNetVLADLocalizer(PatchNetVLADConfig(**small, rerank_top=5))
+    b.prepare(g)
+    assert b.map_shape[1:] == (4, 4) and b.verifier is None
+    assert b.search_info()["rerank"] == "off: 4 × 4 cells, below min_map_side 24"
+    seq = ds.sets["test"][0]
+    for k in range(3):
+        pred = b.step(seq.frame(k))
+        _, ids, sims = b.retrieve(seq.frame(k), StageTimer())
+        assert set(pred.timings) == {"extract", "localize"}
+        order = ids[np.argsort(-sims, kind="stable")]
+        assert pred.ranking.tolist() == order[: len(pred.ranking)].tolist()
+    at = PatchNetVLADLocalizer(PatchNetVLADConfig(**small, rerank_top=5, min_map_side=4))
+    at.prepare(g)
+    assert at.verifier is not None and at.search_info()["rerank"] == "on"
+    assert "rerank" in at.step(seq.frame(0)).timings
+    with pytest.raises(ValueError, match="min_map_side must be >= 0"):
+        PatchNetVLADConfig(min_map_side=-1)
 
 
 def test_batched_patch_descriptors_equal_one_map_at_a_time():

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,6 +14,8 @@ from topocli.methods.rerank.verifier import GeometricVerifier, RerankConfig
 from topocli.methods.retrieval import NetVLADBase, NetVLADConfig
 from topocli.search.index import SEARCH_FIELDS
 from topocli_patchnetvlad import CARD
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -27,11 +30,18 @@ class PatchNetVLADConfig(NetVLADConfig):
     # or "rrf" (reciprocal rank fusion of the NetVLAD and geometric-consistency orders)
     fusion: str = "replace"
     rrf_k: float = 60.0
+    # re-rank only maps whose shorter side has at least this many feature cells (0: every map);
+    # on smaller ones the retrieval's order stands and the results row says so. Measured: on
+    # 16 × 16 and 16 × 20 maps (128² renders, 160 × 120 photographs) every re-ranker fell below
+    # the retrieval it re-ranks, on 30 × 40 maps (320 × 240 and larger) none did (docs/results.md)
+    min_map_side: int = 24
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.patch_sizes = tuple(self.patch_sizes)
         self.patch_weights = tuple(self.patch_weights)
+        if self.min_map_side < 0:
+            raise ValueError("min_map_side must be >= 0 (0: re-rank every map)")
         if self.fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {FUSIONS}")
         if len(self.patch_sizes) != len(self.patch_weights):
@@ -49,11 +59,21 @@ class PatchNetVLADLocalizer(NetVLADBase):
         "patch_sizes",
         "patch_weights",
         "patch_stride",
+        "min_map_side",
     }
+    verifier: GeometricVerifier | None = None
+    rerank_off: str | None = None  # why the last prepared map is not re-ranked
 
     def prepare(self, graph) -> None:
         super().prepare(graph)
         c = self.config
+        _, h, w = self.map_shape
+        self.verifier = None
+        if min(h, w) < c.min_map_side:
+            self.rerank_off = f"{h} × {w} cells, below min_map_side {c.min_map_side}"
+            log.info("%s: re-ranking off: %s (retrieval order kept)", self.name, self.rerank_off)
+            return
+        self.rerank_off = None
         cell_px = self.cell_px
         rc = RerankConfig(c.patch_sizes, c.patch_weights, c.patch_stride, c.scorer)
         self.verifier = GeometricVerifier(
@@ -61,8 +81,17 @@ class PatchNetVLADLocalizer(NetVLADBase):
         )
         self.verifier.prepare(self.db_maps.reshape(-1, *self.map_shape))
 
+    def search_info(self):
+        info = super().search_info()
+        if info is None:
+            return None
+        return {**info, "rerank": "off: " + self.rerank_off if self.rerank_off else "on"}
+
     def step(self, frame) -> Prediction:
         timer = StageTimer()
+        if self.verifier is None:  # a map below min_map_side: the retrieval alone
+            qmap, ids, sims = self.retrieve(frame, timer, 0)
+            return Prediction.from_candidates(ids, sims, len(self.search), timer.timings)
         qmap, ids, sims = self.retrieve(frame, timer, self.config.rerank_top)
         with timer("rerank"):
             n = len(ids) if self.config.rerank_top <= 0 else min(self.config.rerank_top, len(ids))
