@@ -57,6 +57,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_netvlad.py",
             "tests/test_faithful_retrieval.py",
             "tests/test_s2g.py",
+            "tests/test_published_weights.py",
             *BLOCKS,
         ],
     ),
@@ -86,6 +87,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_device.py",
             "tests/test_precision.py",
             "tests/test_bench_train.py",
+            "tests/test_published_weights.py",  # the published model's layer and WPCA
             *BLOCKS,
         ],
     ),  # fmt: skip
