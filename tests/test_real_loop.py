@@ -112,3 +112,44 @@ def test_real_loop_sequence_matching_helps_with_its_defaults(loop_dataset, tmp_p
     ce = _counts(cli, loop_dataset, tmp_path / "ce", ["netvlad:kmeans+seq"], "--param",
                  "seq.window=10")  # fmt: skip
     assert ce["netvlad:kmeans+seq"][0] <= got["netvlad:kmeans+seq"][0] - 2
+
+
+def test_real_loop_at_160_by_120_keeps_the_retrieval_order_of_every_re_ranker(tmp_path, cli):
+    """The loop downsampled to 160 × 120 (VPR-Bench's size: 16 × 20-cell maps) is below
+    Patch-NetVLAD's ``min_map_side``: every variant's row is its retrieval's, query for query,
+    and its results row says why. (Re-ranked anyway, each was one or two queries below it.)"""
+    if not (LOOP / "samples_GT.bmp").is_file():
+        pytest.skip(f"the real loop is not at {LOOP} (set TOPOCLI_SHARED_DATA to its folder)")
+    import cv2
+
+    small = tmp_path / "frames"  # PNG: no second JPEG loss
+    small.mkdir()
+    for f in sorted((LOOP / "samples").glob("*.jpg")):
+        img = cv2.imread(str(f))
+        cv2.imwrite(
+            str(small / f"{f.stem}.png"), cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA)
+        )
+    r = cli("import", "loops", "--frames", small, "--matrix", LOOP / "samples_GT.bmp",
+            "--min-gap", "20", "--out", tmp_path / "loop")  # fmt: skip
+    assert r.code == 0, r.err
+    specs = ["netvlad:kmeans-pca512", "patchnetvlad:5", "patchnetvlad:s"]
+    got = _counts(cli, tmp_path / "loop", tmp_path / "res", specs,
+                  "--param", "patchnetvlad.train=false")  # fmt: skip
+    assert got["patchnetvlad:5"] == got["patchnetvlad:s"] == got["netvlad:kmeans-pca512"]
+    assert got["netvlad:kmeans-pca512"][0] >= 41  # 42 of 44 measured
+    rows = json.loads((tmp_path / "res" / "results.json").read_text())["backends"]
+    for b in rows:
+        if b["spec"].startswith("patchnetvlad"):
+            (search,) = b["search"].values()
+            assert search["rerank"] == "off: 16 × 20 cells, below min_map_side 24"
+
+    def ranks(spec):
+        import csv
+
+        path = tmp_path / "res" / "predictions" / f"{spec.replace(':', '-')}.csv"
+        with path.open() as fh:
+            return [
+                [v for k, v in row.items() if k.startswith("rank")] for row in csv.DictReader(fh)
+            ]
+
+    assert ranks("patchnetvlad:5") == ranks("netvlad:kmeans-pca512") == ranks("patchnetvlad:s")
