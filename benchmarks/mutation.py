@@ -88,6 +88,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_precision.py",
             "tests/test_bench_train.py",
             "tests/test_published_weights.py",  # the published model's layer and WPCA
+            "tests/test_subgraph_stepper.py",  # the k-hop window stepper (methods.subgraph)
             *BLOCKS,
         ],
     ),  # fmt: skip
