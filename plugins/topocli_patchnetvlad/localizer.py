@@ -32,8 +32,9 @@ class PatchNetVLADConfig(NetVLADConfig):
     rrf_k: float = 60.0
     # re-rank only maps whose shorter side has at least this many feature cells (0: every map);
     # on smaller ones the retrieval's order stands and the results row says so. Measured: on
-    # 16 × 16 and 16 × 20 maps (128² renders, 160 × 120 photographs) every re-ranker fell below
-    # the retrieval it re-ranks, on 30 × 40 maps (320 × 240 and larger) none did (docs/results.md)
+    # 16 × 20 maps (160 × 120 photographs) every re-ranker fell below the retrieval it re-ranks
+    # and on 16 × 16 renders re-ranking was about even (night +0.044, Test-Ph −0.045); on 30 × 40
+    # maps (320 × 240 and larger) none fell below (docs/results.md)
     min_map_side: int = 24
 
     def __post_init__(self) -> None:
