@@ -5,8 +5,8 @@
 # that records that row. Resumable: re-run after an interruption; a finished training is kept,
 # an unfinished one continues from its last finished epoch, a model already in the collection is
 # skipped. Measured on 2 cores with the features cached by an earlier run: grnn:l2xu 1,352 s,
-# netvlad 758 s, stgln 2,447 s beside other jobs; csmg and tcgat extract their own features
-# first (tens of minutes each).
+# netvlad 758 s, stgln 2,447 s, goln 1,304 s beside other jobs; csmg (20 epochs, about 350 s
+# each beside other jobs) and tcgat extract their own features first.
 #
 #   bash benchmarks/train_collection.sh [DATA=data/default] [RUNS=runs/collection] [NAMES...]
 set -euo pipefail
