@@ -195,6 +195,27 @@ def test_flip_experiment_counts_correct_tricked_and_missed_as_the_thesis(tmp_pat
     assert (blind["correct"], blind["tricked"], blind["missed"]) == (0.0, 1.0, 0.0)
     only = _ViewCoder("mirror-only", cfg).flip_experiment(g)
     assert (only["correct"], only["tricked"], only["missed"]) == (1.0, 0.0, 0.0)
+    keys = {"test_images", "train_images", "classes", "correct", "tricked", "missed", "seconds"}
+    assert set(only) == keys
+    # the wall time in seconds, to a tenth (a float, not a count or an absolute clock)
+    assert isinstance(only["seconds"], float) and 0.0 <= only["seconds"] < 600
+    assert round(only["seconds"], 1) == only["seconds"]
+
+
+def test_the_flip_experiment_with_augmented_crops_follows_the_seed(tmp_path, one_thread):
+    """With random crops the training views come from the classifier's seeded generator: two
+    runs of one seed give the same counts (an unseeded draw would not be reproducible)."""
+    g = _banded_map(tmp_path)
+    cfg = PlaceClassifierConfig(augment=2, epochs=3, lr=0.05, batch=32)
+    a, b = (_Recorder(cfg) for _ in range(2))
+    ra, rb = a.flip_experiment(g), b.flip_experiment(g)
+    assert ra["train_images"] == 16 * 3 + 16 * 3 // 2  # 16 views and 2 crops each, half mirrored
+    assert {k: v for k, v in ra.items() if k != "seconds"} == {
+        k: v for k, v in rb.items() if k != "seconds"
+    }
+    assert [len(x) for x in a.seen] == [len(x) for x in b.seen]
+    for sa, sb in zip(a.seen, b.seen, strict=True):  # the same images encoded, batch by batch
+        assert all(np.array_equal(x, y) for x, y in zip(sa, sb, strict=True))
 
 
 class _Recorder(_ViewCoder):
