@@ -234,7 +234,15 @@ def test_bench_reports_flops_against_a_matmul_peak():
     assert doc["matmul_peak_gflops"] > 1
     small, big = doc["sizes"]
     assert big["gflop_per_step"] == pytest.approx(2 * small["gflop_per_step"])  # linear in N
-    assert 0 < big["roofline_fraction"] < 1.5
+    # the fraction is the step's achieved rate over the peak measured in the same run (both
+    # timings, so no bound on it here: a loaded machine moves either)
+    for e in (small, big):
+        sec = e["step_ms"]["localize"]["median"] / 1e3
+        assert e["localize_gflops"] == pytest.approx(e["gflop_per_step"] / sec)
+        assert e["roofline_fraction"] == pytest.approx(
+            e["localize_gflops"] / doc["matmul_peak_gflops"]
+        )
+        assert e["roofline_fraction"] > 0
     assert set(big["step_ms"]) >= {"extract", "localize", "total"}
 
 
