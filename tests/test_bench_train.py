@@ -64,7 +64,9 @@ def test_training_throughput_of_a_backend(tiny_dataset):
     # on 1 + positives + 4 negatives maps of 320 channels at 2 × 2: well under a GFLOP
     assert 1e-5 < r["gflop_per_sample"] < 1e-2
     assert r["train_gflops"] == pytest.approx(r["gflop_per_sample"] * r["samples_per_s"])
-    assert 0 < r["peak_fraction"] < 1 and r["setup_s"] > 0
+    # a ratio of two timings of one run: its definition, not a bound a loaded machine can break
+    assert r["peak_fraction"] == pytest.approx(r["train_gflops"] / r["matmul_peak_gflops"])
+    assert r["peak_fraction"] > 0 and r["matmul_peak_gflops"] > 1 and r["setup_s"] > 0
     assert r["data"] == str(tiny_dataset) and r["device"] == "cpu"
 
 
