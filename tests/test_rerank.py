@@ -1,6 +1,8 @@
 """Geometric-consistency re-ranking: patch descriptors, mutual nearest neighbours, RANSAC (GC)
 and rapid spatial scoring (s-GC), multi-scale fusion; and the patchnetvlad backend."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -523,3 +525,27 @@ def test_geometric_consistency_reports_training_progress(tiny_dataset):
     lines: list[str] = []
     seconds = gc.fit(load_dataset(tiny_dataset), ["train"], lines.append)
     assert seconds > 0 and any(line.startswith("netvlad epoch 1/1") for line in lines)
+
+
+def test_compare_says_under_its_tables_which_rows_kept_their_retrieval_order(
+    cli, tiny_dataset, tmp_path
+):
+    """The tiny maps (4 × 4 cells) are below ``min_map_side``: the printed tables, tables.md
+    and report.html each carry one note naming the row, how many maps and why."""
+    out = tmp_path / "res"
+    params = ["--param", "patchnetvlad.train=false", "--param", "patchnetvlad.image_size=64",
+              "--param", "patchnetvlad.clusters=8", "--param", "patchnetvlad.pca_dim=0"]  # fmt: skip
+    r = cli("compare", tiny_dataset, "--set", "test", "--backends", "sad,patchnetvlad:5",
+            "--format", "md", "--html", "--out", out, *params)  # fmt: skip
+    assert r.code == 0, r.err
+    n = len(json.loads((out / "results.json").read_text())["backends"][1]["search"])
+    note = (
+        f"patchnetvlad:5: not re-ranked on {n} of {n} maps (4 × 4 cells, below min_map_side 24): "
+        "its rows are its retrieval's"
+    )
+    assert n >= 1 and r.out.count(f"Note: {note}.") == 1
+    assert (out / "tables.md").read_text().count(f"Note: {note}.") == 1
+    assert "sad: not re-ranked" not in r.out
+    import html
+
+    assert f'<p class="note">Note: {html.escape(note)}.</p>' in (out / "report.html").read_text()

@@ -8,7 +8,7 @@ import io
 import json
 
 from topocli.core.errors import InputError
-from topocli.eval.tables import Table, format_cell, tables_for
+from topocli.eval.tables import Table, format_cell, run_notes, tables_for
 
 FORMATS = ("rich", "md", "csv", "latex", "json")
 
@@ -140,10 +140,13 @@ def render(results: dict, fmt: str, switches=None, paired=None, recall_at=None) 
     """Render the tables (with ``switches``: the ablation table; with ``paired`` = (A, B): the
     paired test of two rows); ``rich`` returns renderables, the others text."""
     tables = tables_for(results, switches, paired, recall_at)
+    notes = run_notes(results)
     if fmt == "rich":
-        return render_rich(tables)
+        from rich.text import Text
+
+        return render_rich(tables) + [Text(f"note: {n}", style="yellow") for n in notes]
     if fmt == "md":
-        return render_md(tables)
+        return render_md(tables) + "".join(f"\nNote: {n}.\n" for n in notes)
     if fmt == "csv":
         return render_csv(tables)
     if fmt == "latex":

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from topocli.eval.tables import format_cell, tables_for
+from topocli.eval.tables import format_cell, run_notes, tables_for
 
 STYLE = """
 body { font: 14px/1.45 system-ui, sans-serif; margin: 2em auto; max-width: 1400px; color: #222 }
@@ -20,7 +20,7 @@ table { border-collapse: collapse; margin: 0.5em 0 1.5em } caption { text-align:
   font-weight: 600; padding: 0.3em 0 }
 th, td { border: 1px solid #ddd; padding: 0.25em 0.6em; text-align: right }
 td { white-space: nowrap } th:first-child, td:first-child { text-align: left }
-td.note { color: #b00; text-align: left; white-space: normal }
+td.note { color: #b00; text-align: left; white-space: normal } p.note { color: #a60 }
 img { max-width: 100%; border: 1px solid #eee } figure { margin: 1em 0 }
 figcaption { color: #555 } pre { background: #f6f6f6; padding: 0.6em; overflow-x: auto }
 details { margin: 0.4em 0 } summary { cursor: pointer; font-weight: 600 }
@@ -74,6 +74,7 @@ def render_report(results: dict, folder: Path, cards: dict[str, dict] | None = N
         f"<pre>{html.escape(' '.join(map(str, argv)))}</pre>" if argv else "",
         "<h2>Tables</h2>",
         *(_table(t) for t in tables_for(results)),
+        *(f'<p class="note">Note: {html.escape(n)}.</p>' for n in run_notes(results)),
     ]
     curves = folder / "recall.png"
     if curves.is_file():

@@ -302,6 +302,27 @@ def table_paired(results: dict, a: str, b: str, seed: int = 0) -> Table:
     )
 
 
+def run_notes(results: dict) -> list[str]:
+    """One line per row that ran differently from its name on some maps: a re-ranker that kept
+    its retrieval's order (``search`` entries whose ``rerank`` is ``off: …``, e.g. maps below
+    Patch-NetVLAD's ``min_map_side``)."""
+    notes = []
+    for b in results.get("backends", []):
+        search = b.get("search") or {}
+        off = {
+            env: str(s["rerank"])
+            for env, s in search.items()
+            if str(s.get("rerank", "")).startswith("off")
+        }
+        if off:
+            reasons = ", ".join(dict.fromkeys(r.removeprefix("off: ") for r in off.values()))
+            notes.append(
+                f"{b['spec']}: not re-ranked on {len(off)} of {len(search)} maps ({reasons}): "
+                "its rows are its retrieval's"
+            )
+    return notes
+
+
 def tables_for(
     results: dict,
     switches=None,
