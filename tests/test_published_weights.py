@@ -248,8 +248,11 @@ def test_a_plain_backbone_checkpoint_is_read_once(tmp_path, monkeypatch):
     nv = NetVLADDescriptor(cfg)
     nv.use_input_size((96, 128))
     assert seen == ["r18.pth"] and pub._LAST == {} and nv.published is None
-    got = nv._backbone.state_dict()  # (the extractor folds batch norm into its copy)
-    assert torch.equal(got["conv1.weight"], state["conv1.weight"])  # the file's weights are used
+    # every size's extractor holds the file's weights (batch norm folded into the convolutions:
+    # the classifier, which has none, is as stored)
+    assert len(nv._providers) == 2
+    for p in nv._providers.values():
+        assert torch.equal(p.extractor.model.state_dict()["fc.weight"], state["fc.weight"])
 
 
 def test_grnn_gc_module_uses_the_published_model_and_does_not_store_it(published, monkeypatch):

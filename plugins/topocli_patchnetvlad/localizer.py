@@ -89,10 +89,9 @@ class PatchNetVLADLocalizer(NetVLADBase):
         return {**info, "rerank": "off: " + self.rerank_off if self.rerank_off else "on"}
 
     def step(self, frame) -> Prediction:
-        timer = StageTimer()
         if self.verifier is None:  # a map below min_map_side: the retrieval alone
-            qmap, ids, sims = self.retrieve(frame, timer, 0)
-            return Prediction.from_candidates(ids, sims, len(self.search), timer.timings)
+            return super().step(frame)
+        timer = StageTimer()
         qmap, ids, sims = self.retrieve(frame, timer, self.config.rerank_top)
         with timer("rerank"):
             n = len(ids) if self.config.rerank_top <= 0 else min(self.config.rerank_top, len(ids))

@@ -76,12 +76,16 @@ def read_published_netvlad(path: str | Path) -> PublishedNetVLAD | None:
 _LAST: dict[tuple[str, int, int], tuple[PublishedNetVLAD | None, object]] = {}
 
 
+def _key(p: Path) -> tuple[str, int, int]:
+    st = p.stat()
+    return (str(p.resolve()), st.st_size, st.st_mtime_ns)
+
+
 def _read(path: str | Path) -> tuple[PublishedNetVLAD | None, object]:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: weights file not found")
-    st = p.stat()
-    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    key = _key(p)
     if key not in _LAST:
         _LAST.clear()
         if p.suffix.lower() == ".mat":
@@ -98,8 +102,7 @@ def torch_object(path: str | Path):
     """What a torch file holds (``weights_only``), taken from the last read when it was this
     file, so that a plain backbone checkpoint is read once at set-up."""
     p = Path(path)
-    st = p.stat()
-    hit = _LAST.get((str(p.resolve()), st.st_size, st.st_mtime_ns))
+    hit = _LAST.get(_key(p))
     return hit[1] if hit is not None and hit[1] is not None else load_torch_file(p)
 
 

@@ -11,7 +11,6 @@ import numpy as np
 import torch
 
 from topocli.core.errors import BackendError
-from topocli.features.backbones import create_backbone
 from topocli.features.extract import FeatureSpec
 from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.provider import FeatureProvider
@@ -32,8 +31,6 @@ class StageMaps:
     ) -> None:
         self.input_size = InputSize.parse(image_size)
         self._spec = FeatureSpec(backbone=backbone, weights=weights, layers=(stage,))
-        # built once, copied by each input size's extractor: the weights file is read once
-        self._backbone = create_backbone(backbone, weights)
         self._providers: dict[tuple[int, int], FeatureProvider] = {}
         self._device = device
         self._precision = precision
@@ -53,8 +50,14 @@ class StageMaps:
             return
         if hw not in self._providers:
             spec = dataclasses.replace(self._spec, image_size=hw)
+            # the first size builds the backbone from its file; every later one copies that
+            # built model (batch norm already folded), so the weights file is read once
+            first = next(iter(self._providers.values()), None)
             self._providers[hw] = FeatureProvider(
-                spec, device=self._device, precision=self._precision, backbone=self._backbone
+                spec,
+                device=self._device,
+                precision=self._precision,
+                backbone=None if first is None else first.extractor.model,
             )
         self.provider = self._providers[hw]
         self.input_hw = hw

@@ -51,17 +51,19 @@ def _update(h, a: np.ndarray) -> None:
 _FROZEN: dict[int, tuple[weakref.ref, bytes]] = {}
 
 
+def _digest(a: np.ndarray) -> bytes:
+    h = hashlib.blake2b(digest_size=20)
+    _update(h, a)
+    return h.digest()
+
+
 def _array_digest(a: np.ndarray) -> bytes:
     if a.flags.writeable or a.nbytes < 1 << 20:
-        h = hashlib.blake2b(digest_size=20)
-        _update(h, a)
-        return h.digest()
+        return _digest(a)
     hit = _FROZEN.get(id(a))
     if hit is None or hit[0]() is not a:
-        h = hashlib.blake2b(digest_size=20)
-        _update(h, a)
         key = id(a)
-        _FROZEN[key] = hit = (weakref.ref(a, lambda _: _FROZEN.pop(key, None)), h.digest())
+        _FROZEN[key] = hit = (weakref.ref(a, lambda _: _FROZEN.pop(key, None)), _digest(a))
     return hit[1]
 
 
