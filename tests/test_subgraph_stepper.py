@@ -111,3 +111,107 @@ def test_prepared_windows_are_cached_least_recently_used_first():
     assert len(prepared) == 3  # centre 0 was prepared once, then taken from the cache
     s.window(0)
     assert len(prepared) == 3 and list(s._windows) == [9, 0]
+
+
+class _PairNet(_Net):
+    """A prepared window whose state is a pair (an LSTM's h and c): h counts the steps, c
+    holds each node's own feature."""
+
+    def step(self, u, state):
+        logp = torch.log_softmax(20.0 * (self.x @ u[0]), dim=0)
+        ones = torch.ones(len(self.x), 1)
+        h = ones if state is None else state[0] + ones
+        return logp, (h, self.x.clone())
+
+
+def test_a_pair_of_states_starts_from_nothing_and_is_carried_row_by_row():
+    g = make_graph(N, [(i, i + 1) for i in range(N - 1)])
+    x = np.eye(N, dtype=np.float32)
+    cfg = SimpleNamespace(subgraph_hops=2, lost_below=0.05, lost_margin=0.1)
+    s = SubgraphStepper(g, x, lambda sub, rows: _PairNet(rows), cfg)
+    taken = np.zeros(N)
+    for place in (0, 2, 4):
+        micro, _ = s.step(_frame(place))
+        taken[micro] += 1
+    h, c = s.state
+    assert h.shape == (N, 1) and c.shape == (N, N)
+    assert h.squeeze(1).tolist() == taken.tolist()
+    seen = taken > 0  # a node's c is its own feature once a window held it, zero before
+    assert torch.equal(c[seen], torch.eye(N)[seen]) and not c[~seen].any()
+
+
+def test_the_window_and_its_network_live_on_the_stepper_s_device():
+    """Checked on torch's meta device (no data: any device but the CPU shows where tensors
+    are put)."""
+    g = make_graph(N, [(i, i + 1) for i in range(N - 1)])
+    devices = []
+
+    def prepare(sub, rows):
+        devices.append(rows.device)
+        return _Net(rows)
+
+    cfg = SimpleNamespace(subgraph_hops=2, lost_below=0.05, lost_margin=0.1)
+    s = SubgraphStepper(g, np.eye(N, dtype=np.float32), prepare, cfg, device="meta")
+    win = s.window(4)
+    assert devices == [torch.device("meta")] and win.micro_t.device == torch.device("meta")
+    assert win.micro.tolist() == [2, 3, 4, 5, 6]
+    from topocli.methods.subgraph import _scatter
+
+    new = torch.ones(3, 2, device="meta")
+    out = _scatter(None, new, torch.arange(3, device="meta"), 7)
+    assert out.device == torch.device("meta") and out.shape == (7, 2)
+
+
+def test_the_map_is_searched_only_when_a_test_needs_it():
+    for margin, searches in ((0.1, 5), (-1.0, 1)):
+        s, _ = _stepper(hops=2, lost_margin=margin)
+        calls = []
+
+        def counted(q, k, search=s.search.search, calls=calls):
+            calls.append(k)
+            return search(q, k)
+
+        s.search.search = counted
+        for place in (0, 1, 1, 2, 1):
+            s.step(_frame(place))
+        # with the similarity test on, every frame; without it, the first frame only
+        assert len(calls) == searches and s.relocalisations == 1, margin
+
+
+def test_lost_below_and_the_margin_are_strict_bounds():
+    # a frame like no node of the window 0 … 3 (hops 3 from place 0): each of its four nodes
+    # has probability 0.25 exactly
+    u = torch.zeros(1, N)
+    u[0, 11] = 1.0
+    p = torch.log_softmax(torch.zeros(4), 0).exp().numpy().astype(np.float64)
+    assert p.max() == 0.25  # the premise: the uniform probability is exactly 0.25
+    for below, lost in ((0.25, False), (0.2500001, True)):
+        s, _ = _stepper(hops=3, lost_margin=-1.0, lost_below=below)
+        s.step(_frame(0))
+        s.step(u)
+        assert (s.relocalisations == 2) is lost, below
+    # cosines 0.5 inside (place 0) and 0.75 outside (place 9), every value exact in binary:
+    # a margin of exactly their difference is not lost, a hair less is
+    u = torch.zeros(1, N)
+    u[0, 0], u[0, 9] = 0.5, 0.75
+    u[0, 5] = u[0, 6] = u[0, 7] = 0.25  # |u|² = 0.25 + 0.5625 + 3 · 0.0625 = 1
+    for margin, lost in ((0.25, False), (0.2499, True)):
+        s, _ = _stepper(hops=2, lost_margin=margin, lost_below=0.0)
+        s.step(_frame(0))  # window 0 … 2
+        s.step(u)
+        assert (s.relocalisations == 2) is lost, margin
+
+
+def test_the_map_s_features_are_held_in_float32_and_large_maps_get_an_approximate_index():
+    g = make_graph(N, [(i, i + 1) for i in range(N - 1)])
+    cfg = SimpleNamespace(subgraph_hops=2, lost_below=0.05, lost_margin=0.1)
+    s = SubgraphStepper(g, np.eye(N), lambda sub, rows: _Net(rows), cfg, seed=7)
+    assert s.xn.dtype == np.float32 and s.search.kind == "exact" and s.search.seed == 7
+    s = SubgraphStepper(g, np.eye(N), lambda sub, rows: _Net(rows), cfg)
+    assert s.search.seed == 0
+    rng = np.random.default_rng(0)
+    for n, kind in ((10_000, "exact"), (10_001, "pq")):
+        big = SimpleNamespace(n_micro=n)
+        feats = rng.normal(size=(n, 16)).astype(np.float32)
+        s = SubgraphStepper(big, feats, None, cfg)
+        assert s.search.kind == kind, n

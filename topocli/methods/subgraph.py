@@ -37,7 +37,7 @@ class Window:
     the centre, and the network's step."""
 
     def __init__(
-        self, micro: np.ndarray, depth: np.ndarray, prepared: Any, macros=(), device="cpu"
+        self, micro: np.ndarray, depth: np.ndarray, prepared: Any, macros, device
     ):
         self.micro = micro
         self.macros = frozenset(int(m) for m in macros)
