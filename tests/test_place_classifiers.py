@@ -4,6 +4,7 @@ of §6.2.1 to the weight, the lightness augmentation of §5.1.1, dense SIFT, fit
 from __future__ import annotations
 
 import math
+import time
 
 import cv2
 import numpy as np
@@ -262,21 +263,13 @@ def test_lightness_copies_scale_the_value_channel_and_keep_black_black():
         assert abs(int(c[0, 0].max()) - min(255.0, 200 * f)) <= 1  # V' = min(255, V · f)
 
 
-def test_every_place_classifier_setting_is_an_inference_setting():
-    from topocli.backends import backend_class
-
-    for name in ("bovw", "transfer", "geocnn"):
-        cls = backend_class(name)
-        fields = set(cls.Config.__dataclass_fields__)
-        assert cls.inference_fields == fields and "epochs" in fields, name
-
-
 def test_fit_images_takes_labels_in_range_only(one_thread):
     cfg = PlaceClassifierConfig(augment=0, epochs=1)
     imgs = [np.full((8, 8, 3), 10 * k, np.uint8) for k in range(3)]
     loc = _ViewCoder("mirror-blind", cfg)
+    t0 = time.perf_counter()
     loc.fit_images(imgs, [1, 1, 1], 3)  # one class used of three: fine
-    assert loc.n_classes == 3 and loc.fit_seconds > 0
+    assert loc.n_classes == 3 and 0 < loc.fit_seconds <= time.perf_counter() - t0
     with pytest.raises(ValueError, match=r"labels must lie in 0 … 2$"):
         loc.fit_images(imgs, [0, 1, 3], 3)
 

@@ -124,16 +124,11 @@ def training_views(
 class PlaceClassifier(Localizer):
     """A Localizer that fits a place classifier on each map in ``prepare``."""
 
-    # Nothing is learned across maps: every field is an inference setting (no checkpoint).
-    inference_fields: frozenset[str] = frozenset()
+    # Nothing is learned across maps: no fit, no checkpoint, so no setting is ever checked
+    # against one (``inference_fields`` stays the base's empty set).
     # the network, its training and its input batches on the device; the encodings (dense SIFT
     # histograms, pooled features, small images) are made on the CPU or by the backbone there
     devices = frozenset({"cpu", "cuda", "mps"})
-
-    def __init_subclass__(cls, **kw) -> None:
-        super().__init_subclass__(**kw)
-        if getattr(cls, "Config", None) is not None:
-            cls.inference_fields = frozenset(cls.Config.__dataclass_fields__)
 
     def __init__(self, config=None, *, device="cpu", seed=0):
         super().__init__(config, device=device, seed=seed)
