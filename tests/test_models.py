@@ -108,34 +108,46 @@ def test_an_unknown_model_names_the_ones_there_are(cli, collection, tiny_dataset
     assert r.code == 2 and "a model name is lower-case letters" in r.err
 
 
-def test_large_matrices_are_stored_as_int8_blocks_and_read_back_within_half_a_step(tmp_path):
-    """A matrix of over a million entries (a graph localizer's input PCA) is stored as int8
-    with a float16 scale per 128 entries of a row; loading gives it back within half a
-    quantisation step of each entry, everything else as float16, and the card lists it."""
+def test_large_tensors_are_stored_as_int8_blocks_and_read_back_within_half_a_step(tmp_path):
+    """A float tensor of at least 65,536 entries (an input PCA, a layer's weights, a
+    convolution's kernels) is stored as int8 of its own shape with a float16 scale per 128
+    entries of a row (a kernel's row: its output channel); loading gives it back within half a
+    quantisation step of each entry, everything smaller as float16, and the card lists it."""
     from safetensors.numpy import save_file
 
-    from topocli.api.collection import Q_BLOCK, add_model, dequantize
+    from topocli.api.collection import Q_BLOCK, Q_MIN_ENTRIES, add_model, dequantize
 
+    assert Q_MIN_ENTRIES == 65_536
     rng = np.random.default_rng(0)
-    big = rng.normal(0.0, 0.006, (512, 2100)).astype(np.float32)  # 1.08 M entries, ragged rows
+    big = rng.normal(0.0, 0.006, (512, 2100)).astype(np.float32)  # ragged rows
     big[3, 7] = 0.08  # one outlier: only its own block's scale grows
-    small = rng.normal(size=(64, 112)).astype(np.float32)
+    conv = rng.normal(0.0, 0.02, (256, 112, 3, 3)).astype(np.float32)  # rows of 1,008
+    edge = rng.normal(size=(256, 256)).astype(np.float32)  # exactly 65,536: int8
+    below = rng.normal(size=(65_535,)).astype(np.float32).reshape(5, 13_107)  # float16
+    vec = rng.normal(size=(70_000,)).astype(np.float32)  # a vector stays float16
     ck = tmp_path / "ck"
     ck.mkdir()
-    save_file({"pca.components": big, "net.w": small}, str(ck / "weights.safetensors"))
+    tensors = {"pca.components": big, "net.conv": conv, "net.edge": edge, "net.w": below}
+    save_file({**tensors, "net.b": vec}, str(ck / "weights.safetensors"))
     (ck / "config.json").write_text(json.dumps({"backend": "netvlad", "config": {}}))
     d = add_model("m", ck, root=tmp_path / "models")
     stored = load_file(str(d / "weights.safetensors"))
     assert stored["pca.components::int8"].dtype == np.int8 and "pca.components" not in stored
     assert stored["pca.components::scale"].shape == (512, -(-2100 // Q_BLOCK))
-    assert stored["net.w"].dtype == np.float16
+    assert stored["net.conv::int8"].shape == conv.shape
+    assert stored["net.conv::scale"].shape == (256, -(-1008 // Q_BLOCK))
+    assert stored["net.w"].dtype == np.float16 and stored["net.b"].dtype == np.float16
     back = dequantize(stored)
     step = np.repeat(stored["pca.components::scale"].astype(np.float32), Q_BLOCK, axis=1)[:, :2100]
     assert np.all(np.abs(back["pca.components"] - big) <= step / 2 + 1e-7)
     assert np.abs(back["pca.components"][3, 7] - 0.08) < 1e-3
     assert np.abs(back["pca.components"][4] - big[4]).max() < 0.001  # other rows: fine scales
+    cstep = np.repeat(stored["net.conv::scale"].astype(np.float32), Q_BLOCK, axis=1)[:, :1008]
+    crow = np.abs(back["net.conv"] - conv).reshape(256, 1008)
+    assert back["net.conv"].shape == conv.shape and np.all(crow <= cstep / 2 + 1e-7)
+    assert back["net.edge"].shape == (256, 256)
     card = json.loads((d / "card.json").read_text())
-    assert card["weights"]["int8"] == ["pca.components"]
+    assert card["weights"]["int8"] == ["net.conv", "net.edge", "pca.components"]
     assert (d / "weights.safetensors").stat().st_size < 0.3 * (
         ck / "weights.safetensors"
     ).stat().st_size

@@ -4,9 +4,10 @@ default benchmark and ships inside the package (nothing is downloaded), each wit
 grnn=models:grnn-80``). ``TOPOCLI_MODELS=DIR`` points at another collection (a lab's own).
 
 A model is a folder ``NAME/`` with the checkpoint's ``config.json``, its weights in float16
-(``weights.safetensors``: half the bytes; read back as float32) — matrices of over a million
-entries (a graph localizer's input PCA of 512 × 29,440) in int8 with one float16 scale per 128
-entries of a row (:func:`quantize`, a quarter of the float32 bytes) — and ``card.json``: the backend,
+(``weights.safetensors``: half the bytes; read back as float32) — tensors of at least 65,536
+entries (a graph localizer's input PCA, its layers' weight matrices, a convolution's kernels as
+one row per output channel) in int8 with one float16 scale per 128 entries of a row
+(:func:`quantize`, a quarter of the float32 bytes) — and ``card.json``: the backend,
 its config, the data it was trained on (name, fingerprint, preset), the schedule, the epochs
 run, the validation curve, the project commit that trained it, the wall time, the weights'
 sha256 and size, and the results row it produced.
@@ -26,15 +27,18 @@ from topocli.core.errors import BackendError
 from topocli.core.storage import atomic_directory, read_json, write_json_atomic
 
 PREFIX = "models:"
-Q_MIN_ENTRIES = 1 << 20  # matrices at least this large are stored as int8 blocks
+Q_MIN_ENTRIES = 1 << 16  # float tensors at least this large are stored as int8 blocks
 Q_BLOCK = 128  # entries of a row that share one scale
 Q_INT8, Q_SCALE = "::int8", "::scale"
 
 
 def quantize(name: str, w: np.ndarray) -> dict[str, np.ndarray]:
-    """A float matrix as int8 (round to nearest) with one float16 scale (max |w| / 127) per
-    ``Q_BLOCK`` entries of each row; a relative Frobenius error of about 0.8 % for a PCA
-    basis of unit rows (float16 alone: 0.05 %)."""
+    """A float tensor as int8 (round to nearest) of its own shape, with one float16 scale
+    (max |w| / 127) per ``Q_BLOCK`` entries of each row (the first axis: a matrix's row, a
+    convolution's output channel); a relative Frobenius error of about 0.8 % for a PCA basis
+    of unit rows (float16 alone: 0.05 %)."""
+    shape = w.shape
+    w = np.asarray(w).reshape(shape[0], -1)
     rows, cols = w.shape
     pad = -cols % Q_BLOCK
     b = np.pad(np.asarray(w, np.float32), ((0, 0), (0, pad))).reshape(rows, -1, Q_BLOCK)
@@ -42,7 +46,7 @@ def quantize(name: str, w: np.ndarray) -> dict[str, np.ndarray]:
     scale = scale.astype(np.float16).astype(np.float32)  # the stored scale, used to round
     q = np.round(b / np.where(scale > 0, scale, 1.0)).clip(-127, 127).astype(np.int8)
     return {
-        name + Q_INT8: q.reshape(rows, -1)[:, :cols].copy(),
+        name + Q_INT8: q.reshape(rows, -1)[:, :cols].reshape(shape).copy(),
         name + Q_SCALE: scale[..., 0].astype(np.float16),
     }
 
@@ -54,9 +58,9 @@ def dequantize(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if k.endswith(Q_INT8):
             name = k[: -len(Q_INT8)]
             q, scale = state[k].astype(np.float32), state[name + Q_SCALE].astype(np.float32)
-            cols = q.shape[1]
-            per = np.repeat(scale, Q_BLOCK, axis=1)[:, :cols]
-            out[name] = q * per
+            rows = q.reshape(q.shape[0], -1)
+            per = np.repeat(scale, Q_BLOCK, axis=1)[:, : rows.shape[1]]
+            out[name] = (rows * per).reshape(q.shape)
     return out
 
 
@@ -159,7 +163,7 @@ def add_model(
     state = load_file(str(checkpoint / "weights.safetensors"))
     half: dict[str, np.ndarray] = {}
     for k, v in state.items():
-        if v.dtype in (np.float32, np.float64) and v.ndim == 2 and v.size >= Q_MIN_ENTRIES:
+        if v.dtype in (np.float32, np.float64) and v.ndim >= 2 and v.size >= Q_MIN_ENTRIES:
             half.update(quantize(k, v))
         else:
             half[k] = v.astype(np.float16) if v.dtype in (np.float32, np.float64) else v
