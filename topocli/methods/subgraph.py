@@ -36,9 +36,7 @@ class Window:
     """One prepared k-hop window: its micro ids in the full graph, each one's hop count from
     the centre, and the network's step."""
 
-    def __init__(
-        self, micro: np.ndarray, depth: np.ndarray, prepared: Any, macros, device
-    ):
+    def __init__(self, micro: np.ndarray, depth: np.ndarray, prepared: Any, macros, device):
         self.micro = micro
         self.macros = frozenset(int(m) for m in macros)
         self.depth = depth
