@@ -485,3 +485,17 @@ def test_an_untrained_graph_localizer_has_no_checkpoint_to_write(name, tmp_path)
         create_backend(name).save(tmp_path / "ck")
     assert e.value.message == f"{name}: not trained (no PCA, no weights): run topocli train first"
     assert not (tmp_path / "ck").exists()
+
+
+def test_ids_with_a_channel_on_one_row_images_and_integer_scores_refused(tmp_path):
+    # images one pixel high: N × 1 × W ids (no channel) are ids, not a channel to drop
+    rgb = _rgb(2, 1, 4)
+    out = Segmenter(_script(tmp_path, _Ids(), "ids.pt"))(rgb)
+    assert out.shape == (2, 1, 4) and np.array_equal(out, rgb[..., 0].astype(np.int64) % 5)
+
+    class IntScores(torch.nn.Module):  # N × 2 × H × W integers: neither scores nor ids
+        def forward(self, x):
+            return torch.zeros(x.shape[0], 2, x.shape[2], x.shape[3], dtype=torch.long)
+
+    with pytest.raises(BackendError, match=r"returned \(2, 2, 3, 4\) for 2 images of 3 × 4"):
+        Segmenter(_script(tmp_path, IntScores(), "int.pt"))(_rgb())

@@ -403,3 +403,17 @@ def test_classifiers_run_as_compare_rows(cli, tiny_dataset, tmp_path):
         pred = (out / "predictions" / f"{spec}.csv").read_text().splitlines()
         assert len(pred) == 1 + test["n_frames"]  # a ranking for every test frame
     assert rows["bovw"]["sets"]["test"]["n_frames"] == rows["transfer"]["sets"]["test"]["n_frames"]
+
+
+def test_lightness_copies_floor_the_exact_product():
+    """V' = ⌊V · f⌋ exactly: at f = 1.4 the grey values 45, 85, 90, 165 … 180 are where a
+    float64 product falls just below the integer (45 · 1.4 = 62.999…) and truncates a step
+    low; the float32 arithmetic used gives the exact floor for every V and factor."""
+    from fractions import Fraction
+
+    from topocli.methods.place_classifier import HSV_FACTORS
+
+    grey = np.repeat(np.arange(256, dtype=np.uint8)[None, :, None], 3, axis=2)  # 1 × 256
+    for f, copy in zip(HSV_FACTORS, lightness_copies(grey), strict=True):
+        want = [min(255, int(Fraction(v) * Fraction(str(f)))) for v in range(256)]
+        assert copy[0, :, 0].tolist() == want, f  # grey stays grey: R = G = B = V
