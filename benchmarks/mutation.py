@@ -6,13 +6,20 @@ Each group mutates some modules and runs the tests that exercise them, in a scra
 code only from the top level of its copy). The score table — killed / total mutants per module —
 is printed and written to ``.mutation/scores.md``; docs/testing.md carries the latest one and
 explains each surviving mutant that is equivalent to the original.
+
+``--sample N`` runs a seeded uniform sample of N mutants of each group instead of all of them
+(kept in the copy as ``sample.txt``, so a resumed run goes on with the same sample), and the
+table gives killed / sampled with a 95 % Wilson interval of the module's score: an estimate in
+a fraction of the time, for scores of code whose full run would take days.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -190,24 +197,63 @@ def _set_multiplier(path: Path, value: float) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def scores(d: Path) -> dict[str, Counter]:
+def mutant_names(d: Path) -> list[str]:
+    """Every mutant of a copy whose mutants mutmut has generated."""
+    return sorted(
+        k
+        for meta in (d / "mutants").rglob("*.meta")
+        for k in json.loads(meta.read_text())["exit_code_by_key"]
+    )
+
+
+def draw_sample(d: Path, n: int, seed: int = 0) -> list[str]:
+    """A seeded uniform sample of ``n`` of the copy's mutants, drawn once and kept in
+    ``sample.txt`` (a resumed run goes on with the same one)."""
+    path = d / "sample.txt"
+    if path.is_file():
+        return path.read_text().split()
+    names = mutant_names(d)
+    picked = sorted(random.Random(seed).sample(names, min(n, len(names))))
+    path.write_text("\n".join(picked) + "\n")
+    return picked
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a proportion k / n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def scores(d: Path, only: set[str] | None = None) -> dict[str, Counter]:
+    """Per module: its mutants' outcomes (``only``: of those mutants only)."""
     out: dict[str, Counter] = {}
     for meta in sorted((d / "mutants").rglob("*.meta")):
         rel = str(meta.relative_to(d / "mutants")).removesuffix(".meta")
         module = rel if rel.startswith("topocli/") else f"plugins/{rel}"
         codes = json.loads(meta.read_text())["exit_code_by_key"]
+        if only is not None:
+            codes = {k: v for k, v in codes.items() if k in only}
         c = Counter(STATUS.get(v, "other") if v is not None else "not run" for v in codes.values())
         if codes:
             out[module] = c
     return out
 
 
-def table(all_scores: dict[str, Counter]) -> str:
-    lines = ["| module | killed / total | survived | timeout | other |", "|---|---|---|---|---|"]
+def table(all_scores: dict[str, Counter], sampled: bool = False) -> str:
+    head = "killed / sampled (95 % interval)" if sampled else "killed / total"
+    lines = [f"| module | {head} | survived | timeout | other |", "|---|---|---|---|---|"]
     for module, c in sorted(all_scores.items()):
         total = sum(c.values())
+        score = f"{c['killed']} / {total} ({c['killed'] / total:.0%}"
+        if sampled:
+            lo, hi = wilson(c["killed"], total)
+            score += f", {lo:.0%}–{hi:.0%}"
         lines.append(
-            f"| {module} | {c['killed']} / {total} ({c['killed'] / total:.0%}) | "
+            f"| {module} | {score}) | "
             f"{c['survived']} | {c['timeout']} | {total - c['killed'] - c['survived'] - c['timeout']} |"
         )
     return "\n".join(lines) + "\n"
@@ -231,6 +277,13 @@ def main() -> None:
         help="a mutant times out after this many times its tests' own time (CPU; half of it "
         "in wall time): raise it where other work shares the machine",
     )
+    ap.add_argument(
+        "--sample",
+        type=int,
+        default=0,
+        help="run a seeded uniform sample of this many mutants of each group (0: all)",
+    )
+    ap.add_argument("--sample-seed", type=int, default=0)
     args = ap.parse_args()
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     all_scores: dict[str, Counter] = {}
@@ -243,13 +296,20 @@ def main() -> None:
             "OMP_NUM_THREADS": "1",
             "MKL_NUM_THREADS": "1",
         }
-        subprocess.run([mutmut, "run", "--max-children", str(args.jobs)], cwd=d, env=env)
-        all_scores.update(scores(d))
+        names: list[str] = []
+        if args.sample:
+            if not mutant_names(d):  # generate the mutants (and the test stats) first
+                subprocess.run([mutmut, "print-time-estimates"], cwd=d, env=env,
+                               stdout=subprocess.DEVNULL, check=True)  # fmt: skip
+            names = draw_sample(d, args.sample, args.sample_seed)
+        subprocess.run([mutmut, "run", "--max-children", str(args.jobs), *names], cwd=d, env=env)
+        all_scores.update(scores(d, set(names) if args.sample else None))
         survivors = subprocess.run([mutmut, "results"], cwd=d, capture_output=True, text=True)
         (d.parent / f"{d.name}-survivors.txt").write_text(survivors.stdout)
-    text = table(all_scores)
+    text = table(all_scores, sampled=bool(args.sample))
     rev = args.at or args.tests_from
-    (WORK / f"scores{'@' + rev if rev else ''}.md").write_text(text)
+    tag = ("@" + rev if rev else "") + (f"-sample{args.sample}" if args.sample else "")
+    (WORK / f"scores{tag}.md").write_text(text)
     print(text)
 
 

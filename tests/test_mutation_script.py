@@ -1,0 +1,61 @@
+"""benchmarks/mutation.py's sampling and score table (the run itself is `make mutation`)."""
+
+import importlib.util
+import json
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+
+def _script():
+    path = Path(__file__).parents[1] / "benchmarks" / "mutation.py"
+    spec = importlib.util.spec_from_file_location("mutation_script", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _copy(tmp_path, results):
+    """A mutmut copy with one module's mutants and their exit codes (None: not run)."""
+    meta = tmp_path / "g" / "mutants" / "topocli" / "m.py.meta"
+    meta.parent.mkdir(parents=True)
+    meta.write_text(json.dumps({"exit_code_by_key": results}))
+    return tmp_path / "g"
+
+
+def test_the_wilson_interval_by_hand():
+    m = _script()
+    lo, hi = m.wilson(5, 10)  # p = 0.5, z = 1.96: 0.5 ± 1.96·√(0.025 + 0.0096)/1.384
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    assert m.wilson(10, 10)[1] == 1.0 and m.wilson(0, 10)[0] == 0.0
+    assert m.wilson(0, 0) == (0.0, 1.0)
+
+
+def test_a_sample_is_seeded_kept_for_a_resumed_run_and_scored_alone(tmp_path):
+    m = _script()
+    names = {f"topocli.m.x_f__mutmut_{i}": (1 if i % 4 else 0) for i in range(1, 41)}
+    d = _copy(tmp_path, names)
+    picked = m.draw_sample(d, 10, seed=3)
+    assert len(picked) == len(set(picked)) == 10 and set(picked) <= set(names)
+    assert picked == sorted(picked) and (d / "sample.txt").read_text().split() == picked
+    (d / "sample.txt").write_text("\n".join(picked[:4]))  # a resumed run reads the file
+    assert m.draw_sample(d, 10, seed=99) == picked[:4]
+    other = m.draw_sample(_copy(tmp_path / "b", names), 10, seed=4)
+    assert other != picked  # another seed, another sample
+    assert m.draw_sample(_copy(tmp_path / "c", names), 100, seed=3) == sorted(names)
+    c = m.scores(d, set(picked))["topocli/m.py"]
+    want = Counter("killed" if names[k] else "survived" for k in picked)
+    assert c == want and sum(c.values()) == 10
+    assert sum(m.scores(d)["topocli/m.py"].values()) == 40
+
+
+def test_the_table_gives_the_interval_for_a_sample():
+    m = _script()
+    c = {"topocli/m.py": Counter(killed=8, survived=1, timeout=1)}
+    full = m.table(c)
+    assert "| topocli/m.py | 8 / 10 (80%) | 1 | 1 | 0 |" in full
+    sampled = m.table(c, sampled=True)
+    assert "killed / sampled (95 % interval)" in sampled
+    lo, hi = m.wilson(8, 10)
+    assert f"| topocli/m.py | 8 / 10 (80%, {lo:.0%}–{hi:.0%}) | 1 | 1 | 0 |" in sampled
