@@ -206,3 +206,21 @@ def test_a_state_without_its_record_is_ignored_not_trusted(tiny_dataset, tmp_pat
     fresh = GRNNLocalizer(GRNNConfig(**dict(SMALL, epochs=1)))
     fresh.work_dir = tmp_path / "w"
     assert len(fresh.fit(ds, ["train"]).history) == 1
+
+
+def test_the_validation_mna_of_one_labelled_frame_is_that_frame_s_hit(monkeypatch):
+    """Frames without ground truth do not count: one labelled frame scores 1 or 0."""
+    loc = GRNNLocalizer(GRNNConfig(**SMALL))
+    graph = SimpleNamespace(macro_of=np.array([0, 0, 1]))
+
+    class Prepared:
+        def step(self, u, state):  # always micro node 2 (place 1)
+            return torch.tensor([0.0, 0.0, 1.0]), state
+
+    monkeypatch.setattr(loc, "_batch", lambda graphs, cache: None)
+    monkeypatch.setattr(loc.model, "prepare", lambda nodes, batch: Prepared())
+    for gt, want in ((1, 1.0), (0, 0.0)):
+        rec = [SimpleNamespace(gt_macro=-1), SimpleNamespace(gt_macro=gt)]
+        seqs = [SimpleNamespace(env_id="a", records=rec)]
+        frames = [torch.zeros(2, 4)]
+        assert loc._validate(seqs, frames, {"a": graph}, {"a": None}, None) == want, gt
