@@ -144,6 +144,19 @@ def test_micro_adjacency_and_scaled_laplacian():
     assert np.linalg.eigvalsh(lap).min() >= -1 - 1e-6  # spectrum of L − I lies in [−1, 1]
 
 
+def test_every_graph_operator_is_a_float32_sparse_n_micro_square():
+    """float32 throughout (half the memory of float64 at building scale), and a lift that
+    does not know how to relate a place's own views says so."""
+    from topocli.methods.layers.graph import OPERATORS, _lift
+
+    g = _graphs()[0]
+    for name, op in OPERATORS.items():
+        m = op(g)
+        assert m.dtype == np.float32 and m.shape == (g.n_micro,) * 2 and m.format == "csr", name
+    with pytest.raises(ValueError, match="same_place must be 'self' or 'others', not 'other'"):
+        _lift(g, micro_adjacency_scipy(g)[: g.n_macro, : g.n_macro].tocsr(), "other")
+
+
 def test_the_micro_graph_is_symmetric_where_nearest_headings_are_not():
     """Place 0 has views at yaw 0 and π, place 1 one view at yaw 0.1. From place 0 both views'
     nearest heading at place 1 is its one view; from place 1, the nearest heading at place 0 is
@@ -489,7 +502,11 @@ def test_prepared_step_equals_the_network_and_counts_flops(model):
     small, big = _ring(), make_graph(24, [(i, i + 1) for i in range(23)], views=4)
     batch = _batch([small], ops)
     x = torch.randn(small.n_micro, 16)
+    calls = []
+    own = model.precompute
+    model.precompute = lambda *a: calls.append(1) or own(*a)  # counted on this instance
     prep = model.prepare(x, batch)
+    del model.precompute
     state_ref = state = None
     for _ in range(3):
         u = torch.randn(1, 16)
@@ -497,6 +514,7 @@ def test_prepared_step_equals_the_network_and_counts_flops(model):
             ref, state_ref = model.eval()(x, u, batch, state_ref)
         got, state = prep.step(u, state)
         assert torch.allclose(ref, got, atol=1e-5)
+    assert len(calls) == 1  # the frame-independent terms: once per graph, not per step
     f_small = prep.flops_per_step()
     f_big = model.prepare(torch.randn(big.n_micro, 16), _batch([big], ops)).flops_per_step()
     assert 0 < f_small < f_big  # work grows with the graph
@@ -515,6 +533,11 @@ def test_stgln_state_matters_and_reset_clears_it_goln_has_none(tiny_dataset):
     go = GOLNLocalizer(GOLNConfig(**GOLN_SMALL, epochs=1))
     go.fit(ds, ["train"])
     assert_history_matters(go, ds, temporal=False)  # per frame: history is irrelevant
+    seq = ds.sequences(["test"])[0]
+    for loc in (st, go):  # each step says what its stages took
+        loc.prepare(ds.environments[seq.env_id].graph)
+        pred = loc.step(seq.frame(0))
+        assert set(pred.timings) == {"extract", "localize"} and min(pred.timings.values()) > 0
 
 
 @pytest.mark.parametrize(

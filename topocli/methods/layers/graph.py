@@ -75,6 +75,8 @@ def _lift(graph: TopoGraph, macro: sparse.csr_matrix, same_place: str) -> sparse
     """Lift an M × M macro matrix to micro nodes: entry ((i, a), (z, b)) = macro[i, z] where b is
     the view of z whose yaw is closest to a's. For z = i, ``same_place`` says which views: "self"
     (a itself) or "others" (every other view of i, the views of one place being all related)."""
+    if same_place not in ("self", "others"):
+        raise ValueError(f"same_place must be 'self' or 'others', not {same_place!r}")
     members = _macro_members(graph)
     yaw = graph.micro_yaw
     rows, cols, vals = [], [], []
