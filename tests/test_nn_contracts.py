@@ -300,12 +300,38 @@ def test_wpca_whitens_with_enough_samples_and_says_why_it_falls_back(monkeypatch
     assert d.pca_proj is None and d.pca_mean is None
     assert d.pca_info == {"dim": 0, "requested": 3, "samples": 5,
                           "fallback": "5 samples < 6 needed for 3 dimensions: no PCA"}  # fmt: skip
-    assert "WPCA to 3 dimensions: 5 samples < 6 needed; using no PCA" in caplog.text
+    (rec,) = [r for r in caplog.records if "WPCA" in r.getMessage()]
+    assert rec.name == "topocli" and rec.levelno == logging.WARNING
+    assert rec.getMessage() == f"{d.name}: WPCA to 3 dimensions: 5 samples < 6 needed; using no PCA"
     monkeypatch.setattr(d, "pca_samples", lambda feats: x[:, :2].repeat(4, axis=0))
     d._fit_pca(None)
     assert d.pca_info["fallback"] == (
         "the descriptors have only 2 dimensions for 3 dimensions: no PCA"
     )
+    # as many dimensions as the descriptors have: a whitening rotation, not a fallback
+    monkeypatch.setattr(d, "pca_samples", lambda feats: x[:, :3].repeat(2, axis=0))
+    d._fit_pca(None)
+    assert d.pca_info == {"dim": 3, "samples": 12} and d.pca_proj.shape == (3, 3)
+    monkeypatch.setattr(d, "pca_samples", lambda feats: x[:5, :3])  # ... but too few samples
+    d._fit_pca(None)
+    assert d.pca_info["fallback"] == "5 samples < 6 needed for 3 dimensions: no PCA"
+
+
+def test_the_wpca_is_fitted_with_the_backend_s_seed(monkeypatch):
+    """200 × 50 samples to 3 dimensions: scikit-learn's randomized SVD, whose result moves
+    with its seed (by up to 0.02 per entry here); the backend's seed is the one used."""
+    from topocli.features.pca import PCAProjection
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
+
+    x = np.random.default_rng(3).standard_normal((200, 50)).astype(np.float32)
+    d = NetVLADDescriptor(NetVLADConfig(train=False, image_size=64, clusters=8, pca_dim=3), seed=7)
+    monkeypatch.setattr(d, "pca_samples", lambda feats: x)
+    d._fit_pca(None)
+    for seed, same in ((7, True), (0, False)):
+        pca = PCAProjection.fit(x, 3, seed=seed)
+        var = np.maximum(pca.explained_variance_ratio * x.var(axis=0).sum(), 1e-12)
+        want = (pca.components.T / np.sqrt(var)[None, :]).astype(np.float32)
+        assert np.array_equal(d.pca_proj, want) is same, seed
 
 
 def test_the_depth_branch_takes_resnet18_weights_summing_the_rgb_stem():

@@ -361,3 +361,23 @@ def test_a_window_state_is_gathered_and_written_back_row_by_row():
     assert _gather(old, rows).tolist() == [[2, 3], [6, 7]]
     g = _gather((old, old + 1), torch.tensor([2]))
     assert [t.tolist() for t in g] == [[[4, 5]], [[5, 6]]]
+
+
+def test_netvlad_searches_its_shortlist_through_an_approximate_index(tmp_path):
+    from topocli_netvlad import NetVLADLocalizer
+
+    from topocli.data.model import Frame
+    from topocli.methods.retrieval import NetVLADConfig
+
+    g = make_graph(40, [(k, k + 1) for k in range(39)], views=4, root=tmp_path)
+    cfg = dict(train=False, image_size=64, clusters=8)
+    exact = NetVLADLocalizer(NetVLADConfig(**cfg))
+    approx = NetVLADLocalizer(NetVLADConfig(**cfg, index="hnsw", shortlist=32))
+    for b in (exact, approx):
+        b.prepare(g)
+    assert approx.search_info()["index"] == "hnsw"
+    for k in range(0, g.n_micro, 19):
+        frame = Frame(rgb=g.load_view(k))
+        pe, pa = exact.step(frame), approx.step(frame)
+        assert pa.ranking[0] == pe.ranking[0] == k
+        assert np.isneginf(pa.scores).sum() == g.n_micro - 32
