@@ -345,3 +345,23 @@ def test_a_grnn_without_the_temporal_gcn_counts_no_state_product():
         model = GRNN(d=16, hidden=32, phi_v_out=8, temporal=temporal).eval()
         counts[temporal] = PreparedGraph(model, x, GraphBatch.of([g])).flops_per_step()
     assert counts[True] - counts[False] == 2 * g.n_micro * 16 * 16
+
+
+def test_an_untrained_localizer_s_projection_is_seeded_orthonormal_and_flat():
+    """The benchmarks' stand-in for the PCA: orthonormal rows, no centring, every axis
+    explaining the same share; the same for a seed, another for another seed."""
+    cfg = GRNNConfig(**SMALL)
+    a, b, c = GRNNLocalizer(cfg, seed=3), GRNNLocalizer(cfg, seed=3), GRNNLocalizer(cfg, seed=4)
+    for loc in (a, b, c):
+        loc.init_untrained()
+    p, d = a.pca, cfg.feature_dim
+    assert p.components.shape[0] == d and p.components.dtype == np.float32
+    assert np.allclose(p.components @ p.components.T, np.eye(d), atol=1e-5)
+    assert not p.mean.any() and np.array_equal(
+        p.explained_variance_ratio, np.full(d, 1 / d, np.float32)
+    )
+    assert np.array_equal(p.components, b.pca.components)
+    assert not np.allclose(p.components, c.pca.components)
+    kept = a.pca
+    a.init_untrained()  # a PCA already there is kept
+    assert a.pca is kept

@@ -381,3 +381,8 @@ def test_netvlad_searches_its_shortlist_through_an_approximate_index(tmp_path):
         pe, pa = exact.step(frame), approx.step(frame)
         assert pa.ranking[0] == pe.ranking[0] == k
         assert np.isneginf(pa.scores).sum() == g.n_micro - 32
+    # a re-ranker that needs more candidates than the shortlist gets them
+    from topocli.api import StageTimer
+
+    _, ids, _ = approx.retrieve(Frame(rgb=g.load_view(0)), StageTimer(), at_least=50)
+    assert len(ids) == 50 and len(set(ids.tolist())) == 50
