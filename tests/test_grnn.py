@@ -360,6 +360,8 @@ def test_an_untrained_localizer_s_projection_is_seeded_orthonormal_and_flat():
     assert not p.mean.any() and np.array_equal(
         p.explained_variance_ratio, np.full(d, 1 / d, np.float32)
     )
+    assert p.explained_variance_ratio.dtype == np.float32
+    assert a.flops_per_step() is None  # nothing prepared yet
     assert np.array_equal(p.components, b.pca.components)
     assert not np.allclose(p.components, c.pca.components)
     kept = a.pca

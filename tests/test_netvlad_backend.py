@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from helpers import make_graph
 
 from topocli.backends import create_backend
 from topocli.data.native import load_dataset
@@ -192,3 +193,62 @@ def test_netvlad_beats_sad_on_the_tiny_world(tiny_dataset):
     assert np.mean(nv) > np.mean(sad), (sad, nv)
     # training-free: nothing to train; k-means runs on each evaluated map in prepare
     assert res["backends"][1]["trained"] is None
+
+
+def test_a_training_free_fit_per_map_is_shared_by_rows_with_the_same_fit(tmp_path, monkeypatch):
+    """netvlad:kmeans-pca512, patchnetvlad:5 and its variants fit identical clusters and WPCA
+    on a map: the second row takes the first's fit (the same state); other settings refit."""
+    import topocli.methods.retrieval as retrieval
+    from topocli_netvlad import NetVLADLocalizer
+
+    from topocli.methods.retrieval import NetVLADConfig
+
+    monkeypatch.setattr(retrieval, "_MAP_FITS", {})
+    fits = []
+    own = retrieval.NetVLADDescriptor._init_clusters
+    monkeypatch.setattr(
+        retrieval.NetVLADDescriptor,
+        "_init_clusters",
+        lambda self, *a, **kw: fits.append(self.config.clusters) or own(self, *a, **kw),
+    )
+    g = make_graph(6, [(k, k + 1) for k in range(5)], views=2, root=tmp_path)
+    cfg = dict(train=False, image_size=64, clusters=4)
+    a, b = NetVLADLocalizer(NetVLADConfig(**cfg)), NetVLADLocalizer(NetVLADConfig(**cfg))
+    a.prepare(g)
+    b.prepare(g)
+    assert fits == [4]
+    for k, v in a.state_dict().items():
+        assert np.array_equal(v, b.state_dict()[k]), k
+    NetVLADLocalizer(NetVLADConfig(**{**cfg, "clusters": 3})).prepare(g)
+    assert fits == [4, 3]
+
+
+def test_a_training_free_checkpoint_fits_each_map_anew_a_published_one_does_not(tmp_path):
+    from topocli_netvlad import NetVLADLocalizer
+
+    from topocli.methods.retrieval import NetVLADConfig
+
+    cfg = NetVLADConfig(train=False, image_size=64, clusters=4)
+    g1 = make_graph(6, [(k, k + 1) for k in range(5)], views=2, root=tmp_path / "a")
+    g2 = make_graph(9, [(k, k + 1) for k in range(8)], views=2, root=tmp_path / "b")
+    first = NetVLADLocalizer(cfg)
+    first.prepare(g1)
+    loaded = NetVLADLocalizer(cfg)
+    loaded.load_state_dict(first.state_dict())
+    assert not loaded.initialised
+    loaded.prepare(g2)
+    fresh = NetVLADLocalizer(cfg)
+    fresh.prepare(g2)
+    c = "netvlad.centroids"
+    assert np.array_equal(loaded.state_dict()[c], fresh.state_dict()[c])  # g2's own clusters
+    assert not np.array_equal(loaded.state_dict()[c], first.state_dict()[c])
+    # a published WPCA's bias travels with the state
+    state = {**first.state_dict(), "pca.mean": np.zeros(4 * 112, np.float32),
+             "pca.projection": np.eye(4 * 112, 8, dtype=np.float32),
+             "pca.bias": np.arange(8, dtype=np.float32)}  # fmt: skip
+    again = NetVLADLocalizer(cfg)
+    again.load_state_dict(state)
+    assert np.array_equal(again.state_dict()["pca.bias"], np.arange(8, dtype=np.float32))
+    again.published = "file.pth.tar"  # loaded as published: its clusters are kept
+    again.load_state_dict(state)
+    assert again.initialised
