@@ -198,9 +198,9 @@ def test_netvlad_beats_sad_on_the_tiny_world(tiny_dataset):
 def test_a_training_free_fit_per_map_is_shared_by_rows_with_the_same_fit(tmp_path, monkeypatch):
     """netvlad:kmeans-pca512, patchnetvlad:5 and its variants fit identical clusters and WPCA
     on a map: the second row takes the first's fit (the same state); other settings refit."""
-    import topocli.methods.retrieval as retrieval
     from topocli_netvlad import NetVLADLocalizer
 
+    import topocli.methods.retrieval as retrieval
     from topocli.methods.retrieval import NetVLADConfig
 
     monkeypatch.setattr(retrieval, "_MAP_FITS", {})
