@@ -6,6 +6,7 @@ import torch
 from helpers import make_graph
 
 from topocli.backends import create_backend
+from topocli.core.images import write_rgb
 from topocli.data.native import load_dataset
 from topocli.eval.compare import compare
 
@@ -219,8 +220,19 @@ def test_a_training_free_fit_per_map_is_shared_by_rows_with_the_same_fit(tmp_pat
     assert fits == [4]
     for k, v in a.state_dict().items():
         assert np.array_equal(v, b.state_dict()[k]), k
+    # WPCA settings of a row without a WPCA do not shape its fit: shared
+    NetVLADLocalizer(NetVLADConfig(**{**cfg, "pca_samples": 7})).prepare(g)
+    assert fits == [4]
     NetVLADLocalizer(NetVLADConfig(**{**cfg, "clusters": 3})).prepare(g)
     assert fits == [4, 3]
+    # the oldest fits go first once the cache is full
+    monkeypatch.setattr(retrieval, "MAP_FITS_KEPT", 1)
+    g2 = make_graph(7, [(k, k + 1) for k in range(6)], views=2, root=tmp_path / "g2")
+    a.prepare(g2)  # evicts both fits of g
+    a.prepare(g2)
+    assert fits == [4, 3, 4] and len(retrieval._MAP_FITS) == 1
+    a.prepare(g)
+    assert fits == [4, 3, 4, 4]
 
 
 def test_a_training_free_checkpoint_fits_each_map_anew_a_published_one_does_not(tmp_path):
@@ -230,7 +242,9 @@ def test_a_training_free_checkpoint_fits_each_map_anew_a_published_one_does_not(
 
     cfg = NetVLADConfig(train=False, image_size=64, clusters=4)
     g1 = make_graph(6, [(k, k + 1) for k in range(5)], views=2, root=tmp_path / "a")
-    g2 = make_graph(9, [(k, k + 1) for k in range(8)], views=2, root=tmp_path / "b")
+    g2 = make_graph(6, [(k, k + 1) for k in range(5)], views=2, root=tmp_path / "b")
+    for i in range(g2.n_micro):  # a map of the same size with other images
+        write_rgb(g2.view_path(i), 255 - g2.load_view(i, "rgb"))
     first = NetVLADLocalizer(cfg)
     first.prepare(g1)
     loaded = NetVLADLocalizer(cfg)

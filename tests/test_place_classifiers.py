@@ -417,3 +417,10 @@ def test_lightness_copies_floor_the_exact_product():
     for f, copy in zip(HSV_FACTORS, lightness_copies(grey), strict=True):
         want = [min(255, int(Fraction(v) * Fraction(str(f)))) for v in range(256)]
         assert copy[0, :, 0].tolist() == want, f  # grey stays grey: R = G = B = V
+
+
+def test_a_batch_of_encodings_is_float32_whatever_the_encoder_returned():
+    loc = _ViewCoder("mirror-blind", PlaceClassifierConfig())
+    for x in (np.zeros((2, 3), np.float64), np.zeros((2, 3), np.uint8), np.zeros((2, 3))[:, ::2]):
+        b = loc.batch(x)
+        assert b.dtype == torch.float32 and b.shape == x.shape and b.device.type == "cpu"
