@@ -501,6 +501,10 @@ def test_a_netvlad_epoch_reports_the_mean_loss_over_its_triplets(monkeypatch):
                 (v,) = [v for v in range(10) if torch.allclose(row, views[v], atol=1e-6)]
                 assert hops[m, v] >= 3
     assert sorted(places) == [0, 0, 1, 3, 4]
+    # one query: the epoch's loss is its batch's
+    seen.clear()
+    one = d._epoch({"e": (g, feats)}, flat[:1], np.random.default_rng(1), opt)
+    assert seen == [(1, 2, 2, d.config.margin)] and one == {"loss": 1.0, "samples": 1}
 
 
 @pytest.mark.parametrize("name", ["grnn", "goln", "stgln"])
@@ -525,3 +529,24 @@ def test_ids_with_a_channel_on_one_row_images_and_integer_scores_refused(tmp_pat
 
     with pytest.raises(BackendError, match=r"returned \(2, 2, 3, 4\) for 2 images of 3 × 4"):
         Segmenter(_script(tmp_path, IntScores(), "int.pt"))(_rgb())
+
+
+def test_a_map_s_input_size_is_resolved_against_its_first_view(tmp_path):
+    """Views of several sizes in one map: the input size follows the first (a 4:3 one here),
+    whatever the second is."""
+    from helpers import make_graph
+
+    from topocli.core.images import write_rgb
+    from topocli.methods.retrieval import NetVLADConfig, NetVLADDescriptor
+
+    g = make_graph(3, [(0, 1), (1, 2)], root=tmp_path)
+    write_rgb(g.view_path(0), np.zeros((96, 128, 3), np.uint8))
+    write_rgb(g.view_path(1), np.zeros((128, 96, 3), np.uint8))
+    d = NetVLADDescriptor(NetVLADConfig(train=False, image_size="long:128", clusters=4))
+    d.use_images_of(g.view_path(0))
+    assert d.input_hw == (96, 128)
+    from topocli_netvlad import NetVLADLocalizer
+
+    loc = NetVLADLocalizer(NetVLADConfig(train=False, image_size="long:128", clusters=4))
+    loc.prepare(g)
+    assert loc.input_hw == (96, 128)
