@@ -266,3 +266,27 @@ def test_a_training_free_checkpoint_fits_each_map_anew_a_published_one_does_not(
     again.published = "file.pth.tar"  # loaded as published: its clusters are kept
     again.load_state_dict(state)
     assert again.initialised
+
+
+def test_fit_records_by_mode_place_zero_frames_and_the_fp16_refusal(tiny_dataset, small_netvlad):
+    import time
+
+    from topocli.core.errors import BackendError
+
+    ds = load_dataset(tiny_dataset)
+    published = small_netvlad()
+    published.published = "authors.pth.tar"  # as used from the authors' file: nothing to learn
+    report = published.fit(None)
+    assert (report.epochs, report.seconds, report.history) == (0, 0.0, [])
+    t0 = time.perf_counter()
+    report = small_netvlad(train=False).fit(ds, ["train"])  # fitted per map: nothing now
+    assert report.epochs == 0 and 0 < report.seconds <= time.perf_counter() - t0
+    free = small_netvlad(train=False, fit_on="train")  # clusters of the training maps
+    free.fit(ds, ["train"])
+    assert free.train_info["queries"] == 0 and free.train_info["mode"] == "kmeans"
+    # tr-a's flight has 5 frames at place 0: every frame with ground truth is a query
+    b = small_netvlad(epochs=1)
+    b.fit(ds, ["tr-a"])
+    assert b.train_info["queries"] == 24
+    with pytest.raises(BackendError, match="^netvlad: training in fp16 needs loss scaling"):
+        small_netvlad(precision="fp16").fit(ds, ["train"])

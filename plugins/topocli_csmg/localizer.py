@@ -133,7 +133,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
         envs = list(dict.fromkeys(s.env_id for s in seqs))
         if not envs:
             raise BackendError("csmg: the training sets have no sequences")
-        self.use_images_of(data.environments[envs[0]].graph.view_path(0))
+        self.use_map(data.environments[envs[0]].graph)
         maps, frames = {}, {}
         for env_id in envs:
             g = data.environments[env_id].graph
@@ -293,7 +293,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
 
         from topocli.core.images import read_rgb
 
-        self.use_images_of(graph.view_path(0))
+        self.use_map(graph)
         feats = self.provider.for_paths([record.rgb, graph.view_path(int(micro))])
         with torch.no_grad():
             self.net.eval()
@@ -364,7 +364,7 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
             raise BackendError(
                 "csmg: not trained: run topocli train --backend csmg or give a checkpoint"
             )
-        self.use_images_of(graph.view_path(0))
+        self.use_map(graph)
         feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
         self.db_omega, self.db_f = self.describe(feats)
         # the search runs on Ω (Alg. 1's first stage), or on the semi-global descriptor alone

@@ -63,6 +63,11 @@ class StageMaps:
         self.input_hw = hw
         self.map_shape = self.provider.stage_shape(hw)
 
+    def use_map(self, graph) -> None:
+        """Resolve the input size against ``graph``'s first view: a map's views are taken to
+        share one size (an imported map whose views differ follows its first)."""
+        self.use_images_of(graph.view_path(0))
+
     def use_images_of(self, image: Path) -> None:
         """Resolve the input size against ``image`` (a map's first view) and switch to it."""
         from PIL import Image

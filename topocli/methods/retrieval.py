@@ -246,7 +246,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
             self.train_info = {"mode": "kmeans", "fit_on": "map", "environments": 0}
             return FitReport(epochs=0, seconds=time.perf_counter() - t0)
         first = data.environments[envs[0]].graph
-        self.use_images_of(first.view_path(0))
+        self.use_map(first)
         db, queries = {}, []
         for env_id in envs:
             g = data.environments[env_id].graph
@@ -422,7 +422,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
 
     # -- inference --------------------------------------------------------------------------
     def prepare(self, graph: TopoGraph) -> None:
-        self.use_images_of(graph.view_path(0))
+        self.use_map(graph)
         feats = self.provider.for_paths([graph.view_path(i) for i in range(graph.n_micro)])
         if not self.initialised:
             # training-free (or never trained): k-means and WPCA on this map's own images, for
