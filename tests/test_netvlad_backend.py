@@ -290,3 +290,21 @@ def test_fit_records_by_mode_place_zero_frames_and_the_fp16_refusal(tiny_dataset
     assert b.train_info["queries"] == 24
     with pytest.raises(BackendError, match="^netvlad: training in fp16 needs loss scaling"):
         small_netvlad(precision="fp16").fit(ds, ["train"])
+
+
+def test_training_on_sets_without_ground_truth_is_one_line(tiny_dataset, small_netvlad):
+    import csv
+
+    from topocli.core.errors import BackendError
+
+    path = tiny_dataset / "envs" / "train-000" / "sequences" / "seq-000" / "frames.csv"
+    rows = list(csv.DictReader(path.open()))
+    for r in rows:
+        r["gt_micro"] = r["gt_macro"] = "-1"
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(BackendError) as err:
+        small_netvlad(epochs=1).fit(load_dataset(tiny_dataset), ["train"])
+    assert err.value.message == "netvlad: the training sets have no frames with ground truth"
