@@ -15,25 +15,24 @@ $(STAMP): pyproject.toml
 
 # Every installed backend in one table, on the demo world (not the collection's training data)'s
 # evaluation sets. The trained rows come from the model collection (topocli/collection, trained
-# on the default benchmark by benchmarks/train_collection.sh): NetVLAD, GRNN w/ GC (grnn:l2xu),
-# ST-GLN and GOLN; CSMG and TC-GAT, until their models are in the collection, train briefly on
-# the demo's six training scenes. GRNN's GC module and
-# Patch-NetVLAD fit their clusters and WPCA per map; the thesis's place classifiers fit on each
-# map with few crops (bovw, transfer: 2 a view; geocnn, from scratch at 300 x 300: none,
-# 4 epochs). The train-everything run of the demo world is benchmarks/demo_full.sh (22 minutes).
+# on the default benchmark by benchmarks/train_collection.sh): NetVLAD, Patch-NetVLAD, GRNN w/ GC
+# (grnn:l2xu), ST-GLN, GOLN, CSMG and TC-GAT. GRNN's GC module and the training-free NetVLAD
+# rows fit their clusters and WPCA per map; the thesis's place classifiers fit on each map with
+# few crops (bovw, transfer: 2 a view; geocnn, from scratch at 300 x 300: none, 4 epochs). The
+# train-everything run of the demo world is benchmarks/demo_full.sh (22 minutes).
 DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad@trained,netvlad:kmeans-pca512,patchnetvlad:5,csmg,tcgat,s2g,s2g+rrf,bovw,transfer,geocnn,goln,stgln,grnn:l2xu
 DEMO_SETS := test,test-ph,test-night,test-season,test-shift
 DEMO_MODELS := --checkpoint netvlad@trained=models:netvlad --checkpoint grnn:l2xu=models:grnn-l2xu \
-	--checkpoint stgln=models:stgln --checkpoint goln=models:goln
-DEMO_BRIEF := --param csmg.epochs=5 \
-	--param tcgat.image_size=128 --param tcgat.epochs=1 --param tcgat.queries_per_epoch=240 \
-	--param tcgat.pca_dim=256 --param bovw.augment=2 --param transfer.augment=2 \
+	--checkpoint stgln=models:stgln --checkpoint goln=models:goln \
+	--checkpoint patchnetvlad:5=models:patchnetvlad --checkpoint csmg=models:csmg \
+	--checkpoint tcgat=models:tcgat
+DEMO_BRIEF := --param bovw.augment=2 --param transfer.augment=2 \
 	--param geocnn.augment=0 --param geocnn.epochs=4
 
 demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview
 	$(BIN)/topocli compare demo/data --set $(DEMO_SETS) --backends $(DEMO_BACKENDS) \
-		$(DEMO_MODELS) --param patchnetvlad.train=false $(DEMO_BRIEF) \
+		$(DEMO_MODELS) $(DEMO_BRIEF) \
 		--out demo/results --overwrite --plot --grids 8 --html
 
 test: $(STAMP)
