@@ -286,8 +286,9 @@ def test_fit_records_by_mode_place_zero_frames_and_the_fp16_refusal(tiny_dataset
     assert free.train_info["queries"] == 0 and free.train_info["mode"] == "kmeans"
     # tr-a's flight has 5 frames at place 0: every frame with ground truth is a query
     b = small_netvlad(epochs=1)
-    b.fit(ds, ["tr-a"])
-    assert b.train_info["queries"] == 24
+    t0 = time.perf_counter()
+    report = b.fit(ds, ["tr-a"])
+    assert b.train_info["queries"] == 24 and 0 < report.seconds <= time.perf_counter() - t0
     with pytest.raises(BackendError, match="^netvlad: training in fp16 needs loss scaling"):
         small_netvlad(precision="fp16").fit(ds, ["train"])
 

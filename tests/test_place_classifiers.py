@@ -424,3 +424,20 @@ def test_a_batch_of_encodings_is_float32_whatever_the_encoder_returned():
     for x in (np.zeros((2, 3), np.float64), np.zeros((2, 3), np.uint8), np.zeros((2, 3))[:, ::2]):
         b = loc.batch(x)
         assert b.dtype == torch.float32 and b.shape == x.shape and b.device.type == "cpu"
+
+
+def test_resize_images_by_the_size_each_resolves_to_and_leaves_the_right_size_alone():
+    import cv2
+
+    from topocli.features.input_size import InputSize
+    from topocli.methods.place_classifier import resize_images
+
+    rng = np.random.default_rng(0)
+    wide, tall = (rng.integers(0, 256, s, np.uint8) for s in ((192, 256, 3), (256, 192, 3)))
+    a, b = resize_images([wide, tall], InputSize.parse("long:128"))  # each by its own shape
+    assert a.shape == (96, 128, 3) and b.shape == (128, 96, 3)
+    assert np.array_equal(a, cv2.resize(wide, (128, 96), interpolation=cv2.INTER_LINEAR))
+    (same,) = resize_images([wide], InputSize.parse("long:256"))  # already that size: itself
+    assert same is wide
+    (square,) = resize_images([wide], 16)
+    assert square.shape == (16, 16, 3)
