@@ -127,8 +127,17 @@ def test_unreadable_or_failing_models_are_named_with_their_cause(tmp_path):
     with pytest.raises(InputError, match=r"nope\.pt: depth model file not found$"):
         LocalModel(tmp_path / "nope.pt", "depth model")
     (tmp_path / "junk.pt").write_bytes(b"not a model")
-    with pytest.raises(InputError, match=r"junk\.pt: not a TorchScript segmenter \(.+\)$"):
+    with pytest.raises(InputError, match=r"junk\.pt: not a TorchScript segmenter \(.+\)$") as e:
         Segmenter(tmp_path / "junk.pt")
+    import warnings
+
+    try:  # the cause in brackets is torch's own first line
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            torch.jit.load(str(tmp_path / "junk.pt"))
+    except Exception as exc:  # noqa: BLE001 - whatever torch raises
+        cause = str(exc).strip().splitlines()[0][:160]
+    assert str(e.value.message).endswith(f"({cause})")
     (tmp_path / "junk.pt2").write_bytes(b"not a program")
     with pytest.raises(InputError, match=r"junk\.pt2: not a torch\.export program \(.+\)$"):
         LocalModel(tmp_path / "junk.pt2", "depth model")
