@@ -367,3 +367,23 @@ def test_an_untrained_localizer_s_projection_is_seeded_orthonormal_and_flat():
     kept = a.pca
     a.init_untrained()  # a PCA already there is kept
     assert a.pca is kept
+
+
+def test_a_step_given_its_precomputed_terms_does_not_recompute_them(monkeypatch):
+    """Training computes Φ^v(X) and the frame-independent terms once per sequence window and
+    hands them to every frame's step; a step given them uses them."""
+    from topocli.methods.layers.graph import GraphBatch
+    from topocli.methods.layers.grnn import GRNN
+
+    torch.manual_seed(0)
+    g = make_graph(4, [(0, 1), (1, 2), (2, 3)], views=2)
+    batch = GraphBatch.of([g])
+    model = GRNN(d=8, hidden=16, phi_v_out=4).eval()
+    x, u = torch.randn(g.n_micro, 8), torch.randn(1, 8)
+    with torch.no_grad():
+        pre = model.precompute(x, batch)
+        want, _ = model(x, u, batch, None)
+        calls = []
+        monkeypatch.setattr(model, "precompute", lambda *a: calls.append(1))
+        got, _ = model(x, u, batch, None, pre)
+    assert calls == [] and torch.allclose(got, want, atol=1e-6)

@@ -309,3 +309,10 @@ def test_training_on_sets_without_ground_truth_is_one_line(tiny_dataset, small_n
     with pytest.raises(BackendError) as err:
         small_netvlad(epochs=1).fit(load_dataset(tiny_dataset), ["train"])
     assert err.value.message == "netvlad: the training sets have no frames with ground truth"
+
+
+def test_netvlad_rows_take_the_seed_they_are_given():
+    from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
+
+    cfg = NetVLADConfig(train=False, image_size=64, clusters=4)
+    assert NetVLADLocalizer(cfg).seed == 0 and NetVLADLocalizer(cfg, seed=5).seed == 5

@@ -135,6 +135,28 @@ def test_grnn_node_model_averages_phi_v_of_self_and_every_view_of_adjacent_place
     assert got == pytest.approx(np.array(want), abs=1e-5)
 
 
+def test_the_xu_node_model_also_takes_the_elementwise_product_of_node_and_frame():
+    """``grnn:xu`` (not in the paper): Φ^{v,u}'s input is [X; X̃; u; X ⊙ u]. With Φ^{v,u}
+    reading only the product block (through its ReLU, plus the same on −X ⊙ u), each node's
+    output is its own X ⊙ u: graph A's first node (1, −2) ⊙ (1, −1) = (1, 2), graph B's
+    (−1, −1) ⊙ (2, 3) = (−2, −3)."""
+    from topocli.methods.layers.grnn import NodeModel
+
+    ga, gb = _graphs()
+    batch = GraphBatch.of([ga, gb], ops=("mean",))
+    node = NodeModel(d=2, hidden=4, phi_v_out=2, dropout=0.0, product=True).eval()
+    _set_mlp(node.phi_v, *_relu_copy(2, 4))
+    w1 = np.zeros((4, 8))  # inputs: X (0, 1), X̃ (2, 3), u (4, 5), X ⊙ u (6, 7)
+    w1[0, 6], w1[1, 7], w1[2, 6], w1[3, 7] = 1, 1, -1, -1
+    w2 = np.array([[1, 0, -1, 0], [0, 1, 0, -1]])  # ReLU(p) − ReLU(−p) = p
+    _set_mlp(node.phi_vu, w1, np.zeros(4), w2, np.zeros(2))
+    with torch.no_grad():
+        got = node(_t(np.vstack([X_A, X_B])), _t(U_AB), batch).numpy()
+    want = np.vstack([X_A * U_AB[0], X_B * U_AB[1]])
+    assert got == pytest.approx(want, abs=1e-6)
+    assert node.product_weight().shape == (4, 2)
+
+
 def test_grnn_global_model_is_phi_u_of_u_and_the_mean_over_each_graphs_nodes():
     """The MAV paper, Alg. 3 and §III-B2: ρ^{v→u} averages X' over the nodes (of the frame's
     graph), u' = Φ^u([u; ρ^{v→u}(X')]).
