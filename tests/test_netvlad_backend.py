@@ -316,3 +316,28 @@ def test_netvlad_rows_take_the_seed_they_are_given():
 
     cfg = NetVLADConfig(train=False, image_size=64, clusters=4)
     assert NetVLADLocalizer(cfg).seed == 0 and NetVLADLocalizer(cfg, seed=5).seed == 5
+
+
+def test_kmeans_runs_on_a_seeded_sample_of_distinct_local_descriptors(monkeypatch):
+    import topocli.methods.retrieval as retrieval
+    from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
+
+    seen = []
+
+    def capture(x, k, seed=0):
+        seen.append((x.copy(), k, seed))
+        return x[:k]
+
+    monkeypatch.setattr(retrieval, "kmeans_centroids", capture)
+    cfg = NetVLADConfig(**{**SMALL, "clusters": 4, "train": False, "kmeans_descriptors": 50})
+    b = NetVLADLocalizer(cfg, seed=3)
+    c, h, w = b.map_shape
+    feats = np.random.default_rng(0).standard_normal((6, c * h * w)).astype(np.float32)
+    b._init_clusters(feats)
+    x, k, seed = seen[-1]
+    assert len(x) == 50 < 6 * h * w and k == 4 and seed == 3
+    assert len({r.tobytes() for r in x}) == 50  # drawn without replacement
+    local = feats.reshape(6, c, h * w).transpose(0, 2, 1).reshape(-1, c)
+    rows = {r.tobytes(): i for i, r in enumerate(local)}
+    want = np.sort(np.random.default_rng(3).choice(len(local), 50, replace=False))
+    assert sorted(rows[r.tobytes()] for r in x) == want.tolist()
