@@ -319,8 +319,9 @@ def test_netvlad_rows_take_the_seed_they_are_given():
 
 
 def test_kmeans_runs_on_a_seeded_sample_of_distinct_local_descriptors(monkeypatch):
-    import topocli.methods.retrieval as retrieval
     from topocli_netvlad import NetVLADConfig, NetVLADLocalizer
+
+    import topocli.methods.retrieval as retrieval
 
     seen = []
 
