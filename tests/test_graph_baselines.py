@@ -654,3 +654,20 @@ def test_goln_default_is_the_papers_goln_row_the_spatial_network_without_tc():
     assert (x2 < 0).any() and np.ptp(want) > 0.1
     gn = create_backend("goln:gn")
     assert gn.feature_spec().layers == ("mlf",) and isinstance(gn.model, GOLN)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16], ids=["float64", "bfloat16"])
+def test_each_graph_s_mean_keeps_the_features_dtype(dtype):
+    """G × D means of each graph's rows, in the features' own dtype (bf16 under mixed
+    precision, float64 in a reference run)."""
+    from topocli.methods.layers.graph import GraphBatch
+
+    ga, gb = _graphs()
+    batch = GraphBatch.of([ga, gb])
+    x = torch.arange(ga.n_micro + gb.n_micro, dtype=torch.float64)[:, None] * torch.tensor(
+        [[1.0, -2.0]], dtype=torch.float64
+    )
+    got = batch.segment_mean(x.to(dtype))
+    assert got.dtype == dtype and got.shape == (2, 2)
+    want = torch.stack([x[: ga.n_micro].mean(0), x[ga.n_micro :].mean(0)])
+    assert torch.allclose(got.double(), want, atol=0.05 if dtype == torch.bfloat16 else 1e-12)
