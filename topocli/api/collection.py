@@ -38,10 +38,10 @@ def quantize(name: str, w: np.ndarray) -> dict[str, np.ndarray]:
     convolution's output channel); a relative Frobenius error of about 0.8 % for a PCA basis
     of unit rows (float16 alone: 0.05 %)."""
     shape = w.shape
-    w = np.asarray(w).reshape(shape[0], -1)
+    w = np.asarray(w, np.float32).reshape(shape[0], -1)
     rows, cols = w.shape
     pad = -cols % Q_BLOCK
-    b = np.pad(np.asarray(w, np.float32), ((0, 0), (0, pad))).reshape(rows, -1, Q_BLOCK)
+    b = np.pad(w, ((0, 0), (0, pad))).reshape(rows, -1, Q_BLOCK)
     scale = np.abs(b).max(axis=2, keepdims=True) / 127.0
     scale = scale.astype(np.float16).astype(np.float32)  # the stored scale, used to round
     q = np.round(b / np.where(scale > 0, scale, 1.0)).clip(-127, 127).astype(np.int8)
