@@ -130,7 +130,10 @@ def test_train_killed_then_rerun_resumes_to_the_same_weights(tiny_dataset, tmp_p
     args += ["--param", "grnn.dropout=0.0", "--param", "grnn.gc_train=false"]
     args += ["--param", "grnn.feature_dim=16"]
     ref = tmp_path / "ref"
-    duration = _run("train", *args, "--out", ref)
+    _run("train", *args, "--out", ref)  # cold: extracts the features every later run reads
+    # the kill window is timed on a warm run, as the interrupted ones are (a cold run's time
+    # let the kill land after a warm run had finished training and removed its state)
+    duration = _run("train", *args, "--out", tmp_path / "warm")
     for k in range(2):
         out = tmp_path / f"run{k}"
         state = tmp_path / f".run{k}.training" / "grnn-train.safetensors"
