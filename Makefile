@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 # evaluation sets. The trained rows come from the model collection (topocli/collection, trained
 # on the default benchmark by benchmarks/train_collection.sh): NetVLAD, Patch-NetVLAD, GRNN w/ GC
 # (grnn:l2xu), ST-GLN, GOLN, CSMG and TC-GAT. GRNN's GC module and the training-free NetVLAD
-# rows fit their clusters and WPCA per map; the thesis's place classifiers fit on each map with
-# few crops (bovw, transfer: 2 a view; geocnn, from scratch at 300 x 300: none, 4 epochs). The
+# rows fit their clusters and WPCA per map (brief: on 5,000 samples, not 20,000; the two share
+# each map's fit); the thesis's place classifiers fit on each map with few crops (bovw,
+# transfer: 2 a view; geocnn, from scratch at 300 x 300: none, 2 epochs). The
 # train-everything run of the demo world is benchmarks/demo_full.sh (22 minutes).
 DEMO_BACKENDS := sad,hog,mlf,netvlad:kmeans,netvlad@trained,netvlad:kmeans-pca512,patchnetvlad:5,csmg,tcgat,s2g,s2g+rrf,bovw,transfer,geocnn,goln,stgln,grnn:l2xu
 DEMO_SETS := test,test-ph,test-night,test-season,test-shift
@@ -27,7 +28,8 @@ DEMO_MODELS := --checkpoint netvlad@trained=models:netvlad --checkpoint grnn:l2x
 	--checkpoint patchnetvlad:5=models:patchnetvlad --checkpoint csmg=models:csmg \
 	--checkpoint tcgat=models:tcgat
 DEMO_BRIEF := --param bovw.augment=2 --param transfer.augment=2 \
-	--param geocnn.augment=0 --param geocnn.epochs=4
+	--param geocnn.augment=0 --param geocnn.epochs=2 \
+	--param netvlad:kmeans-pca512.pca_samples=5000 --param grnn:l2xu.gc_pca_samples=5000
 
 demo: $(STAMP)
 	$(BIN)/topocli simulate --preset demo --out demo/data --seed 0 --overwrite --preview

@@ -80,6 +80,51 @@ def test_image_path_escaping_dataset_root(tiny_dataset):
         load_dataset(tiny_dataset)
 
 
+@pytest.mark.parametrize("link", ["file", "folder", "dotdot"])
+def test_a_frame_path_through_a_link_or_dotdot_out_of_the_root_is_refused(
+    tiny_dataset, tmp_path, link
+):
+    """The frames' folders are resolved once per sequence: a linked file or folder that leads
+    outside the root, or a ``..`` out of it, is refused as a plain path out of it is; the same
+    link kept inside the root loads."""
+    p = _frames_csv(tiny_dataset)
+    rows = list(csv.DictReader(p.open()))
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "x.png").write_bytes((p.parent / rows[0]["rgb"]).read_bytes())
+    first = rows[0]["rgb"]
+    folder = (p.parent / first).parent
+    if link == "file":
+        (folder / "linked.png").symlink_to(outside / "x.png")
+        rows[1]["rgb"] = str(Path(first).parent / "linked.png")
+    elif link == "folder":
+        (p.parent / "linked").symlink_to(outside)
+        rows[1]["rgb"] = "linked/x.png"
+    else:
+        rows[1]["rgb"] = f"{Path(first).parent}/../../../../../../{outside.name}/x.png"
+    with p.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(DatasetError, match=f"{p}:3: path .* escapes the dataset root"):
+        load_dataset(tiny_dataset)
+    if link != "dotdot":  # a link that stays inside the root is followed
+        inside = folder / "kept.png"
+        inside.write_bytes((p.parent / first).read_bytes())
+        target = folder / "linked.png" if link == "file" else p.parent / "linked"
+        target.unlink()
+        target.symlink_to(inside if link == "file" else folder)
+        if link == "folder":
+            rows[1]["rgb"] = "linked/kept.png"
+            with p.open("w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+        rec = load_dataset(tiny_dataset).sequences(["test"])
+        frames = {r.rgb for s in rec for r in s.records}
+        assert inside.resolve() in frames
+
+
 def test_wrong_dataset_schema(tiny_dataset):
     doc = json.loads((tiny_dataset / "dataset.json").read_text())
     doc["schema"] = "other/1"

@@ -387,3 +387,32 @@ def test_a_step_given_its_precomputed_terms_does_not_recompute_them(monkeypatch)
         monkeypatch.setattr(model, "precompute", lambda *a: calls.append(1))
         got, _ = model(x, u, batch, None, pre)
     assert calls == [] and torch.allclose(got, want, atol=1e-6)
+
+
+def test_a_training_free_gc_fits_its_wpca_per_map_on_gc_pca_samples(tiny_dataset, tmp_path):
+    """gc_pca_samples sets the per-map WPCA fit of a training-free GC module, also on a loaded
+    checkpoint (make demo keeps that fit brief); a trained module's WPCA comes from training, so
+    two trainings that differ only in it are not one training."""
+    from topocli.backends import create_backend
+
+    ds = load_dataset(tiny_dataset)
+    cfg = {**SMALL, "rerank": "gc", "gc_train": False, "gc_pca_dim": 16, "epochs": 1}
+    loc = GRNNLocalizer(GRNNConfig(**cfg))
+    loc.fit(ds, ["train"])
+    loc.save(tmp_path / "ckpt")
+    g = ds.environments[ds.sequences(["test"])[0].env_id].graph
+    samples = {}
+    for n in (None, 40):
+        params = {"grnn": {"gc_pca_samples": n}} if n else None
+        b = create_backend("grnn", checkpoint=tmp_path / "ckpt", params=params)
+        b.prepare(g)
+        d = b.gc.descriptor
+        assert d.config.pca_samples == (n or 20_000)
+        samples[n] = d.pca_info["samples"]
+        assert d.pca_info["dim"] == 16 and b.gc.verifier.pca[1].shape[1] == 16
+    assert samples[40] == 40 < samples[None]
+    free = [GRNNLocalizer(GRNNConfig(**{**cfg, "gc_pca_samples": n})) for n in (40, 50)]
+    assert free[0].training_key() == free[1].training_key()
+    trained = {**cfg, "gc_train": True}
+    keys = [GRNNLocalizer(GRNNConfig(**{**trained, "gc_pca_samples": n})) for n in (40, 50)]
+    assert keys[0].training_key() != keys[1].training_key()

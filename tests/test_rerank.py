@@ -50,6 +50,41 @@ def test_translated_copy_ranks_above_an_unrelated_image(scorer):
     assert min(per_scale) >= 20  # the translated copy keeps many mutual matches
 
 
+def test_ransac_fits_on_threads_give_the_serial_scores(monkeypatch):
+    """The RANSAC fits run on a pool of torch's threads: every candidate's per-scale score is the
+    one a fit in place gives (OpenCV's RANSAC has a fixed random state per call), in order."""
+    from topocli.methods.rerank import verifier as verifier_module
+
+    base, shifted, unrelated = _maps()
+    layer = NetVLAD(num_clusters=8, dim=16, alpha=10.0)
+    local = np.concatenate([m.reshape(16, -1).T for m in (base, unrelated)])
+    layer.init_from_centroids(kmeans_centroids(local, 8))
+    cfg = RerankConfig(patch_sizes=(2, 3, 5), patch_weights=(0.4, 0.3, 0.3))
+    v = GeometricVerifier(layer, (16, 20, 20), cell_px=16.0, cfg=cfg)
+    rng = np.random.default_rng(4)
+    noisy = [m + rng.normal(scale=0.3, size=m.shape).astype(np.float32) for m in (base,) * 4]
+    v.prepare(np.stack([shifted, unrelated, *noisy]))
+    q = v.describe(base)
+    cand = np.array([5, 0, 3, 1, 2, 4])
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert verifier_module._ransac_pool() is None
+        serial = v.per_scale(q, cand)
+        torch.set_num_threads(2)
+        pool = verifier_module._ransac_pool()
+        submitted = []
+        monkeypatch.setattr(
+            pool, "submit", lambda f, *a: (submitted.append(a), type(pool).submit(pool, f, *a))[1]
+        )
+        pooled = v.per_scale(q, cand)
+    finally:
+        torch.set_num_threads(threads)
+    assert len(submitted) == len(cand) * 3  # every fit went to the pool
+    assert np.array_equal(pooled, serial) and len(np.unique(serial)) > 6
+    assert serial[1, 0] > serial[3, 0]  # the translated copy above the unrelated image
+
+
 def test_patch_descriptors_shapes_and_norms():
     layer = NetVLAD(num_clusters=4, dim=8)
     layer.init_from_centroids(np.random.default_rng(1).normal(size=(4, 8)))

@@ -189,9 +189,9 @@ def test_rrf_wrapper_keeps_views_at_least_spacing_metres_apart():
     assert [round(p[0], 1) for p, _ in wrap._views] == [1.2, 0.0]
 
 
-def semantic_map(root, n_places: int = 4, size: int = 48) -> TopoGraph:
+def semantic_map(root, n_places: int = 4, size: int = 48, seed: int = 3) -> TopoGraph:
     """A line of places whose four views each show a different layout of regions."""
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     classes = [WALL, FLOOR, CEILING, DOOR, TABLE, PLANT, PICTURE, 10]
     macros = []
     for i in range(n_places):
@@ -232,8 +232,11 @@ def test_s2g_gcn_is_deterministic_and_depends_on_the_edges(tmp_path):
     g = semantic_map(tmp_path)
     sem = g.load_view(5, "semantics")
     frame = Frame(rgb=np.zeros((48, 48, 3), np.uint8), semantics=sem)
+    from topocli_s2g import localizer as s2g_localizer
+
     a, b = create_backend("s2g"), create_backend("s2g")
     a.prepare(g)
+    s2g_localizer._MAP_FITS.clear()  # b fits anew (not the fit a left in the cache)
     b.prepare(g)
     assert np.array_equal(a.step(frame).scores, b.step(frame).scores)
     sg = a.scene_graph(sem)
@@ -244,6 +247,41 @@ def test_s2g_gcn_is_deterministic_and_depends_on_the_edges(tmp_path):
     with_edges = a.net(*collate([(x, e)]))
     without = a.net(*collate([(x, np.zeros((0, 2), dtype=np.int64))]))
     assert not np.allclose(with_edges.detach().numpy(), without.detach().numpy())
+
+
+def test_a_map_fitted_once_serves_every_row_with_the_same_settings(tmp_path, monkeypatch):
+    """s2g and s2g+rrf in one compare fit each map once: the second row's fit is the first's
+    (the same scores as a fit of its own), and a change of seed, setting or map fits anew."""
+    from topocli_s2g import localizer as s2g_localizer
+
+    monkeypatch.setattr(s2g_localizer, "_MAP_FITS", {})
+    fits = []
+    fit_gcn = s2g_localizer.S2GLocalizer._fit_gcn
+    monkeypatch.setattr(
+        s2g_localizer.S2GLocalizer,
+        "_fit_gcn",
+        lambda self, data: (fits.append(self.seed), fit_gcn(self, data))[1],
+    )
+    g = semantic_map(tmp_path / "a")
+    frame = Frame(rgb=np.zeros((48, 48, 3), np.uint8), semantics=g.load_view(5, "semantics"))
+    first, wrapped = create_backend("s2g"), create_backend("s2g+rrf")
+    first.prepare(g)
+    wrapped.prepare(g)
+    assert fits == [0]
+    assert wrapped.inner.stats == first.stats and wrapped.inner.net is not first.net
+    assert np.array_equal(first.step(frame).scores, wrapped.inner.step(frame).scores)
+    own = create_backend("s2g")
+    s2g_localizer._MAP_FITS.clear()
+    own.prepare(g)
+    assert np.array_equal(own.step(frame).scores, first.step(frame).scores)
+    create_backend("s2g", seed=1).prepare(g)
+    create_backend("s2g", params={"s2g": {"hidden": 32}}).prepare(g)
+    create_backend("s2g").prepare(semantic_map(tmp_path / "b", seed=1))
+    assert fits == [0, 0, 1, 0, 0]
+    assert len(s2g_localizer._MAP_FITS) == 4
+    monkeypatch.setattr(s2g_localizer, "MAP_FITS_KEPT", 2)
+    create_backend("s2g", seed=2).prepare(g)
+    assert len(s2g_localizer._MAP_FITS) == 2  # the oldest go first
 
 
 def test_crops_keep_class_ids(tmp_path):

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,9 @@ class GRNNConfig(GraphTrainingConfig):
     gc_stage: str = "block10"  # stride 16, as the NetVLAD / Patch-NetVLAD backends
     gc_image_size: ImageSize = "long:640"
     gc_pca_dim: int = 512
+    # samples of the GC module's WPCA fit (NetVLAD's pca_samples): on the training set when the
+    # module is trained, on each map when it is training-free (make demo keeps this fit brief)
+    gc_pca_samples: int = 20_000
     gc_train: bool = True  # train the GC module's NetVLAD (as Patch-NetVLAD does) or k-means only
     gc_epochs: int = 8
     # an authors' NetVLAD model for the GC module (Patch-NetVLAD's checkpoints, pytorch-NetVlad's,
@@ -59,7 +63,15 @@ class GRNNConfig(GraphTrainingConfig):
 class GRNNLocalizer(GraphLocalizer):
     card = CARD
     Config = GRNNConfig
-    inference_fields = SUBGRAPH_FIELDS | {"rerank", "rerank_top", "precision", "gc_weights"}
+    # gc_pca_samples: the per-map WPCA fit of a training-free GC module (a trained one's WPCA
+    # is in its checkpoint; training_key keeps it apart for those)
+    inference_fields = SUBGRAPH_FIELDS | {
+        "rerank",
+        "rerank_top",
+        "precision",
+        "gc_weights",
+        "gc_pca_samples",
+    }
 
     @property
     def graph_ops(self) -> tuple[str, ...]:
@@ -73,6 +85,7 @@ class GRNNLocalizer(GraphLocalizer):
                 stage=c.gc_stage,
                 image_size=c.gc_image_size,
                 pca_dim=c.gc_pca_dim,
+                pca_samples=c.gc_pca_samples,
                 train=c.gc_train,
                 epochs=c.gc_epochs,
                 backbone=c.gc_backbone,
@@ -97,6 +110,11 @@ class GRNNLocalizer(GraphLocalizer):
     def build_model(self) -> GRNN:
         c = self.config
         return GRNN(c.feature_dim, c.hidden, c.phi_v_out, c.dropout, c.temporal, c.product_input)
+
+    def training_key(self) -> tuple:
+        """As the base's, but a trained GC module's WPCA depends on ``gc_pca_samples``."""
+        key = super().training_key()
+        return (*key, self.config.gc_pca_samples) if self.config.gc_train else key
 
     def fit_extra(self, data, sets, progress) -> dict:
         c = self.config
@@ -126,6 +144,8 @@ class GRNNLocalizer(GraphLocalizer):
             # the scorer follows the config now, not as constructed: a variant or --param
             # applied to a loaded checkpoint (grnn:sgc from a grnn checkpoint) changes it
             self.gc.rerank = self._rerank_config()
+            d = self.gc.descriptor
+            d.config = dataclasses.replace(d.config, pca_samples=self.config.gc_pca_samples)
             self.gc.prepare(graph)
 
     def warm(self, seq) -> None:

@@ -3,6 +3,9 @@ classifier fitted on them in ``prepare`` (GCN, kNN or NBNN), and one classificat
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +38,10 @@ __all__ = ["METHODS", "S2GConfig", "S2GLocalizer", "S2GNet", "crop_views"]
 
 METHODS = ("gcn", "knn", "nbnn")
 RGB_ONLY = frozenset({"rgb"})
+# Fits of recently prepared maps, by a digest of the map and the settings (_fit_key): a compare
+# visits every map once per row, and a temporal wrapper's row (s2g+rrf) fits what s2g fitted
+_MAP_FITS: dict[str, dict] = {}
+MAP_FITS_KEPT = 16
 
 
 @dataclass
@@ -181,14 +188,19 @@ class S2GLocalizer(Localizer):
 
         t0 = time.perf_counter()
         c = self.config
+        mod = "rgb" if self.segmenter is not None else "semantics"
+        views = [graph.load_view(i, mod) for i in range(graph.n_micro)]
+        key = self._fit_key(views, graph.macro_of)
+        hit = _MAP_FITS.get(key)
+        if hit is not None:  # the same map and settings, fitted by an earlier row of this process
+            self._restore(hit)
+            return
         rng = np.random.default_rng(self.seed)
         self.macro_of = graph.macro_of
         self.n_classes = graph.n_macro
         samples, labels = [], []
         stats = MapStats(views=graph.n_micro)
-        for i in range(graph.n_micro):
-            mod = "rgb" if self.segmenter is not None else "semantics"
-            img = graph.load_view(i, mod)
+        for i, img in enumerate(views):
             classes = self._classes(img if mod == "semantics" else None, img, f"micro node {i}")
             for k, view in enumerate([classes, *crop_views(classes, c.augment, c.crop_scale, rng)]):
                 sg = self.scene_graph(view)
@@ -209,6 +221,28 @@ class S2GLocalizer(Localizer):
             self._fit_nbnn(samples)
         stats.fit_seconds = time.perf_counter() - t0
         self.stats = stats
+        _MAP_FITS[key] = copy.deepcopy(self._fitted())
+        while len(_MAP_FITS) > MAP_FITS_KEPT:
+            _MAP_FITS.pop(next(iter(_MAP_FITS)))
+
+    def _fit_key(self, views: list[np.ndarray], macro_of: np.ndarray) -> str:
+        """A digest of what a map's fit depends on: the settings, seed and device, and the
+        views and their places (``s2g`` and ``s2g+rrf`` in one compare fit each map once)."""
+        h = hashlib.blake2b(digest_size=20)
+        h.update(repr((sorted(dataclasses.asdict(self.config).items()), self.seed)).encode())
+        h.update(repr((str(self.device), self.segmenter is not None)).encode())
+        for a in (np.asarray(macro_of), *views):
+            h.update(repr((a.shape, str(a.dtype))).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+    def _fitted(self) -> dict:
+        keep = ("macro_of", "n_classes", "labels", "stats", "net", "train_hist", "class_feats")
+        return {k: getattr(self, k) for k in keep if hasattr(self, k)}
+
+    def _restore(self, fitted: dict) -> None:
+        for k, v in copy.deepcopy(fitted).items():
+            setattr(self, k, v)
 
     def _histogram(self, sg: SceneGraph) -> np.ndarray:
         return histogram(sg, self.config.descriptor)

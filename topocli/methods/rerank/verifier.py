@@ -8,6 +8,7 @@ import hashlib
 import os
 import weakref
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,6 +170,22 @@ class _LazyPatchStore(PatchStore):
 
 PATCH_STORE = _LazyPatchStore()
 
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _ransac_pool() -> ThreadPoolExecutor | None:
+    """Threads for the RANSAC fits, as many as torch's threads (None: one, fit in place); made
+    again when that number changes (a worker process set to one thread)."""
+    global _POOL
+    n = torch.get_num_threads()
+    if n < 2:
+        return None
+    if _POOL is None or _POOL[0] != n:
+        if _POOL is not None:
+            _POOL[1].shutdown(wait=False)
+        _POOL = (n, ThreadPoolExecutor(n, thread_name_prefix="topocli-ransac"))
+    return _POOL[1]
+
 
 class GeometricVerifier:
     def __init__(
@@ -237,8 +254,14 @@ class GeometricVerifier:
         return self.per_scale(query, candidates) @ np.asarray(self.cfg.patch_weights)
 
     def per_scale(self, query: list[np.ndarray], candidates: np.ndarray) -> np.ndarray:
-        """C × S scores in [0, 1], one column per patch size."""
+        """C × S scores in [0, 1], one column per patch size.
+
+        The RANSAC fits (OpenCV's, single-threaded, each with its own fixed random state) run
+        on a pool of this process's torch threads while the next matches are found: the same
+        scores, in about half the time on two cores."""
         per = np.zeros((len(candidates), len(self.cfg.patch_sizes)))
+        pool = _ransac_pool() if self.cfg.scorer == "ransac" else None
+        fits = []
         for s, (idx, centres) in enumerate(self.grids):
             qd = query[s]
             gmax = (int(idx[:, 0].max()), int(idx[:, 1].max()))
@@ -246,8 +269,14 @@ class GeometricVerifier:
                 i, j = mutual_nearest_neighbours(qd, self.db[cand][s])
                 if self.cfg.scorer == "ransac":
                     thr = self.cfg.ransac_threshold_cells * self.cfg.stride * self.cell_px
-                    per[ci, s] = ransac_score(centres[i], centres[j], len(qd), thr)
+                    args = (centres[i], centres[j], len(qd), thr)
+                    if pool is None:
+                        per[ci, s] = ransac_score(*args)
+                    else:
+                        fits.append((ci, s, pool.submit(ransac_score, *args)))
                 else:
                     top = max(gmax[0] ** 2 + gmax[1] ** 2, 1)
                     per[ci, s] = rapid_spatial_score(idx[i], idx[j], len(qd), gmax) / top
+        for ci, s, fit in fits:
+            per[ci, s] = fit.result()
         return per
