@@ -170,16 +170,43 @@ def test_bovw_vocabulary_and_standardisation_by_hand():
 def test_bovw_dense_sift_takes_cells_on_a_fixed_grid_8_pixels_apart():
     """§5.2.2: no detector; SIFT descriptors of 16 × 16 cells whose centres are 8 pixels
     apart. On a 32 × 40 image, whole cells inside: centres x = 8, 16, 24, 32 and y = 8, 16,
-    24, row by row — the descriptors OpenCV's SIFT computes at exactly those key points."""
+    24, row by row. A bright dot at (32, 24) shows in the last cell's descriptor and not in
+    the first's, 24 pixels away (outside its 16 × 16 cell)."""
+    from topocli_bovw.localizer import dense_sift
+
+    grey = np.zeros((32, 40), np.uint8)
+    grey[23:26, 31:34] = 255
+    got = dense_sift(grey, step=8, cell=16)
+    assert got.shape == (12, 128)
+    assert np.abs(got[11]).sum() > 0 and np.abs(got[0]).sum() == 0
+    assert np.abs(got[4]).sum() == 0 and np.abs(got[8]).sum() == 0  # (8, 16), (8, 24): 24 px left
+
+
+def test_bovw_sift_describes_a_16_pixel_cell_not_a_wider_window():
+    """The thesis's descriptor is a 16 × 16 cell ("each point is analyzed by a 16x16 cell
+    grid": 4 × 4 cells of 4 pixels, 8 orientations): noise from 20 pixels out (beyond the cell,
+    the pyramid's blur and the half-bin soft binning) leaves it unchanged; a pattern inside it
+    changes it. An OpenCV key point of size 16 spans 96 pixels: the same noise changes that."""
     import cv2
     from topocli_bovw.localizer import dense_sift
 
-    grey = np.random.default_rng(0).integers(0, 256, (32, 40), dtype=np.uint8)
-    kps = [cv2.KeyPoint(float(x), float(y), 16.0) for y in (8, 16, 24) for x in (8, 16, 24, 32)]
-    _, want = cv2.SIFT_create().compute(grey, kps)
-    got = dense_sift(grey, step=8, cell=16)
-    assert got.shape == (12, 128)
-    assert np.array_equal(got, want.astype(np.float32))
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (161, 161), dtype=np.uint8), (0, 0), 2)
+
+    def cell_80(im):  # centres 8, 80, 152 each way: the grid's middle cell is (80, 80)
+        return dense_sift(im, step=72, cell=16)[4]
+
+    far = img.copy()
+    ring = np.ones(img.shape, bool)
+    ring[60:101, 60:101] = False
+    far[ring] = rng.integers(0, 256, img.shape, dtype=np.uint8)[ring]
+    assert np.array_equal(cell_80(far), cell_80(img))
+    near = img.copy()
+    near[76:84, 76:84] = 255 - near[76:84, 76:84]
+    assert not np.array_equal(cell_80(near), cell_80(img))
+    sift = cv2.SIFT_create()
+    wide = [sift.compute(im, [cv2.KeyPoint(80.0, 80.0, 16.0)])[1][0] for im in (img, far)]
+    assert not np.array_equal(*wide)
 
 
 def test_bovw_network_is_fully_connected_with_leaky_relu():

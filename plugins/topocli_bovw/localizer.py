@@ -34,9 +34,16 @@ class BoVWConfig(PlaceClassifierConfig):
             raise ValueError("step >= 1 and cell >= 4 pixels required")
 
 
+# OpenCV's SIFT descriptor of a key point of size s spans 4 spatial bins of 3σ each, σ = s / 2:
+# 6 s pixels. A cell-pixel descriptor (the thesis's 16 × 16: 4 × 4 bins of 4 pixels) is a key
+# point of size cell / 6 (a key point of size 16 spans 96 pixels).
+SIFT_SPAN_PER_SIZE = 6.0
+
+
 def dense_sift(grey: np.ndarray, step: int, cell: int) -> np.ndarray:
     """SIFT descriptors (N × 128) of ``cell``-pixel cells centred on a grid ``step`` pixels
-    apart, whole cells inside the image (§5.2.2: fixed key points instead of the detector)."""
+    apart, whole cells inside the image (§5.2.2: fixed key points instead of the detector,
+    "each point is analyzed by a 16x16 cell grid")."""
     import cv2
 
     h, w = grey.shape
@@ -45,7 +52,8 @@ def dense_sift(grey: np.ndarray, step: int, cell: int) -> np.ndarray:
     xs = np.arange(half, w - half + 1e-6, step)
     if len(ys) == 0 or len(xs) == 0:  # an image smaller than one cell: one centred cell
         ys, xs = np.array([h / 2]), np.array([w / 2])
-    kps = [cv2.KeyPoint(float(x), float(y), float(cell)) for y in ys for x in xs]
+    size = cell / SIFT_SPAN_PER_SIZE
+    kps = [cv2.KeyPoint(float(x), float(y), size) for y in ys for x in xs]
     _, desc = _sift().compute(grey, kps)
     return np.zeros((0, 128), np.float32) if desc is None else desc.astype(np.float32)
 
