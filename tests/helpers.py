@@ -288,3 +288,17 @@ def kill_after_writes(monkeypatch, n: int) -> list[str]:
 
     monkeypatch.setattr(training, "write_with_atomic", dies)
     return calls
+
+
+def spy_calls(monkeypatch, owner, name: str, note) -> list:
+    """Wrap ``owner.name`` (a method) so that each call first appends ``note(self, *args,
+    **kwargs)`` to the returned list, then runs the original."""
+    calls: list = []
+    original = getattr(owner, name)
+
+    def wrapper(self, *args, **kwargs):
+        calls.append(note(self, *args, **kwargs))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(owner, name, wrapper)
+    return calls

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from helpers import make_graph
+from helpers import make_graph, spy_calls
 
 from topocli.backends import create_backend
 from topocli.core.images import write_rgb
@@ -205,12 +205,11 @@ def test_a_training_free_fit_per_map_is_shared_by_rows_with_the_same_fit(tmp_pat
     from topocli.methods.retrieval import NetVLADConfig
 
     monkeypatch.setattr(retrieval, "_MAP_FITS", {})
-    fits = []
-    own = retrieval.NetVLADDescriptor._init_clusters
-    monkeypatch.setattr(
+    fits = spy_calls(
+        monkeypatch,
         retrieval.NetVLADDescriptor,
         "_init_clusters",
-        lambda self, *a, **kw: fits.append(self.config.clusters) or own(self, *a, **kw),
+        lambda self, *a, **kw: self.config.clusters,
     )
     g = make_graph(6, [(k, k + 1) for k in range(5)], views=2, root=tmp_path)
     cfg = dict(train=False, image_size=64, clusters=4)

@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
-from helpers import Replay, make_graph
+from helpers import Replay, make_graph, spy_calls
 
 from topocli.backends import create_backend
 from topocli.core.images import write_semantics
@@ -255,13 +255,7 @@ def test_a_map_fitted_once_serves_every_row_with_the_same_settings(tmp_path, mon
     from topocli_s2g import localizer as s2g_localizer
 
     monkeypatch.setattr(s2g_localizer, "_MAP_FITS", {})
-    fits = []
-    fit_gcn = s2g_localizer.S2GLocalizer._fit_gcn
-    monkeypatch.setattr(
-        s2g_localizer.S2GLocalizer,
-        "_fit_gcn",
-        lambda self, data: (fits.append(self.seed), fit_gcn(self, data))[1],
-    )
+    fits = spy_calls(monkeypatch, s2g_localizer.S2GLocalizer, "_fit_gcn", lambda self, _: self.seed)
     g = semantic_map(tmp_path / "a")
     frame = Frame(rgb=np.zeros((48, 48, 3), np.uint8), semantics=g.load_view(5, "semantics"))
     first, wrapped = create_backend("s2g"), create_backend("s2g+rrf")
