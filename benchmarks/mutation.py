@@ -197,6 +197,9 @@ def _set_multiplier(path: Path, value: float) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+NO_MUTANT = "topocli-no-such-mutant"
+
+
 def mutant_names(d: Path) -> list[str]:
     """Every mutant of a copy whose mutants mutmut has generated."""
     return sorted(
@@ -298,9 +301,14 @@ def main() -> None:
         }
         names: list[str] = []
         if args.sample:
-            if not mutant_names(d):  # generate the mutants (and the test stats) first
-                subprocess.run([mutmut, "print-time-estimates"], cwd=d, env=env,
-                               stdout=subprocess.DEVNULL, check=True)  # fmt: skip
+            if not mutant_names(d):
+                # a run generates the mutants and maps the tests to them before it runs any: a
+                # run of a name that matches no mutant does only that (print-time-estimates
+                # expects the mutants to exist)
+                subprocess.run([mutmut, "run", "--max-children", str(args.jobs), NO_MUTANT],
+                               cwd=d, env=env, stdout=subprocess.DEVNULL, check=False)  # fmt: skip
+                if not mutant_names(d):
+                    sys.exit(f"mutation: mutmut generated no mutants in {d}")
             names = draw_sample(d, args.sample, args.sample_seed)
         subprocess.run([mutmut, "run", "--max-children", str(args.jobs), *names], cwd=d, env=env)
         all_scores.update(scores(d, set(names) if args.sample else None))
