@@ -257,3 +257,23 @@ def test_the_demo_takes_its_trained_rows_from_models_in_the_collection():
     for row, _ in refs:
         spec = BackendSpec.parse(row)
         assert spec.label or spec.variant or names.count(spec.name) == 1, row
+
+
+@pytest.mark.parametrize("name", sorted(installed_backends()))
+def test_every_backend_keeps_the_seed_it_is_built_with(name):
+    """The seed a backend is built with is the one its fits and initialisations read (a
+    backend that dropped it fell back to 0 whatever ``--seed`` said)."""
+    assert create_backend(name, seed=7).seed == 7
+
+
+@pytest.mark.parametrize(
+    "spec, params, message",
+    [
+        ("mlf", {"pca_on": "test"}, "pca_on must be 'train' or 'map'"),
+        ("patchnetvlad", {"patch_sizes": [2, 5], "patch_weights": [1.0]},
+         "one patch weight per patch size"),
+    ],
+)  # fmt: skip
+def test_a_bad_setting_is_one_line_naming_it(spec, params, message):
+    with pytest.raises(BackendError, match=message):
+        create_backend(spec, params={spec: params})

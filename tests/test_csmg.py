@@ -218,6 +218,43 @@ def test_csmg_trains_deterministically_and_its_checkpoint_predicts_the_same(trai
         assert np.array_equal(s1.ranking, s2.ranking) and np.array_equal(s1.scores, s2.scores)
 
 
+def test_csmg_training_records_its_samples_and_settings(trained_csmg):
+    """Each epoch's record counts every anchor it stepped (in batches of 2 here, so several a
+    epoch); the training record names the input size and the optimiser it ran with."""
+    from topocli.backends import create_backend
+
+    ds = trained_csmg[0]
+    b = create_backend("csmg", params={"csmg": {**FAST, "batch_size": 2, "epochs": 1}})
+    report = b.fit(ds)
+    per_epoch = b.train_info["schedule"]["anchors_per_epoch"]
+    assert per_epoch > 2 and [h["samples"] for h in report.history] == [per_epoch]
+    info = b.train_info
+    assert info["input_hw"] == list(b.input_hw) and len(info["input_hw"]) == 2
+    assert info["schedule"]["optimizer"] == "adam" and info["schedule"]["epochs"] == 1
+
+
+@pytest.mark.parametrize("clusters", [1, 3])
+def test_csmg_centroids_start_at_k_means_of_the_map_features(clusters):
+    """§III-B: the K centroids start at k-means of the encoder's x_g vectors (K = 1: their
+    mean), normalised: K distinct rows, not the mean copied K times."""
+    from topocli.backends import create_backend
+    from topocli.methods.layers.netvlad import kmeans_centroids
+
+    b = create_backend("csmg", params={"csmg": {"clusters": clusters, "dim": 8}})
+    feats = np.random.default_rng(0).normal(size=(6, int(np.prod(b.map_shape))))
+    feats = feats.astype(np.float32)
+    b._init_centroids(feats, np.random.default_rng(1))
+    got = b.net.csmg.centroids.detach().numpy()
+    with torch.no_grad():
+        x = b.net.encoder(b._maps(feats)).flatten(2).transpose(1, 2).reshape(-1, 8).numpy()
+    n = min(len(x), b.config.kmeans_descriptors)
+    x = x[np.random.default_rng(1).choice(len(x), size=n, replace=False)]
+    want = x.mean(axis=0, keepdims=True) if clusters == 1 else kmeans_centroids(x, clusters, seed=0)
+    want = want / np.linalg.norm(want, axis=1, keepdims=True)
+    assert got.shape == (clusters, 8) and np.allclose(got, want, atol=1e-5)
+    assert len(np.unique(got.round(5), axis=0)) == clusters
+
+
 def test_csmg_retrieval_is_algorithm_1(trained_csmg):
     """``csmg`` re-orders only the global top-N (by the semi-global cosine) and keeps the global
     order below it; ``csmg:global`` is Ω alone; ``csmg:semi`` the semi-global cosine alone."""

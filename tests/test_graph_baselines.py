@@ -321,6 +321,17 @@ def _np_edge_geometry(pos, yaw, edges):
     return np.array(out)
 
 
+def test_a_view_without_edges_keeps_its_row_in_the_edge_mean():
+    """A single-view place with no neighbour has no edges: the per-receiver edge mean still has
+    a row for every node (the last node's is empty), so its aggregate is zero, not a
+    shorter matrix."""
+    g = make_graph(3, [(0, 1)], views=1)  # place 2 (the last node) is isolated
+    edges = EdgeSet.of(_batch([g], ("adj",)))
+    mean = edges.to_node_mean.to_dense()
+    assert tuple(mean.shape) == (3, len(edges.send)) and 2 not in edges.recv.tolist()
+    assert float(mean[2].abs().sum()) == 0.0
+
+
 def test_edge_geometry_by_hand():
     """GOLN's edge attributes: the sender's place in the receiver view's frame (forward, left,
     up), the distance, cos / sin of the heading difference (sender − receiver), 1 for two

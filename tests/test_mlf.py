@@ -89,6 +89,8 @@ def test_scores_are_the_cosine_of_pca_features_fitted_on_the_training_graphs(
     loc = MLFLocalizer(MLFConfig(feature_dim=16))
     loc.fit(ds, ["train"])
     train_envs = dict.fromkeys(s.env_id for s in ds.sequences(["train"]))
+    n_views = sum(ds.environments[e].graph.n_micro for e in train_envs)
+    assert loc.train_info == {"environments": len(train_envs), "node_images": n_views}
     feats = np.concatenate(
         [
             np.stack([_np_mlf(_read(g.view_path(i))) for i in range(g.n_micro)])
