@@ -301,6 +301,24 @@ def test_csmg_untrained_or_misconfigured_fails_with_one_line(tiny_dataset):
             create_backend("csmg", params={"csmg": bad})
 
 
+def test_the_explanation_places_each_node_at_its_position_sized_by_its_share():
+    """``explain``'s layout by hand: 256-pixel images below a 40-pixel title band, the map view
+    276 pixels right; node k of image b at (x0 + col·256, 40 + row·256), radius 4 + 18 √share,
+    and the line between rank-k nodes labelled with the cosine of their normalised Φ rows."""
+    from topocli_csmg.localizer import explanation_layout
+    from topocli_csmg.model import SceneGraph
+
+    phi = torch.tensor([[[3.0, 4.0], [1.0, 0.0]], [[4.0, 3.0], [0.0, 2.0]]])
+    pos = torch.tensor([[[0.25, 0.5], [1.0, 0.0]], [[0.5, 0.75], [0.0, 1.0]]])
+    share = torch.tensor([[0.64, 0.36], [1.0, 0.0]])
+    z = torch.zeros(2, 2)
+    g = SceneGraph(f=z, phi=phi, positions=pos, share=share, order=z, mask=z)
+    centres, radii, cosines = explanation_layout(g, 256)
+    assert centres == [[(128, 104), (0, 296)], [(276 + 192, 168), (276 + 256, 40)]]
+    assert radii == [[4 + int(18 * 0.8), 4 + int(18 * 0.6)], [22, 4]]
+    assert cosines == pytest.approx([24 / 25, 0.0])
+
+
 def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_dataset, cli, tmp_path):
     from topocli.core.images import read_rgb
 

@@ -682,3 +682,12 @@ def test_each_graph_s_mean_keeps_the_features_dtype(dtype):
     assert got.dtype == dtype and got.shape == (2, 2)
     want = torch.stack([x[: ga.n_micro].mean(0), x[ga.n_micro :].mean(0)])
     assert torch.allclose(got.double(), want, atol=0.05 if dtype == torch.bfloat16 else 1e-12)
+
+
+@pytest.mark.parametrize("name", ["grnn", "goln", "stgln"])
+def test_a_graph_localizer_extracts_at_the_image_size_it_is_given(name):
+    """``image_size`` reaches the backbone's feature spec (the images' own size by default)."""
+    from topocli.backends import create_backend
+
+    assert create_backend(name).feature_spec().image_size is None
+    assert create_backend(name, params={name: {"image_size": 96}}).feature_spec().image_size == 96

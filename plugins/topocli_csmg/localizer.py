@@ -85,6 +85,28 @@ class CSMGConfig(SearchConfig):
         InputSize.parse(self.image_size)
 
 
+def explanation_layout(
+    g, side: int
+) -> tuple[list[list[tuple[int, int]]], list[list[int]], list[float]]:
+    """Where ``explain`` draws the scene-graph nodes of a query (0) and a map view (1), each
+    image ``side`` pixels square below a 40-pixel title band, the map view 20 pixels right of
+    the query: node k of image b at its position p(k) = (row, col) in [0, 1]² (pixels), a disc
+    of radius 4 + 18 √share (area ∝ the node's share), and the cosine of the two images' nodes
+    of rank k (their Φ rows, each normalised)."""
+    phi = torch.nn.functional.normalize(g.phi, dim=2)
+    centres, radii = [], []
+    for b, x0 in ((0, 0), (1, side + 20)):
+        pts, rads = [], []
+        for k in range(g.positions.shape[1]):
+            r, c = g.positions[b, k].tolist()
+            pts.append((int(x0 + c * side), int(40 + r * side)))
+            rads.append(int(4 + 18 * math.sqrt(float(g.share[b, k]))))
+        centres.append(pts)
+        radii.append(rads)
+    cosines = [float(phi[0, k] @ phi[1, k]) for k in range(g.positions.shape[1])]
+    return centres, radii, cosines
+
+
 class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     card = CARD
     devices = frozenset({"cpu", "cuda", "mps"})
@@ -313,14 +335,11 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
             tuple(int(v) for v in bgr[::-1])
             for bgr in cv2.applyColorMap(levels, cv2.COLORMAP_TURBO)[:, 0]
         ]
-        phi = torch.nn.functional.normalize(g.phi, dim=2)
-        centres = []
-        for b, x0 in ((0, 0), (1, side + 20)):
-            pts = []
+        centres, radii, cosines = explanation_layout(g, side)
+        for b in (0, 1):
+            pts = centres[b]
             for k in range(self.config.clusters):
-                r, c = g.positions[b, k].tolist()
-                pt = (int(x0 + c * side), int(40 + r * side))
-                rad = int(4 + 18 * math.sqrt(float(g.share[b, k])))
+                pt, rad = pts[k], radii[b][k]
                 cv2.circle(canvas, pt, rad, colours[k], 2, cv2.LINE_AA)
                 cv2.putText(
                     canvas,
@@ -332,11 +351,9 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
                     1,
                     cv2.LINE_AA,
                 )
-                pts.append(pt)
-            centres.append(pts)
         for k in range(self.config.clusters):
             a, b = centres[0][k], centres[1][k]
-            cos = float(phi[0, k] @ phi[1, k])
+            cos = cosines[k]
             cv2.line(canvas, a, b, colours[k], 1, cv2.LINE_AA)
             mid = ((a[0] + b[0]) // 2, (a[1] + b[1]) // 2 - 4)
             cv2.putText(
