@@ -279,6 +279,7 @@ def test_gc_is_a_component_grnn_owns_and_reranks_only_the_top_five(tiny_dataset,
     g = ds.environments[seq.env_id].graph
     loc.prepare(g)
     plain.prepare(g)
+    assert plain.gc.verifier is None and loc.gc.verifier is not None  # no GC work without it
     for a, b in zip(loc.localize(seq), plain.localize(seq), strict=True):
         top = np.argsort(-b.scores, kind="stable")[:5]
         assert set(np.argsort(-a.scores, kind="stable")[:5]) == set(top)

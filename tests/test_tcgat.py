@@ -380,3 +380,56 @@ def test_bench_runs_a_trained_backend_beside_its_baseline(trained_tcgat, cli):
     assert tc["sizes"][0]["descriptors"]["input_hw"] == [32, 32]
     r = cli("bench", "--backend", "sad", "--checkpoint", "a", "--checkpoint", "b")
     assert r.code == 2 and "one DIR for every backend" in r.err
+
+
+def test_two_frames_each_take_theta_of_the_other():
+    """Eq. (5)-(7) with n = 2: each node's only neighbour gets α = 1, so v̄_0 = (1 − θ) v_0 + θ v_1
+    and v̄_1 = (1 − θ) v_1 + θ v_0 whatever the distance and time labels."""
+    from topocli_tcgat.model import tc_gat
+
+    v = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    out = tc_gat(v, torch.tensor([0.0, 1.0]), theta=0.8)
+    assert torch.allclose(out, torch.tensor([[0.2, 0.8], [0.8, 0.2]]), atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [({"depth_max": 0.0}, "depth_max must be > 0"), ({"image_size": "native"}, "tcgat")],
+)
+def test_a_bad_tcgat_setting_is_one_line_naming_it(bad, message):
+    from topocli.backends import create_backend
+    from topocli.core.errors import BackendError
+
+    with pytest.raises(BackendError, match=message):
+        create_backend("tcgat", params={"tcgat": bad})
+
+
+def test_named_levels_are_the_stages_the_backbone_is_cut_at():
+    from topocli_tcgat.config import DEFAULT_LEVELS
+
+    from topocli.backends import create_backend
+
+    names = DEFAULT_LEVELS["efficientnet-lite0"]
+    named = create_backend("tcgat", params={"tcgat": {"levels": ",".join(names)}})
+    default = create_backend("tcgat")
+    assert named.net.rgb.levels == default.net.rgb.levels == tuple(names)
+
+
+@pytest.mark.parametrize("optimizer", ["sgd", "adam"])
+def test_tcgat_trains_with_the_optimiser_it_names_and_its_weight_decay(
+    trained_tcgat, monkeypatch, optimizer
+):
+    """The chosen optimiser is the one stepped, with the configured weight decay; the training
+    record counts the environments it trained on."""
+    from helpers import spy_calls
+
+    from topocli.backends import create_backend
+
+    ds = trained_tcgat[0]
+    cls = torch.optim.SGD if optimizer == "sgd" else torch.optim.Adam
+    made = spy_calls(monkeypatch, cls, "__init__", lambda self, params, **kw: kw)
+    b = create_backend("tcgat", params={"tcgat": {**FAST, "epochs": 1, "optimizer": optimizer}})
+    b.fit(ds)
+    assert len(made) == 1 and made[0]["weight_decay"] == b.config.weight_decay == 0.001
+    envs = {s.env_id for s in ds.sequences(["train"])}
+    assert b.train_info["environments"] == len(envs)
