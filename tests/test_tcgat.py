@@ -419,8 +419,8 @@ def test_named_levels_are_the_stages_the_backbone_is_cut_at():
 def test_tcgat_trains_with_the_optimiser_it_names_and_its_weight_decay(
     trained_tcgat, monkeypatch, optimizer
 ):
-    """The chosen optimiser is the one stepped, with the configured weight decay; the training
-    record counts the environments it trained on."""
+    """The chosen optimiser is the one stepped, once a batch, with the configured weight decay;
+    the training record counts the environments it trained on."""
     from helpers import spy_calls
 
     from topocli.backends import create_backend
@@ -428,8 +428,11 @@ def test_tcgat_trains_with_the_optimiser_it_names_and_its_weight_decay(
     ds = trained_tcgat[0]
     cls = torch.optim.SGD if optimizer == "sgd" else torch.optim.Adam
     made = spy_calls(monkeypatch, cls, "__init__", lambda self, params, **kw: kw)
+    steps = spy_calls(monkeypatch, cls, "step", lambda self, *a, **kw: 1)
     b = create_backend("tcgat", params={"tcgat": {**FAST, "epochs": 1, "optimizer": optimizer}})
-    b.fit(ds)
+    report = b.fit(ds)
     assert len(made) == 1 and made[0]["weight_decay"] == b.config.weight_decay == 0.001
+    # one step a batch: the epoch's samples in batches of batch_size, none seen twice
+    assert len(steps) == -(-report.history[0]["samples"] // FAST["batch_size"]) > 1
     envs = {s.env_id for s in ds.sequences(["train"])}
     assert b.train_info["environments"] == len(envs)
