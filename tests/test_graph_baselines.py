@@ -691,3 +691,13 @@ def test_a_graph_localizer_extracts_at_the_image_size_it_is_given(name):
 
     assert create_backend(name).feature_spec().image_size is None
     assert create_backend(name, params={name: {"image_size": 96}}).feature_spec().image_size == 96
+
+
+def test_grnn_reads_the_last_stage_when_not_given_mlf():
+    """GRNN's node features: MLF's multi-layer features by default, the backbone's last stage
+    (pooled) with ``mlf=false``."""
+    from topocli.backends import create_backend
+
+    assert create_backend("grnn").feature_spec().layers == ("mlf",)
+    plain = create_backend("grnn", params={"grnn": {"mlf": False}})
+    assert plain.feature_spec().layers == ("last",)
