@@ -701,3 +701,15 @@ def test_grnn_reads_the_last_stage_when_not_given_mlf():
     assert create_backend("grnn").feature_spec().layers == ("mlf",)
     plain = create_backend("grnn", params={"grnn": {"mlf": False}})
     assert plain.feature_spec().layers == ("last",)
+
+
+def test_grnn_extracts_with_the_backbone_weights_it_is_given(tmp_path):
+    """A local backbone checkpoint (``weights``) is the one the node features come from."""
+    from topocli.backends import create_backend
+    from topocli.features.backbones import create_backbone
+
+    path = tmp_path / "lite0.pth"
+    torch.save(create_backbone("efficientnet-lite0").state_dict(), path)
+    b = create_backend("grnn", params={"grnn": {"weights": str(path)}})
+    assert str(b.feature_spec().weights) == str(path)
+    assert create_backend("grnn").feature_spec().weights is None
