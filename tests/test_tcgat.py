@@ -394,7 +394,15 @@ def test_two_frames_each_take_theta_of_the_other():
 
 @pytest.mark.parametrize(
     "bad, message",
-    [({"depth_max": 0.0}, "depth_max must be > 0"), ({"image_size": "native"}, "tcgat")],
+    [
+        ({"depth_max": 0.0}, "depth_max must be > 0"),
+        # its levels' shapes need one input size: the images' own (None) is refused too
+        (
+            {"image_size": "long:320"},
+            r"image_size: tcgat takes a fixed input size \(N or 'HxW'\)\)$",
+        ),
+        ({"image_size": None}, r"image_size: tcgat takes a fixed input size \(N or 'HxW'\)\)$"),
+    ],
 )
 def test_a_bad_tcgat_setting_is_one_line_naming_it(bad, message):
     from topocli.backends import create_backend
