@@ -484,8 +484,8 @@ def test_a_large_read_only_pca_is_digested_once_and_its_layout_counts(monkeypatc
     proj = big.T  # a read-only, Fortran-ordered view, as the descriptor keeps it
     k = v.PatchStore.key(layer, (None, proj), cfg, maps)
     calls = []
-    real = v._update
-    monkeypatch.setattr(v, "_update", lambda h, a: (calls.append(a.nbytes), real(h, a)))
+    real = v.update_digest
+    monkeypatch.setattr(v, "update_digest", lambda h, a: (calls.append(a.nbytes), real(h, a)))
     assert v.PatchStore.key(layer, (None, proj), cfg, maps) == k  # another map of one model
     assert big.nbytes not in calls  # the 2 MB projection was not digested again
     monkeypatch.undo()

@@ -111,6 +111,13 @@ class GRNNLocalizer(GraphLocalizer):
         c = self.config
         return GRNN(c.feature_dim, c.hidden, c.phi_v_out, c.dropout, c.temporal, c.product_input)
 
+    def reconfigured(self) -> None:
+        """A loaded checkpoint's ``--param grnn.gc_pca_samples`` reaches the GC module's per-map
+        WPCA fit (its descriptor was built with the checkpoint's value)."""
+        super().reconfigured()
+        d = self.gc.descriptor
+        d.config = dataclasses.replace(d.config, pca_samples=self.config.gc_pca_samples)
+
     def training_key(self) -> tuple:
         """As the base's, but a trained GC module's WPCA depends on ``gc_pca_samples``."""
         key = super().training_key()
@@ -144,8 +151,6 @@ class GRNNLocalizer(GraphLocalizer):
             # the scorer follows the config now, not as constructed: a variant or --param
             # applied to a loaded checkpoint (grnn:sgc from a grnn checkpoint) changes it
             self.gc.rerank = self._rerank_config()
-            d = self.gc.descriptor
-            d.config = dataclasses.replace(d.config, pca_samples=self.config.gc_pca_samples)
             self.gc.prepare(graph)
 
     def warm(self, seq) -> None:

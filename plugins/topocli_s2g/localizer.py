@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from topocli.api import Localizer, Prediction, StageTimer
+from topocli.core.digest import update_digest
 from topocli.core.errors import BackendError
 from topocli.data.model import Frame
 from topocli.features.runtime import enable_determinism
@@ -232,8 +233,7 @@ class S2GLocalizer(Localizer):
         h.update(repr((sorted(dataclasses.asdict(self.config).items()), self.seed)).encode())
         h.update(repr((str(self.device), self.segmenter is not None)).encode())
         for a in (np.asarray(macro_of), *views):
-            h.update(repr((a.shape, str(a.dtype))).encode())
-            h.update(np.ascontiguousarray(a).tobytes())
+            update_digest(h, a)
         return h.hexdigest()
 
     def _fitted(self) -> dict:

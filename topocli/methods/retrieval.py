@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from topocli.api import FitReport, Localizer, Prediction, StageTimer
+from topocli.core.digest import update_digest
 from topocli.core.errors import BackendError
 from topocli.features.input_size import ImageSize, InputSize
 from topocli.features.runtime import (
@@ -471,7 +472,7 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
                   c.precision)  # fmt: skip
         pca = (c.pca_dim, c.pca_patch, c.pca_samples, c.pca_min_ratio) if c.pca_dim else ()
         h.update(repr((fields, pca, self.seed, self.input_hw, feats.shape)).encode())
-        h.update(np.ascontiguousarray(feats).tobytes())
+        update_digest(h, feats)
         return h.hexdigest()
 
     def retrieve(

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from topocli.core.digest import update_digest
 from topocli.methods.layers.netvlad import NetVLAD
 from topocli.methods.layers.patches import patch_descriptors, patch_descriptors_batch, patch_grid
 from topocli.methods.rerank.scoring import (
@@ -33,19 +34,6 @@ class RerankConfig:
     ransac_threshold_cells: float = 1.5  # reprojection threshold: 1.5 × stride, in feature cells
 
 
-def _update(h, a: np.ndarray) -> None:
-    """Feed an array's values (and its shape, dtype and memory order) to a digest without a copy
-    where it is contiguous."""
-    h.update(repr((a.shape, str(a.dtype))).encode())
-    if a.flags.c_contiguous:
-        h.update(memoryview(a).cast("B"))
-    elif a.flags.f_contiguous:  # e.g. the transposed view of a published WPCA
-        h.update(b"F")
-        h.update(memoryview(a.T).cast("B"))
-    else:
-        h.update(np.ascontiguousarray(a).tobytes())
-
-
 # digests of large read-only arrays by identity, computed once for all maps: a published WPCA
 # (512 MB at 4096-d), frozen when read (topocli.features.published); a weak reference drops the
 # entry when its array goes, so a new array that reuses the id is digested afresh
@@ -54,7 +42,7 @@ _FROZEN: dict[int, tuple[weakref.ref, bytes]] = {}
 
 def _digest(a: np.ndarray) -> bytes:
     h = hashlib.blake2b(digest_size=20)
-    _update(h, a)
+    update_digest(h, a)
     return h.digest()
 
 
@@ -91,11 +79,11 @@ class PatchStore:
         h = hashlib.blake2b(digest_size=20)
         for name, t in sorted(layer.state_dict().items()):
             h.update(name.encode())
-            _update(h, t.detach().cpu().numpy())
+            update_digest(h, t.detach().cpu().numpy())
         for a in pca:
             h.update(b"-" if a is None else _array_digest(a))
         h.update(repr((cfg.patch_sizes, cfg.stride, maps.shape, str(maps.dtype))).encode())
-        _update(h, maps)
+        update_digest(h, maps)
         return h.hexdigest()
 
     @property
