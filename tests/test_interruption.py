@@ -30,10 +30,24 @@ def _run(*args, env=None) -> float:
     return time.perf_counter() - t0
 
 
-def _kill_mid_write(duration: float, partial, *args, env=None) -> None:
+def _kill_mid_write(duration: float, partial, *args, window=None, reset=None, env=None) -> None:
     """Start ``topocli ARGS``; once ``partial()`` holds (a half-written state exists), wait a
-    random part of the rest of an uninterrupted run's ``duration``, then SIGKILL it. Fails
-    unless the kill landed while the command was running and the state was half-written."""
+    random part of the rest of an uninterrupted run's ``duration`` (or of ``window``, how long
+    the half-written state lasted in such a run, where it lasts only part of it: a training
+    state, removed once the model is written), then SIGKILL it. Fails unless the kill landed
+    while the command was running and the state was half-written. With ``reset`` (removes
+    what a missed try left), a kill that came too late is tried again, up to three times,
+    each time waiting half as long."""
+    fraction = RNG.uniform(0.0, 0.3)
+    for attempt in range(3):
+        if _kill_once(duration, partial, fraction, window, args, env):
+            return
+        assert reset is not None and attempt < 2, "the kill landed after the half-written state"
+        reset()
+        fraction /= 2
+
+
+def _kill_once(duration: float, partial, fraction: float, window, args, env) -> bool:
     p = subprocess.Popen(
         [TOPOCLI, *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
     )
@@ -43,16 +57,33 @@ def _kill_mid_write(duration: float, partial, *args, env=None) -> None:
             assert p.poll() is None, "the command ended before it had written anything"
             assert time.perf_counter() - t0 < 10 * duration + 60, "no half-written state"
             time.sleep(0.005)
-        left = max(duration - (time.perf_counter() - t0), 0.0)
-        time.sleep(RNG.uniform(0.0, 0.3) * left)
-        assert p.poll() is None, "the command ended before the kill"
+        left = max(duration - (time.perf_counter() - t0), 0.0) if window is None else window
+        time.sleep(fraction * left)
+        running = p.poll() is None and partial()
         p.send_signal(signal.SIGKILL)
         p.wait()
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert partial(), "the half-written state was gone when the kill landed"
+    return running and partial()
+
+
+def _lifetime(partial, *args) -> tuple[float, float]:
+    """Run ``topocli ARGS`` uninterrupted: its wall time, and how long ``partial()`` held."""
+    p = subprocess.Popen([TOPOCLI, *map(str, args)], stdout=subprocess.DEVNULL)
+    t0 = time.perf_counter()
+    seen = gone = None
+    while p.poll() is None:
+        now, held = time.perf_counter(), partial()
+        if held and seen is None:
+            seen = now
+        if seen is not None and not held and gone is None:
+            gone = now
+        time.sleep(0.005)
+    end = time.perf_counter()
+    assert p.returncode == 0 and seen is not None, "the run never wrote its half-written state"
+    return end - t0, (gone or end) - seen
 
 
 def _staging(out: Path, inside: str = "**/*") -> bool:
@@ -126,20 +157,29 @@ def _weights(ck: Path) -> dict:
 
 
 def test_train_killed_then_rerun_resumes_to_the_same_weights(tiny_dataset, tmp_path):
-    args = ["--backend", "grnn:nogc", tiny_dataset, "--param", "grnn.epochs=8"]
+    args = ["--backend", "grnn:nogc", tiny_dataset, "--param", "grnn.epochs=16"]
     args += ["--param", "grnn.dropout=0.0", "--param", "grnn.gc_train=false"]
     args += ["--param", "grnn.feature_dim=16"]
     ref = tmp_path / "ref"
     _run("train", *args, "--out", ref)  # cold: extracts the features every later run reads
-    # the kill window is timed on a warm run, as the interrupted ones are (a cold run's time
-    # let the kill land after a warm run had finished training and removed its state)
-    duration = _run("train", *args, "--out", tmp_path / "warm")
+    # the kill window is timed on a warm run, as the interrupted ones are, and on the part of
+    # it that holds a training state (a second of a six-second run: a kill timed on the whole
+    # run landed after the state had gone)
+    warm = tmp_path / ".warm.training" / "grnn-train.safetensors"
+    duration, window = _lifetime(warm.is_file, "train", *args, "--out", tmp_path / "warm")
     for k in range(2):
         out = tmp_path / f"run{k}"
         state = tmp_path / f".run{k}.training" / "grnn-train.safetensors"
-        _kill_mid_write(duration, state.is_file, "train", *args, "--out", out)
+
+        def reset(out=out, state=state):
+            for folder in (out, state.parent):
+                shutil.rmtree(folder, ignore_errors=True)
+
+        _kill_mid_write(
+            duration, state.is_file, "train", *args, "--out", out, window=window, reset=reset
+        )
         assert not out.exists()
-        assert 1 <= _state_epoch(state) < 8  # the re-run resumes part-way
+        assert 1 <= _state_epoch(state) < 16  # the re-run resumes part-way
         _run("train", *args, "--out", out)
         a, b = _weights(ref), _weights(out)
         assert a.keys() == b.keys()
