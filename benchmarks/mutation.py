@@ -137,19 +137,25 @@ def scratch(
     resume: bool = False,
     code_from: str | None = None,
     timeout_multiplier: float = 5.0,
+    copy: str | None = None,
+    modules: list[str] | None = None,
 ) -> Path:
     """A copy of the package with the plugins at its top level and mutmut's settings; with
     ``tests_from``, the tests of that git revision (the score before a change of the tests);
     with ``code_from``, code and tests of that revision (the score of the suite of that day on
     the code of that day, for modules whose interfaces have changed since).
     With ``resume``, an existing copy is kept as it is, and mutmut goes on with the mutants
-    it has not run yet (a run of a large group can span several sittings)."""
+    it has not run yet (a run of a large group can span several sittings). ``copy`` names the
+    copy's folder (default: the group, with ``@REV``); ``modules`` (globs over the copy)
+    mutates only those of the group's modules (a module added after the group's run)."""
     rev = code_from or tests_from
-    d = WORK / (group if rev is None else f"{group}@{rev}")
+    d = WORK / (copy or (group if rev is None else f"{group}@{rev}"))
     if resume and (d / "pyproject.toml").is_file():
         _set_multiplier(d / "pyproject.toml", timeout_multiplier)
         return d
     only, tests = GROUPS[group]
+    if modules:
+        only = modules
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)
@@ -287,11 +293,25 @@ def main() -> None:
         help="run a seeded uniform sample of this many mutants of each group (0: all)",
     )
     ap.add_argument("--sample-seed", type=int, default=0)
+    ap.add_argument(
+        "--copy", help="the scratch copy's folder under .mutation (one group; default: its name)"
+    )
+    ap.add_argument(
+        "--modules",
+        help="comma-separated globs: mutate only these of the group's modules (one group)",
+    )
     args = ap.parse_args()
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     all_scores: dict[str, Counter] = {}
-    for group in args.groups.split(","):
-        d = scratch(group, args.tests_from, args.resume, args.at, args.timeout_multiplier)
+    groups = args.groups.split(",")
+    if (args.copy or args.modules) and len(groups) != 1:
+        sys.exit("mutation: --copy and --modules take one group")
+    modules = args.modules.split(",") if args.modules else None
+    for group in groups:
+        d = scratch(
+            group, args.tests_from, args.resume, args.at, args.timeout_multiplier,
+            args.copy, modules,
+        )  # fmt: skip
         # one thread per child: two children on two cores, no oversubscription
         env = {
             **os.environ,
@@ -317,6 +337,7 @@ def main() -> None:
     text = table(all_scores, sampled=bool(args.sample))
     rev = args.at or args.tests_from
     tag = ("@" + rev if rev else "") + (f"-sample{args.sample}" if args.sample else "")
+    tag = f"-{args.copy}" if args.copy else tag
     (WORK / f"scores{tag}.md").write_text(text)
     print(text)
 

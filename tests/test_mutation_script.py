@@ -59,3 +59,18 @@ def test_the_table_gives_the_interval_for_a_sample():
     assert "killed / sampled (95 % interval)" in sampled
     lo, hi = m.wilson(8, 10)
     assert f"| topocli/m.py | 8 / 10 (80%, {lo:.0%}–{hi:.0%}) | 1 | 1 | 0 |" in sampled
+
+
+def test_a_named_copy_mutates_only_the_modules_asked_for(tmp_path, monkeypatch):
+    m = _script()
+    monkeypatch.setattr(m, "WORK", tmp_path)
+    d = m.scratch("features", copy="features-one", modules=["topocli/features/published.py"])
+    assert (
+        d == tmp_path / "features-one" and (d / "topocli" / "features" / "published.py").is_file()
+    )
+    settings = (d / "pyproject.toml").read_text().split("[tool.mutmut]")[1]
+    assert 'only_mutate = ["topocli/features/published.py"]' in settings
+    assert "tests/test_published_weights.py" in settings  # the group's tests stay
+    default = m.scratch("features")
+    assert default == tmp_path / "features"
+    assert 'only_mutate = ["topocli/features/*"]' in (default / "pyproject.toml").read_text()
