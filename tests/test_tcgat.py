@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import assert_checkpoint_reproduces, assert_history_matters, clear_depth
+from helpers import assert_checkpoint_reproduces, assert_history_matters, clear_depth, spy_calls
 from topocli_tcgat.model import DeformableCrossAttention, NoiseFilter, SharedFusionBlock, tc_gat
 from torch.nn import functional as F
 
@@ -352,6 +352,76 @@ def test_tcgat_refuses_data_without_depth_unless_a_depth_model_gives_it(
     r = cli("train", "--backend", "tcgat:rgb", tiny_dataset, "--out", tmp_path / "rgb",
             *[f"--set={k}={v}" for k, v in FAST.items()])  # fmt: skip
     assert r.code == 0, r
+
+
+def test_a_map_without_depth_is_refused_naming_its_graph(trained_tcgat, tiny_dataset):
+    """The library path (the CLI refuses such a dataset earlier): a map whose views lack
+    depth is one error naming the graph."""
+    from topocli.core.errors import BackendError
+    from topocli.data.native import load_dataset
+
+    _, b, _, _ = trained_tcgat
+    _strip_depth(tiny_dataset)
+    graph = next(iter(load_dataset(tiny_dataset).environments.values())).graph
+    with pytest.raises(BackendError) as err:
+        b.prepare(graph)
+    assert str(err.value) == (
+        f"tcgat: {graph.source}: its views have no depth; give a dataset with depth or "
+        "--depth-model FILE"
+    )
+
+
+def test_a_depth_grid_of_another_size_is_resized_bilinearly_to_the_rgb_grid():
+    """VGG16's pooling floors odd sizes where the depth branch's strided convolutions round up
+    (40² at stride 16: 2 × 2 against 3 × 3): the late addition reads F_D⁴ resized bilinearly
+    onto F_R⁴'s grid, and the per-level fusion runs on such a pair too."""
+    from topocli_tcgat.model import TCGATNet
+
+    from topocli.features.backbones import create_backbone
+
+    levels = ("conv2", "conv3", "conv4", "conv5_3")
+    x, d = torch.randn(1, 3, 40, 40), torch.rand(1, 1, 40, 40)
+    torch.manual_seed(0)
+    net = TCGATNet(create_backbone("vgg16"), levels, (40, 40), "add", 8).eval()
+    torch.nn.init.normal_(net.late.weight)
+    with torch.no_grad():
+        fr = net.rgb.segment(3, net.rgb.segment(2, net.rgb.segment(1, net.rgb.segment(0, x))))
+        fd = net.depth(d)[-1]
+        assert fr.shape[2:] == (2, 2) and fd.shape[2:] == (3, 3)
+        want = fr + net.late(F.interpolate(fd, size=(2, 2), mode="bilinear"))
+        assert torch.allclose(net.local_features(x, d), want, atol=1e-5)
+        sffm = TCGATNet(create_backbone("vgg16"), levels, (40, 40), "sffm", 8).eval()
+        assert sffm.local_features(x, d).shape == fr.shape
+
+
+def test_an_epoch_mines_distinct_environments_drawn_by_its_generator():
+    from topocli_tcgat.localizer import epoch_environments
+
+    assert epoch_environments(np.random.default_rng(0), 10, 10) == list(range(10))
+    assert epoch_environments(np.random.default_rng(0), 4, 99) == [0, 1, 2, 3]  # all of fewer
+    draws = [epoch_environments(np.random.default_rng(seed), 10, 3) for seed in range(20)]
+    assert all(len(set(d)) == 3 and d == sorted(d) and set(d) <= set(range(10)) for d in draws)
+    assert draws[0] == epoch_environments(np.random.default_rng(0), 10, 3)  # seeded
+    assert len({tuple(d) for d in draws}) > 10  # and drawn, not fixed
+
+
+def test_the_clusters_start_from_each_sampled_map_view_described_once(tiny_dataset, monkeypatch):
+    """NetVLAD's initial clusters: the sampled map views go through the network once each, in
+    batches of at most 32, and k-means reads their local features."""
+    from topocli_tcgat.model import TCGATNet
+
+    from topocli.backends import create_backend
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset)
+    envs = sorted(ds.environments)[:2]
+    graphs = {e: ds.environments[e].graph for e in envs}
+    views = sum(g.n_micro for g in graphs.values())
+    b = create_backend("tcgat", params={"tcgat": FAST}, seed=0)
+    sizes = spy_calls(monkeypatch, TCGATNet, "local_features", lambda _, rgb, d: len(rgb))
+    b._init_clusters(graphs, envs, np.random.default_rng(0))
+    assert views > 32 and sum(sizes) == views and max(sizes) == 32
+    assert b.net.netvlad.centroids.shape[0] == FAST["clusters"]
 
 
 def test_bench_reports_tcgat_latency_memory_and_throughput():

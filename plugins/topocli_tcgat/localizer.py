@@ -29,6 +29,12 @@ __all__ = ["DEFAULT_LEVELS", "DepthModel", "TCGATConfig", "TCGATLocalizer"]
 RGB_ONLY = frozenset({"rgb"})
 
 
+def epoch_environments(rng: np.random.Generator, n_envs: int, per_epoch: int) -> list[int]:
+    """The environments one epoch mines on: ``per_epoch`` of the ``n_envs`` (all where fewer),
+    each at most once, drawn by ``rng``, in index order."""
+    return sorted(int(k) for k in rng.choice(n_envs, size=min(per_epoch, n_envs), replace=False))
+
+
 class TCGATLocalizer(SearchesMap, Localizer):
     card = CARD
     Config = TCGATConfig
@@ -281,10 +287,10 @@ class TCGATLocalizer(SearchesMap, Localizer):
         positive is its place's closest view, its negatives the hardest views at least
         ``neg_min_hops`` hops away — then step through the triplets with gradients through all."""
         c = self.config
-        picked = rng.choice(len(envs), size=min(c.envs_per_epoch, len(envs)), replace=False)
+        picked = epoch_environments(rng, len(envs), c.envs_per_epoch)
         per_env = max(1, c.queries_per_epoch // len(picked))
         triplets = []
-        for k in sorted(picked):
+        for k in picked:
             env = envs[k]
             g = graphs[env]
             vrgb, vdepth = self.load_pairs(*self._views(g))
@@ -422,12 +428,12 @@ class TCGATLocalizer(SearchesMap, Localizer):
             raise BackendError(
                 "tcgat: not trained: run topocli train --backend tcgat or give a checkpoint"
             )
-        rgb, depth = self._views(graph)
-        if self.uses_depth and self.depth_model is None and depth and depth[0] is None:
+        if self.uses_depth and self.depth_model is None and "depth" not in graph.modalities:
             raise BackendError(
-                f"tcgat: {graph.root or 'the map'}: its views have no depth; give a dataset "
-                "with depth or --depth-model FILE"
+                f"tcgat: {graph.source}: its views have no depth; give a dataset with depth "
+                "or --depth-model FILE"
             )
+        rgb, depth = self._views(graph)
         self.db = self.describe(*self.load_pairs(rgb, depth))
         self.index_map(self.db)
         self.reset()  # a new map: no window carried over from another
