@@ -2,6 +2,7 @@
 the non-local block, the cluster-similarity-masking
 encoder and its node sorting, the cosine triplet loss, and the model size of Table III."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -319,6 +320,31 @@ def test_the_explanation_places_each_node_at_its_position_sized_by_its_share():
     assert cosines == pytest.approx([24 / 25, 0.0])
 
 
+def test_the_explanation_draws_ranks_in_their_discs_cosines_over_their_lines_and_a_title():
+    from topocli_csmg.localizer import draw_explanation
+
+    canvas = np.full((296, 532, 3), 255, np.uint8)
+    centres = [[(60, 100), (180, 220)], [(340, 100), (460, 220)]]  # level lines, far apart
+    radii = [[20, 14], [20, 14]]
+    colours = [(200, 30, 30), (30, 30, 200)]
+    draw_explanation(canvas, centres, radii, [0.96, -0.12], colours, "query vs map view 3")
+    ink = (canvas != 255).any(axis=2)
+    assert ink[:30].any() and (canvas[:30] < 100).all(axis=2).any()  # a black title in its band
+    assert not ink[30:40].any()  # nothing else above the images
+    for b in (0, 1):
+        for k, (x, y) in enumerate(centres[b]):
+            box = canvas[y - 5 : y + 5, x - 5 : x + 5].reshape(-1, 3).astype(int)
+            near = np.abs(box - colours[k]).sum(axis=1) < 200  # the rank, in its node's colour
+            assert near.sum() >= 5, (b, k)
+    for k, ((x0, y), (x1, _)) in enumerate(zip(centres[0], centres[1], strict=True)):
+        label = canvas[y - 14 : y - 3, (x0 + x1) // 2 - 2 : (x0 + x1) // 2 + 32]
+        inked = (label != 255).any(axis=2)
+        assert inked.sum() >= 30, k  # the cosine's digits just above the line's midpoint
+        # thin anti-aliased strokes: hardly a pixel of a label is the full colour
+        assert (label == colours[k]).all(axis=2).sum() <= 4, k
+        assert not (canvas[y + 2 : y + 12, x0 + 30 : x1 - 30] != 255).any()  # none below it
+
+
 def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_dataset, cli, tmp_path):
     from topocli.core.images import read_rgb
 
@@ -348,6 +374,28 @@ def test_localize_explain_draws_the_scene_graph_matches(trained_csmg, tiny_datas
         bad.code == 2 and "draws no explanation pictures" in bad.err and "Traceback" not in bad.err
     )
     assert not (tmp_path / "s").exists()
+
+
+def test_a_query_of_another_size_is_read_at_the_maps_input_size(trained_csmg):
+    """Ω's length depends on the stage map's grid, so every query is resized to the input size
+    the map was described at: the same picture at twice that size (each pixel a 2 × 2 block,
+    which halving restores exactly) gets the same scores."""
+    import dataclasses
+
+    from topocli.core.images import read_rgb
+
+    ds, b, _, _ = trained_csmg
+    seq = ds.sequences(["test"])[0]
+    b.prepare(ds.environments[seq.env_id].graph)
+    frame, *_, last = list(seq.frames(b.modalities))
+    side = b.config.image_size
+    small = cv2.resize(read_rgb(frame.path), (side, side), interpolation=cv2.INTER_AREA)
+    big = np.repeat(np.repeat(small, 2, axis=0), 2, axis=1)
+    at_size = b.step(dataclasses.replace(frame, rgb=small, path=None)).scores
+    twice = b.step(dataclasses.replace(frame, rgb=big, path=None)).scores
+    assert len(at_size) == ds.environments[seq.env_id].graph.n_micro
+    assert np.allclose(twice, at_size, atol=1e-5)
+    assert not np.allclose(b.step(last).scores, at_size, atol=1e-3)  # another frame differs
 
 
 def test_bench_reports_csmg_descriptor_throughput_at_its_input_size():

@@ -107,6 +107,36 @@ def explanation_layout(
     return centres, radii, cosines
 
 
+def draw_explanation(canvas, centres, radii, cosines, colours, title: str) -> None:
+    """Draw :func:`explanation_layout`'s nodes on ``canvas`` (in place): node k of each image
+    a circle in colour k with its rank (k + 1) at its centre, the line between the two images'
+    nodes of rank k labelled with their cosine just above its midpoint, and ``title`` in the
+    band above the images; text in thin anti-aliased strokes."""
+    import cv2
+
+    for b in (0, 1):
+        for k, (pt, rad) in enumerate(zip(centres[b], radii[b], strict=True)):
+            cv2.circle(canvas, pt, rad, colours[k], 2, cv2.LINE_AA)
+            cv2.putText(
+                canvas,
+                str(k + 1),
+                (pt[0] - 4, pt[1] + 4),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                colours[k],
+                1,
+                cv2.LINE_AA,
+            )
+    for k, cos in enumerate(cosines):
+        a, b = centres[0][k], centres[1][k]
+        cv2.line(canvas, a, b, colours[k], 1, cv2.LINE_AA)
+        mid = ((a[0] + b[0]) // 2, (a[1] + b[1]) // 2 - 4)
+        cv2.putText(
+            canvas, f"{cos:.2f}", mid, cv2.FONT_HERSHEY_SIMPLEX, 0.35, colours[k], 1, cv2.LINE_AA
+        )
+    cv2.putText(canvas, title, (6, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+
+
 class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
     card = CARD
     devices = frozenset({"cpu", "cuda", "mps"})
@@ -336,43 +366,11 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
             for bgr in cv2.applyColorMap(levels, cv2.COLORMAP_TURBO)[:, 0]
         ]
         centres, radii, cosines = explanation_layout(g, side)
-        for b in (0, 1):
-            pts = centres[b]
-            for k in range(self.config.clusters):
-                pt, rad = pts[k], radii[b][k]
-                cv2.circle(canvas, pt, rad, colours[k], 2, cv2.LINE_AA)
-                cv2.putText(
-                    canvas,
-                    str(k + 1),
-                    (pt[0] - 4, pt[1] + 4),
-                    cv2.FONT_HERSHEY_SIMPLEX,
-                    0.4,
-                    colours[k],
-                    1,
-                    cv2.LINE_AA,
-                )
-        for k in range(self.config.clusters):
-            a, b = centres[0][k], centres[1][k]
-            cos = cosines[k]
-            cv2.line(canvas, a, b, colours[k], 1, cv2.LINE_AA)
-            mid = ((a[0] + b[0]) // 2, (a[1] + b[1]) // 2 - 4)
-            cv2.putText(
-                canvas,
-                f"{cos:.2f}",
-                mid,
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.35,
-                colours[k],
-                1,
-                cv2.LINE_AA,
-            )
         title = (
             f"query vs map view {int(micro)}: cos Omega {float(omega[0] @ omega[1]):.3f}, "
             f"semi-global {float(f[0] @ f[1]):.3f}"
         )
-        cv2.putText(
-            canvas, title, (6, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
-        )
+        draw_explanation(canvas, centres, radii, cosines, colours, title)
         return canvas
 
     # -- inference --------------------------------------------------------------------------
@@ -391,12 +389,6 @@ class CSMGLocalizer(StageMaps, SearchesMap, Localizer):
         timer = StageTimer()
         with timer("extract"):
             q_omega, q_f = self.describe(self.query_map(frame))
-        if q_omega.shape[1] != self.db_omega.shape[1]:
-            raise BackendError(
-                f"csmg: {frame.path or 'frame'}: its image size gives a global descriptor of "
-                f"{q_omega.shape[1]} dimensions, the map's {self.db_omega.shape[1]}; use a fixed "
-                "image_size"
-            )
         mode = self.config.retrieval
         if mode != "graph":
             return self.predict(q_f[0] if mode == "semi" else q_omega[0], timer)
