@@ -157,6 +157,8 @@ def test_backends_on_the_device_make_every_tensor_on_the_device_of_their_inputs(
     assert b.devices == {"cpu", "cuda", "mps"}
 
 
+# torch warns of every tensor it cannot copy into a meta parameter: what this test means to do
+@pytest.mark.filterwarnings("ignore:for .*copying from a non-meta parameter:UserWarning")
 @pytest.mark.parametrize("name", ["netvlad", "grnn", "csmg", "tcgat"])
 def test_a_checkpoint_trained_on_one_device_loads_on_another(name, tiny_dataset, tmp_path):
     """Trained on the CPU, loaded onto another device (``meta`` here: what a GPU would be):
