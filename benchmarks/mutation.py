@@ -96,6 +96,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_bench_train.py",
             "tests/test_published_weights.py",  # the published model's layer and WPCA
             "tests/test_subgraph_stepper.py",  # the k-hop window stepper (methods.subgraph)
+            "tests/test_pinned_numbers.py",  # every deterministic row's numbers (run last: slow)
             *BLOCKS,
         ],
     ),  # fmt: skip
@@ -116,6 +117,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_rerank.py",
             "tests/test_training_loop.py",
             "tests/test_nn_contracts.py",
+            "tests/test_pinned_numbers.py",
             *BLOCKS,
         ],
     ),  # fmt: skip

@@ -123,6 +123,21 @@ def test_augmentation_is_crops_then_lightness_copies_of_each_with_its_label():
     )
 
 
+def test_crops_of_the_whole_image_are_allowed_and_empty_or_larger_ones_refused():
+    """crop_scale is a crop's smallest side share, in (0, 1]: at 1 every crop is the image."""
+    from topocli.methods.place_classifier import PlaceClassifierConfig, augmented
+
+    img = np.arange(8 * 8 * 3, dtype=np.uint8).reshape(8, 8, 3)
+    cfg = PlaceClassifierConfig(augment=3, crop_scale=1.0)
+    out, _ = augmented([img], [0], cfg, np.random.default_rng(0))
+    assert len(out) == 4 and all(np.array_equal(o, img) for o in out)
+    for bad in (0.0, 1.01, -0.5):
+        with pytest.raises(ValueError, match=r"crop_scale in \(0, 1\] required"):
+            PlaceClassifierConfig(crop_scale=bad)
+    with pytest.raises(ValueError, match="augment >= 0"):
+        PlaceClassifierConfig(augment=-1)
+
+
 @pytest.mark.parametrize("spec", ["bovw", "transfer"])
 def test_classifier_heads_learn_a_tiny_separable_problem(spec, one_thread):
     """The thesis's trained layers (BoVW's leaky-ReLU network, the transfer head) on encoded

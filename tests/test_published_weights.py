@@ -185,6 +185,24 @@ def test_patch_descriptors_shortlist_and_reranked_orders_are_the_authors(publish
             assert order.tolist() == ref[key]["reranked"][q], (scorer, q)
 
 
+def test_a_published_assignment_bias_is_used_and_the_model_recorded_as_published(
+    published, images, tmp_path
+):
+    """NetVLAD v2 checkpoints carry the soft-assignment's bias: it is the layer's bias (v1's
+    absent one is zero), and the model is recorded as published, with its file and layout."""
+    sd = {k: torch.from_numpy(v) for k, v in _weights().items()}
+    bias = torch.linspace(-2.0, 2.0, K)
+    path = tmp_path / "v2.pth.tar"
+    torch.save({"state_dict": {**sd, "pool.conv.bias": bias}}, path)
+    v2, feats = _descriptor(path, images)
+    v1, _ = _descriptor(published["patchnetvlad"], images)
+    assert torch.equal(v2.layer.conv.bias.cpu(), bias)
+    assert torch.equal(v1.layer.conv.bias.cpu(), torch.zeros(K))
+    assert not np.allclose(v2.describe(feats), v1.describe(feats), atol=1e-3)
+    assert v2.pca_info == {"dim": PCS, "published": True}
+    assert v2.train_info == {"mode": "published", "weights": str(path), "layout": "patchnetvlad"}
+
+
 def test_a_checkpoint_of_another_layout_is_one_line(tmp_path):
     odd = tmp_path / "odd.pth"
     torch.save({"state_dict": {"fc.weight": torch.zeros(2, 2)}}, odd)

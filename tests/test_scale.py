@@ -194,6 +194,19 @@ def test_a_window_as_large_as_the_graph_steps_exactly_like_the_full_graph(tiny_d
         "steps": 8,
     }  # re-localised on the first frame only
     assert set(w.timings) >= {"extract", "localize"} and set(a.timings) >= {"extract", "localize"}
+    # the window starts above subgraph_above macro nodes, not at it
+    for above, windowed_ in ((graph.n_macro, False), (graph.n_macro - 1, True)):
+        edge = GRNNLocalizer(dataclasses.replace(full.config, subgraph_above=above))
+        edge.load_state_dict(full.state_dict())
+        edge.prepare(graph)
+        assert (edge.windows is not None) == windowed_, above
+    # a frame held in memory (no file to key a cache by) is localized as from its file
+    frame = list(seq.frames(full.modalities))[8]
+    full.reset()
+    from_file = full.step(frame).scores
+    full.reset()
+    in_memory = full.step(dataclasses.replace(frame, path=None)).scores
+    assert np.allclose(in_memory, from_file, atol=1e-5)  # a batch of one against the cache's
 
 
 def test_a_small_window_scores_only_its_nodes_and_relocalises_when_lost(tiny_dataset):
