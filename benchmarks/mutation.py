@@ -229,6 +229,15 @@ def draw_sample(d: Path, n: int, seed: int = 0) -> list[str]:
     return picked
 
 
+def share_sample(d: Path, other: Path) -> list[str]:
+    """Give copy ``d`` the sample of copy ``other``: the mutants of it that ``d`` also has (the
+    score of the same mutants under other code or tests; a changed function's may differ)."""
+    ours = set(mutant_names(d))
+    picked = [n for n in (other / "sample.txt").read_text().split() if n in ours]
+    (d / "sample.txt").write_text("".join(f"{n}\n" for n in picked))
+    return picked
+
+
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """The 95 % Wilson score interval of a proportion k / n."""
     if n == 0:
@@ -296,6 +305,10 @@ def main() -> None:
     )
     ap.add_argument("--sample-seed", type=int, default=0)
     ap.add_argument(
+        "--same-sample-as",
+        help="with --sample: the sample of this other copy (its mutants that this copy has)",
+    )
+    ap.add_argument(
         "--copy", help="the scratch copy's folder under .mutation (one group; default: its name)"
     )
     ap.add_argument(
@@ -331,6 +344,8 @@ def main() -> None:
                                cwd=d, env=env, stdout=subprocess.DEVNULL, check=False)  # fmt: skip
                 if not mutant_names(d):
                     sys.exit(f"mutation: mutmut generated no mutants in {d}")
+            if args.same_sample_as and not (d / "sample.txt").is_file():
+                share_sample(d, WORK / args.same_sample_as)
             names = draw_sample(d, args.sample, args.sample_seed)
         subprocess.run([mutmut, "run", "--max-children", str(args.jobs), *names], cwd=d, env=env)
         all_scores.update(scores(d, set(names) if args.sample else None))

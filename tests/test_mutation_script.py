@@ -74,3 +74,14 @@ def test_a_named_copy_mutates_only_the_modules_asked_for(tmp_path, monkeypatch):
     default = m.scratch("features")
     assert default == tmp_path / "features"
     assert 'only_mutate = ["topocli/features/*"]' in (default / "pyproject.toml").read_text()
+
+
+def test_a_copy_can_take_the_mutants_of_another_copys_sample(tmp_path):
+    m = _script()
+    names = {f"topocli.m.x_f__mutmut_{i}": None for i in range(1, 11)}
+    old = _copy(tmp_path / "old", names)
+    picked = m.draw_sample(old, 4, seed=1)
+    new = _copy(tmp_path / "new", {k: None for k in list(names)[:7]})  # a function changed
+    shared = m.share_sample(new, old)
+    assert shared == [n for n in picked if n in list(names)[:7]] and 0 < len(shared) < 4
+    assert m.draw_sample(new, 4, seed=99) == shared  # kept for the run and its resumption
