@@ -417,3 +417,48 @@ def test_a_training_free_gc_fits_its_wpca_per_map_on_gc_pca_samples(tiny_dataset
     trained = {**cfg, "gc_train": True}
     keys = [GRNNLocalizer(GRNNConfig(**{**trained, "gc_pca_samples": n})) for n in (40, 50)]
     assert keys[0].training_key() != keys[1].training_key()
+
+
+def test_a_trained_gc_module_is_fitted_on_the_training_sets(tiny_dataset, monkeypatch):
+    """With gc_train, GRNN's fit trains the GC module's NetVLAD on the data and sets the
+    network trained on (the module's own training is NetVLAD's, tested there), its state
+    beside the network's, and records the seconds it took."""
+    from topocli.methods.rerank.consistency import GeometricConsistency
+
+    ds = load_dataset(tiny_dataset)
+    loc = GRNNLocalizer(GRNNConfig(**{**SMALL, "rerank": "gc", "gc_train": True, "epochs": 1}))
+    loc.work_dir = tiny_dataset.parent / "state"
+    seen = []
+
+    def fit(self, data, sets, progress=None, work_dir=None):
+        seen.append((data, list(sets), work_dir))
+        return 2.5
+
+    monkeypatch.setattr(GeometricConsistency, "fit", fit)
+    loc.fit(ds, ["train"])
+    assert seen == [(ds, ["train"], loc.work_dir)]
+    assert loc.train_info["gc_seconds"] == 2.5
+
+
+def test_an_epoch_record_is_the_mean_loss_over_the_frames_it_counted(tiny_dataset, monkeypatch):
+    """A graph localizer's epoch: the loss averaged over every frame of every batch that
+    counts in it, and the number of those frames."""
+    from topocli.methods.graph_localizer import GraphLocalizer
+
+    ds = load_dataset(tiny_dataset)
+    loc = GRNNLocalizer(
+        GRNNConfig(**{**SMALL, "epochs": 1, "batch_sequences": 1, "validation": 0.0})
+    )
+    batches = []
+    original = GraphLocalizer._train_batch
+
+    def spy(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        batches.append(out)
+        return out
+
+    monkeypatch.setattr(GraphLocalizer, "_train_batch", spy)
+    (epoch,) = loc.fit(ds, ["train", "tr-t", "tr-a"]).history  # three sequences, one a batch
+    assert len(batches) >= 2 and all(n > 0 for _, n in batches)
+    assert epoch["samples"] == sum(n for _, n in batches)
+    assert epoch["loss"] == pytest.approx(sum(t for t, _ in batches) / epoch["samples"])

@@ -559,3 +559,23 @@ def test_a_map_s_input_size_is_resolved_against_its_first_view(tmp_path):
     loc = NetVLADLocalizer(NetVLADConfig(train=False, image_size="long:128", clusters=4))
     loc.prepare(g)
     assert loc.input_hw == (96, 128)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_the_per_graph_log_softmax_keeps_the_logits_dtype_and_normalises_each_graph(dtype):
+    """GOLN's and ST-GLN's output: a log-softmax over each graph's nodes, in the logits' own
+    dtype (bf16 under mixed precision; float64 here by hand)."""
+    from helpers import log_softmax_per_graph, make_graph
+
+    from topocli.methods.layers.graph import GraphBatch
+
+    batch = GraphBatch.of([make_graph(3, [(0, 1), (1, 2)]), make_graph(2, [(0, 1)])], ops=("adj",))
+    logits = torch.linspace(-3.0, 4.0, batch.n_nodes, dtype=torch.float64) ** 2
+    got = batch.log_softmax(logits.to(dtype))
+    assert got.dtype == dtype
+    seg = batch.segment.numpy()
+    want = log_softmax_per_graph(logits.to(dtype).double().numpy(), seg)
+    tol = 1e-12 if dtype == torch.float64 else 0.1
+    np.testing.assert_allclose(got.double().numpy(), want, atol=tol)
+    for g in range(batch.n_graphs):
+        assert float(got[batch.segment == g].double().exp().sum()) == pytest.approx(1.0, abs=tol)
