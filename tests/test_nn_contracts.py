@@ -579,3 +579,51 @@ def test_the_per_graph_log_softmax_keeps_the_logits_dtype_and_normalises_each_gr
     np.testing.assert_allclose(got.double().numpy(), want, atol=tol)
     for g in range(batch.n_graphs):
         assert float(got[batch.segment == g].double().exp().sum()) == pytest.approx(1.0, abs=tol)
+
+
+def test_the_per_graph_log_softmax_is_shifted_by_each_graphs_largest_logit():
+    """exp() of float32 logits near 100 overflows: each graph's logits are shifted by their
+    maximum first, so large logits give the same log-probabilities as small ones."""
+    from helpers import make_graph
+
+    from topocli.methods.layers.graph import GraphBatch
+
+    batch = GraphBatch.of([make_graph(3, [(0, 1), (1, 2)]), make_graph(2, [(0, 1)])], ops=("adj",))
+    small = torch.tensor([0.0, 1.0, 2.0, 0.5, -0.5])
+    big = batch.log_softmax(small + 100.0 * (batch.segment + 1))  # +100 and +200 per graph
+    assert torch.isfinite(big).all()
+    assert torch.allclose(big, batch.log_softmax(small), atol=1e-5)
+
+
+def test_a_batch_moved_to_another_device_keeps_every_operator_in_its_place():
+    """``GraphBatch.to`` (a device index counts as another device): each operator, the node
+    positions and headings moved as they are, a fresh memo; the same device returns itself."""
+    from helpers import make_graph
+
+    from topocli.methods.layers.graph import GraphBatch
+
+    graphs = [make_graph(3, [(0, 1), (1, 2)], views=2), make_graph(2, [(0, 1)], views=2)]
+    batch = GraphBatch.of(graphs, ops=("mean", "gcn", "adj", "cheb"))
+    batch.memo["x"] = 1
+    assert batch.to("cpu") is batch
+    moved = batch.to("cpu:0")
+    assert moved is not batch and moved.memo == {}
+    for name in ("mean_op", "gcn_op", "adj_op", "cheb_op"):
+        a, b = getattr(batch, name), getattr(moved, name)
+        assert torch.equal(a.to_dense(), b.to_dense()), name
+    for name in ("segment", "position", "yaw"):
+        assert torch.equal(getattr(batch, name), getattr(moved, name)), name
+    assert np.array_equal(moved.offsets, batch.offsets)
+    assert np.array_equal(moved.macro_of, batch.macro_of)
+    # the operators differ from one another, so a field out of place would show
+    assert not torch.equal(batch.mean_op.to_dense(), batch.gcn_op.to_dense())
+
+
+def test_netvlad_settings_take_their_smallest_values():
+    from topocli.methods.retrieval import NetVLADConfig
+
+    NetVLADConfig(clusters=2, pca_patch=1, pca_dim=0)  # the smallest allowed
+    with pytest.raises(ValueError, match="clusters must be >= 2"):
+        NetVLADConfig(clusters=1)
+    with pytest.raises(ValueError, match="pca_patch >= 1"):
+        NetVLADConfig(pca_patch=0)
