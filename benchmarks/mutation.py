@@ -123,6 +123,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
     ),  # fmt: skip
 }
 
+TIMEOUT_CONSTANT = 60.0  # seconds; see scratch()
 STATUS = {1: "killed", 3: "killed", 0: "survived", 36: "timeout", 24: "timeout", -24: "timeout"}
 
 
@@ -189,6 +190,10 @@ def scratch(
         "use_git_change_detection": False,
         "also_copy": ["benchmarks"],
         "timeout_multiplier": timeout_multiplier,
+        # seconds added to a mutant's estimated test time: mutmut times each test's call, not
+        # the module fixtures it sets up (a trained network, the pinned numbers' compare), so
+        # without it a mutant reaching such a test ran out of CPU time and counted as a timeout
+        "timeout_constant": TIMEOUT_CONSTANT,
     }
     text = (ROOT / "pyproject.toml").read_text() + "\n[tool.mutmut]\n"
     text += "".join(f"{k} = {json.dumps(v)}\n" for k, v in settings.items())

@@ -71,6 +71,7 @@ def test_a_named_copy_mutates_only_the_modules_asked_for(tmp_path, monkeypatch):
     settings = (d / "pyproject.toml").read_text().split("[tool.mutmut]")[1]
     assert 'only_mutate = ["topocli/features/published.py"]' in settings
     assert "tests/test_published_weights.py" in settings  # the group's tests stay
+    assert "timeout_constant = 60.0" in settings  # module fixtures are not in test durations
     default = m.scratch("features")
     assert default == tmp_path / "features"
     assert 'only_mutate = ["topocli/features/*"]' in (default / "pyproject.toml").read_text()
