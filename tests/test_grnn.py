@@ -462,3 +462,16 @@ def test_an_epoch_record_is_the_mean_loss_over_the_frames_it_counted(tiny_datase
     assert len(batches) >= 2 and all(n > 0 for _, n in batches)
     assert epoch["samples"] == sum(n for _, n in batches)
     assert epoch["loss"] == pytest.approx(sum(t for t, _ in batches) / epoch["samples"])
+
+
+def test_truncated_back_propagation_sums_the_loss_of_every_window(tiny_dataset):
+    """With the weights held still (lr 0, no dropout) the state carried across windows makes
+    the epoch's loss the same whatever the window: every window's loss is summed, not only
+    the last one's."""
+    ds = load_dataset(tiny_dataset)
+    losses = []
+    for window in (3, 1000):
+        cfg = {**SMALL, "epochs": 1, "lr": 0.0, "weight_decay": 0.0, "validation": 0.0}
+        loc = GRNNLocalizer(GRNNConfig(**cfg, window=window), seed=0)
+        losses.append(loc.fit(ds, ["train"]).history[0]["loss"])
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
