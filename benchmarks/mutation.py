@@ -117,6 +117,7 @@ GROUPS: dict[str, tuple[list[str], list[str]]] = {
             "tests/test_rerank.py",
             "tests/test_training_loop.py",
             "tests/test_nn_contracts.py",
+            "tests/test_backend.py",  # every backend's seed and its settings' messages
             "tests/test_pinned_numbers.py",
             *BLOCKS,
         ],

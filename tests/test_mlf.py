@@ -6,6 +6,8 @@ features or PCA. Paper: S. Felicioni, B. M. Rizzo, C. Tortorici, G. Costante, "V
 Topological Localization for MAVs", §III-B1 (MLF) and §III-C2 (PCA fitted on the training
 graphs' node features)."""
 
+import time
+
 import numpy as np
 import pytest
 from helpers import assert_checkpoint_reproduces
@@ -87,7 +89,9 @@ def test_scores_are_the_cosine_of_pca_features_fitted_on_the_training_graphs(
     the cosine."""
     ds = load_dataset(tiny_dataset)
     loc = MLFLocalizer(MLFConfig(feature_dim=16))
-    loc.fit(ds, ["train"])
+    t0 = time.perf_counter()
+    report = loc.fit(ds, ["train"])
+    assert report.epochs == 1 and 0.0 < report.seconds <= time.perf_counter() - t0
     train_envs = dict.fromkeys(s.env_id for s in ds.sequences(["train"]))
     n_views = sum(ds.environments[e].graph.n_micro for e in train_envs)
     assert loc.train_info == {"environments": len(train_envs), "node_images": n_views}
