@@ -561,15 +561,22 @@ def test_a_map_s_input_size_is_resolved_against_its_first_view(tmp_path):
     assert loc.input_hw == (96, 128)
 
 
+def _two_paths(views: int = 1) -> list:
+    """A batch's two graphs: paths of three and of two places."""
+    from helpers import make_graph
+
+    return [make_graph(3, [(0, 1), (1, 2)], views=views), make_graph(2, [(0, 1)], views=views)]
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
 def test_the_per_graph_log_softmax_keeps_the_logits_dtype_and_normalises_each_graph(dtype):
     """GOLN's and ST-GLN's output: a log-softmax over each graph's nodes, in the logits' own
     dtype (bf16 under mixed precision; float64 here by hand)."""
-    from helpers import log_softmax_per_graph, make_graph
+    from helpers import log_softmax_per_graph
 
     from topocli.methods.layers.graph import GraphBatch
 
-    batch = GraphBatch.of([make_graph(3, [(0, 1), (1, 2)]), make_graph(2, [(0, 1)])], ops=("adj",))
+    batch = GraphBatch.of(_two_paths(), ops=("adj",))
     logits = torch.linspace(-3.0, 4.0, batch.n_nodes, dtype=torch.float64) ** 2
     got = batch.log_softmax(logits.to(dtype))
     assert got.dtype == dtype
@@ -584,11 +591,9 @@ def test_the_per_graph_log_softmax_keeps_the_logits_dtype_and_normalises_each_gr
 def test_the_per_graph_log_softmax_is_shifted_by_each_graphs_largest_logit():
     """exp() of float32 logits near 100 overflows: each graph's logits are shifted by their
     maximum first, so large logits give the same log-probabilities as small ones."""
-    from helpers import make_graph
-
     from topocli.methods.layers.graph import GraphBatch
 
-    batch = GraphBatch.of([make_graph(3, [(0, 1), (1, 2)]), make_graph(2, [(0, 1)])], ops=("adj",))
+    batch = GraphBatch.of(_two_paths(), ops=("adj",))
     small = torch.tensor([0.0, 1.0, 2.0, 0.5, -0.5])
     big = batch.log_softmax(small + 100.0 * (batch.segment + 1))  # +100 and +200 per graph
     assert torch.isfinite(big).all()
@@ -598,12 +603,9 @@ def test_the_per_graph_log_softmax_is_shifted_by_each_graphs_largest_logit():
 def test_a_batch_moved_to_another_device_keeps_every_operator_in_its_place():
     """``GraphBatch.to`` (a device index counts as another device): each operator, the node
     positions and headings moved as they are, a fresh memo; the same device returns itself."""
-    from helpers import make_graph
-
     from topocli.methods.layers.graph import GraphBatch
 
-    graphs = [make_graph(3, [(0, 1), (1, 2)], views=2), make_graph(2, [(0, 1)], views=2)]
-    batch = GraphBatch.of(graphs, ops=("mean", "gcn", "adj", "cheb"))
+    batch = GraphBatch.of(_two_paths(views=2), ops=("mean", "gcn", "adj", "cheb"))
     batch.memo["x"] = 1
     assert batch.to("cpu") is batch
     moved = batch.to("cpu:0")
