@@ -818,9 +818,12 @@ def test_random_backbones_are_seed_0_networks_and_say_so_from_the_callers_line()
         "backbone resnet18: no weights given, using RANDOM initialisation; results will not be "
         "comparable to the papers (pass --weights FILE with a torchvision checkpoint)"
     )
-    # attributed to the caller, not to topocli (on mutmut's mutated copy, its trampoline calls)
+    # attributed to the caller, not to topocli (where mutmut mutated create_backbone, its
+    # trampoline is the caller)
     tool = sys.modules.get("mutmut.mutation.trampoline")
-    assert w.filename == (tool.__file__ if tool else __file__)
+    module = sys.modules[create_backbone.__module__]
+    mutated = tool is not None and any("create_backbone__mutmut" in k for k in vars(module))
+    assert w.filename == (tool.__file__ if mutated else __file__)
     with torch.random.fork_rng():
         torch.manual_seed(0)
         want = ResNet(18).state_dict()
