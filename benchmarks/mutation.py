@@ -168,13 +168,17 @@ def scratch(
     if code_from is not None:  # the whole tree of that revision: its code under its tests
         src = d / ".tree"
         src.mkdir()
-        _extract(code_from, ["topocli", "plugins", "tests", "benchmarks"], src)
+        _extract(code_from, ["topocli", "plugins", "tests", "benchmarks", "Makefile"], src)
     shutil.copytree(src / "topocli", d / "topocli", ignore=ignore)
     # some tests load a benchmark script (the thesis split); mutmut runs them from mutants/
     shutil.copytree(src / "benchmarks", d / "benchmarks", ignore=ignore)
     plugins = sorted(p.name for p in (src / "plugins").iterdir() if p.is_dir())
     for name in plugins:
         shutil.copytree(src / "plugins" / name, d / name, ignore=ignore)
+    # tests/test_backend.py reads the Makefile's demo list and the plugins' sources as text (the
+    # mutated plugins are the top-level copies above; this tree is only read)
+    shutil.copytree(src / "plugins", d / "plugins", ignore=ignore)
+    shutil.copy2(src / "Makefile", d / "Makefile")
     if tests_from is None:
         shutil.copytree(src / "tests", d / "tests", ignore=ignore)
     else:
@@ -189,7 +193,7 @@ def scratch(
         "pytest_add_cli_args": ["-p", "no:randomly", "-q", "-x"],
         "process_isolation": "forkserver",
         "use_git_change_detection": False,
-        "also_copy": ["benchmarks"],
+        "also_copy": ["benchmarks", "plugins", "Makefile"],
         "timeout_multiplier": timeout_multiplier,
         # seconds added to a mutant's estimated test time: mutmut times each test's call, not
         # the module fixtures it sets up (a trained network, the pinned numbers' compare), so

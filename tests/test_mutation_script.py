@@ -72,6 +72,10 @@ def test_a_named_copy_mutates_only_the_modules_asked_for(tmp_path, monkeypatch):
     assert 'only_mutate = ["topocli/features/published.py"]' in settings
     assert "tests/test_published_weights.py" in settings  # the group's tests stay
     assert "timeout_constant = 60.0" in settings  # module fixtures are not in test durations
+    # what tests/test_backend.py reads as text: the demo's backend list, the plugins' sources
+    assert (d / "Makefile").read_text() == (Path(m.ROOT) / "Makefile").read_text()
+    assert (d / "plugins" / "topocli_grnn" / "__init__.py").is_file()
+    assert '"plugins", "Makefile"]' in settings  # and mutmut copies them into mutants/
     default = m.scratch("features")
     assert default == tmp_path / "features"
     assert 'only_mutate = ["topocli/features/*"]' in (default / "pyproject.toml").read_text()
