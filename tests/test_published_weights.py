@@ -301,3 +301,79 @@ def test_localize_with_a_bad_weights_file_is_one_line(cli, tmp_path, tiny_datase
     lines = [ln for ln in r.err.strip().splitlines() if "bad.pth" in ln]
     assert lines and "cannot read weights" in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_a_model_describes_its_layout_clusters_and_wpca(published):
+    assert read_published_netvlad(published["patchnetvlad"]).describe() == (
+        f"patchnetvlad layout: VGG16 conv5_3, NetVLAD K={K}, WPCA to {PCS}"
+    )
+    assert read_published_netvlad(published["pytorch-netvlad"]).describe() == (
+        f"pytorch-netvlad layout: VGG16 conv5_3, NetVLAD K={K}"
+    )
+
+
+def test_a_matlab_model_in_double_precision_is_held_in_float32_and_keeps_its_path(
+    published, tmp_path
+):
+    """MATLAB saves doubles by default: the model is held in float32 (the published WPCA is
+    512 MB as such), with the same numbers as the single-precision file."""
+    path = tmp_path / "double.mat"
+    _write_mat(path, {k: v.astype(np.float64) for k, v in _weights().items()})
+    m, ref = read_published_netvlad(path), read_published_netvlad(published["hloc"])
+    assert m.path == path and m.layout == "hloc"
+    for name in ("assign_weight", "centroids", "wpca_weight", "wpca_bias"):
+        a = getattr(m, name)
+        assert a.dtype == np.float32 and np.array_equal(a, getattr(ref, name)), name
+    assert all(v.dtype == torch.float32 for v in m.backbone.values())
+
+
+def test_a_matlab_file_that_is_not_the_hloc_net_says_what_it_lacks(tmp_path):
+    from scipy.io import savemat
+
+    other = tmp_path / "other.mat"
+    savemat(str(other), {"x": np.zeros(3)})
+    with pytest.raises(InputError) as e:
+        read_published_netvlad(other)
+    assert str(e.value) == (
+        f"{other}: not a MATLAB NetVLAD model (hloc layout: a 'net' struct with 'layers'; "
+        "KeyError: 'net')"
+    )
+    short = tmp_path / "short.mat"
+    relu = {"type": "relu", "weights": np.array([], dtype=object)}
+    savemat(str(short), {"net": {"layers": _cell(*[relu] * 5)}})
+    with pytest.raises(InputError) as e:
+        read_published_netvlad(short)
+    assert str(e.value) == (
+        f"{short}: a 'net' of 5 layers; the hloc layout has VGG16's 29, then the NetVLAD core "
+        "at layer 30"
+    )
+
+
+def test_a_wpca_bias_of_another_length_is_refused_by_name(tmp_path):
+    sd = {k: torch.from_numpy(v) for k, v in _weights().items()}
+    path = tmp_path / "bias.pth.tar"
+    torch.save({"state_dict": {**sd, "WPCA.0.bias": torch.zeros(PCS + 1)}}, path)
+    with pytest.raises(InputError) as e:
+        read_published_netvlad(path)
+    assert str(e.value) == (
+        f"{path}: a NetVLAD checkpoint (patchnetvlad layout) with a WPCA bias of shape ({PCS + 1},)"
+    )
+
+
+@pytest.mark.parametrize("wrap", ["outer", "inner"])
+def test_a_checkpoint_trained_under_data_parallel_reads_as_the_plain_one(published, tmp_path, wrap):
+    """nn.DataParallel adds ``module.``: around the whole model, or (Patch-NetVLAD's training)
+    around the encoder and the pool."""
+    sd = {k: torch.from_numpy(v) for k, v in _weights().items()}
+    if wrap == "outer":
+        sd = {f"module.{k}": v for k, v in sd.items()}
+    else:
+        sd = {k.replace(".", ".module.", 1): v for k, v in sd.items()}
+    path = tmp_path / f"{wrap}.pth.tar"
+    torch.save({"state_dict": sd}, path)
+    m, ref = read_published_netvlad(path), read_published_netvlad(published["patchnetvlad"])
+    assert m is not None and m.layout == "patchnetvlad"
+    assert m.backbone.keys() == ref.backbone.keys()
+    assert all(torch.equal(m.backbone[k], ref.backbone[k]) for k in ref.backbone)
+    for name in ("assign_weight", "centroids", "wpca_weight", "wpca_bias"):
+        assert np.array_equal(getattr(m, name), getattr(ref, name)), name
