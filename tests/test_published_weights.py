@@ -214,8 +214,12 @@ def test_a_checkpoint_of_another_layout_is_one_line(tmp_path):
     state |= {f"encoder.{i}.bias": torch.zeros(1) for i in CONVS[:-1]}
     torch.save({"state_dict": {**state, "pool.centroids": torch.zeros(K, 512),
                                "pool.conv.weight": torch.zeros(K, 512, 1, 1)}}, cut)  # fmt: skip
-    with pytest.raises(InputError, match=r"cut\.pth: .*without encoder\.28\.weight"):
+    with pytest.raises(InputError) as e:
         read_published_netvlad(cut)
+    assert str(e.value) == (
+        f"{cut}: a NetVLAD checkpoint (pytorch-netvlad layout) without encoder.28.weight: its "
+        "encoder is not VGG16 cut after conv5_3"
+    )
     mat = tmp_path / "other.mat"
     from scipy.io import savemat
 
@@ -377,3 +381,27 @@ def test_a_checkpoint_trained_under_data_parallel_reads_as_the_plain_one(publish
     assert all(torch.equal(m.backbone[k], ref.backbone[k]) for k in ref.backbone)
     for name in ("assign_weight", "centroids", "wpca_weight", "wpca_bias"):
         assert np.array_equal(getattr(m, name), getattr(ref, name)), name
+
+
+def test_an_encoder_that_goes_past_conv5_3_is_refused_by_name(tmp_path):
+    sd = {k: torch.from_numpy(v) for k, v in _weights().items()}
+    path = tmp_path / "long.pth.tar"
+    torch.save({"state_dict": {**sd, "encoder.30.weight": torch.zeros(1)}}, path)
+    with pytest.raises(InputError) as e:
+        read_published_netvlad(path)
+    assert str(e.value) == (
+        f"{path}: a NetVLAD checkpoint (patchnetvlad layout) whose encoder goes past conv5_3 "
+        "(encoder.30.weight); topocli reads VGG16 cut after conv5_3"
+    )
+
+
+def test_a_safetensors_file_is_a_backbone_and_not_opened_by_the_torch_loader(tmp_path, monkeypatch):
+    """Published models come in their authors' layouts (.pth.tar, .mat); a .safetensors file is
+    a backbone's weights, read by the backbone's safetensors loader only."""
+    from safetensors.torch import save_file
+
+    sd = {k: torch.from_numpy(v).contiguous() for k, v in _weights().items()}
+    path = tmp_path / "netvlad.safetensors"
+    save_file(sd, str(path))
+    seen = _counting_loads(monkeypatch)
+    assert read_published_netvlad(path) is None and seen == []

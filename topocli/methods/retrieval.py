@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,6 +127,14 @@ _MAP_FITS: dict[str, tuple[dict[str, np.ndarray], dict]] = {}
 MAP_FITS_KEPT = 64
 
 
+def _read_only(a: np.ndarray) -> torch.Tensor:
+    """A tensor over ``a`` without a copy, also where ``a`` is frozen (a published WPCA, 512 MB:
+    only read here, so torch's warning about non-writable arrays does not apply)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "The given NumPy array is not writable")
+        return torch.from_numpy(a)
+
+
 class NetVLADDescriptor(StageMaps, SearchesMap):
     """NetVLAD descriptors of a map and its queries — local stage maps from the feature cache,
     the NetVLAD layer (k-means initialised, optionally triplet-trained), WPCA — with no
@@ -169,12 +178,12 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
 
     def _use_published(self, m) -> None:
         """The published model's NetVLAD layer and WPCA (y = W v + b, then L2), frozen."""
-        dev = self.layer.centroids.device
+        # copies of the frozen (read-only) arrays: copy_ moves them to the layer's device
         with torch.no_grad():
-            self.layer.centroids.copy_(torch.from_numpy(m.centroids).to(dev))
-            self.layer.conv.weight.copy_(torch.from_numpy(m.assign_weight)[:, :, None, None])
+            self.layer.centroids.copy_(torch.tensor(m.centroids))
+            self.layer.conv.weight.copy_(torch.tensor(m.assign_weight)[:, :, None, None])
             bias = m.assign_bias if m.assign_bias is not None else np.zeros(m.clusters, np.float32)
-            self.layer.conv.bias.copy_(torch.from_numpy(bias).to(dev))
+            self.layer.conv.bias.copy_(torch.tensor(bias))
         if m.wpca_weight is not None:
             kd = m.wpca_weight.shape[1]
             self.pca_mean = np.zeros(kd, np.float32)
@@ -204,11 +213,11 @@ class NetVLADDescriptor(StageMaps, SearchesMap):
                 ]
             )
         if self.pca_proj is not None:  # in torch: see PCAProjection.transform
-            t = (torch.from_numpy(out) - torch.from_numpy(self.pca_mean)) @ torch.from_numpy(
+            t = (torch.from_numpy(out) - torch.from_numpy(self.pca_mean)) @ _read_only(
                 self.pca_proj
             )
             if self.pca_bias is not None:
-                t = t + torch.from_numpy(self.pca_bias)
+                t = t + _read_only(self.pca_bias)
             out = torch.nn.functional.normalize(t, dim=1, eps=1e-12).numpy()
         return out.astype(np.float32)
 
