@@ -2,6 +2,8 @@
 the non-local block, the cluster-similarity-masking
 encoder and its node sorting, the cosine triplet loss, and the model size of Table III."""
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -226,7 +228,9 @@ def test_csmg_training_records_its_samples_and_settings(trained_csmg):
 
     ds = trained_csmg[0]
     b = create_backend("csmg", params={"csmg": {**FAST, "batch_size": 2, "epochs": 1}})
+    t0 = time.perf_counter()
     report = b.fit(ds)
+    assert report.epochs == 1 and 0.0 < report.seconds <= time.perf_counter() - t0
     per_epoch = b.train_info["schedule"]["anchors_per_epoch"]
     assert per_epoch > 2 and [h["samples"] for h in report.history] == [per_epoch]
     info = b.train_info

@@ -89,17 +89,24 @@ def test_through_the_registry(tmp_path):
         unregister("hog")
 
 
+BLOCK = (
+    "width and height must hold at least one block (32 pixels: pixels_per_cell × cells_per_block)"
+)
+POSITIVE = "pixels_per_cell and cells_per_block must be positive"
+
+
 @pytest.mark.parametrize(
-    "bad",
+    ("bad", "message"),
     [
-        {"width": 31, "height": 32, "pixels_per_cell": 16, "cells_per_block": 2},
-        {"height": 8},
-        {"orientations": 0},
-        {"pixels_per_cell": 0},
-        {"cells_per_block": 0},
-        {"block_norm": "L3"},
+        ({"width": 31, "height": 32, "pixels_per_cell": 16, "cells_per_block": 2}, BLOCK),
+        ({"height": 8}, BLOCK),
+        ({"orientations": 0}, "orientations must be positive"),
+        ({"pixels_per_cell": 0}, POSITIVE),
+        ({"cells_per_block": 0}, POSITIVE),
+        ({"block_norm": "L3"}, "block_norm must be one of L1, L1-sqrt, L2, L2-Hys"),
     ],
 )
-def test_config_validation(bad):
-    with pytest.raises(ValueError):
+def test_config_validation(bad, message):
+    with pytest.raises(ValueError) as e:
         HogConfig(**bad)
+    assert str(e.value) == message

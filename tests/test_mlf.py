@@ -148,3 +148,22 @@ def test_untrained_row_says_so_and_bad_config_is_refused(tiny_dataset):
     for bad in ({"pca_on": "x"}, {"normalize": "l1"}, {"feature_dim": -1}):
         with pytest.raises(ValueError):
             MLFConfig(**bad)
+
+
+def test_image_size_reaches_the_feature_spec_and_empty_training_sets_are_named():
+    """``image_size`` (the images' own size by default) is the size the backbone reads; a
+    fit on sets without sequences says so by the backend's name."""
+    from types import SimpleNamespace
+
+    from topocli.core.errors import BackendError
+
+    assert MLFLocalizer().provider.extractor.spec.image_size is None
+    assert MLFLocalizer(MLFConfig(image_size=96)).provider.extractor.spec.image_size == 96
+    assert MLFLocalizer(MLFConfig(image_size="64x96")).provider.extractor.spec.image_size == (
+        64,
+        96,
+    )
+    empty = SimpleNamespace(sequences=lambda sets: [])
+    with pytest.raises(BackendError) as e:
+        MLFLocalizer().fit(empty)
+    assert str(e.value) == "mlf: the training sets have no sequences"

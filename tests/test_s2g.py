@@ -407,3 +407,25 @@ def test_rrf_with_odometry_refuses_frames_without_poses(cli, tiny_dataset):
             "localize", "--backend", backend, tiny_dataset, "--set", "test", *args, "--out", out
         )
         assert r.code == 0, r.err
+
+
+def test_knn_votes_and_breaks_ties_by_each_places_nearest_distance_by_hand():
+    """k-NN votes, plus half a vote scaled by each place's nearest training histogram (1 at
+    distance 0, 0 at the largest nearest distance or for a place without histograms); where
+    every nearest distance is 0 each place gets the whole half vote."""
+    import warnings
+
+    from topocli.backends import create_backend
+
+    b = create_backend("s2g:knn", params={"s2g": {"k": 1}})
+    b.train_hist = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 2.0]])
+    b.labels, b.n_classes = np.array([0, 1, 2]), 4
+    d = np.array([0.0, np.sqrt(2.0), np.sqrt(5.0)])
+    want = np.array([1.0, 0.0, 0.0, 0.0]) + 0.5 * (1 - np.append(d / np.sqrt(5.0), 1.0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.allclose(b._knn(np.array([1.0, 0.0])), want)
+        b.train_hist = np.array([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+        b.labels, b.n_classes = np.array([0, 1, 2]), 3
+        got = b._knn(np.array([1.0, 0.0]))
+    assert got.sum() == 1.0 + 3 * 0.5 and np.all(got[got < 1] == 0.5)

@@ -514,3 +514,39 @@ def test_tcgat_trains_with_the_optimiser_it_names_and_its_weight_decay(
     assert len(steps) == -(-report.history[0]["samples"] // FAST["batch_size"]) > 1
     envs = {s.env_id for s in ds.sequences(["train"])}
     assert b.train_info["environments"] == len(envs)
+
+
+class _Channels(torch.nn.Module):
+    """A stand-in depth network returning ``c`` channels of 2 m (or N × H × W for c = 0)."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.c = c
+
+    def forward(self, x):
+        d = 2.0 + 0.0 * x[:, :1]
+        return d[:, 0] if self.c == 0 else d.repeat(1, self.c, 1, 1)
+
+
+def _exported(module: torch.nn.Module, path):
+    torch.export.save(torch.export.export(module, (torch.rand(3, 3, 8, 10),)), str(path))
+    return path
+
+
+def test_a_depth_model_gives_one_channel_of_metres_and_any_other_output_is_named(tmp_path):
+    from topocli_tcgat.depth import DepthModel
+
+    from topocli.core.errors import BackendError
+
+    rgb = np.zeros((3, 8, 10, 3), np.uint8)
+    for c in (1, 0):  # N × 1 × H × W, and N × H × W as it is
+        path = _exported(_Channels(c), tmp_path / f"d{c}.pt2")
+        out = DepthModel(path)(rgb)
+        assert out.shape == (3, 8, 10) and out.dtype == np.float32 and np.all(out == 2.0)
+    path = _exported(_Channels(2), tmp_path / "d2.pt2")
+    with pytest.raises(BackendError) as e:
+        DepthModel(path)(rgb)
+    assert str(e.value) == (
+        f"{path}: the depth model returned (3, 2, 8, 10) for 3 images of 8 × 10; expected "
+        "N × 1 × H × W metres"
+    )
