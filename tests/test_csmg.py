@@ -178,6 +178,9 @@ def test_model_size_and_flops_match_table_iii():
     assert body_macs + head_macs == pytest.approx(15.0e9, rel=0.01)
     omega, g = head(torch.randn(1, 512, 28, 28))
     assert omega.shape == (1, 256 * 14 * 14) and g.f.shape == (1, 4 * 256)  # Table IV
+    # Table III's K = 4 and 256-d nodes are the modules' own defaults too
+    assert (CSMGEncoder().clusters, CSMGEncoder().dim) == (4, 256)
+    assert (CSMGNet(512).csmg.clusters, CSMGNet(512).csmg.dim) == (4, 256)
 
 
 FAST = {"epochs": 2, "anchors_per_epoch": 24, "batch_size": 8, "image_size": 64}

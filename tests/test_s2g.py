@@ -429,3 +429,23 @@ def test_knn_votes_and_breaks_ties_by_each_places_nearest_distance_by_hand():
         b.labels, b.n_classes = np.array([0, 1, 2]), 3
         got = b._knn(np.array([1.0, 0.0]))
     assert got.sum() == 1.0 + 3 * 0.5 and np.all(got[got < 1] == 0.5)
+
+
+def test_a_maps_fit_records_its_seconds_and_bad_settings_are_named(tmp_path, monkeypatch):
+    import time
+
+    from topocli_s2g import localizer as s2g_localizer
+    from topocli_s2g.localizer import S2GConfig
+
+    monkeypatch.setattr(s2g_localizer, "_MAP_FITS", {})  # a fit of its own, not a cached one
+    g = semantic_map(tmp_path)
+    loc = create_backend("s2g:knn")
+    t0 = time.perf_counter()
+    loc.prepare(g)
+    assert 0.0 < loc.stats.fit_seconds <= time.perf_counter() - t0
+    with pytest.raises(ValueError) as e:
+        S2GConfig(method="svm")
+    assert str(e.value) == "method must be one of " + ", ".join(s2g_localizer.METHODS)
+    with pytest.raises(ValueError) as e:
+        S2GConfig(k=0)
+    assert str(e.value) == "layers, hidden, epochs, batch and k >= 1 and lr > 0 required"

@@ -550,3 +550,18 @@ def test_a_depth_model_gives_one_channel_of_metres_and_any_other_output_is_named
         f"{path}: the depth model returned (3, 2, 8, 10) for 3 images of 8 × 10; expected "
         "N × 1 × H × W metres"
     )
+
+
+def test_a_checkpoint_lacking_a_trained_weight_is_refused_by_its_name(trained_tcgat):
+    from topocli.backends import create_backend
+    from topocli.core.errors import BackendError
+
+    _, b, _, _ = trained_tcgat
+    state = b.state_dict()
+    first = sorted(k for k in state if k.startswith("net."))[0]
+    fresh = create_backend("tcgat", params={"tcgat": FAST}, seed=0)
+    with pytest.raises(BackendError) as e:
+        fresh.load_state_dict({k: v for k, v in state.items() if k != first})
+    assert str(e.value) == f"tcgat: the checkpoint lacks {first.removeprefix('net.')}"
+    fresh.load_state_dict(state)  # the whole state loads
+    assert fresh.initialised
