@@ -117,6 +117,13 @@ def images(tmp_path_factory) -> list[Path]:
     return paths
 
 
+def _refusal(path: Path) -> str:
+    """The one-line error of reading ``path`` as a published model."""
+    with pytest.raises(InputError) as e:
+        read_published_netvlad(path)
+    return str(e.value)
+
+
 def _descriptor(path: Path, images: list[Path]) -> tuple[NetVLADDescriptor, np.ndarray]:
     nv = NetVLADDescriptor(NetVLADConfig(weights=str(path), image_size=f"{H}x{W}"))
     nv.use_images_of(images[0])
@@ -214,18 +221,10 @@ def test_a_checkpoint_of_another_layout_is_one_line(tmp_path):
     state |= {f"encoder.{i}.bias": torch.zeros(1) for i in CONVS[:-1]}
     torch.save({"state_dict": {**state, "pool.centroids": torch.zeros(K, 512),
                                "pool.conv.weight": torch.zeros(K, 512, 1, 1)}}, cut)  # fmt: skip
-    with pytest.raises(InputError) as e:
-        read_published_netvlad(cut)
-    assert str(e.value) == (
+    assert _refusal(cut) == (
         f"{cut}: a NetVLAD checkpoint (pytorch-netvlad layout) without encoder.28.weight: its "
         "encoder is not VGG16 cut after conv5_3"
     )
-    mat = tmp_path / "other.mat"
-    from scipy.io import savemat
-
-    savemat(str(mat), {"x": np.zeros(3)})
-    with pytest.raises(InputError, match=r"other\.mat: not a MATLAB NetVLAD model"):
-        read_published_netvlad(mat)
 
 
 def test_another_backbone_asked_for_is_refused(published):
@@ -336,18 +335,14 @@ def test_a_matlab_file_that_is_not_the_hloc_net_says_what_it_lacks(tmp_path):
 
     other = tmp_path / "other.mat"
     savemat(str(other), {"x": np.zeros(3)})
-    with pytest.raises(InputError) as e:
-        read_published_netvlad(other)
-    assert str(e.value) == (
+    assert _refusal(other) == (
         f"{other}: not a MATLAB NetVLAD model (hloc layout: a 'net' struct with 'layers'; "
         "KeyError: 'net')"
     )
     short = tmp_path / "short.mat"
     relu = {"type": "relu", "weights": np.array([], dtype=object)}
     savemat(str(short), {"net": {"layers": _cell(*[relu] * 5)}})
-    with pytest.raises(InputError) as e:
-        read_published_netvlad(short)
-    assert str(e.value) == (
+    assert _refusal(short) == (
         f"{short}: a 'net' of 5 layers; the hloc layout has VGG16's 29, then the NetVLAD core "
         "at layer 30"
     )
@@ -357,9 +352,7 @@ def test_a_wpca_bias_of_another_length_is_refused_by_name(tmp_path):
     sd = {k: torch.from_numpy(v) for k, v in _weights().items()}
     path = tmp_path / "bias.pth.tar"
     torch.save({"state_dict": {**sd, "WPCA.0.bias": torch.zeros(PCS + 1)}}, path)
-    with pytest.raises(InputError) as e:
-        read_published_netvlad(path)
-    assert str(e.value) == (
+    assert _refusal(path) == (
         f"{path}: a NetVLAD checkpoint (patchnetvlad layout) with a WPCA bias of shape ({PCS + 1},)"
     )
 
@@ -387,9 +380,7 @@ def test_an_encoder_that_goes_past_conv5_3_is_refused_by_name(tmp_path):
     sd = {k: torch.from_numpy(v) for k, v in _weights().items()}
     path = tmp_path / "long.pth.tar"
     torch.save({"state_dict": {**sd, "encoder.30.weight": torch.zeros(1)}}, path)
-    with pytest.raises(InputError) as e:
-        read_published_netvlad(path)
-    assert str(e.value) == (
+    assert _refusal(path) == (
         f"{path}: a NetVLAD checkpoint (patchnetvlad layout) whose encoder goes past conv5_3 "
         "(encoder.30.weight); topocli reads VGG16 cut after conv5_3"
     )
