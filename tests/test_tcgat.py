@@ -565,3 +565,28 @@ def test_a_checkpoint_lacking_a_trained_weight_is_refused_by_its_name(trained_tc
     assert str(e.value) == f"tcgat: the checkpoint lacks {first.removeprefix('net.')}"
     fresh.load_state_dict(state)  # the whole state loads
     assert fresh.initialised
+
+
+def test_the_rate_decays_after_its_epoch_and_queries_without_negatives_are_skipped(
+    tiny_dataset_master,
+):
+    """StepLR by ``lr_decay_at`` of the epochs (recorded as the schedule); a query with no view
+    ``neg_min_hops`` away has no triplet (here every query: the training says so)."""
+    from topocli.backends import create_backend
+    from topocli.core.errors import BackendError
+    from topocli.data.native import load_dataset
+
+    ds = load_dataset(tiny_dataset_master)
+    b = create_backend("tcgat", params={"tcgat": {**FAST, "lr_decay_at": 0.5}}, seed=0)
+    report = b.fit(ds)
+    lr, gamma = b.config.lr, b.config.lr_gamma
+    assert [h["lr"] for h in report.history] == pytest.approx([lr, lr * gamma])
+    assert b.train_info["schedule"]["decay"] == f"x{gamma} after epoch 1"
+    assert all(h["samples"] > 0 for h in report.history)
+    far = create_backend("tcgat", params={"tcgat": {**FAST, "neg_min_hops": 10_000}}, seed=0)
+    with pytest.raises(BackendError) as e:
+        far.fit(ds)
+    assert str(e.value) == (
+        "tcgat: no training query has both a view of its place and one 10000 or more hops away "
+        "(neg_min_hops) in this epoch's maps"
+    )

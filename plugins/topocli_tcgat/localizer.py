@@ -315,6 +315,11 @@ class TCGATLocalizer(SearchesMap, Localizer):
                         (vrgb[hard], pick(vdepth, hard)),
                     )
                 )
+        if not triplets:  # the settings do not fit the maps: say so before hours of nothing
+            raise BackendError(
+                f"{self.name}: no training query has both a view of its place and one "
+                f"{c.neg_min_hops} or more hops away (neg_min_hops) in this epoch's maps"
+            )
         order = rng.permutation(len(triplets))
         self.net.train()
         total, n = 0.0, 0
