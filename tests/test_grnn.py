@@ -273,6 +273,7 @@ def test_gc_is_a_component_grnn_owns_and_reranks_only_the_top_five(tiny_dataset,
     loc = GRNNLocalizer(GRNNConfig(**cfg))
     assert isinstance(loc.gc, GeometricConsistency) and not isinstance(loc.gc, Localizer)
     loc.fit(ds, ["train"])
+    assert loc.train_info["gc_seconds"] == 0.0  # fitted on each map, not trained
     plain = GRNNLocalizer(GRNNConfig(**{**cfg, "rerank": "none"}))
     plain.load_state_dict(loc.state_dict())
     seq = ds.sequences(["test"])[0]
@@ -287,6 +288,15 @@ def test_gc_is_a_component_grnn_owns_and_reranks_only_the_top_five(tiny_dataset,
         rest_b = np.argsort(-b.scores, kind="stable")[5:]
         assert np.array_equal(rest_a, rest_b)
         assert "rerank" in a.timings
+    # the order of the five: consistency × probability, highest first, ties by probability
+    g5 = np.array([0.2, 1.0, 0.6, 0.4, 0.8])
+    loc.gc.consistency = lambda frame, cand: g5[: len(cand)]
+    for a, b in zip(loc.localize(seq), plain.localize(seq), strict=True):
+        cand = np.argsort(-b.scores, kind="stable")[:5]
+        pc = b.scores[cand]
+        want = cand[np.lexsort((-pc, -(pc * g5)))]
+        assert np.array_equal(np.argsort(-a.scores, kind="stable")[:5], want)
+    del loc.gc.consistency  # the module's own again
     assert any(k.startswith("gc.netvlad.") for k in loc.state_dict())
     assert_checkpoint_reproduces(loc, ds, tmp_path / "ckpt")
 

@@ -590,3 +590,13 @@ def test_the_rate_decays_after_its_epoch_and_queries_without_negatives_are_skipp
         "tcgat: no training query has both a view of its place and one 10000 or more hops away "
         "(neg_min_hops) in this epoch's maps"
     )
+
+
+def test_frames_are_resized_to_height_by_width():
+    from topocli.backends import create_backend
+
+    b = create_backend("tcgat", params={"tcgat": {**FAST, "image_size": "32x48"}})
+    img = np.zeros((20, 20, 3), np.uint8)
+    assert b._rgb(img).shape == (32, 48, 3)
+    big = np.zeros((64, 96, 3), np.uint8)
+    assert b._rgb(big).shape == (32, 48, 3)
