@@ -600,3 +600,20 @@ def test_frames_are_resized_to_height_by_width():
     assert b._rgb(img).shape == (32, 48, 3)
     big = np.zeros((64, 96, 3), np.uint8)
     assert b._rgb(big).shape == (32, 48, 3)
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        ({"levels": "block2,block4"}, "levels must name four stages, comma-separated"),
+        ({"backbone": "resnet18"}, "levels: no default for backbone resnet18; name four stages"),
+        ({"aggregation": "max"}, "aggregation must be one of tcgat, gat, none"),
+        ({"optimizer": "rmsprop"}, "optimizer must be one of adam, sgd"),
+    ],
+)
+def test_settings_it_cannot_take_are_named(bad, message):
+    from topocli_tcgat.config import TCGATConfig
+
+    with pytest.raises(ValueError) as e:
+        TCGATConfig(**bad)
+    assert str(e.value) == message
