@@ -98,6 +98,17 @@ def published(tmp_path_factory) -> dict[str, Path]:
     }
 
 
+@pytest.fixture(autouse=True)
+def _cold_reader():
+    """Each test starts with no file held by the reader: one that reads a model directly keeps
+    it as the last read, and a later test counting reads would otherwise find it there."""
+    import topocli.features.published as pub
+
+    pub.release()
+    yield
+    pub.release()
+
+
 @pytest.fixture(scope="module")
 def images(tmp_path_factory) -> list[Path]:
     import skimage.data
