@@ -48,6 +48,42 @@ def test_only_the_wrapped_epoch_is_counted_and_its_flops_are_the_hand_count():
     assert wrapped == [0, 1, 2] and seen == [0, 1, 2, 0, 1]
 
 
+def test_only_the_named_loop_is_wrapped():
+    """A fit that runs a second, auxiliary loop (GRNN trains its GC module's NetVLAD after its
+    own epochs) has only its own loop's epochs counted."""
+    net = torch.nn.Linear(3, 1)
+    opt = torch.optim.SGD(net.parameters(), lr=0.01)
+    ran, wrapped = [], []
+
+    def epoch(name):
+        return lambda e: ran.append((name, e)) or {"loss": 0.0}
+
+    def wrap(e):
+        wrapped.append((ran[-1][0] if ran else None, e))
+        return nullcontext()
+
+    with around_each_epoch(wrap, "main"):
+        TrainingLoop("main", net, opt, epochs=2, seed=0, key={}).run(epoch("main"))
+        TrainingLoop("aux", net, opt, epochs=3, seed=0, key={}).run(epoch("aux"))
+    assert [e for _, e in wrapped] == [0, 1] and len(ran) == 5
+    with around_each_epoch(wrap):  # no name: every loop
+        TrainingLoop("aux", net, opt, epochs=3, seed=0, key={}).run(epoch("aux"))
+    assert len(wrapped) == 5
+
+
+GRNN = {"epochs": 1, "feature_dim": 16, "gc_epochs": 3, "gc_pca_samples": 500}
+
+
+def test_grnn_counts_its_own_epoch_not_its_gc_modules_training(tiny_dataset):
+    """The counted epoch is GRNN's whatever its GC module does after it: the FLOPs a frame are
+    the same whether the GC module trains a NetVLAD (three epochs, one of them the counted
+    epoch's number) or only fits its clusters."""
+    a = bench_training("grnn", tiny_dataset, epochs=1, params={"grnn": {**GRNN, "gc_train": True}})
+    b = bench_training("grnn", tiny_dataset, epochs=1, params={"grnn": {**GRNN, "gc_train": False}})
+    assert a["gflop_per_sample"] == pytest.approx(b["gflop_per_sample"], rel=1e-9)
+    assert a["gflop_per_sample"] > 0
+
+
 NETVLAD = {"image_size": 64, "stage": "block10", "clusters": 8, "queries_per_epoch": 40,
            "negatives": 4}  # fmt: skip
 

@@ -228,9 +228,10 @@ def bench_training(
     workload, :func:`training_workload`) for ``epochs`` timed epochs and one more counted by
     torch's FLOP counter (``torch.utils.flop_counter``: every matmul and convolution, forward
     and backward, untimed). Reports samples a second (each backend's epoch records how many
-    samples it trained on: frames, triplets, anchors), epoch seconds, the setup before the
-    first epoch (features, clusters), and the GFLOP/s the timed epochs reach against the
-    dense-matmul peak measured in the same run."""
+    samples it trained on: frames, triplets, anchors), epoch seconds, the rest of ``fit`` as
+    setup (features and clusters before the first epoch, an auxiliary training after the last,
+    such as GRNN's GC module), and the GFLOP/s the timed epochs reach against the dense-matmul
+    peak measured in the same run. Only the backend's own loop is counted."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -247,7 +248,9 @@ def bench_training(
         over = {k: dict(v) for k, v in (params or {}).items()}
         over.setdefault(name, {})["epochs"] = epochs + 1
         backend = create_backend(spec, params=over, seed=seed, device=device)
-        with around_each_epoch(lambda e: counter if e == epochs else nullcontext()):
+        # only the backend's own loop (named as the backend): not an auxiliary training inside
+        # its fit, such as GRNN's GC module's NetVLAD
+        with around_each_epoch(lambda e: counter if e == epochs else nullcontext(), name):
             report = backend.fit(ds, list(sets))
     history = report.history
     if len(history) < epochs + 1:
@@ -255,6 +258,8 @@ def bench_training(
     timed, counted = history[:epochs], history[epochs]
     samples = sum(r["samples"] for r in timed)
     seconds = sum(r["seconds"] for r in timed)
+    if counter.get_total_flops() == 0:
+        raise ValueError(f"{spec}: no epoch of a training loop named {name!r} was counted")
     flop_per_sample = counter.get_total_flops() / max(counted["samples"], 1)
     rate = samples / seconds
     # the better of two readings around the training: one taken while the machine was busy

@@ -29,18 +29,22 @@ from topocli.core.storage import write_with_atomic
 
 STATE_KEY = "topocli_train_state"
 
-# what every epoch of the loops run inside :func:`around_each_epoch` runs in
-_AROUND_EPOCH: ContextVar[Callable[[int], AbstractContextManager] | None] = ContextVar(
-    "topocli_around_epoch", default=None
+# what every epoch of the loops run inside :func:`around_each_epoch` runs in, and which loops
+_AROUND_EPOCH: ContextVar[tuple[Callable[[int], AbstractContextManager], str | None] | None] = (
+    ContextVar("topocli_around_epoch", default=None)
 )
 
 
 @contextmanager
-def around_each_epoch(wrap: Callable[[int], AbstractContextManager]) -> Iterator[None]:
+def around_each_epoch(
+    wrap: Callable[[int], AbstractContextManager], loop: str | None = None
+) -> Iterator[None]:
     """Run each epoch (0-based ``epoch``) of the training loops started inside this block in
     the context manager ``wrap(epoch)`` returns: how ``topocli bench --train`` counts the
-    FLOPs of one epoch without touching a backend's code."""
-    token = _AROUND_EPOCH.set(wrap)
+    FLOPs of one epoch without touching a backend's code. ``loop`` names the one loop to wrap
+    (a backend's own, named as the backend); the others run bare — GRNN's fit, for one, also
+    trains its GC module's NetVLAD in a loop of its own, whose epochs are not GRNN's."""
+    token = _AROUND_EPOCH.set((wrap, loop))
     try:
         yield
     finally:
@@ -145,7 +149,11 @@ class TrainingLoop:
         """``train_epoch(epoch)`` (0-based) trains one epoch and returns its record (at least
         ``loss``); ``validate()`` is called after each epoch when given."""
         start = self.resume()
-        wrap = _AROUND_EPOCH.get() or (lambda epoch: nullcontext())
+        around = _AROUND_EPOCH.get()
+        if around is not None and around[1] in (None, self.name):
+            wrap = around[0]
+        else:
+            wrap = lambda epoch: nullcontext()  # noqa: E731
         for epoch in range(start, self.epochs):
             if self.stopped():
                 break
