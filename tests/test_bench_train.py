@@ -59,13 +59,13 @@ def test_only_the_named_loop_is_wrapped():
         return lambda e: ran.append((name, e)) or {"loss": 0.0}
 
     def wrap(e):
-        wrapped.append((ran[-1][0] if ran else None, e))
+        wrapped.append(e)
         return nullcontext()
 
     with around_each_epoch(wrap, "main"):
         TrainingLoop("main", net, opt, epochs=2, seed=0, key={}).run(epoch("main"))
         TrainingLoop("aux", net, opt, epochs=3, seed=0, key={}).run(epoch("aux"))
-    assert [e for _, e in wrapped] == [0, 1] and len(ran) == 5
+    assert wrapped == [0, 1] and len(ran) == 5
     with around_each_epoch(wrap):  # no name: every loop
         TrainingLoop("aux", net, opt, epochs=3, seed=0, key={}).run(epoch("aux"))
     assert len(wrapped) == 5

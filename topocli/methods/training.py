@@ -150,10 +150,8 @@ class TrainingLoop:
         ``loss``); ``validate()`` is called after each epoch when given."""
         start = self.resume()
         around = _AROUND_EPOCH.get()
-        if around is not None and around[1] in (None, self.name):
-            wrap = around[0]
-        else:
-            wrap = lambda epoch: nullcontext()  # noqa: E731
+        mine = around is not None and around[1] in (None, self.name)
+        wrap = around[0] if mine else (lambda epoch: nullcontext())
         for epoch in range(start, self.epochs):
             if self.stopped():
                 break
